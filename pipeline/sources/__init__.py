@@ -1,0 +1,24 @@
+"""Recording formats. One module per format, each with one `Source` subclass (see base.py).
+
+The registry maps `pipeline ingest <name>` to "module:Class"; modules are imported only when used, so a
+format's heavy dependencies (robosuite, tfrecord, rosbags, lerobot) load only for that format.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+SOURCES: dict[str, str] = {
+    "libero": "pipeline.sources.libero:LiberoSource",
+    "robosuite": "pipeline.sources.robosuite:RobosuiteSource",
+    "droid": "pipeline.sources.droid:DroidSource",
+}
+
+
+def get_source_class(name: str):
+    try:
+        target = SOURCES[name]
+    except KeyError:
+        raise SystemExit(f"unknown source {name!r}; choose one of {sorted(SOURCES)}")
+    module, cls = target.split(":")
+    return getattr(importlib.import_module(module), cls)

@@ -1,0 +1,122 @@
+"""The interface between a recording format and the shard writer.
+
+A source turns its inputs into *tasks* (units of work: usually one input file or one input shard, always
+a deterministic list for the same inputs and options) and each task into *episodes*. The ingest driver
+partitions tasks across ranks and worker processes, writes every task's episodes into whole-episode
+shards, and merges the per-task results into the dataset directory. Sources never write files.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pipeline.schema import DatasetSpec
+
+
+class BadEpisode(Exception):
+    """An episode (or a whole input file) cannot be converted.
+
+    Always names the file, the episode (or "-" for the whole file) and the key that was wrong.
+    """
+
+    def __init__(self, file: str, episode: str, key: str, message: str):
+        self.file, self.episode, self.key, self.message = str(file), str(episode), str(key), message
+        super().__init__(f"{self.file}: episode {self.episode}: key {self.key!r}: {message}")
+
+    def to_json(self) -> dict[str, str]:
+        return {"file": self.file, "episode": self.episode, "key": self.key, "error": self.message}
+
+
+@dataclass
+class Task:
+    """A unit of ingest work. `task_id` must be unique, stable and filename-safe ([A-Za-z0-9_.-])."""
+
+    task_id: str
+    paths: tuple[str, ...]
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Episode:
+    """One episode, ready to be written.
+
+    images[view]: either uint8 [T, H, W, 3] (RGB, upright) or a list of T already-encoded JPEG byte
+    strings (passed through without re-encoding; the writer checks that they decode when verifying).
+    state: float32 [T, Ds]; action: float32 [T, Da] (action[t] is the action taken from observation t).
+    """
+
+    key: str  # unique within the dataset, e.g. "libero_spatial/pick_x_demo.hdf5:demo_3"
+    source_file: str
+    images: dict[str, Any]
+    state: np.ndarray
+    action: np.ndarray
+    instructions: list[str]  # first one is the training task string
+    success: bool = True
+    metadata: dict[str, Any] = field(default_factory=dict)  # JSON-serialisable extras (extrinsics, ...)
+
+    @property
+    def length(self) -> int:
+        return int(self.action.shape[0])
+
+
+class Source:
+    """Base class of recording formats. Subclasses set `name` and implement the three methods."""
+
+    name: str = ""
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """Add format-specific options to `pipeline ingest <name>`."""
+
+    def __init__(self, args: argparse.Namespace):
+        self.args = args
+
+    def tasks(self, srcs: list[str]) -> list[Task]:
+        """Enumerate the work (deterministic order). Raise BadEpisode for unreadable inputs."""
+        raise NotImplementedError
+
+    def spec(self, task: Task) -> DatasetSpec:
+        """The dataset spec the episodes of this task follow (must agree across tasks)."""
+        raise NotImplementedError
+
+    def episodes(self, task: Task) -> Iterator[Episode | BadEpisode]:
+        """Yield the task's episodes in a deterministic order; yield (not raise) a BadEpisode for a bad
+        episode so that --skip-bad can continue with the next one; raise BadEpisode for a bad file."""
+        raise NotImplementedError
+
+
+def check_episode(ep: Episode, spec: DatasetSpec) -> None:
+    """Validate shapes, dtypes and finiteness; raise BadEpisode naming the offending key."""
+    f, e = ep.source_file, ep.key
+    T = ep.action.shape[0] if ep.action.ndim >= 1 else 0
+    if T == 0:
+        raise BadEpisode(f, e, "action", "episode is empty (0 steps)")
+    if ep.action.ndim != 2 or ep.action.shape[1] != len(spec.action_names):
+        raise BadEpisode(f, e, "action", f"expected shape [T, {len(spec.action_names)}], got {list(ep.action.shape)}")
+    if ep.state.ndim != 2 or ep.state.shape[1] != len(spec.state_names):
+        raise BadEpisode(f, e, "state", f"expected shape [T, {len(spec.state_names)}], got {list(ep.state.shape)}")
+    if ep.state.shape[0] != T:
+        raise BadEpisode(f, e, "state", f"length {ep.state.shape[0]} != action length {T}")
+    for key, arr in (("action", ep.action), ("state", ep.state)):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            t, d = np.argwhere(bad)[0]
+            raise BadEpisode(f, e, key, f"non-finite value {arr[t, d]} at step {t}, dim {d}")
+    for view in spec.views:
+        if view.name not in ep.images:
+            raise BadEpisode(f, e, f"images.{view.name}", "view missing")
+        frames = ep.images[view.name]
+        n = len(frames)
+        if n != T:
+            raise BadEpisode(f, e, f"images.{view.name}", f"{n} frames != action length {T}")
+        if isinstance(frames, np.ndarray):
+            if frames.dtype != np.uint8 or frames.shape[1:] != (view.height, view.width, 3):
+                raise BadEpisode(
+                    f, e, f"images.{view.name}",
+                    f"expected uint8 [T, {view.height}, {view.width}, 3], got {frames.dtype} {list(frames.shape)}",
+                )
