@@ -80,9 +80,13 @@ class DatasetSpec:
         )
 
 
-def dumps(obj: Any) -> bytes:
-    """Canonical JSON bytes: sorted keys, no whitespace variance, trailing newline."""
-    return (json.dumps(obj, sort_keys=True, indent=1, ensure_ascii=False, allow_nan=False) + "\n").encode()
+def dumps(obj: Any, compact: bool = False) -> bytes:
+    """Canonical JSON bytes: sorted keys, fixed whitespace, trailing newline (compact: one line)."""
+    if compact:
+        text = json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+    else:
+        text = json.dumps(obj, sort_keys=True, indent=1, ensure_ascii=False, allow_nan=False)
+    return (text + "\n").encode()
 
 
 def load_json(path: Path | str, fs=None) -> Any:

@@ -28,6 +28,9 @@ class BadEpisode(Exception):
         self.file, self.episode, self.key, self.message = str(file), str(episode), str(key), message
         super().__init__(f"{self.file}: episode {self.episode}: key {self.key!r}: {message}")
 
+    def __reduce__(self):  # keep all four fields when crossing process boundaries
+        return (BadEpisode, (self.file, self.episode, self.key, self.message))
+
     def to_json(self) -> dict[str, str]:
         return {"file": self.file, "episode": self.episode, "key": self.key, "error": self.message}
 

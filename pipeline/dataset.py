@@ -1,0 +1,105 @@
+"""Read access to a dataset directory (local path or fsspec URL): descriptor, manifest, episode index,
+statistics, and frames/arrays of any episode through the shard readers."""
+
+from __future__ import annotations
+
+import json
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+
+from pipeline import SCHEMA_VERSION
+from pipeline.fsutil import join, open_fs
+from pipeline.schema import (
+    DESCRIPTOR_FILE,
+    EPISODES_FILE,
+    MANIFEST_FILE,
+    STATS_FILE,
+    DatasetSpec,
+    FormatError,
+    load_json,
+)
+from pipeline.shards import ShardReader, decode_image
+
+
+class ShardedDataset:
+    """A complete dataset directory. Shard readers open lazily (one per shard, per process)."""
+
+    def __init__(self, root: str):
+        self.root = str(root)
+        self.fs, self.path = open_fs(root)
+        self.descriptor = load_json(join(self.path, DESCRIPTOR_FILE), self.fs)
+        if self.descriptor.get("schema_version") != SCHEMA_VERSION:
+            raise FormatError(
+                f"{self.root}/{DESCRIPTOR_FILE}: schema_version {self.descriptor.get('schema_version')}, "
+                f"this reader understands {SCHEMA_VERSION}"
+            )
+        self.spec = DatasetSpec.from_json(self.descriptor["spec"])
+        self.encoding = self.descriptor["image_encoding"]
+        self.manifest = load_json(join(self.path, MANIFEST_FILE), self.fs)
+        self.stats = load_json(join(self.path, STATS_FILE), self.fs)
+        self.episodes = self._load_episodes()
+        self.lengths = np.array([e["length"] for e in self.episodes], dtype=np.int64)
+        self._readers: dict[str, ShardReader] = {}
+
+    def _load_episodes(self) -> list[dict[str, Any]]:
+        path = join(self.path, EPISODES_FILE)
+        opener = self.fs.open if self.fs is not None else open
+        try:
+            with opener(path, "rb") as f:
+                lines = f.read().decode().splitlines()
+        except FileNotFoundError:
+            raise FormatError(f"{path}: missing")
+        episodes = []
+        for i, line in enumerate(lines):
+            try:
+                episodes.append(json.loads(line))
+            except json.JSONDecodeError as e:
+                raise FormatError(f"{path}: line {i + 1} is not JSON ({e})") from e
+            if episodes[-1]["episode_index"] != i:
+                raise FormatError(f"{path}: line {i + 1} has episode_index {episodes[-1]['episode_index']}")
+        return episodes
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_readers"] = {}
+        return state
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.lengths.sum())
+
+    @cached_property
+    def view_names(self) -> list[str]:
+        return [v.name for v in self.spec.views]
+
+    def reader(self, shard: str) -> ShardReader:
+        r = self._readers.get(shard)
+        if r is None:
+            r = self._readers[shard] = ShardReader(join(self.path, shard), self.fs)
+        return r
+
+    def _locate(self, episode_index: int):
+        ep = self.episodes[episode_index]
+        reader = self.reader(ep["shard"])
+        return ep, reader, reader.episodes[ep["position"]]
+
+    def arrays(self, episode_index: int) -> tuple[np.ndarray, np.ndarray]:
+        """(state [T, Ds], action [T, Da]) of one episode (read-only views of the shard's array block)."""
+        _, _, arrs = self._locate(episode_index)
+        return arrs.state, arrs.action
+
+    def frame(self, episode_index: int, view: str, t: int) -> np.ndarray:
+        """Decoded uint8 RGB [H, W, 3] image of one view at step t."""
+        ep, reader, _ = self._locate(episode_index)
+        data = reader.frame_bytes(ep["position"], view, t)
+        v = self.spec.view(view)
+        try:
+            return decode_image(data, self.encoding, v.height, v.width)
+        except ValueError as e:
+            raise FormatError(f"{reader.path}: episode {ep['key']}: images.{view} frame {t}: {e}") from e
+
+    def frame_bytes(self, episode_index: int, view: str, t: int) -> bytes:
+        ep, reader, _ = self._locate(episode_index)
+        return reader.frame_bytes(ep["position"], view, t)

@@ -1,0 +1,361 @@
+"""The ingest driver: tasks -> whole-episode shards -> merged dataset directory.
+
+Work is planned as the source's deterministic task list. Task i belongs to rank i % WORLD_SIZE (RANK /
+WORLD_SIZE from torchrun, or SLURM_PROCID / SLURM_NTASKS) and runs in one of --workers processes. A task
+writes its shards under temporary names, renames each into place when it is complete, and finally writes
+its sidecar `shards/<task>.task.json` (episodes, shard checksums, partial statistics). A task whose sidecar
+exists and whose shards match their checksums is complete and is skipped on rerun; anything else of that
+task is removed and redone, which gives the same bytes. When every planned task is complete the sidecars
+are merged (in plan order) into the dataset files; `dataset.json` is written last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline import SCHEMA_VERSION, stats
+from pipeline.fsutil import TMP_SUFFIX, atomic_write_bytes
+from pipeline.schema import (
+    DESCRIPTOR_FILE,
+    EPISODES_FILE,
+    MANIFEST_FILE,
+    REPORT_FILE,
+    SHARD_DIR,
+    STATS_FILE,
+    DatasetSpec,
+    FormatError,
+    dumps,
+    load_json,
+)
+from pipeline.shards import ShardWriter, sha256_file
+from pipeline.sources import get_source_class
+from pipeline.sources.base import BadEpisode, Episode, Task, check_episode
+
+PLAN_FILE = "plan.json"
+FORMAT_NAME = "gwm-vla-shards"
+# CLI arguments that do not change the bytes written (excluded from the options fingerprint).
+NON_CONTENT_ARGS = {"workers", "out", "srcs", "func", "overwrite", "progress", "command", "source", "dry_run"}
+
+
+class IngestError(RuntimeError):
+    """Ingest stopped; the message names the file, episode and key where known."""
+
+
+def distributed_rank() -> tuple[int, int]:
+    for r, w in (("RANK", "WORLD_SIZE"), ("SLURM_PROCID", "SLURM_NTASKS")):
+        if r in os.environ and w in os.environ:
+            rank, world = int(os.environ[r]), int(os.environ[w])
+            if not 0 <= rank < world:
+                raise IngestError(f"bad {r}={rank} for {w}={world}")
+            return rank, world
+    return 0, 1
+
+
+def options_fingerprint(args: argparse.Namespace) -> dict[str, Any]:
+    out = {}
+    for k, v in sorted(vars(args).items()):
+        if k in NON_CONTENT_ARGS or callable(v):
+            continue
+        out[k] = v if isinstance(v, str | int | float | bool | type(None)) else repr(v)
+    return out
+
+
+def sidecar_path(out: Path, task_id: str) -> Path:
+    return out / SHARD_DIR / f"{task_id}.task.json"
+
+
+def task_complete(out: Path, task_id: str, verify: bool = True) -> bool:
+    """True when the task's sidecar exists and every shard it lists matches size and sha256."""
+    path = sidecar_path(out, task_id)
+    if not path.exists():
+        return False
+    try:
+        side = load_json(path)
+    except FormatError:
+        return False
+    for row in side["shards"]:
+        shard = out / row["file"]
+        if not shard.exists() or shard.stat().st_size != row["bytes"]:
+            return False
+        if verify and sha256_file(shard) != row["sha256"]:
+            return False
+    return True
+
+
+def _task_files(out: Path, task_id: str, temporaries_only: bool = False) -> list[Path]:
+    """Files that belong to one task: `<task>-NNN.gwms`, `<task>.task.json` and their temporaries."""
+    shard = re.compile(rf"^\.?{re.escape(task_id)}-\d{{3}}\.gwms(\.\d+)?({re.escape(TMP_SUFFIX)})?$")
+    side = re.compile(rf"^\.?{re.escape(task_id)}\.task\.json(\.\d+{re.escape(TMP_SUFFIX)})?$")
+    files = [p for p in (out / SHARD_DIR).iterdir() if shard.match(p.name) or side.match(p.name)]
+    if temporaries_only:
+        files = [p for p in files if p.name.endswith(TMP_SUFFIX)]
+    return sorted(files)
+
+
+def remove_task_files(out: Path, task_id: str) -> None:
+    """Remove every file of a task (final shards, temporaries, sidecar) before redoing it."""
+    for p in _task_files(out, task_id):
+        p.unlink(missing_ok=True)
+
+
+def _check_jpeg_bytes(ep: Episode, view: str, frames: list) -> None:
+    for t, data in enumerate(frames):
+        if not isinstance(data, bytes | bytearray):
+            raise BadEpisode(ep.source_file, ep.key, f"images.{view}", f"frame {t} is {type(data).__name__}, not bytes")
+        if data[:2] != b"\xff\xd8" or data[-2:] != b"\xff\xd9":
+            raise BadEpisode(ep.source_file, ep.key, f"images.{view}", f"frame {t} is not a complete JPEG")
+
+
+def process_task(source_name: str, args: argparse.Namespace, task: Task, out: Path) -> dict[str, Any]:
+    """Convert one task; returns its sidecar (also written to disk). Runs inside a worker process."""
+    source = get_source_class(source_name)(args)
+    shard_dir = out / SHARD_DIR
+    max_bytes = int(args.max_shard_mb * 1024 * 1024)
+    encoding, quality = args.image_encoding, args.jpeg_quality
+    shards: list[dict[str, Any]] = []
+    episodes: list[dict[str, Any]] = []
+    skipped: list[dict[str, str]] = []
+    states, actions = [], []
+    writer: ShardWriter | None = None
+    spec: DatasetSpec | None = None
+
+    def bad(err: BadEpisode) -> None:
+        if not args.skip_bad:
+            raise err
+        skipped.append(err.to_json())
+
+    def finish_shard() -> None:
+        nonlocal writer
+        footer = writer.close()
+        final = shard_dir / f"{task.task_id}-{len(shards):03d}.gwms"
+        os.replace(writer.path, final)
+        shards.append(
+            {
+                "file": f"{SHARD_DIR}/{final.name}",
+                "episodes": len(footer["episodes"]),
+                "frames": sum(e["length"] for e in footer["episodes"]),
+                "bytes": final.stat().st_size,
+                "sha256": sha256_file(final),
+            }
+        )
+        writer = None
+
+    try:
+        try:
+            spec = source.spec(task)
+            items = source.episodes(task)
+            for item in items:
+                if isinstance(item, BadEpisode):
+                    bad(item)
+                    continue
+                try:
+                    check_episode(item, spec)
+                    for v in spec.views:
+                        if not isinstance(item.images[v.name], np.ndarray):
+                            _check_jpeg_bytes(item, v.name, item.images[v.name])
+                except BadEpisode as err:
+                    bad(err)
+                    continue
+                if writer is None:
+                    tmp = shard_dir / f".{task.task_id}-{len(shards):03d}.gwms{TMP_SUFFIX}"
+                    writer = ShardWriter(tmp, [v.name for v in spec.views], encoding, quality)
+                writer.add_episode(item.key, item.images, item.state, item.action)
+                episodes.append(
+                    {
+                        "key": item.key,
+                        "shard": f"{SHARD_DIR}/{task.task_id}-{len(shards):03d}.gwms",
+                        "position": len(writer.episodes) - 1,
+                        "length": item.length,
+                        "instructions": list(item.instructions),
+                        "task": item.instructions[0] if item.instructions else "",
+                        "success": bool(item.success),
+                        "source_file": item.source_file,
+                        "metadata": item.metadata,
+                    }
+                )
+                states.append(item.state)
+                actions.append(item.action)
+                if writer.nbytes >= max_bytes:
+                    finish_shard()
+        except BadEpisode as err:  # the whole input file is unreadable
+            if not args.skip_bad:
+                raise
+            skipped.append(err.to_json())
+        if writer is not None:
+            finish_shard()
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        remove_task_files(out, task.task_id)
+        raise
+    side = {
+        "schema_version": SCHEMA_VERSION,
+        "task_id": task.task_id,
+        "paths": list(task.paths),
+        "spec": spec.to_json() if spec is not None and episodes else None,
+        "shards": shards,
+        "episodes": episodes,
+        "skipped": skipped,
+        "stats": {
+            "observation.state": stats.summarize(np.concatenate(states)) if states else None,
+            "action": stats.summarize(np.concatenate(actions)) if actions else None,
+        },
+    }
+    atomic_write_bytes(sidecar_path(out, task.task_id), dumps(side, compact=True))
+    return {"task_id": task.task_id, "episodes": len(episodes), "skipped": len(skipped),
+            "frames": sum(e["length"] for e in episodes)}
+
+
+def _prepare_out(out: Path, plan: dict[str, Any], overwrite: bool) -> None:
+    plan_path = out / PLAN_FILE
+    if out.exists() and any(out.iterdir()):
+        if not plan_path.exists():
+            raise IngestError(f"{out}: exists, is not empty and holds no {PLAN_FILE}; choose an empty --out")
+        old = load_json(plan_path)
+        if old != plan:
+            if not overwrite:
+                raise IngestError(
+                    f"{out}: was written by another ingest (different inputs or options); "
+                    "pass --overwrite to replace it or choose another --out"
+                )
+            shutil.rmtree(out)
+    (out / SHARD_DIR).mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(plan_path, dumps(plan))
+
+
+def run_ingest(source_name: str, srcs: list[str], args: argparse.Namespace) -> dict[str, Any]:
+    """Plan, convert this rank's tasks, and merge when every task is complete. Returns a small summary."""
+    out = Path(args.out)
+    source = get_source_class(source_name)(args)
+    tasks = source.tasks([str(s) for s in srcs])
+    if not tasks:
+        raise IngestError(f"no input found in {srcs}")
+    ids = [t.task_id for t in tasks]
+    if len(set(ids)) != len(ids):
+        raise IngestError(f"source {source_name!r} produced duplicate task ids")
+    plan = {
+        "schema_version": SCHEMA_VERSION,
+        "source": source_name,
+        "options": options_fingerprint(args),
+        "tasks": [{"task_id": t.task_id, "paths": list(t.paths)} for t in tasks],
+    }
+    rank, world = distributed_rank()
+    if rank == 0 or not (out / PLAN_FILE).exists():
+        _prepare_out(out, plan, args.overwrite)
+    elif load_json(out / PLAN_FILE) != plan:
+        raise IngestError(f"{out}/{PLAN_FILE}: rank {rank} planned different tasks than rank 0")
+    mine = [t for i, t in enumerate(tasks) if i % world == rank]
+    todo = []
+    for t in mine:
+        # Temporaries of this rank's tasks are leftovers of a killed run: remove them.
+        for p in _task_files(out, t.task_id, temporaries_only=True):
+            p.unlink()
+        if task_complete(out, t.task_id):
+            continue
+        remove_task_files(out, t.task_id)
+        todo.append(t)
+    bar = tqdm(total=len(mine), initial=len(mine) - len(todo), desc=f"ingest {source_name}", unit="task",
+               disable=not getattr(args, "progress", True))
+    frames = 0
+    try:
+        if args.workers <= 1:
+            for t in todo:
+                res = process_task(source_name, args, t, out)
+                frames += res["frames"]
+                bar.update(1)
+                bar.set_postfix(frames=frames)
+        else:
+            ctx = get_context("spawn")
+            with ProcessPoolExecutor(max_workers=args.workers, mp_context=ctx) as pool:
+                futures = [pool.submit(process_task, source_name, args, t, out) for t in todo]
+                pending = set(futures)
+                while pending:
+                    done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                    for f in done:
+                        if f.exception() is not None:
+                            for p in pending:
+                                p.cancel()
+                            raise f.exception()
+                        frames += f.result()["frames"]
+                        bar.update(1)
+                        bar.set_postfix(frames=frames)
+    except BrokenProcessPool as e:
+        raise IngestError(f"an ingest worker died ({e}); rerun the same command to resume") from e
+    finally:
+        bar.close()
+    if all(task_complete(out, t.task_id, verify=False) for t in tasks):
+        return merge_dataset(out)
+    return {"merged": False, "rank": rank, "world_size": world, "tasks_done": len(mine)}
+
+
+def merge_dataset(out: Path) -> dict[str, Any]:
+    """Merge the sidecars of every planned task into dataset.json, manifest.json, episodes.jsonl,
+    stats.json and ingest_report.json (deterministic; run by the last rank or by `pipeline merge`)."""
+    out = Path(out)
+    plan = load_json(out / PLAN_FILE)
+    sides = []
+    for t in plan["tasks"]:
+        path = sidecar_path(out, t["task_id"])
+        if not path.exists():
+            raise IngestError(f"{out}: task {t['task_id']} is not complete ({path.name} missing); "
+                              "run the ingest for every rank before merging")
+        sides.append(load_json(path))
+    spec_json = None
+    for side in sides:
+        if side["spec"] is None:
+            continue
+        if spec_json is None:
+            spec_json = side["spec"]
+        elif side["spec"] != spec_json:
+            raise IngestError(f"task {side['task_id']}: dataset spec differs from the first task's "
+                              f"({side['spec']} vs {spec_json})")
+    if spec_json is None:
+        raise IngestError(f"{out}: no episode was converted (see {REPORT_FILE})")
+    spec = DatasetSpec.from_json(spec_json)
+    lines, shards, skipped = [], [], []
+    frame_offset = 0
+    for side in sides:
+        shards.extend(side["shards"])
+        skipped.extend(side["skipped"])
+        for ep in side["episodes"]:
+            row = {"episode_index": len(lines), "frame_offset": frame_offset, **ep}
+            frame_offset += ep["length"]
+            lines.append(dumps(row, compact=True).decode())
+    st = {key: stats.merge([s["stats"][key] for s in sides if s["stats"][key] is not None])
+          for key in ("observation.state", "action")}
+    st["observation.state"]["names"] = list(spec.state_names)
+    st["action"]["names"] = list(spec.action_names)
+    opts = plan["options"]
+    descriptor = {
+        "format": FORMAT_NAME,
+        "schema_version": SCHEMA_VERSION,
+        "source": plan["source"],
+        "spec": spec_json,
+        "image_encoding": opts.get("image_encoding", "jpeg"),
+        "jpeg_quality": opts.get("jpeg_quality"),
+        "counts": {
+            "episodes": len(lines),
+            "frames": frame_offset,
+            "shards": len(shards),
+            "bytes": sum(s["bytes"] for s in shards),
+            "skipped": len(skipped),
+        },
+        "options": opts,
+    }
+    atomic_write_bytes(out / EPISODES_FILE, "".join(lines).encode())
+    atomic_write_bytes(out / STATS_FILE, dumps(st))
+    atomic_write_bytes(out / MANIFEST_FILE, dumps({"schema_version": SCHEMA_VERSION, "shards": shards}))
+    atomic_write_bytes(out / REPORT_FILE, dumps({"skipped": skipped}))
+    atomic_write_bytes(out / DESCRIPTOR_FILE, dumps(descriptor))
+    return {"merged": True, **descriptor["counts"]}

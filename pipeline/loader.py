@@ -1,0 +1,141 @@
+"""Training windows (DESIGN.md "A training window") and the distributed, resumable sampler.
+
+One window per (episode, start frame t): every view at t, state at t, actions t .. t+T-1 (steps past the
+episode end repeat the last action and are flagged in `action_is_pad`). Only the images at t are read and
+decoded. A cache (VGGT-Omega tokens, see pipeline.cache) attaches through `WindowCache`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from pipeline.dataset import ShardedDataset
+
+
+class WindowCache(Protocol):
+    """What the window dataset needs from a token cache."""
+
+    def read_window(self, episode_index: int, frame_index: int, horizon: int) -> dict[str, np.ndarray]:
+        """Return `wm.patch_tokens` [T+1, P, D], `wm.register_tokens` [T, 17, D], `wm.is_pad` bool [T+1]
+        for frames t .. t+T of the episode (padded past its end)."""
+        ...
+
+
+class WindowDataset(Dataset):
+    """Map-style dataset of training windows over a dataset directory (local path or fsspec URL)."""
+
+    def __init__(
+        self,
+        root: str | ShardedDataset,
+        horizon: int = 8,
+        views: list[str] | None = None,
+        cache: WindowCache | None = None,
+        episodes: list[int] | None = None,
+    ):
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        self.data = root if isinstance(root, ShardedDataset) else ShardedDataset(root)
+        self.horizon = horizon
+        self.views = list(views) if views is not None else self.data.view_names
+        for v in self.views:
+            self.data.spec.view(v)  # raises on an unknown view
+        self.cache = cache
+        self.episode_ids = np.arange(len(self.data.episodes)) if episodes is None else np.asarray(episodes)
+        lengths = self.data.lengths[self.episode_ids]
+        self.starts = np.concatenate([[0], np.cumsum(lengths)])  # window index -> (episode, t)
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    def locate(self, index: int) -> tuple[int, int]:
+        if not 0 <= index < len(self):
+            raise IndexError(f"window {index} out of range [0, {len(self)})")
+        k = int(np.searchsorted(self.starts, index, side="right") - 1)
+        return int(self.episode_ids[k]), int(index - self.starts[k])
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        ep_idx, t = self.locate(int(index))
+        T = self.horizon
+        state, action = self.data.arrays(ep_idx)  # [L, Ds], [L, Da]
+        length = action.shape[0]
+        steps = np.arange(t, t + T)  # [T]
+        is_pad = steps >= length
+        chunk = action[np.minimum(steps, length - 1)]  # [T, Da]
+        ep = self.data.episodes[ep_idx]
+        item: dict[str, Any] = {
+            f"observation.images.{v}": torch.from_numpy(self.data.frame(ep_idx, v, t).copy()) for v in self.views
+        }
+        item["observation.state"] = torch.from_numpy(state[t].copy())
+        item["action"] = torch.from_numpy(chunk.copy())
+        item["action_is_pad"] = torch.from_numpy(is_pad)
+        item["task"] = ep["task"]
+        item["episode_index"] = ep_idx
+        item["frame_index"] = t
+        if self.cache is not None:
+            for key, value in self.cache.read_window(ep_idx, t, T).items():
+                item[key] = torch.from_numpy(np.ascontiguousarray(value))
+        return item
+
+
+class WindowSampler(Sampler[int]):
+    """Deterministic global shuffle from (seed, epoch); rank r takes positions r, r+W, r+2W, ... of it.
+
+    Ranks get disjoint slices that together cover the epoch (with `drop_last`, the permutation is cut to a
+    multiple of W so every rank yields the same count). `state_dict()` records (seed, epoch, position)
+    where position counts the indices already *consumed* by training on this rank, which the trainer
+    advances with `advance(n)` (DataLoader prefetching makes the iterator's own count run ahead).
+    """
+
+    def __init__(self, num_samples: int, seed: int = 0, rank: int = 0, world_size: int = 1,
+                 shuffle: bool = True, drop_last: bool = False):
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} not in [0, {world_size})")
+        self.num_samples, self.seed, self.rank, self.world_size = num_samples, seed, rank, world_size
+        self.shuffle, self.drop_last = shuffle, drop_last
+        self.epoch = 0
+        self.position = 0
+        self.offset = 0  # global positions of this epoch consumed before a change of world size
+
+    def _order(self) -> np.ndarray:
+        if self.shuffle:
+            g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+            perm = torch.randperm(self.num_samples, generator=g).numpy()
+        else:
+            perm = np.arange(self.num_samples)
+        perm = perm[self.offset :]
+        if self.drop_last:
+            perm = perm[: len(perm) - len(perm) % self.world_size]
+        return perm[self.rank :: self.world_size]
+
+    def __len__(self) -> int:
+        return len(self._order()) - self.position
+
+    def __iter__(self):
+        order = self._order()
+        for i in order[self.position :]:
+            yield int(i)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch, self.position, self.offset = epoch, 0, 0
+
+    def advance(self, n: int) -> None:
+        self.position += n
+
+    def state_dict(self) -> dict[str, int]:
+        return {"seed": self.seed, "epoch": self.epoch, "position": self.position, "offset": self.offset,
+                "num_samples": self.num_samples, "world_size": self.world_size}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        if state["num_samples"] != self.num_samples:
+            raise ValueError(f"sampler state is for {state['num_samples']} samples, dataset has {self.num_samples}")
+        self.seed, self.epoch = state["seed"], state["epoch"]
+        if state["world_size"] == self.world_size:
+            self.offset, self.position = state["offset"], state["position"]
+        else:
+            # Another world size: every rank had consumed `position` indices, i.e. the first
+            # position * old_world entries of the epoch's permutation; split the rest anew.
+            self.offset, self.position = state["offset"] + state["position"] * state["world_size"], 0

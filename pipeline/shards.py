@@ -1,0 +1,226 @@
+"""The shard container (docs/format.md §Shard file).
+
+A shard is one file holding whole episodes:
+
+    [magic 8 B "GWMSHRD1"]
+    [frame bytes: every image of every episode, view-major within an episode, concatenated]
+    [array block: per episode, the state and action arrays and one uint64 offset table per view]
+    [footer: canonical JSON (layout of everything above)]
+    [footer length: uint64 little-endian][magic 8 B]
+
+The footer and the array block are small (kilobytes per episode); a reader loads both once per shard and
+then serves any frame with one ranged read, so a training window costs one read per view (O(1) seeks,
+independent of episode length and shard size). Written streaming to a temporary name, then renamed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline import SCHEMA_VERSION
+from pipeline.schema import FormatError, dumps
+
+MAGIC = b"GWMSHRD1"
+TAIL = struct.Struct("<Q8s")  # footer length, magic
+
+
+def encode_image(img: np.ndarray, encoding: str, quality: int) -> bytes:
+    """uint8 RGB [H, W, 3] -> bytes (JPEG via OpenCV, deterministic; or raw)."""
+    if encoding == "raw":
+        return np.ascontiguousarray(img, dtype=np.uint8).tobytes()
+    ok, buf = cv2.imencode(".jpg", img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ValueError("OpenCV failed to encode a JPEG frame")
+    return buf.tobytes()
+
+
+def decode_image(data: bytes, encoding: str, height: int, width: int) -> np.ndarray:
+    """bytes -> uint8 RGB [H, W, 3]; raises ValueError on corrupt data."""
+    if encoding == "raw":
+        arr = np.frombuffer(data, dtype=np.uint8)
+        if arr.size != height * width * 3:
+            raise ValueError(f"raw frame has {arr.size} bytes, expected {height * width * 3}")
+        return arr.reshape(height, width, 3)
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError("not a decodable JPEG")
+    if img.shape[:2] != (height, width):
+        raise ValueError(f"JPEG is {img.shape[1]}x{img.shape[0]}, expected {width}x{height}")
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+class ShardWriter:
+    """Streams episodes into one shard file at `tmp_path`; `close()` returns the footer dict.
+
+    The caller renames the temporary file into place (see pipeline.ingest), after which it is final.
+    """
+
+    def __init__(self, tmp_path: Path, views: list[str], encoding: str, quality: int):
+        self.path = Path(tmp_path)
+        self.views, self.encoding, self.quality = views, encoding, quality
+        self.f = open(self.path, "wb")
+        self.f.write(MAGIC)
+        self.pos = len(MAGIC)
+        self.episodes: list[dict[str, Any]] = []
+        self._arrays: list[tuple[int, dict[str, np.ndarray]]] = []  # (episode position, arrays)
+
+    @property
+    def nbytes(self) -> int:
+        return self.pos
+
+    def add_episode(self, key: str, images: dict[str, Any], state: np.ndarray, action: np.ndarray) -> None:
+        length = int(action.shape[0])
+        arrays: dict[str, np.ndarray] = {
+            "observation.state": np.ascontiguousarray(state, dtype=np.float32),  # [T, Ds]
+            "action": np.ascontiguousarray(action, dtype=np.float32),  # [T, Da]
+        }
+        for view in self.views:
+            frames = images[view]
+            offsets = np.empty(length + 1, dtype=np.uint64)  # absolute file offsets, [T + 1]
+            for t in range(length):
+                frame = frames[t]
+                data = frame if isinstance(frame, bytes | bytearray) else encode_image(frame, self.encoding, self.quality)
+                offsets[t] = self.pos
+                self.f.write(data)
+                self.pos += len(data)
+            offsets[length] = self.pos
+            arrays[f"frames.{view}"] = offsets
+        self._arrays.append((len(self.episodes), arrays))
+        self.episodes.append({"key": key, "length": length})
+
+    def close(self) -> dict[str, Any]:
+        """Write the array block and the footer; returns the footer."""
+        for position, arrays in self._arrays:
+            layout = {}
+            for name, arr in arrays.items():
+                data = arr.tobytes()
+                layout[name] = {"offset": self.pos, "dtype": arr.dtype.str, "shape": list(arr.shape)}
+                self.f.write(data)
+                self.pos += len(data)
+            self.episodes[position]["arrays"] = layout
+        footer = {
+            "schema_version": SCHEMA_VERSION,
+            "image_encoding": self.encoding,
+            "views": self.views,
+            "episodes": self.episodes,
+        }
+        data = dumps(footer)
+        self.f.write(data)
+        self.f.write(TAIL.pack(len(data), MAGIC))
+        self.pos += len(data) + TAIL.size
+        self.f.flush()
+        os.fsync(self.f.fileno())
+        self.f.close()
+        return footer
+
+    def abort(self) -> None:
+        self.f.close()
+        self.path.unlink(missing_ok=True)
+
+
+def sha256_file(path: Path | str, fs=None, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    opener = fs.open if fs is not None else open
+    with opener(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+@dataclass
+class EpisodeArrays:
+    state: np.ndarray  # [T, Ds] float32
+    action: np.ndarray  # [T, Da] float32
+    frame_offsets: dict[str, np.ndarray]  # view -> uint64 [T + 1]
+
+
+class ShardReader:
+    """Random access to one shard, local or through fsspec. Opens its file lazily and per process, so an
+    instance can be pickled into DataLoader workers."""
+
+    def __init__(self, path: str, fs=None):
+        self.path, self.fs = path, fs
+        self._f = None
+        self._pid = None
+        self.footer, self.episodes = self._load()
+
+    def __getstate__(self):
+        return {"path": self.path, "fs": self.fs, "footer": self.footer, "episodes": self.episodes}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._f, self._pid = None, None
+
+    def _file(self):
+        if self._f is None or self._pid != os.getpid():
+            self._f = self.fs.open(self.path, "rb") if self.fs is not None else open(self.path, "rb", buffering=0)
+            self._pid = os.getpid()
+        return self._f
+
+    def _read(self, offset: int, size: int) -> bytes:
+        f = self._file()
+        f.seek(offset)
+        data = f.read(size)
+        if len(data) != size:
+            raise FormatError(f"{self.path}: truncated (wanted {size} bytes at offset {offset})")
+        return data
+
+    def _load(self) -> tuple[dict[str, Any], list[EpisodeArrays]]:
+        f = self._file()
+        f.seek(0, io.SEEK_END)
+        size = f.tell()
+        if size < len(MAGIC) + TAIL.size:
+            raise FormatError(f"{self.path}: too small to be a shard ({size} bytes)")
+        if self._read(0, len(MAGIC)) != MAGIC:
+            raise FormatError(f"{self.path}: bad magic (not a GWM-VLA shard)")
+        footer_len, magic = TAIL.unpack(self._read(size - TAIL.size, TAIL.size))
+        if magic != MAGIC or footer_len > size:
+            raise FormatError(f"{self.path}: bad tail (truncated or not a shard)")
+        footer_start = size - TAIL.size - footer_len
+        try:
+            footer = json.loads(self._read(footer_start, footer_len))
+        except json.JSONDecodeError as e:
+            raise FormatError(f"{self.path}: corrupt footer ({e})") from e
+        if footer.get("schema_version") != SCHEMA_VERSION:
+            raise FormatError(f"{self.path}: schema_version {footer.get('schema_version')} != {SCHEMA_VERSION}")
+        # The array block is contiguous: from the first array offset to the footer.
+        layouts = [ep["arrays"] for ep in footer["episodes"]]
+        if not layouts:
+            return footer, []
+        block_start = min(a["offset"] for lay in layouts for a in lay.values())
+        block = self._read(block_start, footer_start - block_start)
+        episodes = []
+        for lay in layouts:
+            arrs = {}
+            for name, a in lay.items():
+                dtype = np.dtype(a["dtype"])
+                count = int(np.prod(a["shape"]))
+                arrs[name] = np.frombuffer(block, dtype=dtype, count=count, offset=a["offset"] - block_start).reshape(a["shape"])
+            episodes.append(
+                EpisodeArrays(
+                    state=arrs["observation.state"],
+                    action=arrs["action"],
+                    frame_offsets={v: arrs[f"frames.{v}"] for v in footer["views"]},
+                )
+            )
+        return footer, episodes
+
+    def frame_bytes(self, position: int, view: str, t: int) -> bytes:
+        offsets = self.episodes[position].frame_offsets[view]
+        start, end = int(offsets[t]), int(offsets[t + 1])
+        return self._read(start, end - start)
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None

@@ -1,0 +1,171 @@
+"""LIBERO's processed demo HDF5 files (REFERENCE.md §4): one file per task, `data/demo_i/...`.
+
+Conversions (recorded in the dataset descriptor's `spec.notes`):
+- images: both cameras, stored upside-down in the files (OpenGL convention); `--orientation upright`
+  (default) flips them vertically (`img[::-1]`), `rotate180` applies `img[::-1, ::-1]` like the evaluation
+  protocol's 180-degree rotation of rendered frames. agentview -> view "agentview" (third_person),
+  eye_in_hand -> view "eye_in_hand" (wrist).
+- state: the concatenation of `--state-keys` from `obs/` (default ee_pos(3) + ee_ori(3, axis-angle) +
+  gripper_states(2) + joint_states(7) = 15 dims; names in the descriptor).
+- action: `actions` [T, 7] (OSC_POSE deltas + gripper), unchanged.
+- pairing: `recorded` (default) keeps obs[k] with actions[k] as stored; `next` pairs obs[k] with
+  actions[k+1] (obs[k] is recorded after actions[k] was executed; the last step is dropped).
+- `--drop-noops`: removes steps whose action is a no-op as OpenVLA's regenerated LIBERO sets do
+  (|action[:6]| < 1e-4 and the gripper command unchanged from the previous kept step).
+- instructions: `problem_info.language_instruction`, then the file-name-derived task language.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.schema import DatasetSpec, ViewSpec
+from pipeline.sources.base import BadEpisode, Episode, Source, Task
+from pipeline.sources.hdf5_util import demo_names, expand_inputs, json_attr, open_hdf5, read_array, task_ids
+
+CAMERAS = (("agentview_rgb", "agentview", "third_person"), ("eye_in_hand_rgb", "eye_in_hand", "wrist"))
+STATE_NAMES = {
+    "ee_pos": ["ee_x", "ee_y", "ee_z"],
+    "ee_ori": ["ee_axis_angle_x", "ee_axis_angle_y", "ee_axis_angle_z"],
+    "ee_states": ["ee_x", "ee_y", "ee_z", "ee_axis_angle_x", "ee_axis_angle_y", "ee_axis_angle_z"],
+    "gripper_states": ["gripper_finger_left", "gripper_finger_right"],
+    "joint_states": [f"joint_{i}" for i in range(7)],
+}
+ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
+NOOP_THRESHOLD = 1e-4
+LIBERO_FPS = 20.0
+
+
+def language_from_filename(path: str) -> str:
+    """'KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5' -> 'turn on the stove' (LIBERO's task naming)."""
+    stem = Path(path).stem
+    stem = re.sub(r"_demo$", "", stem)
+    words = stem.split("_")
+    while words and re.fullmatch(r"[A-Z0-9]+", words[0]) and len(words) > 1:
+        words = words[1:]
+    return " ".join(words)
+
+
+def noop_mask(actions: np.ndarray) -> np.ndarray:
+    """True for steps OpenVLA's LIBERO regeneration drops (compared with the previous *kept* action)."""
+    drop = np.zeros(len(actions), dtype=bool)
+    prev = None
+    for k, a in enumerate(actions):
+        small = np.linalg.norm(a[:-1]) < NOOP_THRESHOLD
+        drop[k] = small if prev is None else (small and a[-1] == prev[-1])
+        if not drop[k]:
+            prev = a
+    return drop
+
+
+class LiberoSource(Source):
+    name = "libero"
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--state-keys", default="ee_pos,ee_ori,gripper_states,joint_states",
+                            help="comma-separated obs/ keys concatenated into observation.state")
+        parser.add_argument("--orientation", choices=["upright", "rotate180"], default="upright",
+                            help="how to undo LIBERO's upside-down images")
+        parser.add_argument("--pairing", choices=["recorded", "next"], default="recorded",
+                            help="recorded: obs[k] with actions[k]; next: obs[k] with actions[k+1]")
+        parser.add_argument("--drop-noops", action="store_true", help="remove no-op steps (OpenVLA style)")
+
+    def tasks(self, srcs: list[str]) -> list[Task]:
+        files = expand_inputs(srcs)
+        return [Task(tid, (str(f),)) for tid, f in zip(task_ids(files), files, strict=True)]
+
+    def _state_keys(self) -> list[str]:
+        return [k.strip() for k in self.args.state_keys.split(",") if k.strip()]
+
+    def spec(self, task: Task) -> DatasetSpec:
+        path = task.paths[0]
+        with open_hdf5(path) as f:
+            demos = demo_names(f, path)
+            if not demos:
+                raise BadEpisode(path, "-", "data", "no demo_* groups")
+            obs = f["data"][demos[0]].get("obs")
+            if obs is None:
+                raise BadEpisode(path, demos[0], "obs", "group missing")
+            views, state_names = [], []
+            for key, name, role in CAMERAS:
+                if key not in obs:
+                    raise BadEpisode(path, demos[0], f"obs/{key}", "dataset missing")
+                _, h, w, _ = obs[key].shape
+                views.append(ViewSpec(name=name, role=role, height=int(h), width=int(w)))
+            for key in self._state_keys():
+                if key not in obs:
+                    raise BadEpisode(path, demos[0], f"obs/{key}", "dataset missing")
+                dim = int(np.prod(obs[key].shape[1:]))
+                names = STATE_NAMES.get(key, [])
+                state_names += names if len(names) == dim else [f"{key}_{i}" for i in range(dim)]
+        return DatasetSpec(
+            source="libero", fps=LIBERO_FPS, robot_type="panda", views=tuple(views),
+            state_names=tuple(state_names), action_names=ACTION_NAMES,
+            notes={"orientation": self.args.orientation, "stored_convention": "opengl (upside-down)",
+                   "pairing": self.args.pairing, "drop_noops": bool(self.args.drop_noops),
+                   "state_keys": self._state_keys()},
+        )
+
+    def episodes(self, task: Task) -> Iterator[Episode | BadEpisode]:
+        path = task.paths[0]
+        with open_hdf5(path) as f:
+            demos = demo_names(f, path)
+            problem = json_attr(f["data"], "problem_info", path) or {}
+            instructions = [s for s in (problem.get("language_instruction", "").strip(),
+                                        language_from_filename(path)) if s]
+            extra = {k: f["data"].attrs[k] for k in ("bddl_file_name",) if k in f["data"].attrs}
+            extra = {k: v.decode() if isinstance(v, bytes) else str(v) for k, v in extra.items()}
+            for demo in demos:
+                try:
+                    yield self._episode(f["data"][demo], path, demo, instructions, extra)
+                except BadEpisode as err:
+                    yield err
+
+    def _episode(self, g, path: str, demo: str, instructions: list[str], extra: dict) -> Episode:
+        actions = np.asarray(read_array(g, "actions", path, demo), dtype=np.float32)  # [T, 7]
+        if actions.ndim != 2 or actions.shape[0] == 0:
+            raise BadEpisode(path, demo, "actions", f"expected a non-empty [T, 7] array, got {list(actions.shape)}")
+        if "obs" not in g:
+            raise BadEpisode(path, demo, "obs", "group missing")
+        obs = g["obs"]
+        n = actions.shape[0]
+        images = {}
+        for key, name, _ in CAMERAS:
+            img = read_array(obs, key, path, demo)  # [T, H, W, 3], upside-down
+            if img.shape[0] != n:
+                raise BadEpisode(path, demo, f"obs/{key}", f"{img.shape[0]} frames but {n} actions")
+            if img.dtype != np.uint8 or img.ndim != 4 or img.shape[-1] != 3:
+                raise BadEpisode(path, demo, f"obs/{key}", f"expected uint8 [T, H, W, 3], got {img.dtype} {list(img.shape)}")
+            img = img[:, ::-1] if self.args.orientation == "upright" else img[:, ::-1, ::-1]
+            images[name] = np.ascontiguousarray(img)
+        parts = []
+        for key in self._state_keys():
+            x = np.asarray(read_array(obs, key, path, demo), dtype=np.float32)
+            if x.shape[0] != n:
+                raise BadEpisode(path, demo, f"obs/{key}", f"{x.shape[0]} steps but {n} actions")
+            parts.append(x.reshape(n, -1))
+        state = np.concatenate(parts, axis=1)  # [T, Ds]
+        keep = np.arange(n)
+        if self.args.pairing == "next":
+            actions, keep = actions[1:], keep[:-1]  # obs[k] -> actions[k+1]
+        if self.args.drop_noops:
+            kept = ~noop_mask(actions)
+            keep, actions = keep[kept], actions[kept]
+        if len(keep) == 0:
+            raise BadEpisode(path, demo, "actions", "no steps left after pairing / no-op removal")
+        return Episode(
+            key=f"{Path(path).parent.name}/{Path(path).name}:{demo}",
+            source_file=path,
+            images={k: v[keep] for k, v in images.items()},
+            state=state[keep],
+            action=actions,
+            instructions=instructions,
+            success=True,
+            metadata={"demo": demo, "num_raw_steps": int(n), **extra},
+        )

@@ -1,0 +1,397 @@
+"""`pipeline ingest robosuite PATH...`: raw robosuite / LIBERO demos re-rendered by replaying their states.
+
+Input layout (robosuite's `gather_demonstrations_as_hdf5`): `data` attrs `env` and `env_info` (JSON:
+env_name, robots, controller_configs, ...), optionally `problem_info` (JSON with `language_instruction`,
+LIBERO's raw demos) and `repository_version`; groups `data/demo_i` with datasets `states` [T, 1+nq+nv]
+(flattened MuJoCo state *before* `actions[k]`), `actions` [T, Da] and attr `model_file` (the model XML).
+
+Per input file (one task) the env is rebuilt from `env_info` and for each demo (numeric order: demo_2
+before demo_10) the model XML is reloaded (asset paths rewritten onto the installed robosuite), then each
+recorded state is forced and the chosen cameras are rendered at the chosen resolution (see
+robosuite_replay.py for the image convention). Frame k pairs the observation of `states[k]` with
+`actions[k]` (the action taken from it), so no re-pairing is needed.
+
+State vector per robot (names in DatasetSpec.state_names): eef position (3, world frame, m), eef
+quaternion (4, xyzw, robosuite's convention), gripper joint positions (2 for the Panda gripper), arm
+joint positions (7 for Panda, rad). Action: the file's `actions[k]` as float32 (7-D OSC_POSE deltas +
+gripper for robosuite's Lift demos). fps: `env_info["control_freq"]` (robosuite's default 20 when absent).
+success: `env._check_success()` at the last recorded state (of the whole demo, even with --limit-steps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import atexit
+import gc
+import hashlib
+import json
+import re
+import weakref
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from pipeline.schema import VIEW_ROLES, DatasetSpec, ViewSpec
+from pipeline.sources.base import BadEpisode, Episode, Source, Task
+
+DEFAULT_CAMERAS = "agentview:third_person,robot0_eye_in_hand:wrist"
+DEFAULT_RESOLUTION = "256"
+DEMO_RE = re.compile(r"^demo_(\d+)$")
+SUFFIXES = (".hdf5", ".h5")
+
+
+def parse_cameras(text: str) -> tuple[tuple[str, str, str], ...]:
+    """"cam:role[:view],..." -> ((camera, view, role), ...); the view name defaults to the camera name."""
+    out = []
+    for item in [s.strip() for s in text.split(",") if s.strip()]:
+        parts = item.split(":")
+        if len(parts) not in (2, 3) or not all(parts):
+            raise ValueError(f"--cameras: bad entry {item!r}; expected camera:role or camera:role:view")
+        camera, role = parts[0], parts[1]
+        view = parts[2] if len(parts) == 3 else camera
+        if role not in VIEW_ROLES:
+            raise ValueError(f"--cameras: entry {item!r}: role must be one of {VIEW_ROLES}, got {role!r}")
+        out.append((camera, view, role))
+    if not out:
+        raise ValueError(f"--cameras: no camera given in {text!r}")
+    views = [v for _, v, _ in out]
+    if len(set(views)) != len(views):
+        raise ValueError(f"--cameras: duplicate view names in {text!r}")
+    return tuple(out)
+
+
+def parse_resolution(text: str) -> tuple[int, int]:
+    """"256" -> (256, 256); "128x160" -> (height 128, width 160)."""
+    m = re.fullmatch(r"\s*(\d+)\s*(?:[xX]\s*(\d+)\s*)?", str(text))
+    if m is None:
+        raise ValueError(f"--resolution: expected N or HxW, got {text!r}")
+    height = int(m.group(1))
+    width = int(m.group(2)) if m.group(2) else height
+    if height <= 0 or width <= 0:
+        raise ValueError(f"--resolution: sides must be positive, got {text!r}")
+    return height, width
+
+
+def _argparse_checked(parse):
+    def check(text: str) -> str:
+        try:
+            parse(text)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from e
+        return text
+
+    return check
+
+
+@dataclass(frozen=True)
+class RobosuiteOptions:
+    """What to render from the replays."""
+
+    cameras: tuple[tuple[str, str, str], ...]  # (robosuite camera name, dataset view name, role)
+    height: int  # rendered image height (px)
+    width: int  # rendered image width (px)
+    limit_steps: int | None  # replay only the first N steps of every demo (None: all)
+
+    def __post_init__(self) -> None:
+        if self.limit_steps is not None and self.limit_steps <= 0:
+            raise ValueError(f"--limit-steps must be positive, got {self.limit_steps}")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> RobosuiteOptions:
+        height, width = parse_resolution(getattr(args, "resolution", DEFAULT_RESOLUTION))
+        limit = getattr(args, "limit_steps", None)
+        return cls(parse_cameras(getattr(args, "cameras", DEFAULT_CAMERAS)), height, width,
+                   None if limit is None else int(limit))
+
+
+def _attr_str(attrs: h5py.AttributeManager, key: str) -> str | None:
+    value = attrs.get(key)
+    if value is None:
+        return None
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def _json_attr(path: str, attrs: h5py.AttributeManager, key: str) -> dict[str, Any] | None:
+    text = _attr_str(attrs, key)
+    if text is None:
+        return None
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise BadEpisode(path, "-", f"data.attrs.{key}", f"not valid JSON ({e})") from e
+    if not isinstance(value, dict):
+        raise BadEpisode(path, "-", f"data.attrs.{key}", f"expected a JSON object, got {type(value).__name__}")
+    return value
+
+
+def sorted_demo_names(names) -> list[str]:
+    """`demo_<n>` names in numeric order (demo_2 before demo_10); other names are ignored."""
+    demos = [n for n in names if DEMO_RE.match(n)]
+    return sorted(demos, key=lambda n: int(DEMO_RE.match(n).group(1)))
+
+
+def unique_labels(paths: list[Path]) -> list[str]:
+    """Shortest path suffixes (at least parent/name) that tell the inputs apart, e.g. "lift/demo.hdf5"."""
+    parts = [p.parts for p in paths]
+    for k in range(2, max(len(p) for p in parts) + 1):
+        labels = ["/".join(p[-k:]) for p in parts]
+        if len(set(labels)) == len(labels):
+            return labels
+    return ["/".join(p) for p in parts]
+
+
+def _find_inputs(srcs: list[str]) -> list[Path]:
+    files: list[Path] = []
+    for s in srcs:
+        p = Path(s)
+        if p.is_dir():
+            found = sorted(q for q in p.rglob("*") if q.is_file() and q.suffix in SUFFIXES)
+            if not found:
+                raise BadEpisode(s, "-", "-", f"directory holds no {'/'.join(SUFFIXES)} file")
+            files.extend(found)
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise BadEpisode(s, "-", "-", "no such file or directory")
+    return files
+
+
+def _open(path: str) -> h5py.File:
+    if not h5py.is_hdf5(path):
+        raise BadEpisode(path, "-", "-", "not an HDF5 file")
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise BadEpisode(path, "-", "-", f"unreadable HDF5 file ({e})") from e
+
+
+def _read_header(path: str, f: h5py.File) -> tuple[dict[str, Any], dict[str, Any] | None, list[str]]:
+    """(env_info, problem_info or None, demo names) of an open demo file."""
+    if "data" not in f or not isinstance(f["data"], h5py.Group):
+        raise BadEpisode(path, "-", "data", "group missing (not a robosuite demo file)")
+    data = f["data"]
+    env_info = _json_attr(path, data.attrs, "env_info")
+    if env_info is None:
+        raise BadEpisode(path, "-", "data.attrs.env_info", "attribute missing")
+    if "env_name" not in env_info:
+        env_info = {**env_info, "env_name": _attr_str(data.attrs, "env")}
+    demos = sorted_demo_names(data.keys())
+    if not demos:
+        raise BadEpisode(path, "-", "data", "no demo_<n> groups")
+    return env_info, _json_attr(path, data.attrs, "problem_info"), demos
+
+
+def read_demo(path: str, group: h5py.Group, name: str) -> tuple[np.ndarray, np.ndarray, str]:
+    """(states float64 [T, S], actions float64 [T, Da], model_file) of one demo, validated."""
+    arrays = {}
+    for key in ("states", "actions"):
+        if key not in group or not isinstance(group[key], h5py.Dataset):
+            raise BadEpisode(path, name, key, "dataset missing")
+        try:
+            arr = np.asarray(group[key][()], dtype=np.float64)
+        except (OSError, TypeError, ValueError) as e:
+            raise BadEpisode(path, name, key, f"unreadable ({e})") from e
+        if arr.ndim != 2 or arr.shape[0] == 0:
+            raise BadEpisode(path, name, key, f"expected a non-empty [T, D] array, got shape {list(arr.shape)}")
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            t, d = np.argwhere(bad)[0]
+            raise BadEpisode(path, name, key, f"non-finite value {arr[t, d]} at step {t}, dim {d}")
+        arrays[key] = arr
+    states, actions = arrays["states"], arrays["actions"]
+    if states.shape[0] != actions.shape[0]:
+        raise BadEpisode(path, name, "actions", f"{actions.shape[0]} actions != {states.shape[0]} states")
+    model_file = _attr_str(group.attrs, "model_file")
+    if not model_file:
+        raise BadEpisode(path, name, "model_file", "attribute missing or empty")
+    return states, actions, model_file
+
+
+def _close_held(held: dict[str, Any]) -> None:
+    if held["env"] is not None:
+        held["env"].close()
+        held.update(env=None, key=None)
+        gc.collect()  # the replaced sims' render contexts are in reference cycles: free them while EGL is up
+
+
+class RobosuiteSource(Source):
+    """Raw robosuite demos (states + actions + model XML) replayed and rendered in MuJoCo."""
+
+    name = "robosuite"
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--cameras", type=_argparse_checked(parse_cameras), default=DEFAULT_CAMERAS,
+                            help="cameras to render, camera:role[:view],... (role wrist|third_person; "
+                                 f"view name defaults to the camera name); default {DEFAULT_CAMERAS}")
+        parser.add_argument("--resolution", type=_argparse_checked(parse_resolution), default=DEFAULT_RESOLUTION,
+                            help="rendered size: N (square) or HxW; default 256")
+        parser.add_argument("--limit-steps", type=int, default=None,
+                            help="replay only the first N steps of every demo (quick trials, tests)")
+
+    def __init__(self, args: argparse.Namespace):
+        super().__init__(args)
+        self.options = RobosuiteOptions.from_args(args)
+        # {"env": robosuite env or None, "key": its env_info JSON}; freed with the source (GL context).
+        self._held: dict[str, Any] = {"env": None, "key": None, "atexit": False}
+        weakref.finalize(self, _close_held, self._held).atexit = False
+
+    # -- environment ----------------------------------------------------------------------------------
+
+    def _cameras(self):
+        from pipeline.sources.robosuite_replay import Camera
+
+        return tuple(Camera(camera=c, view=v, role=r) for c, v, r in self.options.cameras)
+
+    def env_for(self, path: str, env_info: dict[str, Any]):
+        """The replay env of a file (kept while consecutive files share the same env_info)."""
+        from pipeline.sources.robosuite_replay import ReplayError, check_cameras, make_env
+
+        key = json.dumps(env_info, sort_keys=True)
+        if self._held["env"] is not None and self._held["key"] == key:
+            return self._held["env"]
+        self.close()
+        try:
+            env = make_env(env_info, self._cameras(), self.options.height, self.options.width)
+            try:
+                check_cameras(env, self._cameras())
+            except ReplayError:
+                env.close()
+                raise
+        except ReplayError as e:
+            raise BadEpisode(path, "-", e.key, str(e)) from e
+        self._held.update(env=env, key=key)
+        if not self._held["atexit"]:
+            # Registered after robosuite's own eglTerminate hook, so it runs first (atexit is LIFO).
+            atexit.register(_close_held, self._held)
+            self._held["atexit"] = True
+        return env
+
+    def close(self) -> None:
+        """Free the replay env (its GL context) now rather than when the source is collected."""
+        _close_held(self._held)
+
+    # -- Source interface -----------------------------------------------------------------------------
+
+    def tasks(self, srcs: list[str]) -> list[Task]:
+        files = _find_inputs(srcs)
+        resolved = [p.resolve() for p in files]
+        if len(set(resolved)) != len(resolved):
+            dup = next(str(p) for p in files if resolved.count(p.resolve()) > 1)
+            raise BadEpisode(dup, "-", "-", "input given more than once")
+        for p in files:
+            _open(str(p)).close()
+        options = {"cameras": [list(c) for c in self.options.cameras], "height": self.options.height,
+                   "width": self.options.width, "limit_steps": self.options.limit_steps}
+        tasks = []
+        for p, label in zip(files, unique_labels(resolved)):
+            safe = re.sub(r"[^A-Za-z0-9_.-]", "_", label)
+            digest = hashlib.sha1(label.encode()).hexdigest()[:8]
+            tasks.append(Task(task_id=f"{safe}-{digest}", paths=(str(p),), options={**options, "label": label}))
+        return tasks
+
+    def spec(self, task: Task) -> DatasetSpec:
+        from pipeline.sources import robosuite_replay as rr
+
+        path = task.paths[0]
+        with _open(path) as f:
+            env_info, _, demos = _read_header(path, f)
+            action_dim = None
+            for name in demos:
+                actions = f["data"][name].get("actions")
+                if isinstance(actions, h5py.Dataset) and actions.ndim == 2:
+                    action_dim = int(actions.shape[1])
+                    break
+            if action_dim is None:
+                raise BadEpisode(path, "-", "actions", "no demo has a [T, Da] actions dataset")
+        env = self.env_for(path, env_info)
+        views = tuple(ViewSpec(name=c.view, role=c.role, height=self.options.height, width=self.options.width)
+                      for c in self._cameras())
+        robots = env_info.get("robots")
+        return DatasetSpec(
+            source=self.name,
+            fps=rr.control_freq(env_info),
+            robot_type="+".join(robots) if isinstance(robots, list) else str(robots),
+            views=views,
+            state_names=rr.state_names(env),
+            action_names=rr.action_names(env_info, action_dim, len(env.robots)),
+            notes={
+                "images": "re-rendered by replaying the recorded MuJoCo states; MjSim.render rows are "
+                          "bottom-up (OpenGL) and were flipped with img[::-1] (no left-right mirror) to upright",
+                "cameras": {c.view: c.camera for c in self._cameras()},
+                "state": "per robot: eef pos (3, world, m), eef quat xyzw (4), gripper qpos, arm joint pos (rad)",
+                "action": "the file's actions[k], taken from the observation of states[k]",
+                "limit_steps": self.options.limit_steps,
+            },
+        )
+
+    def episodes(self, task: Task) -> Iterator[Episode | BadEpisode]:
+        path = task.paths[0]
+        label = task.options.get("label", Path(path).name)
+        with _open(path) as f:
+            env_info, problem_info, demos = _read_header(path, f)
+            for name in demos:
+                try:
+                    states, actions, model_file = read_demo(path, f["data"][name], name)
+                except BadEpisode as err:
+                    yield err
+                    continue
+                env = self.env_for(path, env_info)
+                try:
+                    yield self._replay(env, path, f"{label}:{name}", name, states, actions, model_file,
+                                       env_info, problem_info, _attr_str(f["data"].attrs, "repository_version"))
+                except BadEpisode as err:
+                    yield err
+
+    # -- replay ---------------------------------------------------------------------------------------
+
+    def _replay(self, env, path, key, demo, states, actions, model_file, env_info, problem_info, recorded_with):
+        from pipeline.sources import robosuite_replay as rr
+
+        try:
+            rr.load_model(env, model_file)
+        except Exception as e:  # MuJoCo/XML errors come as ValueError, ParseError, ... : name the key
+            raise BadEpisode(path, demo, "model_file", f"model does not load: {type(e).__name__}: {e}") from e
+        width = rr.state_width(env)
+        if states.shape[1] != width:
+            raise BadEpisode(path, demo, "states", f"state width {states.shape[1]} != 1+nq+nv(+na) = {width} "
+                                                   "of the loaded model_file")
+        num_steps = states.shape[0] if self.options.limit_steps is None else min(states.shape[0],
+                                                                                  self.options.limit_steps)
+        cameras = self._cameras()
+        height, width_px = self.options.height, self.options.width
+        images = {c.view: np.empty((num_steps, height, width_px, 3), dtype=np.uint8) for c in cameras}
+        state_vec = []
+        for k in range(num_steps):
+            rr.set_state(env, states[k])
+            state_vec.append(rr.state_vector(env))
+            for c in cameras:
+                images[c.view][k] = rr.render_upright(env, c.camera, height, width_px)  # (H, W, 3)
+        rr.set_state(env, states[-1])
+        success = bool(env._check_success())
+        if problem_info and problem_info.get("language_instruction"):
+            instruction, instruction_source = str(problem_info["language_instruction"]), "problem_info"
+        else:
+            instruction, instruction_source = rr.instruction_for(env_info["env_name"]), "env_name template"
+        return Episode(
+            key=key,
+            source_file=path,
+            images=images,
+            state=np.stack(state_vec).astype(np.float32),  # (T, Ds)
+            action=actions[:num_steps].astype(np.float32),  # (T, Da)
+            instructions=[instruction],
+            success=success,
+            metadata={
+                "demo": demo,
+                "env_name": env_info["env_name"],
+                "recorded_steps": int(states.shape[0]),
+                "replayed_steps": int(num_steps),
+                "instruction_source": instruction_source,
+                "success_source": "env._check_success() at the last recorded state",
+                "recorded_with_robosuite": recorded_with,
+            },
+        )
