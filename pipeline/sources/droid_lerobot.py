@@ -25,7 +25,6 @@ import numpy as np
 from pipeline.sources.base import BadEpisode, Episode
 from pipeline.sources.droid_common import (
     LANGUAGE_KEYS,
-    VIEWS,
     DroidOptions,
     action_parts,
     check_finite,
@@ -114,6 +113,14 @@ def _columns(opts: DroidOptions, features: dict[str, Any], args_state: str | Non
     return state, action
 
 
+def task_text(tasks, task_index: int) -> str:
+    """The task string of a task index (meta/tasks.parquet: index = task string, column task_index)."""
+    if tasks is None:
+        return ""
+    hit = tasks.index[np.asarray(tasks["task_index"]) == task_index]
+    return str(hit[0]) if len(hit) else ""
+
+
 def _stack(file: str, ep: str, rows: dict[str, np.ndarray], cols: list[str], T: int) -> np.ndarray:
     parts = []
     for c in cols:
@@ -163,7 +170,7 @@ def chunk_lerobot_episodes(opts: DroidOptions, root: Path, episodes: list[int], 
                     raise BadEpisode(file, ep, col, f"expected [T, H, W, 3] frames, got {list(frames.shape)}")
                 images[name] = resize_frames(frames, opts.image_size)
             task_index = int(rows["task_index"][0])
-            texts = [str(ds.meta.tasks.index[task_index])] if ds.meta.tasks is not None else []
+            texts = [task_text(ds.meta.tasks, task_index)]
             for k in LANGUAGE_KEYS:
                 if k in rows:
                     texts.append(str(rows[k][0]))
@@ -176,6 +183,3 @@ def chunk_lerobot_episodes(opts: DroidOptions, root: Path, episodes: list[int], 
         except BadEpisode as err:
             yield err
 
-
-def lerobot_view_count() -> int:
-    return len(VIEWS)

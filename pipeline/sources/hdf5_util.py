@@ -69,10 +69,11 @@ def json_attr(group: h5py.Group, key: str, path: str, episode: str = "-"):
         raise BadEpisode(path, episode, key, f"attribute is not valid JSON ({e})") from e
 
 
-def read_array(group: h5py.Group, key: str, path: str, episode: str):
+def read_array(group: h5py.Group, key: str, path: str, episode: str, prefix: str = ""):
+    """group[key][()], or a BadEpisode naming `prefix + key` (e.g. 'obs/agentview_rgb')."""
     if key not in group:
-        raise BadEpisode(path, episode, key, "dataset missing")
+        raise BadEpisode(path, episode, prefix + key, "dataset missing")
     try:
         return group[key][()]
     except (OSError, KeyError) as e:
-        raise BadEpisode(path, episode, key, f"unreadable ({e})") from e
+        raise BadEpisode(path, episode, prefix + key, f"unreadable ({e})") from e

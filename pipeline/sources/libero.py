@@ -137,7 +137,7 @@ class LiberoSource(Source):
         n = actions.shape[0]
         images = {}
         for key, name, _ in CAMERAS:
-            img = read_array(obs, key, path, demo)  # [T, H, W, 3], upside-down
+            img = read_array(obs, key, path, demo, prefix="obs/")  # [T, H, W, 3], upside-down
             if img.shape[0] != n:
                 raise BadEpisode(path, demo, f"obs/{key}", f"{img.shape[0]} frames but {n} actions")
             if img.dtype != np.uint8 or img.ndim != 4 or img.shape[-1] != 3:
@@ -146,7 +146,7 @@ class LiberoSource(Source):
             images[name] = np.ascontiguousarray(img)
         parts = []
         for key in self._state_keys():
-            x = np.asarray(read_array(obs, key, path, demo), dtype=np.float32)
+            x = np.asarray(read_array(obs, key, path, demo, prefix="obs/"), dtype=np.float32)
             if x.shape[0] != n:
                 raise BadEpisode(path, demo, f"obs/{key}", f"{x.shape[0]} steps but {n} actions")
             parts.append(x.reshape(n, -1))

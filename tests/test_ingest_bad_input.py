@@ -1,0 +1,145 @@
+"""Bad input: clear errors naming file, demo and key; exit != 0; --skip-bad reports; nothing partial."""
+
+import json
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+
+from libero_fixtures import write_libero_file
+from pipeline.cli import main
+from pipeline.dataset import ShardedDataset
+from pipeline.inspect import verify
+
+GOOD = "put_the_black_bowl_on_the_plate_demo.hdf5"
+BAD = "pick_up_the_bowl_demo.hdf5"
+
+
+def corrupt(path, demo, how):
+    with h5py.File(path, "r+") as f:
+        g = f["data"][demo]
+        if how == "missing_actions":
+            del g["actions"]
+        elif how == "missing_view":
+            del g["obs"]["eye_in_hand_rgb"]
+        elif how == "length_mismatch":
+            a = g["obs"]["joint_states"][()]
+            del g["obs"]["joint_states"]
+            g["obs"].create_dataset("joint_states", data=a[:-2])
+        elif how == "nan_action":
+            a = g["actions"][()]
+            a[3, 2] = np.nan
+            g["actions"][...] = a
+        elif how == "inf_state":
+            a = g["obs"]["ee_pos"][()]
+            a[1, 0] = np.inf
+            g["obs"]["ee_pos"][...] = a
+        elif how == "empty":
+            for key in ("actions",):
+                del g[key]
+                g.create_dataset(key, shape=(0, 7), dtype="f8")
+        else:
+            raise AssertionError(how)
+
+
+CASES = {
+    "missing_actions": ("demo_1", "'actions'"),
+    "missing_view": ("demo_1", "'obs/eye_in_hand_rgb'"),
+    "length_mismatch": ("demo_1", "'obs/joint_states'"),
+    "nan_action": ("demo_1", "'action'"),
+    "inf_state": ("demo_1", "'state'"),
+    "empty": ("demo_1", "'actions'"),
+}
+
+
+def no_partial_output(out):
+    """Nothing but complete shards (readable) may be left; no dataset files without a finished ingest."""
+    assert not (out / "dataset.json").exists()
+    for p in (out / "shards").iterdir() if (out / "shards").exists() else []:
+        assert not p.name.endswith(".tmp"), p
+
+
+@pytest.mark.parametrize("how", sorted(CASES))
+def test_bad_episode_fails_then_skips(tmp_path, capsys, how):
+    src = tmp_path / "src"
+    write_libero_file(src / GOOD, num_demos=2, seed=0)
+    write_libero_file(src / BAD, num_demos=3, seed=1)
+    corrupt(src / BAD, "demo_1", how)
+    demo, key = CASES[how]
+    out = tmp_path / "out"
+    rc = main(["ingest", "libero", str(src), "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert str(src / BAD) in err and demo in err and key in err, err
+    no_partial_output(out)
+    # the failed task left nothing of its own
+    assert not [p for p in (out / "shards").iterdir() if "pick_up_the_bowl" in p.name]
+
+    rc = main(["ingest", "libero", str(src), "--out", str(tmp_path / "skip"), "--skip-bad", "--no-progress"])
+    assert rc == 0
+    ds = ShardedDataset(str(tmp_path / "skip"))
+    keys = [e["key"].split(":")[-1] for e in ds.episodes if BAD in e["key"]]
+    assert keys == ["demo_0", "demo_2"]
+    report = json.loads((tmp_path / "skip" / "ingest_report.json").read_text())["skipped"]
+    assert len(report) == 1 and report[0]["episode"].endswith(demo) and report[0]["file"] == str(src / BAD)
+    assert ds.descriptor["counts"]["skipped"] == 1
+    assert verify(ds, progress=False) == []
+
+
+@pytest.mark.parametrize("kind", ["truncated", "not_hdf5", "no_data_group"])
+def test_bad_file(tmp_path, capsys, kind):
+    src = tmp_path / "src"
+    write_libero_file(src / GOOD, num_demos=2, seed=0)
+    bad = src / BAD
+    if kind == "truncated":
+        write_libero_file(bad, num_demos=2, seed=1)
+        data = bad.read_bytes()
+        bad.write_bytes(data[: len(data) // 2])
+    elif kind == "not_hdf5":
+        bad.write_bytes(b"this is not an HDF5 file\n" * 10)
+    else:
+        with h5py.File(bad, "w") as f:
+            f.create_group("something_else")
+    rc = main(["ingest", "libero", str(src), "--out", str(tmp_path / "out"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and str(bad) in err, err
+    no_partial_output(tmp_path / "out")
+    rc = main(["ingest", "libero", str(src), "--out", str(tmp_path / "skip"), "--skip-bad", "--no-progress"])
+    assert rc == 0
+    report = json.loads((tmp_path / "skip" / "ingest_report.json").read_text())["skipped"]
+    assert [r["file"] for r in report] == [str(bad)]
+    assert len(ShardedDataset(str(tmp_path / "skip")).episodes) == 2
+
+
+def test_verify_detects_corruption(tmp_path, capsys):
+    src = tmp_path / "src"
+    write_libero_file(src / GOOD, num_demos=2)
+    out = tmp_path / "out"
+    assert main(["ingest", "libero", str(src), "--out", str(out), "--no-progress"]) == 0
+    assert main(["verify", str(out), "--no-progress"]) == 0
+    shard = next((out / "shards").glob("*.gwms"))
+    data = bytearray(shard.read_bytes())
+    data[100] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    capsys.readouterr()
+    assert main(["verify", str(out), "--no-progress"]) == 1
+    assert "sha256" in capsys.readouterr().err
+
+
+def test_refuses_foreign_output_dir(tmp_path, capsys):
+    src = tmp_path / "src"
+    write_libero_file(src / GOOD, num_demos=1)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "precious.txt").write_text("keep me")
+    assert main(["ingest", "libero", str(src), "--out", str(out), "--no-progress"]) == 2
+    assert "choose an empty --out" in capsys.readouterr().err
+    assert (out / "precious.txt").exists()
+    shutil.rmtree(out)
+    assert main(["ingest", "libero", str(src), "--out", str(out), "--no-progress"]) == 0
+    # Other options into the same directory: refused unless --overwrite.
+    assert main(["ingest", "libero", str(src), "--out", str(out), "--jpeg-quality", "80", "--no-progress"]) == 2
+    assert main(["ingest", "libero", str(src), "--out", str(out), "--jpeg-quality", "80", "--overwrite",
+                 "--no-progress"]) == 0
+    assert ShardedDataset(str(out)).descriptor["jpeg_quality"] == 80

@@ -1,0 +1,75 @@
+"""WindowSampler: deterministic (seed, epoch) shuffle, disjoint rank slices, exact resume, resharding."""
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from libero_fixtures import write_libero_file
+from pipeline.cli import main
+from pipeline.loader import WindowDataset, WindowSampler
+
+
+def test_ranks_are_disjoint_and_cover_the_epoch():
+    n = 103
+    for world in (2, 3):
+        slices = [list(WindowSampler(n, seed=5, rank=r, world_size=world)) for r in range(world)]
+        flat = [i for s in slices for i in s]
+        assert sorted(flat) == list(range(n))  # disjoint and covering
+        even = [list(WindowSampler(n, seed=5, rank=r, world_size=world, drop_last=True)) for r in range(world)]
+        assert len({len(s) for s in even}) == 1 and len(set(sum(even, []))) == len(sum(even, []))
+
+
+def test_order_depends_on_seed_and_epoch_only():
+    a = WindowSampler(50, seed=1)
+    b = WindowSampler(50, seed=1)
+    assert list(a) == list(b)
+    a.set_epoch(1)
+    assert list(a) != list(b) and sorted(a) == sorted(b)
+    assert list(WindowSampler(50, seed=2)) != list(b)
+    expected = torch.randperm(50, generator=torch.Generator().manual_seed(1 * 1_000_003 + 0)).tolist()
+    assert list(b) == expected
+
+
+def test_resume_continues_the_exact_order():
+    full = WindowSampler(40, seed=3, rank=1, world_size=2)
+    order = list(full)
+    s = WindowSampler(40, seed=3, rank=1, world_size=2)
+    s.advance(7)
+    state = s.state_dict()
+    resumed = WindowSampler(40, seed=0, rank=1, world_size=2)
+    resumed.load_state_dict(state)
+    assert list(resumed) == order[7:]
+
+
+def test_reshard_to_another_world_size_covers_the_rest_once():
+    n = 60
+    old = [WindowSampler(n, seed=9, rank=r, world_size=2) for r in range(2)]
+    consumed = []
+    for s in old:
+        consumed += list(s)[:10]
+        s.advance(10)
+    new = []
+    for r in range(3):
+        s = WindowSampler(n, seed=9, rank=r, world_size=3)
+        s.load_state_dict(old[0].state_dict())
+        new += list(s)
+    assert sorted(consumed + new) == list(range(n))
+
+
+def test_dataloader_with_workers_matches_direct_reads(tmp_path):
+    write_libero_file(tmp_path / "src" / "a_demo.hdf5", num_demos=3, lengths=[9, 5, 7])
+    assert main(["ingest", "libero", str(tmp_path / "src"), "--out", str(tmp_path / "ds"), "--no-progress"]) == 0
+    ds = WindowDataset(str(tmp_path / "ds"), horizon=4)
+    sampler = WindowSampler(len(ds), seed=0)
+    loader = DataLoader(ds, batch_size=4, sampler=sampler, num_workers=2)
+    order = list(sampler)
+    seen = []
+    for batch in loader:
+        assert batch["observation.images.agentview"].shape[1:] == (32, 32, 3)
+        assert batch["action"].shape[1:] == (4, 7)
+        for j, (e, t) in enumerate(zip(batch["episode_index"].tolist(), batch["frame_index"].tolist(), strict=True)):
+            direct = ds[order[len(seen)]]
+            assert (e, t) == (direct["episode_index"], direct["frame_index"])
+            np.testing.assert_array_equal(batch["action"][j].numpy(), direct["action"].numpy())
+            seen.append((e, t))
+    assert len(seen) == len(ds) == 21
