@@ -20,8 +20,15 @@ from pathlib import Path
 from pipeline.schema import DatasetSpec
 from pipeline.sources import droid_lerobot, droid_raw, droid_rlds
 from pipeline.sources.base import BadEpisode, Episode, Source, Task
-from pipeline.sources.droid_common import VIEWS, add_droid_arguments, build_spec, episode_path_key, \
-    is_success, options_from_args
+from pipeline.sources.droid_common import (
+    VIEWS,
+    add_droid_arguments,
+    build_spec,
+    episode_path_key,
+    is_success,
+    options_from_args,
+)
+from pipeline.sources.droid_dryrun import add_dry_run_arguments
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]+")
 
@@ -58,6 +65,7 @@ class DroidSource(Source):
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
         add_droid_arguments(parser)
+        add_dry_run_arguments(parser)
 
     def __init__(self, args: argparse.Namespace):
         super().__init__(args)

@@ -16,18 +16,19 @@ from __future__ import annotations
 
 import argparse
 import math
-from pathlib import Path
 
 import numpy as np
 
-from pipeline.sources.base import BadEpisode, Episode, Source
+from pipeline.sources.base import BadEpisode, Episode, Source, Task
 
 PATCH = 16
 REGISTER_TOKENS = 17
 TOKEN_DIM = 2048
 DTYPE_BYTES = {"fp32": 4, "fp16": 2, "bf16": 2, "int8": 1}
 # Options that only shape the projection (not the written bytes): exclude them from content fingerprints.
-DRY_RUN_ARGS = ("cache_resolution", "cache_frame_stride", "cache_pooling", "cache_dtype", "dry_run_sample")
+DRY_RUN_ARGS = (
+    "cache_resolution", "cache_frame_stride", "cache_pooling", "cache_dtype", "cache_view", "dry_run_sample",
+)
 
 
 def add_dry_run_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,6 +37,7 @@ def add_dry_run_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--cache-frame-stride", type=int, default=1, help="cache every k-th frame")
     g.add_argument("--cache-pooling", type=int, default=1, help="k x k average pooling of patch tokens")
     g.add_argument("--cache-dtype", choices=sorted(DTYPE_BYTES), default="fp16", help="cached value type")
+    g.add_argument("--cache-view", default="wrist_left", help="target view of the cache")
     g.add_argument("--dry-run-sample", type=int, default=8, help="episodes converted to measure frame sizes")
 
 
@@ -85,55 +87,63 @@ def frame_bytes(ep: Episode, encoding: str, quality: int) -> float:
             total += frames.nbytes
         else:
             for f in frames:
-                ok, buf = cv2.imencode(".jpg", f[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
+                _, buf = cv2.imencode(".jpg", f[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
                 total += len(buf)
     return total / ep.length
 
 
-def _input_episodes(source, srcs: list[str], tasks) -> int:
-    from pipeline.sources import droid_lerobot, droid_rlds
+def _input_counts(source, tasks) -> list[int]:
+    """Input episodes per task (TFRecord records, raw folders, LeRobot episodes)."""
+    from pipeline.sources import droid_rlds
 
     if source.fmt == "rlds":
-        return sum(t.options.get("max_records") or droid_rlds.count_records(t.paths[0]) for t in tasks)
+        return [t.options.get("max_records") or droid_rlds.count_records(t.paths[0]) for t in tasks]
     if source.fmt == "raw":
-        return sum(len(t.paths) for t in tasks)
-    return sum(len(t.options["episodes"]) for t in tasks) if tasks else 0
-    del droid_lerobot
+        return [len(t.paths) for t in tasks]
+    return [len(t.options["episodes"]) for t in tasks]
+
+
+def _head(source, task: Task, n: int) -> Task:
+    """The same task restricted to its first n input episodes."""
+    if source.fmt == "rlds":
+        cap = task.options.get("max_records")
+        return Task(task.task_id, task.paths, {**task.options, "max_records": n if cap is None else min(n, cap)})
+    if source.fmt == "raw":
+        return Task(task.task_id, task.paths[:n], dict(task.options))
+    return Task(task.task_id, task.paths, {**task.options, "episodes": list(task.options["episodes"])[:n]})
 
 
 def dry_run_report(source: Source, srcs: list[str], args: argparse.Namespace) -> str:
     """Human-readable projection of the dataset and VGGT cache sizes for `source` over `srcs`."""
     tasks = source.tasks(srcs)
-    n_in = _input_episodes(source, srcs, tasks)
-    sample_n = int(getattr(args, "dry_run_sample", 8))
+    counts = _input_counts(source, tasks)
+    n_in = sum(counts)
+    sample_n = max(1, int(getattr(args, "dry_run_sample", 8)))
     encoding = getattr(args, "image_encoding", "jpeg")
     quality = int(getattr(args, "jpeg_quality", 90))
     stride = max(1, int(getattr(args, "cache_frame_stride", 1)))
     pooling = max(1, int(getattr(args, "cache_pooling", 1)))
     resolution = str(getattr(args, "cache_resolution", "512"))
     dtype = str(getattr(args, "cache_dtype", "fp16"))
-    target = str(getattr(args, "cache_view", "wrist_left"))
+    target = str(getattr(args, "cache_view", None) or "wrist_left")
     lengths, per_frame, cached, inputs_seen, bad = [], [], [], 0, 0
     spec = None
-    for task in tasks:
+    for task, count in zip(tasks, counts, strict=True):
+        if inputs_seen >= sample_n:
+            break
+        take = min(count, sample_n - inputs_seen)
         spec = spec or source.spec(task)
-        seen_keys = set()
-        for item in source.episodes(task):
+        for item in source.episodes(_head(source, task, take)):
             if isinstance(item, BadEpisode):
                 bad += 1
                 continue
-            seen_keys.add(item.key.split("@")[0])
             lengths.append(item.length)
             per_frame.append(frame_bytes(item, encoding, quality))
             cached.append(math.ceil(item.length / stride))
-            if len(seen_keys) >= sample_n:
-                break
-        inputs_seen += _sampled_inputs(source, task, seen_keys)
-        if len(lengths) >= sample_n or inputs_seen >= sample_n:
-            break
+        inputs_seen += take
     if spec is None or not lengths:
-        return f"droid dry run ({source.fmt}): {n_in} input episodes; no episode kept in the sample of {inputs_seen}"
-    kept_ratio = len(lengths) / max(inputs_seen, 1)  # output episodes per input episode
+        return f"droid dry run ({source.fmt}): {n_in} input episodes; none kept in a sample of {inputs_seen}"
+    kept_ratio = len(lengths) / inputs_seen  # output episodes per input episode (filters, idle splits)
     out_episodes = n_in * kept_ratio
     out_frames = out_episodes * float(np.mean(lengths))
     out_bytes = out_frames * float(np.mean(per_frame))
@@ -143,32 +153,11 @@ def dry_run_report(source: Source, srcs: list[str], args: argparse.Namespace) ->
     cache_bytes = cached_frames * cache_bytes_per_frame(tokens, dtype)
     lines = [
         f"droid dry run: format {source.fmt}, {len(tasks)} tasks, {n_in} input episodes",
-        f"  sample: {inputs_seen} input episodes -> {len(lengths)} output episodes ({bad} bad), "
-        f"mean {np.mean(lengths):.1f} frames, {human(float(np.mean(per_frame)))}/frame ({encoding})",
+        (f"  sample: {inputs_seen} input episodes -> {len(lengths)} output episodes ({bad} bad), "
+         f"mean {np.mean(lengths):.1f} frames, {human(float(np.mean(per_frame)))}/frame ({encoding})"),
         f"  projected dataset: {out_episodes:.0f} episodes, {out_frames:.0f} frames, {human(out_bytes)}",
-        f"  VGGT cache ({target}, {view.height}x{view.width} -> resolution {resolution}, pooling {pooling}, "
-        f"stride {stride}, {dtype}): {patches} patch + {REGISTER_TOKENS} register tokens = "
-        f"{human(cache_bytes_per_frame(tokens, dtype))}/frame x {cached_frames:.0f} frames = {human(cache_bytes)}",
+        (f"  VGGT cache ({target}, {view.height}x{view.width} -> resolution {resolution}, pooling {pooling}, "
+         f"stride {stride}, {dtype}): {patches} patch + {REGISTER_TOKENS} register tokens = "
+         f"{human(cache_bytes_per_frame(tokens, dtype))}/frame x {cached_frames:.0f} frames = {human(cache_bytes)}"),
     ]
     return "\n".join(lines)
-
-
-def _sampled_inputs(source, task, seen_keys: set[str]) -> int:
-    """Input episodes the sample consumed from a task (filtered ones included, for the kept ratio)."""
-    if source.fmt == "rlds":
-        last = max((int(k.rsplit(":", 1)[1]) for k in seen_keys), default=-1)
-        cap = task.options.get("max_records")
-        from pipeline.sources import droid_rlds
-
-        total = cap if cap is not None else droid_rlds.count_records(task.paths[0])
-        return total if len(seen_keys) == 0 else min(total, last + 1) if seen_keys else total
-    if source.fmt == "raw":
-        return len(seen_keys) if seen_keys else len(task.paths)
-    return len(seen_keys) if seen_keys else len(task.options["episodes"])
-
-
-def cache_view_arg(args: argparse.Namespace) -> str:
-    return str(getattr(args, "cache_view", "wrist_left"))
-
-
-Path  # re-exported for type checkers of callers that pass paths

@@ -144,6 +144,7 @@ def align_frames(file: str, ep: str, key: str, video_times: np.ndarray, step_ms:
 
 
 def folder_episodes(opts: DroidOptions, folder: Path) -> Iterator[Episode | BadEpisode]:
+    import av
     import h5py
 
     traj = folder / "trajectory.h5"
@@ -183,7 +184,7 @@ def folder_episodes(opts: DroidOptions, folder: Path) -> Iterator[Episode | BadE
                 raise BadEpisode(file, ep, mp4_key, "video file missing")
             try:
                 frames, times = decode_video(mp4)
-            except Exception as e:  # av.error.*: not a decodable video
+            except av.FFmpegError as e:  # not a decodable video
                 raise BadEpisode(file, ep, mp4_key, f"cannot decode ({e})")
             idx = align_frames(file, ep, mp4_key, times, step_ms)
             images[name] = resize_frames(np.ascontiguousarray(frames[idx]), opts.image_size)  # [T, H, W, 3]

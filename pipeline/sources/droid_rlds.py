@@ -22,6 +22,7 @@ from typing import Any
 
 import crc32c
 import numpy as np
+from google.protobuf.message import DecodeError
 from tfrecord import example_pb2
 
 from pipeline.sources.base import BadEpisode, Episode
@@ -317,7 +318,7 @@ def shard_episodes(opts: DroidOptions, path: str, sizes: dict[str, tuple[int, in
             return
         try:
             feats = parse_example(data)
-        except Exception as e:  # protobuf DecodeError: the record is not an Example
+        except DecodeError as e:  # the record is not an Example
             yield BadEpisode(path, f"{Path(path).name}:{index}", "tf.train.Example", f"cannot parse ({e})")
             continue
         try:

@@ -1,0 +1,129 @@
+"""Strict loading of the aggregator from an official VGGT-Omega checkpoint (`.pt` state dict or safetensors).
+
+Keys are `aggregator.<name>`; keys of the heads this project does not implement are dropped only when
+they start with one of `IGNORED_PREFIXES`. Anything else that does not match the model (unknown, missing,
+wrong shape) is an error that lists the keys. `.pt` files are read with `torch.load(weights_only=True)`:
+a pickle that holds anything other than tensors and plain containers is refused.
+"""
+
+from __future__ import annotations
+
+import pickle
+import zipfile
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file
+from torch import Tensor
+
+from model.vggt_omega.aggregator import Aggregator
+from model.vggt_omega.config import AggregatorConfig
+
+AGGREGATOR_PREFIX = "aggregator."
+# Heads of the full VGGTOmega model that are not implemented here (`depth_head.` is the pre-rename name
+# of `dense_head.`, `alignment_head.` only exists in the 256-text checkpoint).
+IGNORED_PREFIXES: tuple[str, ...] = ("camera_head.", "dense_head.", "depth_head.", "alignment_head.")
+# Official key renames (vggt-omega docs/checkpoint_key_renames.md) that concern the aggregator.
+LEGACY_RENAMES: tuple[tuple[str, str], ...] = (
+    ("patch_embed.", "aggregator.patch_embed."),
+    ("aggregator.global_blocks.", "aggregator.inter_frame_blocks."),
+)
+_MAX_LISTED = 20
+
+
+def read_state_dict(path: str | Path) -> dict[str, Tensor]:
+    """Read a flat {key: tensor} dict from `.safetensors` or a torch `.pt`/`.pth`/`.bin` file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    if path.suffix == ".safetensors":
+        return load_file(str(path), device="cpu")
+    if path.suffix not in (".pt", ".pth", ".bin"):
+        raise ValueError(f"{path}: unknown checkpoint suffix {path.suffix!r} (use .pt, .pth, .bin or .safetensors)")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True, mmap=zipfile.is_zipfile(path))
+    except pickle.UnpicklingError as error:
+        raise ValueError(f"{path}: refusing to unpickle, it holds more than tensors ({error})") from error
+    for wrapper in ("model", "state_dict"):  # the official loader accepts both wrappings
+        if isinstance(obj, dict) and isinstance(obj.get(wrapper), dict):
+            obj = obj[wrapper]
+            break
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: expected a state dict, got {type(obj).__name__}")
+    not_tensors = [k for k, v in obj.items() if not isinstance(v, Tensor)]
+    if not_tensors:
+        raise ValueError(f"{path}: entries that are not tensors: {_listing(not_tensors)}")
+    return obj
+
+
+def split_aggregator_state(state: dict[str, Tensor], source: str) -> tuple[dict[str, Tensor], list[str]]:
+    """-> (aggregator state without the prefix, ignored head keys); unknown prefixes raise."""
+    aggregator: dict[str, Tensor] = {}
+    ignored: list[str] = []
+    unknown: list[str] = []
+    for key, value in state.items():
+        for old, new in LEGACY_RENAMES:
+            if key.startswith(old) and not key.startswith(new):
+                key = new + key[len(old) :]
+                break
+        if key.startswith(AGGREGATOR_PREFIX):
+            aggregator[key[len(AGGREGATOR_PREFIX) :]] = value
+        elif key.startswith(IGNORED_PREFIXES):
+            ignored.append(key)
+        else:
+            unknown.append(key)
+    if unknown:
+        raise ValueError(
+            f"{source}: {len(unknown)} keys are neither `{AGGREGATOR_PREFIX}*` nor an ignored head "
+            f"{IGNORED_PREFIXES}: {_listing(unknown)}"
+        )
+    return aggregator, ignored
+
+
+def check_state_matches(model: Aggregator, state: dict[str, Tensor], source: str) -> None:
+    """Raise ValueError listing missing, unexpected and wrong-shape keys, and non-finite bias masks."""
+    expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    wrong_shape = [
+        f"{k}: checkpoint {tuple(state[k].shape)} vs model {expected[k]}"
+        for k in sorted(set(expected) & set(state))
+        if tuple(state[k].shape) != expected[k]
+    ]
+    not_float = [f"{k}: {v.dtype}" for k, v in state.items() if not v.is_floating_point()]
+    problems = []
+    for label, keys in (("missing", missing), ("unexpected", unexpected), ("wrong shape", wrong_shape)):
+        if keys:
+            problems.append(f"{len(keys)} {label} (prefix `{AGGREGATOR_PREFIX}` stripped): {_listing(keys)}")
+    if not_float:
+        problems.append(f"{len(not_float)} non-float tensors: {_listing(not_float)}")
+    if problems:
+        raise ValueError(f"{source} does not match the aggregator config:\n  " + "\n  ".join(problems))
+    bad_masks = [k for k, v in state.items() if k.endswith("bias_mask") and not torch.isfinite(v).all()]
+    if bad_masks:
+        raise ValueError(f"{source}: non-finite bias_mask values in {_listing(bad_masks)}")
+
+
+def load_aggregator(
+    path: str | Path,
+    config: AggregatorConfig | None = None,
+    device: str | torch.device = "cpu",
+) -> Aggregator:
+    """Build the aggregator (default: the 1B-512 config) and load `path` strictly; returns it in eval mode
+    with gradients off, in float32 (cast the checkpoint if it is stored in another float dtype)."""
+    source = str(path)
+    state, _ignored = split_aggregator_state(read_state_dict(path), source)
+    with torch.device("meta"):
+        model = Aggregator(config)
+    check_state_matches(model, state, source)
+    reference = model.state_dict()
+    state = {k: v.to(reference[k].dtype) for k, v in state.items()}
+    model.load_state_dict(state, strict=True, assign=True)
+    model.reset_constants()
+    model.requires_grad_(False)
+    return model.eval().to(device)
+
+
+def _listing(keys: list[str]) -> str:
+    shown = ", ".join(keys[:_MAX_LISTED])
+    return shown + (f", ... (+{len(keys) - _MAX_LISTED} more)" if len(keys) > _MAX_LISTED else "")

@@ -1,0 +1,83 @@
+"""Official VGGT-Omega image preprocessing ("balanced" mode of `vggt_omega.utils.load_fn`).
+
+1. Centre-crop the aspect ratio (height / width) into [0.5, 2].
+2. Resize (PIL bicubic) so that the patch grid has about (image_resolution / patch_size)**2 cells with the
+   image's aspect ratio: w = round(sqrt(N / aspect)), h = round(N / sqrt(N / aspect)) patches. The product
+   is within rounding of N, not a hard cap (DROID 180x320 at 512 gives 24 x 43 = 1032 patches).
+3. Views of different output shapes are padded (centred, white = 1.0) to a common size.
+
+Outputs are float32 [S, 3, H, W] in [0, 1]; mean/std normalisation happens inside the aggregator.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from PIL import Image
+from torch import Tensor
+
+MIN_ASPECT = 0.5
+MAX_ASPECT = 2.0
+
+
+def aspect_crop_box(height: int, width: int) -> tuple[int, int, int, int]:
+    """-> (top, left, crop_height, crop_width) of the centre crop into aspect [0.5, 2]."""
+    aspect = height / max(width, 1)
+    if aspect < MIN_ASPECT:
+        crop_width = min(width, max(1, round(height / MIN_ASPECT)))
+        return 0, max((width - crop_width) // 2, 0), height, crop_width
+    if aspect > MAX_ASPECT:
+        crop_height = min(height, max(1, round(width * MAX_ASPECT)))
+        return max((height - crop_height) // 2, 0), 0, crop_height, width
+    return 0, 0, height, width
+
+
+def balanced_target_shape(height: int, width: int, image_resolution: int = 512, patch_size: int = 16) -> tuple[int, int]:
+    """Output (H, W) in pixels, multiples of `patch_size`, for an (already aspect-cropped) input size."""
+    if image_resolution <= 0 or patch_size <= 0 or image_resolution % patch_size:
+        raise ValueError(
+            f"image_resolution={image_resolution} must be a positive multiple of patch_size={patch_size}"
+        )
+    if height <= 0 or width <= 0:
+        raise ValueError(f"image size must be positive, got {height}x{width}")
+    token_budget = (image_resolution // patch_size) ** 2
+    aspect = height / max(width, 1)
+    w_patches = math.sqrt(token_budget / aspect)
+    h_patches = token_budget / w_patches
+    return max(1, round(h_patches)) * patch_size, max(1, round(w_patches)) * patch_size
+
+
+def preprocessed_shape(height: int, width: int, image_resolution: int = 512, patch_size: int = 16) -> tuple[int, int]:
+    """Output (H, W) for a raw image of `height` x `width` (crop, then balanced resize)."""
+    _, _, crop_h, crop_w = aspect_crop_box(height, width)
+    return balanced_target_shape(crop_h, crop_w, image_resolution, patch_size)
+
+
+def preprocess_image(image: np.ndarray, image_resolution: int = 512, patch_size: int = 16) -> Tensor:
+    """uint8 [H, W, 3] RGB -> float32 [3, h, w] in [0, 1] (crop + PIL bicubic resize)."""
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"expected a uint8 [H, W, 3] RGB image, got {image.dtype} {image.shape}")
+    top, left, crop_h, crop_w = aspect_crop_box(image.shape[0], image.shape[1])
+    cropped = image[top : top + crop_h, left : left + crop_w]  # [h0, w0, 3]
+    target_h, target_w = balanced_target_shape(crop_h, crop_w, image_resolution, patch_size)
+    resized = Image.fromarray(np.ascontiguousarray(cropped)).resize((target_w, target_h), Image.Resampling.BICUBIC)
+    array = np.asarray(resized, dtype=np.float32) / 255.0  # [h, w, 3]
+    return torch.from_numpy(array).permute(2, 0, 1).contiguous()  # [3, h, w]
+
+
+def preprocess_views(images: Sequence[np.ndarray], image_resolution: int = 512, patch_size: int = 16) -> Tensor:
+    """S uint8 [H, W, 3] views of one timestep -> float32 [S, 3, H', W'] (white-padded to a common size)."""
+    if len(images) == 0:
+        raise ValueError("preprocess_views needs at least one image")
+    views = [preprocess_image(image, image_resolution, patch_size) for image in images]
+    max_h = max(v.shape[1] for v in views)
+    max_w = max(v.shape[2] for v in views)
+    padded = []
+    for view in views:
+        pad_h, pad_w = max_h - view.shape[1], max_w - view.shape[2]
+        padding = (pad_w // 2, pad_w - pad_w // 2, pad_h // 2, pad_h - pad_h // 2)  # left, right, top, bottom
+        padded.append(torch.nn.functional.pad(view, padding, value=1.0))  # [3, H', W']
+    return torch.stack(padded)  # [S, 3, H', W']

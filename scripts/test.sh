@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# The test suite (README, command 2; .ci/run calls exactly this). Extra arguments go to pytest.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+export PATH="$HOME/.local/bin:$PATH"
+export MUJOCO_GL="${MUJOCO_GL:-egl}"
+exec uv run --locked pytest -q "$@"

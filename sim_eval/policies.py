@@ -1,0 +1,257 @@
+"""Policies the harness can evaluate, all behind the DESIGN.md policy contract.
+
+`predict_action_chunk(observation) -> float32 [T, 7]` and `reset()`. The observation is the dict made by
+`libero_env.to_policy_obs` (rotated images, 8-d state, `task`, and `privileged` simulator state that only
+the scripted expert reads). `make_policy_factory(spec)` turns a `--policy` value into a factory that builds
+one policy per env slot (policies may keep per-episode state); heavy models are loaded once and shared.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from sim_eval.libero_env import ACTION_DIM, SETTLE_ACTION, STATE_KEY
+
+
+class Policy(Protocol):
+    def predict_action_chunk(self, observation: dict[str, Any]) -> np.ndarray: ...  # float32 [T, 7]
+
+    def reset(self) -> None: ...
+
+
+class PolicyLoadError(RuntimeError):
+    """A --policy value that does not give a usable policy."""
+
+
+class NoopPolicy:
+    """Holds still with the gripper open (the settle action); must never succeed."""
+
+    def predict_action_chunk(self, observation: dict[str, Any]) -> np.ndarray:
+        return np.asarray([SETTLE_ACTION], dtype=np.float32)  # [1, 7]
+
+    def reset(self) -> None:
+        pass
+
+
+class RandomPolicy:
+    """Uniform actions in [-1, 1]^7, chunks of `chunk` steps, reproducible from `seed`."""
+
+    def __init__(self, seed: int = 0, chunk: int = 8):
+        self.seed, self.chunk = seed, chunk
+        self.episode = 0
+        self.rng = np.random.default_rng(seed)
+
+    def predict_action_chunk(self, observation: dict[str, Any]) -> np.ndarray:
+        return self.rng.uniform(-1.0, 1.0, size=(self.chunk, ACTION_DIM)).astype(np.float32)  # [T, 7]
+
+    def reset(self) -> None:
+        self.episode += 1
+        self.rng = np.random.default_rng([self.seed, self.episode])
+
+
+@dataclass(frozen=True)
+class ScriptedConfig:
+    """Waypoints of the rim-grasp pick-and-place expert (REFERENCE.md §4), metres relative to objects."""
+
+    grasp_offset_y: float = -0.045  # grasp the bowl rim this far along y from its centre
+    approach_height: float = 0.10  # hover above the grasp point before descending
+    grasp_height: float = 0.005  # eef height above the bowl origin when closing
+    lift_height: float = 0.18  # lift to this height above the grasp height
+    place_height: float = 0.06  # eef height above the target origin when releasing
+    close_steps: int = 12  # steps with the gripper closing before lifting
+    open_steps: int = 10  # steps with the gripper opening at the target
+    gain: float = 40.0  # action = clip(gain * (target - eef)), i.e. (target - eef) / 0.05 * 2
+    tolerance: float = 0.01  # waypoint reached when the eef is this close (m)
+    max_phase_steps: int = 60  # give up on a waypoint after this many steps and move on
+
+
+class ScriptedPickPlace:
+    """Privileged-pose expert for `on(obj, target)` pick-and-place goals (libero_spatial)."""
+
+    PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
+
+    def __init__(self, cfg: ScriptedConfig | None = None):
+        self.cfg = cfg or ScriptedConfig()
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase = 0
+        self.phase_steps = 0
+        self.grasp_z = 0.0
+
+    def _goal(self, priv: dict[str, Any]) -> tuple[str, str]:
+        goal = priv.get("goal_state") or []
+        if not goal or goal[0][0] not in ("on", "in") or len(goal[0]) != 3:
+            raise ValueError(f"scripted expert handles a single on/in(obj, target) goal; goal is {goal}")
+        _, obj, target = goal[0]
+        for name in (obj, target):
+            if f"{name}_pos" not in priv:
+                raise ValueError(f"scripted expert: no '{name}_pos' in the observation (goal {goal[0]})")
+        return obj, target
+
+    def _waypoint(self, priv: dict[str, Any]) -> tuple[np.ndarray, float]:
+        cfg = self.cfg
+        obj, target = self._goal(priv)
+        offset = np.array([0.0, cfg.grasp_offset_y, 0.0])
+        obj_pos, target_pos = np.asarray(priv[f"{obj}_pos"]), np.asarray(priv[f"{target}_pos"])
+        name = self.PHASES[self.phase]
+        grasp = obj_pos + offset + np.array([0.0, 0.0, cfg.grasp_height])
+        lift_z = self.grasp_z + cfg.lift_height
+        if name == "approach":
+            return grasp + np.array([0.0, 0.0, cfg.approach_height]), -1.0
+        if name == "descend":
+            return grasp, -1.0
+        if name == "close":
+            return np.asarray(priv["robot0_eef_pos"]), 1.0
+        if name == "lift":
+            return np.array([*np.asarray(priv["robot0_eef_pos"])[:2], lift_z]), 1.0
+        if name == "carry":
+            return np.array([*(target_pos + offset)[:2], lift_z]), 1.0
+        if name == "lower":
+            return target_pos + offset + np.array([0.0, 0.0, cfg.place_height]), 1.0
+        if name == "release":
+            return np.asarray(priv["robot0_eef_pos"]), -1.0
+        return np.array([*np.asarray(priv["robot0_eef_pos"])[:2], lift_z]), -1.0  # retreat
+
+    def predict_action_chunk(self, observation: dict[str, Any]) -> np.ndarray:
+        cfg = self.cfg
+        priv = observation["privileged"]
+        eef = np.asarray(priv["robot0_eef_pos"], dtype=np.float64)
+        target, gripper = self._waypoint(priv)
+        name = self.PHASES[self.phase]
+        timed = {"close": cfg.close_steps, "release": cfg.open_steps}
+        reached = (
+            self.phase_steps >= timed[name] if name in timed else np.linalg.norm(target - eef) < cfg.tolerance
+        )
+        if (reached or self.phase_steps >= cfg.max_phase_steps) and self.phase < len(self.PHASES) - 1:
+            if name == "descend":
+                self.grasp_z = float(eef[2])
+            self.phase += 1
+            self.phase_steps = 0
+            target, gripper = self._waypoint(priv)
+        self.phase_steps += 1
+        delta = np.clip(cfg.gain * (target - eef), -1.0, 1.0)
+        return np.asarray([[*delta, 0.0, 0.0, 0.0, gripper]], dtype=np.float32)  # [1, 7]
+
+
+class CheckpointPolicy:
+    """Adapter over a model policy object (model.gwm_vla): checks the contract, shares one loaded model."""
+
+    def __init__(self, inner: Any, source: str):
+        for attr in ("predict_action_chunk", "reset"):
+            if not callable(getattr(inner, attr, None)):
+                raise PolicyLoadError(f"{source}: loaded object {type(inner).__name__} has no callable {attr}()")
+        self.inner, self.source = inner, source
+
+    def predict_action_chunk(self, observation: dict[str, Any]) -> np.ndarray:
+        public = {k: v for k, v in observation.items() if k != "privileged"}  # a learned policy sees no sim state
+        return np.asarray(self.inner.predict_action_chunk(public), dtype=np.float32)
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def checkpoint_hash(path: Path) -> str:
+    """sha256 of a checkpoint file, or of its files' (name, sha256) list for a directory."""
+    if path.is_file():
+        return file_sha256(path)
+    digest = hashlib.sha256()
+    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+        digest.update(f"{f.relative_to(path)}:{file_sha256(f)}\n".encode())
+    return digest.hexdigest()
+
+
+def load_checkpoint(path_text: str) -> Any:
+    """Load a GWM-VLA policy from a checkpoint through `model.gwm_vla.load_policy(path)` (lazy import)."""
+    path = Path(path_text)
+    if not path.exists():
+        raise PolicyLoadError(f"--policy checkpoint:{path_text}: no such file or directory")
+    try:
+        gwm = importlib.import_module("model.gwm_vla")
+    except ImportError as e:
+        raise PolicyLoadError(f"--policy checkpoint:{path_text}: cannot import model.gwm_vla ({e})") from e
+    loader = getattr(gwm, "load_policy", None)
+    if not callable(loader):
+        raise PolicyLoadError(
+            f"--policy checkpoint:{path_text}: model.gwm_vla has no load_policy(path) function to load it with"
+        )
+    try:
+        return loader(path)
+    except Exception as e:  # the model package raises its own types for bad files; name the checkpoint
+        raise PolicyLoadError(f"--policy checkpoint:{path_text}: failed to load ({type(e).__name__}: {e})") from e
+
+
+def load_python_factory(spec: str) -> Callable[[], Any]:
+    """`python:package.module:attr` -> a zero-argument factory of policy objects (for custom/test policies)."""
+    module_name, sep, attr = spec.partition(":")
+    if not sep:
+        raise PolicyLoadError(f"--policy python:{spec}: expected python:MODULE:ATTR")
+    try:
+        factory = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as e:
+        raise PolicyLoadError(f"--policy python:{spec}: {type(e).__name__}: {e}") from e
+    if not callable(factory):
+        raise PolicyLoadError(f"--policy python:{spec}: {attr} is not callable")
+    return factory
+
+
+@dataclass
+class PolicySpec:
+    """A parsed --policy value: a factory of per-slot policies plus what goes in the report header."""
+
+    name: str
+    factory: Callable[[int], Policy]  # slot index -> policy
+    checkpoint_sha256: str | None = None
+
+
+def make_policy_factory(spec: str, seed: int = 7) -> PolicySpec:
+    if spec == "noop":
+        return PolicySpec(spec, lambda slot: NoopPolicy())
+    if spec == "random":
+        return PolicySpec(spec, lambda slot: RandomPolicy(seed=seed * 1000 + slot))
+    if spec == "scripted":
+        return PolicySpec(spec, lambda slot: ScriptedPickPlace())
+    if spec.startswith("checkpoint:"):
+        path = spec.split(":", 1)[1]
+        inner = load_checkpoint(path)
+        shared = CheckpointPolicy(inner, spec)
+        # one model for all slots: slots share it, so its reset() is called per episode by each slot
+        return PolicySpec(spec, lambda slot: shared, checkpoint_hash(Path(path)))
+    if spec.startswith("python:"):
+        factory = load_python_factory(spec.split(":", 1)[1])
+        return PolicySpec(spec, lambda slot: CheckpointPolicy(factory(), spec))
+    raise PolicyLoadError(f"--policy {spec!r}: choose checkpoint:PATH, scripted, noop, random or python:MODULE:ATTR")
+
+
+def validate_chunk(chunk: Any) -> tuple[np.ndarray | None, str | None]:
+    """(chunk float32 [T, 7], None) or (None, reason) for a wrong shape / non-finite output."""
+    try:
+        arr = np.asarray(chunk, dtype=np.float32)
+    except (TypeError, ValueError) as e:
+        return None, f"policy output is not numeric ({e})"
+    if arr.ndim == 1 and arr.shape[0] == ACTION_DIM:
+        arr = arr[None]  # a single action -> chunk of 1
+    if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] != ACTION_DIM:
+        return None, f"policy output shape {tuple(arr.shape)}, expected [T, {ACTION_DIM}]"
+    if not np.all(np.isfinite(arr)):
+        return None, "policy output contains NaN or inf"
+    return arr, None
+
+
+def state_of(observation: dict[str, Any]) -> np.ndarray:
+    return np.asarray(observation[STATE_KEY], dtype=np.float32)  # [8]
