@@ -48,6 +48,10 @@ def build_parser(ingest_source: str | None = None) -> argparse.ArgumentParser:
     v.add_argument("dir")
     v.add_argument("--windows", type=int, default=64, help="random windows to decode (default 64)")
     v.add_argument("--no-progress", dest="progress", action="store_false")
+    c = sub.add_parser("cache-vggt", help="cache frozen VGGT-Omega tokens of the target view for every frame")
+    from pipeline.cache import add_arguments as add_cache_arguments
+
+    add_cache_arguments(c)
     d = sub.add_parser("demo", help="the embedded default job: robosuite's shipped Lift demos end to end")
     d.add_argument("--out", default="outputs/demo", help="work directory (default outputs/demo)")
     d.add_argument("--resolution", default="128", help="render resolution (default 128)")
@@ -113,8 +117,29 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(args)
 
 
+def cmd_cache_vggt(args: argparse.Namespace) -> int:
+    from pipeline.cache import projected_size, run_cache_vggt
+    from pipeline.dataset import ShardedDataset
+
+    if args.dry_run:
+        p = projected_size(ShardedDataset(args.dataset), args)
+        print(f"projected cache: {p['frames']} frames x {p['tokens_per_frame']} tokens "
+              f"({p['patch_tokens']} patches at {p['input_shape'][0]}x{p['input_shape'][1]} + 17) x 2048 "
+              f"{args.dtype} = {p['bytes_per_frame'] / 2**20:.2f} MiB/frame, {p['total_bytes'] / 2**30:.2f} GiB")
+        return 0
+    res = run_cache_vggt(args)
+    if res["complete"]:
+        f = res["fidelity"]
+        print(f"wrote {res['cache_dir']}: {res['frames']} frames, {res['num_patch_tokens']} patch + 17 tokens x "
+              f"{res['token_dim']} ({res['dtype']}; relative RMS error {f['relative_rms_error']:.2e}, "
+              f"cosine {f['mean_cosine']:.6f})")
+    else:
+        print(f"rank {res['rank']}: shards done; other ranks pending ({res['cache_dir']})")
+    return 0
+
+
 COMMANDS = {"ingest": cmd_ingest, "merge": cmd_merge, "inspect": cmd_inspect, "verify": cmd_verify,
-            "demo": cmd_demo}
+            "demo": cmd_demo, "cache-vggt": cmd_cache_vggt}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -123,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser(chosen).parse_args(argv)
     try:
         return COMMANDS[args.command](args)
-    except (BadEpisode, FormatError, IngestError) as e:
+    except (BadEpisode, FormatError, IngestError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

@@ -33,7 +33,7 @@ class WindowDataset(Dataset):
         root: str | ShardedDataset,
         horizon: int = 8,
         views: list[str] | None = None,
-        cache: WindowCache | None = None,
+        cache: WindowCache | str | None = None,
         episodes: list[int] | None = None,
     ):
         if horizon < 1:
@@ -43,6 +43,10 @@ class WindowDataset(Dataset):
         self.views = list(views) if views is not None else self.data.view_names
         for v in self.views:
             self.data.spec.view(v)  # raises on an unknown view
+        if isinstance(cache, str):  # a cache id under DIR/caches/ or a cache directory
+            from pipeline.cache import TokenCache
+
+            cache = TokenCache(self.data, cache)
         self.cache = cache
         self.episode_ids = np.arange(len(self.data.episodes)) if episodes is None else np.asarray(episodes)
         lengths = self.data.lengths[self.episode_ids]
@@ -77,7 +81,7 @@ class WindowDataset(Dataset):
         item["frame_index"] = t
         if self.cache is not None:
             for key, value in self.cache.read_window(ep_idx, t, T).items():
-                item[key] = torch.from_numpy(np.ascontiguousarray(value))
+                item[key] = value if isinstance(value, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(value))
         return item
 
 

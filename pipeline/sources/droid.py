@@ -149,7 +149,7 @@ class DroidSource(Source):
         if self.fmt == "lerobot":
             return droid_lerobot.view_sizes(Path(task.paths[0]), self.opts)
         if self.fmt == "raw":
-            return raw_native_sizes(task.paths[0])
+            return raw_native_sizes(task.paths)
         return self._rlds_native_sizes(task.paths[0])
 
     def _rlds_native_sizes(self, shard: str) -> dict[str, tuple[int, int]]:
@@ -181,18 +181,26 @@ class DroidSource(Source):
                 getattr(self.args, "lerobot_state_key", None), getattr(self.args, "lerobot_action_key", None))
 
 
-def raw_native_sizes(folder: str) -> dict[str, tuple[int, int]]:
-    """Per-view video resolution of one raw episode folder (for --image-size native)."""
+def raw_native_sizes(folders: tuple[str, ...]) -> dict[str, tuple[int, int]]:
+    """Per-view video resolution (for --image-size native) from the first readable raw episode folder."""
     import av
     import h5py
 
-    traj = Path(folder) / "trajectory.h5"
-    uuid, meta = droid_raw.read_metadata(Path(folder))
-    with h5py.File(traj, "r") as h5:
-        roles = droid_raw.camera_roles(str(traj), uuid or Path(folder).name, h5, meta)
-    out = {}
-    for name, serial in roles.items():
-        with av.open(str(Path(folder) / "recordings" / "MP4" / f"{serial}.mp4")) as c:
-            s = c.streams.video[0]
-            out[name] = (int(s.height), int(s.width))
-    return out
+    first_error: BadEpisode | None = None
+    for folder in map(Path, folders):
+        traj = folder / "trajectory.h5"
+        try:
+            uuid, meta = droid_raw.read_metadata(folder)
+            with h5py.File(traj, "r") as h5:
+                roles = droid_raw.camera_roles(str(traj), uuid or folder.name, h5, meta)
+            out = {}
+            for name, serial in roles.items():
+                with av.open(str(folder / "recordings" / "MP4" / f"{serial}.mp4")) as c:
+                    s = c.streams.video[0]
+                    out[name] = (int(s.height), int(s.width))
+            return out
+        except BadEpisode as e:
+            first_error = first_error or e
+        except (OSError, av.FFmpegError) as e:
+            first_error = first_error or BadEpisode(str(traj), folder.name, "recordings/MP4", f"unreadable ({e})")
+    raise first_error or BadEpisode(str(folders), "-", "-", "no episode folder")

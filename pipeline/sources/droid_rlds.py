@@ -192,15 +192,19 @@ def jpeg_size(data: bytes) -> tuple[int, int]:
 
 def first_image_sizes(path: str) -> dict[str, tuple[int, int]]:
     """View sizes from the first decodable episode of a shard (used when no features.json is present)."""
+    first_error = None
     for item in read_records(path):
         if isinstance(item, BadEpisode):
+            first_error = first_error or item
             continue
-        feats = parse_example(item[1])
         try:
+            feats = parse_example(item[1])
             return {name: jpeg_size(bytes_list(feats[f"steps/observation/{key}"])[0])
                     for name, (_, key, _) in VIEWS.items()}
-        except (KeyError, IndexError, OSError):
+        except (DecodeError, KeyError, IndexError, OSError):
             continue
+    if first_error is not None:  # the file is unreadable as a whole
+        raise first_error
     raise BadEpisode(path, "-", "steps/observation", "no readable episode to take the image sizes from")
 
 

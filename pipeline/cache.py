@@ -1,0 +1,287 @@
+"""`pipeline cache-vggt`: frozen VGGT-Omega tokens of the target view for every cached frame.
+
+For every episode of every dataset shard, all views of one timestep are aggregated jointly (the target
+view first, so it holds the first-frame camera/register tokens), and the target view's patch tokens and
+its 17 camera+register tokens at `--layer` are stored in `DIR/caches/<cache-id>/<shard>.tokens`.
+Under torchrun each rank takes shards i % WORLD_SIZE; a shard whose sidecar and checksum match is
+skipped on rerun (resumable after a kill); `cache.json` is written once every shard is complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from pipeline import SCHEMA_VERSION
+from pipeline.cache_format import NUM_REGISTER_TOKENS, TokenFileReader, TokenFileWriter, dequantize, fidelity, pool_patches
+from pipeline.dataset import ShardedDataset
+from pipeline.fsutil import TMP_SUFFIX, atomic_write_bytes, join
+from pipeline.ingest import distributed_rank
+from pipeline.schema import CACHE_DIR, FormatError, dumps, load_json
+from pipeline.shards import sha256_file
+
+CACHE_DESCRIPTOR = "cache.json"
+ENCODER_NAME = "vggt-omega"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dataset", help="dataset directory written by `pipeline ingest`")
+    p.add_argument("--checkpoint", required=True, help="VGGT-Omega checkpoint (.pt state dict or .safetensors)")
+    p.add_argument("--config", default=None,
+                   help="config.json of a reduced model (fixture layout); default: the 1B-512 architecture")
+    p.add_argument("--target-view", default="wrist", help="view name, or a role (wrist / third_person)")
+    p.add_argument("--layer", type=int, default=None, help="aggregator layer index (default: the last)")
+    p.add_argument("--resolution", type=int, default=512, help="token budget side: (R/16)^2 patches (default 512)")
+    p.add_argument("--frame-stride", type=int, default=1, help="cache every k-th frame (default 1)")
+    p.add_argument("--pool", type=int, default=1, help="k x k average pooling of patch tokens (default 1)")
+    p.add_argument("--dtype", choices=["int8", "bf16", "fp16"], default="bf16")
+    p.add_argument("--batch-timesteps", type=int, default=16, help="timesteps per encoder batch")
+    p.add_argument("--device", default="auto", help="cuda / cpu / auto (default)")
+    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
+                   help="encoder autocast: bf16 on GPU, fp32 on CPU when auto")
+    p.add_argument("--no-progress", dest="progress", action="store_false")
+    p.add_argument("--dry-run", action="store_true", help="print the projected cache size and exit")
+
+
+def projected_size(ds: ShardedDataset, args: argparse.Namespace, token_dim: int = 2048) -> dict[str, Any]:
+    """Cache size from the arithmetic of REFERENCE.md §2: frames x (P + 17) x D x bytes (+ int8 scales)."""
+    from model.vggt_omega.preprocess import preprocessed_shape
+
+    view = ds.spec.view(resolve_view_order(ds, args.target_view)[0])
+    h, w = preprocessed_shape(view.height, view.width, args.resolution)
+    grid_h, grid_w = h // 16 // args.pool, w // 16 // args.pool
+    tokens = grid_h * grid_w + NUM_REGISTER_TOKENS
+    frames = int(sum(-(-int(n) // args.frame_stride) for n in ds.lengths))
+    per_value = 1 if args.dtype == "int8" else 2
+    per_frame = tokens * token_dim * per_value + (tokens * 4 if args.dtype == "int8" else 0)
+    return {"frames": frames, "input_shape": [h, w], "patch_tokens": grid_h * grid_w, "tokens_per_frame": tokens,
+            "bytes_per_frame": per_frame, "total_bytes": frames * per_frame}
+
+
+def resolve_view_order(ds: ShardedDataset, target: str) -> list[str]:
+    names = ds.view_names
+    if target in names:
+        chosen = target
+    else:
+        by_role = [v.name for v in ds.spec.views if v.role == target]
+        if not by_role:
+            raise FormatError(f"{ds.root}: no view named or with role {target!r}; views: "
+                              f"{[(v.name, v.role) for v in ds.spec.views]}")
+        chosen = by_role[0]
+    return [chosen] + [n for n in names if n != chosen]
+
+
+def cache_id(opts: dict[str, Any]) -> str:
+    return (f"{ENCODER_NAME}-{opts['checkpoint_sha256'][:12]}-L{opts['layer']}-r{opts['resolution']}-"
+            f"{opts['target_view']}-pool{opts['pool']}-s{opts['frame_stride']}-{opts['dtype']}")
+
+
+def dataset_fingerprint(ds: ShardedDataset) -> str:
+    h = hashlib.sha256()
+    for row in ds.manifest["shards"]:
+        h.update(f"{row['file']}:{row['sha256']}\n".encode())
+    return h.hexdigest()
+
+
+def load_encoder(args: argparse.Namespace, device: torch.device):
+    from model.vggt_omega.checkpoint import load_aggregator
+    from model.vggt_omega.config import AggregatorConfig
+
+    config = None
+    if args.config:
+        config = AggregatorConfig.from_fixture_config(load_json(args.config))
+    return load_aggregator(args.checkpoint, config, device=device)
+
+
+def encode_episode(model, ds: ShardedDataset, episode_index: int, views: list[str], opts: dict[str, Any],
+                   device: torch.device, autocast: torch.dtype | None, bar) -> tuple[torch.Tensor, torch.Tensor]:
+    """-> patch [F, P', D], registers [F, 17, D] (float32, CPU) for frames 0, s, 2s, ..."""
+    from model.vggt_omega.encode import encode_timesteps
+    from model.vggt_omega.preprocess import preprocess_views
+
+    length = int(ds.lengths[episode_index])
+    frames = list(range(0, length, opts["frame_stride"]))
+    patches, registers = [], []
+    for start in range(0, len(frames), opts["batch_timesteps"]):
+        batch = frames[start : start + opts["batch_timesteps"]]
+        images = torch.stack([
+            preprocess_views([ds.frame(episode_index, v, t) for v in views], opts["resolution"])
+            for t in batch
+        ]).to(device)  # [B, S, 3, H, W]
+        patch, reg = encode_timesteps(model, images, opts["layer"], 0, autocast)  # [B, P, D], [B, 17, D]
+        grid_h, grid_w = images.shape[-2] // 16, images.shape[-1] // 16
+        patch, _, _ = pool_patches(patch.float(), grid_h, grid_w, opts["pool"])
+        patches.append(patch.cpu())
+        registers.append(reg.float().cpu())
+        bar.update(len(batch))
+    return torch.cat(patches), torch.cat(registers)
+
+
+def shard_sidecar(cache_dir: Path, shard_file: str) -> Path:
+    return cache_dir / (Path(shard_file).stem + ".tokens.json")
+
+
+def shard_complete(cache_dir: Path, shard_file: str) -> bool:
+    side = shard_sidecar(cache_dir, shard_file)
+    if not side.exists():
+        return False
+    try:
+        meta = load_json(side)
+    except FormatError:
+        return False
+    path = cache_dir / meta["file"]
+    return path.exists() and sha256_file(path) == meta["sha256"]
+
+
+def run_cache_vggt(args: argparse.Namespace) -> dict[str, Any]:
+    ds = ShardedDataset(args.dataset)
+    if ds.fs is not None:
+        raise FormatError("cache-vggt writes beside the dataset: give a local dataset path")
+    if args.frame_stride < 1 or args.pool < 1 or args.batch_timesteps < 1:
+        raise ValueError("--frame-stride, --pool and --batch-timesteps must be >= 1")
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if args.device == "auto" else args.device))
+    precision = args.precision if args.precision != "auto" else ("bf16" if device.type == "cuda" else "fp32")
+    autocast = torch.bfloat16 if precision == "bf16" else None
+    views = resolve_view_order(ds, args.target_view)
+    model = load_encoder(args, device)
+    depth = model.config.depth
+    layer = depth - 1 if args.layer is None else args.layer
+    if not 0 <= layer < depth:
+        raise ValueError(f"--layer {layer} outside [0, {depth})")
+    opts = {
+        "encoder": ENCODER_NAME,
+        "checkpoint_sha256": sha256_file(args.checkpoint),
+        "layer": layer,
+        "resolution": args.resolution,
+        "target_view": views[0],
+        "view_order": views,
+        "pool": args.pool,
+        "frame_stride": args.frame_stride,
+        "dtype": args.dtype,
+        "batch_timesteps": args.batch_timesteps,
+        "precision": precision,
+        "dataset_fingerprint": dataset_fingerprint(ds),
+    }
+    cache_dir = Path(ds.path) / CACHE_DIR / cache_id(opts)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    rank, world = distributed_rank()
+    rows = ds.manifest["shards"]
+    mine = [r for i, r in enumerate(rows) if i % world == rank]
+    todo = []
+    for r in mine:
+        for p in cache_dir.glob(f".{Path(r['file']).stem}.tokens*{TMP_SUFFIX}"):
+            p.unlink()
+        if not shard_complete(cache_dir, r["file"]):
+            todo.append(r)
+    by_shard: dict[str, list[int]] = {}
+    for e in ds.episodes:
+        by_shard.setdefault(e["shard"], []).append(e["episode_index"])
+    stride = args.frame_stride
+    total = sum(-(-int(ds.lengths[i]) // stride) for r in todo for i in by_shard[r["file"]])
+    bar = tqdm(total=total, desc=f"cache-vggt rank {rank}", unit="frame", disable=not args.progress)
+    for r in todo:
+        name = Path(r["file"]).stem + ".tokens"
+        writer = TokenFileWriter(str(cache_dir / f".{name}{TMP_SUFFIX}"), args.dtype)
+        errors = []
+        try:
+            for ep in sorted(by_shard[r["file"]], key=lambda i: ds.episodes[i]["position"]):
+                patch, reg = encode_episode(model, ds, ep, views, opts, device, autocast, bar)
+                if not errors:
+                    errors.append(fidelity(torch.cat([reg, patch], dim=1)[:4], args.dtype))
+                writer.add_episode(ds.episodes[ep]["key"], int(ds.lengths[ep]), patch, reg)
+            writer.close()
+        except BaseException:
+            writer.abort()
+            raise
+        os.replace(writer.path, cache_dir / name)
+        meta = {"file": name, "shard": r["file"], "sha256": sha256_file(cache_dir / name),
+                "bytes": (cache_dir / name).stat().st_size, "fidelity": errors[0] if errors else None,
+                "patch_shape": list(patch.shape[1:]) if errors else None}
+        atomic_write_bytes(shard_sidecar(cache_dir, r["file"]), dumps(meta))
+    bar.close()
+    if not all(shard_sidecar(cache_dir, r["file"]).exists() for r in rows):
+        return {"complete": False, "cache_dir": str(cache_dir), "rank": rank}
+    metas = [load_json(shard_sidecar(cache_dir, r["file"])) for r in rows]
+    fid = [m["fidelity"] for m in metas if m["fidelity"]]
+    patch_shape = next(m["patch_shape"] for m in metas if m["patch_shape"])
+    descriptor = {
+        "schema_version": SCHEMA_VERSION,
+        "cache_id": cache_dir.name,
+        **opts,
+        "num_patch_tokens": patch_shape[0],
+        "num_register_tokens": NUM_REGISTER_TOKENS,
+        "token_dim": patch_shape[1],
+        "episodes": len(ds.episodes),
+        "frames": ds.num_frames,
+        "files": [{"shard": m["shard"], "file": m["file"], "sha256": m["sha256"], "bytes": m["bytes"]} for m in metas],
+        "fidelity": {
+            "sample": "first 4 cached frames of each shard (17 + P tokens each)",
+            "max_abs_error": max(f["max_abs_error"] for f in fid),
+            "relative_rms_error": float(np.mean([f["relative_rms_error"] for f in fid])),
+            "mean_cosine": float(np.mean([f["mean_cosine"] for f in fid])),
+        },
+    }
+    atomic_write_bytes(cache_dir / CACHE_DESCRIPTOR, dumps(descriptor))
+    return {"complete": True, "cache_dir": str(cache_dir), **descriptor}
+
+
+class TokenCache:
+    """Attaches a cache directory to `WindowDataset` (implements pipeline.loader.WindowCache).
+
+    Frame t of an episode maps to cached frame floor(t / stride); a window holds cached frames
+    k0 .. k0 + T (patch tokens) and k0 .. k0 + T - 1 (registers), padded past the episode end by repeating
+    the last frame, with `wm.is_pad` marking the padded patch positions.
+    """
+
+    def __init__(self, dataset: ShardedDataset, cache: str):
+        self.dataset = dataset
+        path = cache if "/" in cache else join(dataset.path, CACHE_DIR, cache)
+        self.path = path
+        self.descriptor = load_json(join(path, CACHE_DESCRIPTOR), dataset.fs)
+        d = self.descriptor
+        if d["dataset_fingerprint"] != dataset_fingerprint(dataset):
+            raise FormatError(f"{path}: cache was built from another dataset (shard checksums differ)")
+        if d["episodes"] != len(dataset.episodes) or d["frames"] != dataset.num_frames:
+            raise FormatError(f"{path}: cache has {d['episodes']} episodes / {d['frames']} frames, dataset has "
+                              f"{len(dataset.episodes)} / {dataset.num_frames}")
+        self.dtype, self.stride = d["dtype"], d["frame_stride"]
+        self._files = {f["shard"]: f["file"] for f in d["files"]}
+        self._readers: dict[str, TokenFileReader] = {}
+
+    def _reader(self, shard: str) -> TokenFileReader:
+        if shard not in self._readers:
+            self._readers[shard] = TokenFileReader(join(self.path, self._files[shard]), self.dataset.fs)
+        return self._readers[shard]
+
+    def _array(self, reader, position, name, start, count):
+        values = reader.frames(position, name, start, count)
+        scale = reader.frames(position, f"{name}_scale", start, count) if self.dtype == "int8" else None
+        return dequantize(values, scale, self.dtype)
+
+    def read_window(self, episode_index: int, frame_index: int, horizon: int) -> dict[str, torch.Tensor]:
+        ep = self.dataset.episodes[episode_index]
+        reader = self._reader(ep["shard"])
+        meta = reader.footer["episodes"][ep["position"]]
+        if meta["key"] != ep["key"]:
+            raise FormatError(f"{reader.path}: episode {ep['position']} is {meta['key']}, index says {ep['key']}")
+        num = meta["frames"]
+        k0 = frame_index // self.stride
+        wanted = np.arange(k0, k0 + horizon + 1)  # [T+1]
+        is_pad = wanted >= num
+        count = int(min(num, k0 + horizon + 1) - k0)
+        patch = self._array(reader, ep["position"], "patch", k0, count)  # [n, P, D]
+        reg = self._array(reader, ep["position"], "registers", k0, count)  # [n, 17, D]
+        idx = torch.from_numpy(np.minimum(wanted, num - 1) - k0)
+        return {
+            "wm.patch_tokens": patch[idx],  # [T+1, P, D]
+            "wm.register_tokens": reg[idx[:horizon]],  # [T, 17, D]
+            "wm.is_pad": torch.from_numpy(is_pad),  # [T+1]
+        }
