@@ -4,23 +4,38 @@ For every episode of every dataset shard, all views of one timestep are aggregat
 view first, so it holds the first-frame camera/register tokens), and the target view's patch tokens and
 its 17 camera+register tokens at `--layer` are stored in `DIR/caches/<cache-id>/<shard>.tokens`.
 Under torchrun each rank takes shards i % WORLD_SIZE; a shard whose sidecar and checksum match is
-skipped on rerun (resumable after a kill); `cache.json` is written once every shard is complete.
+skipped on rerun (resumable after a kill); `cache.json` is written once every shard is complete: by rank 0
+after a gloo barrier when a torch.distributed group is (or can be) initialised, otherwise by whichever rank
+finds every sidecar present after its own shards (each writes identical bytes atomically).
+The encoder is injectable (`Encoder`): `load_encoder` builds the VGGT-Omega one from `--checkpoint`.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import hashlib
 import os
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed as dist
+from torch import Tensor
 from tqdm import tqdm
 
 from pipeline import SCHEMA_VERSION
-from pipeline.cache_format import NUM_REGISTER_TOKENS, TokenFileReader, TokenFileWriter, dequantize, fidelity, pool_patches
+from pipeline.cache_format import (
+    NUM_REGISTER_TOKENS,
+    TokenFileReader,
+    TokenFileWriter,
+    dequantize,
+    fidelity,
+    pool_patches,
+)
 from pipeline.dataset import ShardedDataset
 from pipeline.fsutil import TMP_SUFFIX, atomic_write_bytes, join
 from pipeline.ingest import distributed_rank
@@ -29,6 +44,17 @@ from pipeline.shards import sha256_file
 
 CACHE_DESCRIPTOR = "cache.json"
 ENCODER_NAME = "vggt-omega"
+BARRIER_TIMEOUT = datetime.timedelta(hours=24)  # a barrier waits for the slowest rank's shards
+
+
+@dataclass(frozen=True)
+class Encoder:
+    """A frozen per-timestep encoder as the cache stage calls it."""
+
+    encode: Callable[[Tensor, int], tuple[Tensor, Tensor]]  # (images [B, S, 3, H, W] in [0, 1], layer)
+    # -> (patch tokens [B, P, D], camera+register tokens [B, 17, D]) of view 0 (the target view)
+    depth: int  # number of layers: --layer must lie in [0, depth)
+    patch_size: int = 16  # pixels per patch side: the patch grid is (H / p) x (W / p), pooled by --pool
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -90,20 +116,26 @@ def dataset_fingerprint(ds: ShardedDataset) -> str:
     return h.hexdigest()
 
 
-def load_encoder(args: argparse.Namespace, device: torch.device):
+def load_encoder(args: argparse.Namespace, device: torch.device, autocast: torch.dtype | None) -> Encoder:
+    """The VGGT-Omega aggregator of `--checkpoint` (strict load; `--config` for reduced models)."""
     from model.vggt_omega.checkpoint import load_aggregator
     from model.vggt_omega.config import AggregatorConfig
+    from model.vggt_omega.encode import encode_timesteps
 
     config = None
     if args.config:
         config = AggregatorConfig.from_fixture_config(load_json(args.config))
-    return load_aggregator(args.checkpoint, config, device=device)
+    model = load_aggregator(args.checkpoint, config, device=device)
+
+    def encode(images: Tensor, layer: int) -> tuple[Tensor, Tensor]:
+        return encode_timesteps(model, images, layer, 0, autocast)  # [B, P, D], [B, 17, D]
+
+    return Encoder(encode, model.config.depth, model.config.patch_size)
 
 
-def encode_episode(model, ds: ShardedDataset, episode_index: int, views: list[str], opts: dict[str, Any],
-                   device: torch.device, autocast: torch.dtype | None, bar) -> tuple[torch.Tensor, torch.Tensor]:
+def encode_episode(encoder: Encoder, ds: ShardedDataset, episode_index: int, views: list[str],
+                   opts: dict[str, Any], device: torch.device, bar) -> tuple[torch.Tensor, torch.Tensor]:
     """-> patch [F, P', D], registers [F, 17, D] (float32, CPU) for frames 0, s, 2s, ..."""
-    from model.vggt_omega.encode import encode_timesteps
     from model.vggt_omega.preprocess import preprocess_views
 
     length = int(ds.lengths[episode_index])
@@ -112,11 +144,11 @@ def encode_episode(model, ds: ShardedDataset, episode_index: int, views: list[st
     for start in range(0, len(frames), opts["batch_timesteps"]):
         batch = frames[start : start + opts["batch_timesteps"]]
         images = torch.stack([
-            preprocess_views([ds.frame(episode_index, v, t) for v in views], opts["resolution"])
+            preprocess_views([ds.frame(episode_index, v, t) for v in views], opts["resolution"], encoder.patch_size)
             for t in batch
         ]).to(device)  # [B, S, 3, H, W]
-        patch, reg = encode_timesteps(model, images, opts["layer"], 0, autocast)  # [B, P, D], [B, 17, D]
-        grid_h, grid_w = images.shape[-2] // 16, images.shape[-1] // 16
+        patch, reg = encoder.encode(images, opts["layer"])  # [B, P, D], [B, 17, D]
+        grid_h, grid_w = images.shape[-2] // encoder.patch_size, images.shape[-1] // encoder.patch_size
         patch, _, _ = pool_patches(patch.float(), grid_h, grid_w, opts["pool"])
         patches.append(patch.cpu())
         registers.append(reg.float().cpu())
@@ -140,7 +172,9 @@ def shard_complete(cache_dir: Path, shard_file: str) -> bool:
     return path.exists() and sha256_file(path) == meta["sha256"]
 
 
-def run_cache_vggt(args: argparse.Namespace) -> dict[str, Any]:
+def run_cache_vggt(args: argparse.Namespace, encoder: Encoder | None = None) -> dict[str, Any]:
+    """Cache this rank's shards, then write `cache.json` when every shard is complete. `encoder` replaces
+    the VGGT-Omega model of `--checkpoint` (whose sha256 still names the cache)."""
     ds = ShardedDataset(args.dataset)
     if ds.fs is not None:
         raise FormatError("cache-vggt writes beside the dataset: give a local dataset path")
@@ -151,11 +185,11 @@ def run_cache_vggt(args: argparse.Namespace) -> dict[str, Any]:
     precision = args.precision if args.precision != "auto" else ("bf16" if device.type == "cuda" else "fp32")
     autocast = torch.bfloat16 if precision == "bf16" else None
     views = resolve_view_order(ds, args.target_view)
-    model = load_encoder(args, device)
-    depth = model.config.depth
-    layer = depth - 1 if args.layer is None else args.layer
-    if not 0 <= layer < depth:
-        raise ValueError(f"--layer {layer} outside [0, {depth})")
+    if encoder is None:
+        encoder = load_encoder(args, device, autocast)
+    layer = encoder.depth - 1 if args.layer is None else args.layer
+    if not 0 <= layer < encoder.depth:
+        raise ValueError(f"--layer {layer} outside [0, {encoder.depth})")
     opts = {
         "encoder": ENCODER_NAME,
         "checkpoint_sha256": sha256_file(args.checkpoint),
@@ -171,10 +205,53 @@ def run_cache_vggt(args: argparse.Namespace) -> dict[str, Any]:
         "dataset_fingerprint": dataset_fingerprint(ds),
     }
     cache_dir = Path(ds.path) / CACHE_DIR / cache_id(opts)
-    cache_dir.mkdir(parents=True, exist_ok=True)
     rank, world = distributed_rank()
+    group = process_group(world)
+    created = [d for d in (cache_dir.parent, cache_dir) if not d.exists()]
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        cache_shards(encoder, ds, views, opts, cache_dir, rank, world, device, args.progress)
+    except BaseException:
+        for d in reversed(created):  # leave nothing behind when no shard was completed
+            if d.exists() and not any(d.iterdir()):
+                d.rmdir()
+        raise
     rows = ds.manifest["shards"]
-    mine = [r for i, r in enumerate(rows) if i % world == rank]
+    if group is not None:
+        dist.barrier()  # every rank's shards are complete
+        if rank == 0:
+            write_descriptor(ds, opts, cache_dir)
+        dist.barrier()  # every rank returns after rank 0 wrote cache.json
+        if group == "created":
+            dist.destroy_process_group()
+        missing = [r["file"] for r in rows if not shard_sidecar(cache_dir, r["file"]).exists()]
+        if missing:
+            raise FormatError(f"{cache_dir}: no sidecar for shards {missing} after every rank finished")
+    elif not all(shard_sidecar(cache_dir, r["file"]).exists() for r in rows):
+        return {"complete": False, "cache_dir": str(cache_dir), "rank": rank}
+    else:
+        write_descriptor(ds, opts, cache_dir)
+    descriptor = load_json(cache_dir / CACHE_DESCRIPTOR)
+    return {"complete": True, "cache_dir": str(cache_dir), "rank": rank, **descriptor}
+
+
+def process_group(world: int) -> str | None:
+    """"existing" / "created" when a torch.distributed group coordinates the ranks, None for the file
+    fallback (one process, or no torchrun rendezvous variables MASTER_ADDR / MASTER_PORT)."""
+    if world == 1 or not dist.is_available():
+        return None
+    if dist.is_initialized():
+        return "existing"
+    if "MASTER_ADDR" in os.environ and "MASTER_PORT" in os.environ:
+        dist.init_process_group("gloo", timeout=BARRIER_TIMEOUT)
+        return "created"
+    return None
+
+
+def cache_shards(encoder: Encoder, ds: ShardedDataset, views: list[str], opts: dict[str, Any], cache_dir: Path,
+                 rank: int, world: int, device: torch.device, progress: bool) -> None:
+    """Encode the shards i % world == rank that are not complete yet; each ends with its sidecar."""
+    mine = [r for i, r in enumerate(ds.manifest["shards"]) if i % world == rank]
     todo = []
     for r in mine:
         for p in cache_dir.glob(f".{Path(r['file']).stem}.tokens*{TMP_SUFFIX}"):
@@ -184,18 +261,18 @@ def run_cache_vggt(args: argparse.Namespace) -> dict[str, Any]:
     by_shard: dict[str, list[int]] = {}
     for e in ds.episodes:
         by_shard.setdefault(e["shard"], []).append(e["episode_index"])
-    stride = args.frame_stride
+    stride, dtype = opts["frame_stride"], opts["dtype"]
     total = sum(-(-int(ds.lengths[i]) // stride) for r in todo for i in by_shard[r["file"]])
-    bar = tqdm(total=total, desc=f"cache-vggt rank {rank}", unit="frame", disable=not args.progress)
+    bar = tqdm(total=total, desc=f"cache-vggt rank {rank}", unit="frame", disable=not progress)
     for r in todo:
         name = Path(r["file"]).stem + ".tokens"
-        writer = TokenFileWriter(str(cache_dir / f".{name}{TMP_SUFFIX}"), args.dtype)
+        writer = TokenFileWriter(str(cache_dir / f".{name}{TMP_SUFFIX}"), dtype)
         errors = []
         try:
             for ep in sorted(by_shard[r["file"]], key=lambda i: ds.episodes[i]["position"]):
-                patch, reg = encode_episode(model, ds, ep, views, opts, device, autocast, bar)
+                patch, reg = encode_episode(encoder, ds, ep, views, opts, device, bar)
                 if not errors:
-                    errors.append(fidelity(torch.cat([reg, patch], dim=1)[:4], args.dtype))
+                    errors.append(fidelity(torch.cat([reg, patch], dim=1)[:4], dtype))
                 writer.add_episode(ds.episodes[ep]["key"], int(ds.lengths[ep]), patch, reg)
             writer.close()
         except BaseException:
@@ -204,11 +281,16 @@ def run_cache_vggt(args: argparse.Namespace) -> dict[str, Any]:
         os.replace(writer.path, cache_dir / name)
         meta = {"file": name, "shard": r["file"], "sha256": sha256_file(cache_dir / name),
                 "bytes": (cache_dir / name).stat().st_size, "fidelity": errors[0] if errors else None,
-                "patch_shape": list(patch.shape[1:]) if errors else None}
+                "patch_shape": list(patch.shape[1:]) if errors else None, "rank": rank, "world_size": world}
         atomic_write_bytes(shard_sidecar(cache_dir, r["file"]), dumps(meta))
     bar.close()
+
+
+def write_descriptor(ds: ShardedDataset, opts: dict[str, Any], cache_dir: Path) -> bool:
+    """Write `cache.json` from the shard sidecars (atomic); False when a sidecar is missing."""
+    rows = ds.manifest["shards"]
     if not all(shard_sidecar(cache_dir, r["file"]).exists() for r in rows):
-        return {"complete": False, "cache_dir": str(cache_dir), "rank": rank}
+        return False
     metas = [load_json(shard_sidecar(cache_dir, r["file"])) for r in rows]
     fid = [m["fidelity"] for m in metas if m["fidelity"]]
     patch_shape = next(m["patch_shape"] for m in metas if m["patch_shape"])
@@ -230,7 +312,7 @@ def run_cache_vggt(args: argparse.Namespace) -> dict[str, Any]:
         },
     }
     atomic_write_bytes(cache_dir / CACHE_DESCRIPTOR, dumps(descriptor))
-    return {"complete": True, "cache_dir": str(cache_dir), **descriptor}
+    return True
 
 
 class TokenCache:

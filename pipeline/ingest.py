@@ -62,10 +62,10 @@ def distributed_rank() -> tuple[int, int]:
     return 0, 1
 
 
-def options_fingerprint(args: argparse.Namespace) -> dict[str, Any]:
+def options_fingerprint(args: argparse.Namespace, ignore: tuple[str, ...] = ()) -> dict[str, Any]:
     out = {}
     for k, v in sorted(vars(args).items()):
-        if k in NON_CONTENT_ARGS or callable(v):
+        if k in NON_CONTENT_ARGS or k in ignore or callable(v):
             continue
         out[k] = v if isinstance(v, str | int | float | bool | type(None)) else repr(v)
     return out
@@ -247,7 +247,7 @@ def run_ingest(source_name: str, srcs: list[str], args: argparse.Namespace) -> d
     plan = {
         "schema_version": SCHEMA_VERSION,
         "source": source_name,
-        "options": options_fingerprint(args),
+        "options": options_fingerprint(args, source.non_content_args),
         "tasks": [{"task_id": t.task_id, "paths": list(t.paths)} for t in tasks],
     }
     rank, world = distributed_rank()

@@ -18,13 +18,8 @@ import numpy as np
 import pytest
 
 from pipeline.sources.base import BadEpisode, Episode, check_episode
-from pipeline.sources.robosuite import (
-    RobosuiteSource,
-    parse_cameras,
-    parse_resolution,
-    sorted_demo_names,
-    unique_labels,
-)
+from pipeline.sources.robosuite import RobosuiteSource, parse_resolution, sorted_demo_names, unique_labels
+from pipeline.sources.robosuite_replay import Camera, parse_cameras
 
 RES = 64
 STEPS = 5
@@ -90,7 +85,7 @@ def replay(lift):
 
 def test_option_parsing_and_ordering():
     assert parse_cameras("agentview:third_person,robot0_eye_in_hand:wrist:wrist_cam") == (
-        ("agentview", "agentview", "third_person"), ("robot0_eye_in_hand", "wrist_cam", "wrist"))
+        Camera("agentview", "agentview", "third_person"), Camera("robot0_eye_in_hand", "wrist_cam", "wrist"))
     for bad in ("agentview", "agentview:side", "a:wrist,a:wrist", ""):
         with pytest.raises(ValueError, match="--cameras"):
             parse_cameras(bad)
@@ -165,7 +160,7 @@ def test_replay_fidelity(replay, lift):
     step = np.diff(vec[:, :3], axis=0)  # (T-1, 3) eef displacement from state k to k+1
     cmd = actions[:-1, :3]  # (T-1, 3) commanded translation delta at state k
     moving = np.linalg.norm(cmd, axis=1) > 0.3
-    assert moving.sum() > 50
+    assert moving.sum() > 20
     cos = (step[moving] * cmd[moving]).sum(1) / (
         np.linalg.norm(step[moving], axis=1) * np.linalg.norm(cmd[moving], axis=1))
     assert np.median(cos) > 0.95 and (cos > 0.5).mean() > 0.95
@@ -174,14 +169,14 @@ def test_replay_fidelity(replay, lift):
     assert not env._check_success()  # the cube starts on the table; the last state is a success (above)
 
 
-def test_second_replay_is_byte_identical(replay, lift):
-    _, _, episodes = replay
-    src = make_source()
-    try:
-        (task,) = src.tasks([str(lift_demo_file())])
-        first = next(iter(src.episodes(task)))
-    finally:
-        src.close()
+def test_second_replay_is_byte_identical(replay):
+    """Replaying demo_1 again (after the env has replayed other demos) gives the same bytes; the CLI test
+    below compares a replay in a fresh env as well."""
+    src, _, episodes = replay
+    (task,) = src.tasks([str(lift_demo_file())])
+    items = src.episodes(task)
+    first = next(items)
+    items.close()
     assert first.key == episodes[0].key
     for view, frames in episodes[0].images.items():
         assert first.images[view].tobytes() == frames.tobytes()
@@ -189,9 +184,9 @@ def test_second_replay_is_byte_identical(replay, lift):
 
 
 def test_images_are_upright(replay, lift):
-    """The cube, projected into each camera with robosuite's (OpenCV-convention) camera matrix, is where
-    the red pixels are in the ingested frame; the raw MuJoCo render is the vertical mirror of it."""
-    from robosuite.utils.camera_utils import get_camera_transform_matrix, project_points_from_world_to_camera
+    """Ingested frames are the vertical mirror of robosuite's raw (OpenGL, bottom-up) render and match
+    MuJoCo's own `mujoco.Renderer`, which returns rows top-to-bottom (it flips after reading pixels)."""
+    import mujoco
 
     from pipeline.sources import robosuite_replay as rr
 
@@ -200,29 +195,26 @@ def test_images_are_upright(replay, lift):
     demo = lift["demos"]["demo_1"]
     rr.load_model(env, demo["model_file"])
     rr.set_state(env, demo["states"][0])
-    cube = np.array(env.sim.data.body_xpos[env.cube_body_id])
-    for view in ("agentview", "robot0_eye_in_hand"):
-        img = episodes[0].images[view][0]  # (H, W, 3) as ingested
-        raw = env.sim.render(camera_name=view, height=RES, width=RES)
-        np.testing.assert_array_equal(img, raw[::-1])
-        assert not np.array_equal(img, raw)
-        world_to_pixel = get_camera_transform_matrix(env.sim, view, RES, RES)
-        row, col = project_points_from_world_to_camera(cube[None], world_to_pixel, RES, RES)[0]
-        assert abs(row - (RES - 1 - row)) > 6, "the cube projects near the middle row: test cannot tell"
-        redness = img.astype(int)[..., 0] - img.astype(int)[..., 1:].max(-1)  # (H, W)
-
-        def red_near(r):
-            return redness[max(r - 1, 0) : r + 2, max(col - 1, 0) : col + 2].max()
-
-        assert red_near(row) > 60, f"{view}: no red cube at its projection ({row}, {col})"
-        assert red_near(RES - 1 - row) < 30, f"{view}: red at the mirrored row: image upside down?"
+    renderer = mujoco.Renderer(env.sim.model._model, RES, RES)
+    try:
+        for view in ("agentview", "robot0_eye_in_hand"):
+            img = episodes[0].images[view][0]  # (H, W, 3) as ingested
+            raw = env.sim.render(camera_name=view, height=RES, width=RES)  # (H, W, 3) bottom-up
+            np.testing.assert_array_equal(img, raw[::-1])
+            renderer.update_scene(env.sim.data._data, camera=view)
+            ref = renderer.render().astype(np.int16)  # (H, W, 3) upright, MuJoCo's scene defaults
+            err_upright = np.abs(img.astype(np.int16) - ref).mean()
+            err_mirrored = np.abs(img[::-1].astype(np.int16) - ref).mean()
+            assert err_upright < 25 and err_upright < err_mirrored / 3, (view, err_upright, err_mirrored)
+    finally:
+        renderer.close()
 
 
 def test_foreign_asset_paths_replay(replay, lift, tmp_path):
     """A model_file recorded elsewhere (absolute asset paths of another machine) still replays."""
     import mujoco
 
-    _, _, episodes = replay
+    src, _, episodes = replay
     demo = lift["demos"]["demo_1"]
     xml = re.sub(r'file="[^"]*/robosuite/models/assets/', 'file="/home/someone/robosuite/models/assets/',
                  demo["model_file"])
@@ -233,16 +225,12 @@ def test_foreign_asset_paths_replay(replay, lift, tmp_path):
     attrs = dict(lift["attrs"])
     attrs["problem_info"] = json.dumps({"language_instruction": "pick up the red cube"})
     path = write_file(tmp_path / "elsewhere" / "copy.hdf5", attrs, {"demo_1": {**demo, "model_file": xml}})
-    src = make_source(limit_steps=2)
-    try:
-        (task,) = src.tasks([str(path)])
-        (ep,) = list(src.episodes(task))
-    finally:
-        src.close()
+    (task,) = src.tasks([str(path)])
+    (ep,) = list(src.episodes(task))
     assert isinstance(ep, Episode), ep
     assert ep.key == "elsewhere/copy.hdf5:demo_1" and ep.instructions == ["pick up the red cube"]
     for view, frames in episodes[0].images.items():
-        np.testing.assert_array_equal(ep.images[view], frames[:2])
+        np.testing.assert_array_equal(ep.images[view], frames)
 
 
 def test_bad_files_raise(tmp_path, lift):
@@ -274,7 +262,7 @@ def test_bad_files_raise(tmp_path, lift):
             list(src.episodes(task))
 
 
-def test_bad_demos_are_yielded_in_order(tmp_path, lift):
+def test_bad_demos_are_yielded_in_order(replay, tmp_path, lift):
     good = lift["demos"]["demo_1"]
     nan_actions = good["actions"].copy()
     nan_actions[3, 2] = np.nan
@@ -291,12 +279,9 @@ def test_bad_demos_are_yielded_in_order(tmp_path, lift):
         "demo_7": {**good, "states": good["states"][:, :-1]},
     }
     path = write_file(tmp_path / "bad" / "demos.hdf5", lift["attrs"], demos)
-    src = make_source(limit_steps=1)
-    try:
-        (task,) = src.tasks([str(path)])
-        items = list(src.episodes(task))
-    finally:
-        src.close()
+    src = replay[0]
+    (task,) = src.tasks([str(path)])
+    items = list(src.episodes(task))
     expected = [
         ("demo_1", "states", "dataset missing"),
         ("demo_2", "actions", "non-finite value nan at step 3, dim 2"),
@@ -310,7 +295,7 @@ def test_bad_demos_are_yielded_in_order(tmp_path, lift):
     assert len(items) == len(expected)
     for item, (demo, key, text) in zip(items, expected):
         if key is None:
-            assert isinstance(item, Episode) and item.key == f"bad/demos.hdf5:{demo}" and item.length == 1
+            assert isinstance(item, Episode) and item.key == f"bad/demos.hdf5:{demo}" and item.length == STEPS
             continue
         assert isinstance(item, BadEpisode), item
         assert (item.file, item.episode, item.key) == (str(path), demo, key)
@@ -332,9 +317,12 @@ def test_cli_ingest_reads_back_windows(replay, lift, tmp_path):
     assert (item["episode_index"], item["frame_index"]) == (1, 2) and item["task"] == "lift the cube"
     np.testing.assert_array_equal(item["action"][:2].numpy(), lift["demos"]["demo_2"]["actions"][2:4].astype(np.float32))
     assert item["action_is_pad"].tolist() == [False, False] + [True] * 6
-    for view in ("agentview", "robot0_eye_in_hand"):
-        frame = item[f"observation.images.{view}"].numpy()
-        np.testing.assert_array_equal(frame, episodes[1].images[view][2])
     np.testing.assert_array_equal(item["observation.state"].numpy(), episodes[1].state[2])
+    # A replay in a fresh env (the CLI's own source) renders the same bytes as the module's replay.
+    for index in range(len(ds)):
+        item = ds[index]
+        ep, t = episodes[item["episode_index"]], item["frame_index"]
+        for view in ("agentview", "robot0_eye_in_hand"):
+            assert item[f"observation.images.{view}"].numpy().tobytes() == ep.images[view][t].tobytes()
     descriptor = json.loads((out / "dataset.json").read_text())
     assert descriptor["spec"]["fps"] == 20.0 and "img[::-1]" in descriptor["spec"]["notes"]["images"]

@@ -25,7 +25,8 @@ from model.vggt_omega import (
     preprocess_views,
     preprocessed_shape,
 )
-from model.vggt_omega.parity import load_fixture, main as parity_main
+from model.vggt_omega.parity import load_fixture
+from model.vggt_omega.parity import main as parity_main
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO / ".." / "shared"
@@ -76,7 +77,9 @@ def test_parity_intermediates_and_any_layer(fixture_a):
         assert _max_err(feats["x_norm_patchtokens"], inter["backbone.x_norm_patchtokens"]) < ATOL
         sin, cos = model.rope_embed(4, 6)
         assert _max_err(sin, inter["rope.sin"]) < 1e-6 and _max_err(cos, inter["rope.cos"]) < 1e-6
-        tokens_in = torch.cat([model.special_tokens(1, 3), feats["x_norm_patchtokens"]], dim=1).view(1, 3, 41, 64)
+        tokens_in = torch.cat([model.special_tokens(1, 3), feats["x_norm_patchtokens"]], dim=1).view(
+            1, 3, 41, 64
+        )
         assert _max_err(tokens_in, inter["tokens_in"]) < ATOL
         every = model(images, layers=range(4))  # the switch: any layer, including the uncached 2
         for index in range(4):
@@ -117,6 +120,7 @@ def test_parity_cli_exit_codes(tmp_path, capsys):
     root = _require(FIXTURE)
     run = subprocess.run(
         [sys.executable, "-m", "model.vggt_omega.parity", str(root)],
+        check=False,
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -147,14 +151,19 @@ def test_full_model_keys_match_official_checkpoint():
     entries = json.loads(_require(KEYS_JSON).read_text())
     with torch.device("meta"):
         model = Aggregator(AggregatorConfig.full())
-    ours = {f"aggregator.{k}": (list(v.shape), str(v.dtype).removeprefix("torch.")) for k, v in model.state_dict().items()}
+    ours = {
+        f"aggregator.{k}": (list(v.shape), str(v.dtype).removeprefix("torch."))
+        for k, v in model.state_dict().items()
+    }
     official = {k: (shape, dtype) for k, shape, dtype in entries if k.startswith("aggregator.")}
     assert sorted(set(official) - set(ours)) == [] and sorted(set(ours) - set(official)) == []
     assert [k for k in official if ours[k] != official[k]] == []
     heads = [k for k, _, _ in entries if not k.startswith("aggregator.")]
     assert heads and [k for k in heads if not k.startswith(IGNORED_PREFIXES)] == []
     assert sum(v.numel() for v in model.parameters()) == sum(
-        int(np.prod(s)) for k, s, _ in entries if k.startswith("aggregator.") and not k.endswith(("periods", "bias_mask"))
+        int(np.prod(s))
+        for k, s, _ in entries
+        if k.startswith("aggregator.") and not k.endswith(("periods", "bias_mask"))
     )
 
 
@@ -176,8 +185,15 @@ def test_load_aggregator_strictness(tmp_path, fixture_a):
     with pytest.raises(ValueError, match=r"camera_token: checkpoint \(1, 2, 1, 32\)"):
         load_aggregator(tmp_path / "shape.safetensors", config)
     with pytest.raises(ValueError, match="missing"):
-        load_aggregator(tmp_path / "good.pt", AggregatorConfig.from_fixture_config({**config_dict, "aggregator": {
-            **config_dict["aggregator"], "depth": 5, "cached_layer_indices": [4]}}))
+        load_aggregator(
+            tmp_path / "good.pt",
+            AggregatorConfig.from_fixture_config(
+                {
+                    **config_dict,
+                    "aggregator": {**config_dict["aggregator"], "depth": 5, "cached_layer_indices": [4]},
+                }
+            ),
+        )
 
     class Payload:
         def __reduce__(self):

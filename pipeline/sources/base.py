@@ -71,6 +71,7 @@ class Source:
     """Base class of recording formats. Subclasses set `name` and implement the three methods."""
 
     name: str = ""
+    non_content_args: tuple[str, ...] = ()  # options that do not change the bytes written (dry-run knobs)
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:

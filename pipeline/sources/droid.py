@@ -28,7 +28,7 @@ from pipeline.sources.droid_common import (
     is_success,
     options_from_args,
 )
-from pipeline.sources.droid_dryrun import add_dry_run_arguments
+from pipeline.sources.droid_dryrun import DRY_RUN_ARGS, add_dry_run_arguments
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]+")
 
@@ -61,6 +61,7 @@ class DroidSource(Source):
     """DROID RLDS shards, raw DROID folders, or a LeRobot-format port."""
 
     name = "droid"
+    non_content_args = DRY_RUN_ARGS
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -138,6 +139,12 @@ class DroidSource(Source):
                 prefix = f"lerobot-{safe_id(root.name)}" if len(roots) == 1 else f"lerobot-{r:03d}-{safe_id(root.name)}"
                 tasks.append(Task(f"{prefix}-chunk-{chunk:03d}", (str(root),), {"episodes": episodes}))
         return tasks
+
+    def dry_run_report(self, srcs: list[str]) -> str:
+        """`pipeline ingest droid --dry-run`: projected dataset and VGGT cache sizes (droid_dryrun.py)."""
+        from pipeline.sources.droid_dryrun import dry_run_report
+
+        return dry_run_report(self, srcs, self.args)
 
     # ---- per task -----------------------------------------------------------------------------------
     def spec(self, task: Task) -> DatasetSpec:

@@ -111,7 +111,7 @@ def add_droid_arguments(parser: argparse.ArgumentParser) -> None:
                    help="JSON keyed by episode id with language_instruction1..3 (aggregated-annotations-*.json)")
     g.add_argument("--idle-ranges", default=None,
                    help="JSON of non-idle [start, end) step ranges per episode (droid_sample_ranges_v1_0_1.json); "
-                        "each range becomes its own episode")
+                        "each range becomes its own episode; episodes absent from the file are dropped")
     g.add_argument("--drop-unlabelled", action="store_true", help="drop episodes without any instruction")
     g.add_argument("--limit-episodes", type=int, default=0, help="only the first N input episodes (trials)")
     g.add_argument("--image-size", default=None,

@@ -1,4 +1,4 @@
-"""`pipeline ingest robosuite PATH...`: raw robosuite / LIBERO demos re-rendered by replaying their states.
+"""`pipeline ingest robosuite PATH...`: raw robosuite demos (states, actions, model XML) re-rendered by replay.
 
 Input layout (robosuite's `gather_demonstrations_as_hdf5`): `data` attrs `env` and `env_info` (JSON:
 env_name, robots, controller_configs, ...), optionally `problem_info` (JSON with `language_instruction`,
@@ -16,6 +16,10 @@ quaternion (4, xyzw, robosuite's convention), gripper joint positions (2 for the
 joint positions (7 for Panda, rad). Action: the file's `actions[k]` as float32 (7-D OSC_POSE deltas +
 gripper for robosuite's Lift demos). fps: `env_info["control_freq"]` (robosuite's default 20 when absent).
 success: `env._check_success()` at the last recorded state (of the whole demo, even with --limit-steps).
+
+Scope: the env must be one of robosuite's registered single-arm environments. LIBERO's raw demos name
+LIBERO problem classes (built from a BDDL file by LIBERO's own code), which this source rejects with a
+BadEpisode on `env_info.env_name`; only their `problem_info` instruction handling is shared.
 """
 
 from __future__ import annotations
@@ -35,33 +39,14 @@ from typing import Any
 import h5py
 import numpy as np
 
-from pipeline.schema import VIEW_ROLES, DatasetSpec, ViewSpec
+from pipeline.schema import DatasetSpec, ViewSpec
+from pipeline.sources import robosuite_replay as rr  # sets MUJOCO_GL=egl when unset, before robosuite loads
 from pipeline.sources.base import BadEpisode, Episode, Source, Task
 
 DEFAULT_CAMERAS = "agentview:third_person,robot0_eye_in_hand:wrist"
 DEFAULT_RESOLUTION = "256"
 DEMO_RE = re.compile(r"^demo_(\d+)$")
 SUFFIXES = (".hdf5", ".h5")
-
-
-def parse_cameras(text: str) -> tuple[tuple[str, str, str], ...]:
-    """"cam:role[:view],..." -> ((camera, view, role), ...); the view name defaults to the camera name."""
-    out = []
-    for item in [s.strip() for s in text.split(",") if s.strip()]:
-        parts = item.split(":")
-        if len(parts) not in (2, 3) or not all(parts):
-            raise ValueError(f"--cameras: bad entry {item!r}; expected camera:role or camera:role:view")
-        camera, role = parts[0], parts[1]
-        view = parts[2] if len(parts) == 3 else camera
-        if role not in VIEW_ROLES:
-            raise ValueError(f"--cameras: entry {item!r}: role must be one of {VIEW_ROLES}, got {role!r}")
-        out.append((camera, view, role))
-    if not out:
-        raise ValueError(f"--cameras: no camera given in {text!r}")
-    views = [v for _, v, _ in out]
-    if len(set(views)) != len(views):
-        raise ValueError(f"--cameras: duplicate view names in {text!r}")
-    return tuple(out)
 
 
 def parse_resolution(text: str) -> tuple[int, int]:
@@ -87,11 +72,17 @@ def _argparse_checked(parse):
     return check
 
 
+def _positive_int(text: str) -> int:
+    if not re.fullmatch(r"\s*\d+\s*", text) or int(text) <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return int(text)
+
+
 @dataclass(frozen=True)
 class RobosuiteOptions:
     """What to render from the replays."""
 
-    cameras: tuple[tuple[str, str, str], ...]  # (robosuite camera name, dataset view name, role)
+    cameras: tuple[rr.Camera, ...]  # cameras to render, each with its dataset view name and role
     height: int  # rendered image height (px)
     width: int  # rendered image width (px)
     limit_steps: int | None  # replay only the first N steps of every demo (None: all)
@@ -104,7 +95,7 @@ class RobosuiteOptions:
     def from_args(cls, args: argparse.Namespace) -> RobosuiteOptions:
         height, width = parse_resolution(getattr(args, "resolution", DEFAULT_RESOLUTION))
         limit = getattr(args, "limit_steps", None)
-        return cls(parse_cameras(getattr(args, "cameras", DEFAULT_CAMERAS)), height, width,
+        return cls(rr.parse_cameras(getattr(args, "cameras", DEFAULT_CAMERAS)), height, width,
                    None if limit is None else int(limit))
 
 
@@ -169,8 +160,18 @@ def _open(path: str) -> h5py.File:
         raise BadEpisode(path, "-", "-", f"unreadable HDF5 file ({e})") from e
 
 
-def _read_header(path: str, f: h5py.File) -> tuple[dict[str, Any], dict[str, Any] | None, list[str]]:
-    """(env_info, problem_info or None, demo names) of an open demo file."""
+@dataclass(frozen=True)
+class FileHeader:
+    """What a demo file's `data` group says about all its demos."""
+
+    env_info: dict[str, Any]  # JSON attr env_info (env_name filled from attr `env` when absent)
+    demos: tuple[str, ...]  # demo_<n> group names, numeric order
+    instruction: str  # problem_info.language_instruction, else the env_name template
+    instruction_source: str  # "problem_info" | "env_name template"
+    recorded_with: str | None  # attr repository_version (robosuite version of the recording)
+
+
+def _read_header(path: str, f: h5py.File) -> FileHeader:
     if "data" not in f or not isinstance(f["data"], h5py.Group):
         raise BadEpisode(path, "-", "data", "group missing (not a robosuite demo file)")
     data = f["data"]
@@ -182,7 +183,12 @@ def _read_header(path: str, f: h5py.File) -> tuple[dict[str, Any], dict[str, Any
     demos = sorted_demo_names(data.keys())
     if not demos:
         raise BadEpisode(path, "-", "data", "no demo_<n> groups")
-    return env_info, _json_attr(path, data.attrs, "problem_info"), demos
+    problem_info = _json_attr(path, data.attrs, "problem_info") or {}
+    if problem_info.get("language_instruction"):
+        instruction, source = str(problem_info["language_instruction"]), "problem_info"
+    else:
+        instruction, source = rr.instruction_for(str(env_info["env_name"])), "env_name template"
+    return FileHeader(env_info, tuple(demos), instruction, source, _attr_str(data.attrs, "repository_version"))
 
 
 def read_demo(path: str, group: h5py.Group, name: str) -> tuple[np.ndarray, np.ndarray, str]:
@@ -225,12 +231,12 @@ class RobosuiteSource(Source):
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--cameras", type=_argparse_checked(parse_cameras), default=DEFAULT_CAMERAS,
+        parser.add_argument("--cameras", type=_argparse_checked(rr.parse_cameras), default=DEFAULT_CAMERAS,
                             help="cameras to render, camera:role[:view],... (role wrist|third_person; "
                                  f"view name defaults to the camera name); default {DEFAULT_CAMERAS}")
         parser.add_argument("--resolution", type=_argparse_checked(parse_resolution), default=DEFAULT_RESOLUTION,
                             help="rendered size: N (square) or HxW; default 256")
-        parser.add_argument("--limit-steps", type=int, default=None,
+        parser.add_argument("--limit-steps", type=_positive_int, default=None,
                             help="replay only the first N steps of every demo (quick trials, tests)")
 
     def __init__(self, args: argparse.Namespace):
@@ -242,27 +248,20 @@ class RobosuiteSource(Source):
 
     # -- environment ----------------------------------------------------------------------------------
 
-    def _cameras(self):
-        from pipeline.sources.robosuite_replay import Camera
-
-        return tuple(Camera(camera=c, view=v, role=r) for c, v, r in self.options.cameras)
-
     def env_for(self, path: str, env_info: dict[str, Any]):
         """The replay env of a file (kept while consecutive files share the same env_info)."""
-        from pipeline.sources.robosuite_replay import ReplayError, check_cameras, make_env
-
         key = json.dumps(env_info, sort_keys=True)
         if self._held["env"] is not None and self._held["key"] == key:
             return self._held["env"]
         self.close()
         try:
-            env = make_env(env_info, self._cameras(), self.options.height, self.options.width)
+            env = rr.make_env(env_info, self.options.cameras, self.options.height, self.options.width)
             try:
-                check_cameras(env, self._cameras())
-            except ReplayError:
+                rr.check_cameras(env, self.options.cameras)
+            except rr.ReplayError:
                 env.close()
                 raise
-        except ReplayError as e:
+        except rr.ReplayError as e:
             raise BadEpisode(path, "-", e.key, str(e)) from e
         self._held.update(env=env, key=key)
         if not self._held["atexit"]:
@@ -285,7 +284,7 @@ class RobosuiteSource(Source):
             raise BadEpisode(dup, "-", "-", "input given more than once")
         for p in files:
             _open(str(p)).close()
-        options = {"cameras": [list(c) for c in self.options.cameras], "height": self.options.height,
+        options = {"cameras": [[c.camera, c.view, c.role] for c in self.options.cameras], "height": self.options.height,
                    "width": self.options.width, "limit_steps": self.options.limit_steps}
         tasks = []
         for p, label in zip(files, unique_labels(resolved)):
@@ -295,13 +294,12 @@ class RobosuiteSource(Source):
         return tasks
 
     def spec(self, task: Task) -> DatasetSpec:
-        from pipeline.sources import robosuite_replay as rr
-
         path = task.paths[0]
         with _open(path) as f:
-            env_info, _, demos = _read_header(path, f)
+            header = _read_header(path, f)
+            env_info = header.env_info
             action_dim = None
-            for name in demos:
+            for name in header.demos:
                 actions = f["data"][name].get("actions")
                 if isinstance(actions, h5py.Dataset) and actions.ndim == 2:
                     action_dim = int(actions.shape[1])
@@ -310,7 +308,7 @@ class RobosuiteSource(Source):
                 raise BadEpisode(path, "-", "actions", "no demo has a [T, Da] actions dataset")
         env = self.env_for(path, env_info)
         views = tuple(ViewSpec(name=c.view, role=c.role, height=self.options.height, width=self.options.width)
-                      for c in self._cameras())
+                      for c in self.options.cameras)
         robots = env_info.get("robots")
         return DatasetSpec(
             source=self.name,
@@ -322,7 +320,7 @@ class RobosuiteSource(Source):
             notes={
                 "images": "re-rendered by replaying the recorded MuJoCo states; MjSim.render rows are "
                           "bottom-up (OpenGL) and were flipped with img[::-1] (no left-right mirror) to upright",
-                "cameras": {c.view: c.camera for c in self._cameras()},
+                "cameras": {c.view: c.camera for c in self.options.cameras},
                 "state": "per robot: eef pos (3, world, m), eef quat xyzw (4), gripper qpos, arm joint pos (rad)",
                 "action": "the file's actions[k], taken from the observation of states[k]",
                 "limit_steps": self.options.limit_steps,
@@ -333,25 +331,24 @@ class RobosuiteSource(Source):
         path = task.paths[0]
         label = task.options.get("label", Path(path).name)
         with _open(path) as f:
-            env_info, problem_info, demos = _read_header(path, f)
-            for name in demos:
+            header = _read_header(path, f)
+            for name in header.demos:
                 try:
                     states, actions, model_file = read_demo(path, f["data"][name], name)
                 except BadEpisode as err:
                     yield err
                     continue
-                env = self.env_for(path, env_info)
+                env = self.env_for(path, header.env_info)
                 try:
-                    yield self._replay(env, path, f"{label}:{name}", name, states, actions, model_file,
-                                       env_info, problem_info, _attr_str(f["data"].attrs, "repository_version"))
+                    yield self._replay(env, path, f"{label}:{name}", name, states, actions, model_file, header)
                 except BadEpisode as err:
                     yield err
 
     # -- replay ---------------------------------------------------------------------------------------
 
-    def _replay(self, env, path, key, demo, states, actions, model_file, env_info, problem_info, recorded_with):
-        from pipeline.sources import robosuite_replay as rr
-
+    def _replay(self, env, path: str, key: str, demo: str, states: np.ndarray, actions: np.ndarray,
+                model_file: str, header: FileHeader) -> Episode:
+        """Force states[:N] of one demo, rendering every camera; states float64 [T, S], actions [T, Da]."""
         try:
             rr.load_model(env, model_file)
         except Exception as e:  # MuJoCo/XML errors come as ValueError, ParseError, ... : name the key
@@ -362,7 +359,7 @@ class RobosuiteSource(Source):
                                                    "of the loaded model_file")
         num_steps = states.shape[0] if self.options.limit_steps is None else min(states.shape[0],
                                                                                   self.options.limit_steps)
-        cameras = self._cameras()
+        cameras = self.options.cameras
         height, width_px = self.options.height, self.options.width
         images = {c.view: np.empty((num_steps, height, width_px, 3), dtype=np.uint8) for c in cameras}
         state_vec = []
@@ -373,25 +370,21 @@ class RobosuiteSource(Source):
                 images[c.view][k] = rr.render_upright(env, c.camera, height, width_px)  # (H, W, 3)
         rr.set_state(env, states[-1])
         success = bool(env._check_success())
-        if problem_info and problem_info.get("language_instruction"):
-            instruction, instruction_source = str(problem_info["language_instruction"]), "problem_info"
-        else:
-            instruction, instruction_source = rr.instruction_for(env_info["env_name"]), "env_name template"
         return Episode(
             key=key,
             source_file=path,
             images=images,
             state=np.stack(state_vec).astype(np.float32),  # (T, Ds)
             action=actions[:num_steps].astype(np.float32),  # (T, Da)
-            instructions=[instruction],
+            instructions=[header.instruction],
             success=success,
             metadata={
                 "demo": demo,
-                "env_name": env_info["env_name"],
+                "env_name": header.env_info["env_name"],
                 "recorded_steps": int(states.shape[0]),
                 "replayed_steps": int(num_steps),
-                "instruction_source": instruction_source,
+                "instruction_source": header.instruction_source,
                 "success_source": "env._check_success() at the last recorded state",
-                "recorded_with_robosuite": recorded_with,
+                "recorded_with_robosuite": header.recorded_with,
             },
         )

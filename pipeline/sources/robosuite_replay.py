@@ -21,15 +21,17 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import re  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from typing import Any  # noqa: E402
+import re
+from dataclasses import dataclass
+from typing import Any
 
-import numpy as np  # noqa: E402
-import robosuite  # noqa: E402
-import robosuite.utils.transform_utils as T  # noqa: E402
-from robosuite.environments.base import REGISTERED_ENVS  # noqa: E402
-from robosuite.robots.single_arm import SingleArm  # noqa: E402
+import numpy as np
+import robosuite
+import robosuite.utils.transform_utils as T
+from robosuite.environments.base import REGISTERED_ENVS
+from robosuite.robots.single_arm import SingleArm
+
+from pipeline.schema import VIEW_ROLES
 
 DEFAULT_CONTROL_FREQ = 20.0  # robosuite's default control rate (Hz) when env_info does not say
 
@@ -77,6 +79,24 @@ class Camera:
     camera: str  # MuJoCo camera name, e.g. "agentview", "robot0_eye_in_hand"
     view: str  # dataset view name (observation.images.<view>)
     role: str  # "wrist" | "third_person"
+
+
+def parse_cameras(text: str) -> tuple[Camera, ...]:
+    """"cam:role[:view],..." (the --cameras option); the view name defaults to the camera name."""
+    out = []
+    for item in [s.strip() for s in text.split(",") if s.strip()]:
+        parts = item.split(":")
+        if len(parts) not in (2, 3) or not all(parts):
+            raise ValueError(f"--cameras: bad entry {item!r}; expected camera:role or camera:role:view")
+        if parts[1] not in VIEW_ROLES:
+            raise ValueError(f"--cameras: entry {item!r}: role must be one of {VIEW_ROLES}, got {parts[1]!r}")
+        out.append(Camera(camera=parts[0], view=parts[2] if len(parts) == 3 else parts[0], role=parts[1]))
+    if not out:
+        raise ValueError(f"--cameras: no camera given in {text!r}")
+    views = [c.view for c in out]
+    if len(set(views)) != len(views):
+        raise ValueError(f"--cameras: duplicate view names in {text!r}")
+    return tuple(out)
 
 
 def control_freq(env_info: dict[str, Any]) -> float:

@@ -1,0 +1,222 @@
+"""LIBERO env construction, the eval protocol (settle steps, 180° rotation, max steps) and perturbations.
+
+Rendering costs ~0.3 s per step on this CPU, so images are 32 px and episodes only a few steps long.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from sim_eval.libero_env import (
+    AGENTVIEW,
+    IMAGE_KEYS,
+    MAX_STEPS,
+    SETTLE_ACTION,
+    SUITES,
+    EnvConfig,
+    load_init_states,
+    make_env,
+    policy_image,
+    setup_libero,
+    task_info,
+)
+
+RES = 32
+AGENT_KEY = IMAGE_KEYS[AGENTVIEW]
+WRIST_KEY = IMAGE_KEYS["robot0_eye_in_hand"]
+
+
+@pytest.fixture(scope="module")
+def libero_settings():
+    return setup_libero()
+
+
+@pytest.fixture(scope="module")
+def episode(libero_settings):
+    from sim_eval.episode import LiberoEpisode
+
+    ep = LiberoEpisode(EnvConfig("libero_spatial", 0, resolution=RES, settle_steps=0, max_steps=3), record=True)
+    yield ep
+    ep.close()
+
+
+def _reset(ep, text="none", trial=0, paraphrases=None):
+    from sim_eval.perturbations import parse_condition
+
+    obs = ep.reset(trial, parse_condition(text, paraphrases))
+    inner = ep.env.env
+    model = inner.sim.model._model
+    return {
+        "obs": obs, "qpos": inner.sim.data.qpos.copy(), "cam_pos": model.cam_pos.copy(),
+        "cam_quat": model.cam_quat.copy(), "light_diffuse": model.light_diffuse.copy(),
+        "light_dir": model.light_dir.copy(), "mat_rgba": model.mat_rgba.copy(), "applied": dict(ep.perturber.applied),
+    }
+
+
+def _diff(a, b):
+    return float(np.abs(a.astype(np.float32) - b.astype(np.float32)).mean())
+
+
+def test_config_written_offline(libero_settings):
+    import libero.libero as libero_pkg
+    import yaml
+
+    config = yaml.safe_load(open(libero_settings["config_file"]))
+    assert os.environ["LIBERO_CONFIG_PATH"] == os.path.dirname(libero_settings["config_file"])
+    assert libero_pkg._assets_path_cache == config["assets"]
+    assert os.path.isdir(os.path.join(config["assets"], "scenes"))
+    assert os.environ["MUJOCO_GL"] in ("egl", "osmesa")
+
+
+@pytest.mark.parametrize("suite", SUITES)
+def test_env_builds_for_one_task_per_suite(libero_settings, suite):
+    info = task_info(suite, 0)
+    init = load_init_states(suite, 0)
+    env = make_env(EnvConfig(suite, 0, render=False))
+    try:
+        env.reset()
+        obs = env.set_init_state(init[0])
+        np.testing.assert_allclose(env.get_sim_state()[1:], init[0][1:], atol=1e-9)
+        obs, _, done, _ = env.step(np.asarray(SETTLE_ACTION))
+        assert "robot0_eef_pos" in obs and not done
+        assert init.ndim == 2 and init.shape[0] == 50
+        assert env.language_instruction and info.language
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="has tasks 0.."):
+        task_info(suite, 999)
+
+
+def test_protocol_constants():
+    assert MAX_STEPS == {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520,
+                         "libero_90": 400}
+    assert EnvConfig("libero_10", 0).steps == 520 and EnvConfig("libero_10", 0, max_steps=7).steps == 7
+    with pytest.raises(ValueError, match="unknown suite"):
+        EnvConfig("libero_100", 0)
+
+
+def test_settle_rotation_and_max_steps(libero_settings):
+    import mujoco
+
+    from sim_eval.episode import LiberoEpisode
+    from sim_eval.perturbations import Condition
+
+    ep = LiberoEpisode(EnvConfig("libero_spatial", 0, resolution=RES, max_steps=3), record=True)
+    try:
+        obs = ep.reset(0, Condition())
+        # 10 settle steps with the settle action, before any policy step, from the official init state
+        assert len(ep.trace.actions) == 10 and ep.steps == 0
+        np.testing.assert_array_equal(np.stack(ep.trace.actions), np.tile(SETTLE_ACTION, (10, 1)))
+        np.testing.assert_allclose(ep.trace.states[0][1:], ep.init_states[0][1:], atol=1e-9)
+        raw = ep.last_raw
+        np.testing.assert_array_equal(obs[AGENT_KEY], raw["agentview_image"][::-1, ::-1])
+        np.testing.assert_array_equal(obs[WRIST_KEY], raw["robot0_eye_in_hand_image"][::-1, ::-1])
+        # an independent upright render (mujoco.Renderer, row 0 = top) equals the policy image mirrored back
+        model, data = ep.env.env.sim.model._model, ep.env.env.sim.data._data
+        renderer = mujoco.Renderer(model, RES, RES)
+        renderer.update_scene(data, camera="agentview")
+        upright = renderer.render()
+        renderer.close()
+        rotated_back = obs[AGENT_KEY][:, ::-1]  # undo the left-right mirror of the 180° rotation
+        assert _diff(rotated_back, upright) < 0.25 * _diff(obs[AGENT_KEY], upright)
+        assert _diff(rotated_back, upright) < 3.0
+        steps = 0
+        while not ep.out_of_steps:
+            ep.step(np.asarray(SETTLE_ACTION))
+            steps += 1
+        assert steps == 3 == ep.steps
+        with pytest.raises(ValueError, match="shape"):
+            ep.step(np.zeros(6))
+    finally:
+        ep.close()
+    assert policy_image(np.arange(12).reshape(2, 2, 3))[0, 0].tolist() == [9, 10, 11]
+
+
+def test_camera_moves_agentview_only(episode):
+    base, cam = _reset(episode), _reset(episode, "camera=2")
+    agent = [episode.env.env.sim.model._model.camera(i).name for i in range(len(base["cam_pos"]))].index("agentview")
+    moved = np.abs(cam["cam_pos"] - base["cam_pos"]).max(axis=1)
+    assert moved[agent] > 0.02 and np.delete(moved, agent).max() == 0.0
+    assert _diff(cam["obs"][AGENT_KEY], base["obs"][AGENT_KEY]) > 3.0
+    np.testing.assert_array_equal(cam["obs"][WRIST_KEY], base["obs"][WRIST_KEY])
+    np.testing.assert_array_equal(cam["qpos"], base["qpos"])
+    # severity scales the move: distance between camera positions grows with severity
+    cam4 = _reset(episode, "camera=4")
+    assert np.linalg.norm(cam4["cam_pos"][agent] - base["cam_pos"][agent]) > moved[agent]
+
+
+def test_light_changes_light_values_and_pixel_stats(episode):
+    base, lit = _reset(episode), _reset(episode, "light=3")
+    scale = lit["applied"]["light_scale"]
+    np.testing.assert_allclose(lit["light_diffuse"], np.clip(base["light_diffuse"] * scale, 0, 1), atol=1e-6)
+    assert np.abs(lit["light_dir"] - base["light_dir"]).max() > 0.05
+    assert abs(float(lit["obs"][AGENT_KEY].mean()) - float(base["obs"][AGENT_KEY].mean())) > 2.0
+    np.testing.assert_array_equal(lit["qpos"], base["qpos"])
+    np.testing.assert_array_equal(lit["cam_pos"], base["cam_pos"])
+
+
+def test_background_changes_materials_only(episode):
+    import mujoco
+
+    base, bg = _reset(episode), _reset(episode, "background=3")
+    model = episode.env.env.sim.model._model
+    changed = np.abs(bg["mat_rgba"] - base["mat_rgba"]).max(axis=1) > 1e-6
+    names = {model.mat(i).name for i in np.flatnonzero(changed)}
+    assert names and names <= {"floorplane", "walls_mat", "table_mat", "table_legs"}
+    assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, "table_mat") in np.flatnonzero(changed)
+    assert _diff(bg["obs"][AGENT_KEY], base["obs"][AGENT_KEY]) > 2.0
+    np.testing.assert_array_equal(bg["qpos"], base["qpos"])
+
+
+def test_robot_and_layout_perturb_state(episode):
+    base, rob, lay = _reset(episode), _reset(episode, "robot=2"), _reset(episode, "layout=2")
+    arm = episode.env.env.robots[0]._ref_joint_pos_indexes
+    np.testing.assert_allclose(rob["qpos"][arm] - base["qpos"][arm], rob["applied"]["joint_offsets"], atol=1e-4)
+    assert np.abs(np.asarray(rob["applied"]["joint_offsets"])).max() > 0.01
+    others = np.setdiff1d(np.arange(len(base["qpos"])), arm)
+    np.testing.assert_allclose(rob["qpos"][others], base["qpos"][others], atol=1e-9)
+    np.testing.assert_array_equal(lay["qpos"][arm], base["qpos"][arm])
+    sim = episode.env.env.sim
+    for name, delta in lay["applied"]["layout_offsets"].items():
+        start, _ = sim.model.get_joint_qpos_addr(episode.env.env.objects_dict[name].joints[-1])
+        np.testing.assert_allclose(lay["qpos"][start : start + 2] - base["qpos"][start : start + 2], delta, atol=1e-4)
+        assert np.linalg.norm(delta) == pytest.approx(0.03, abs=1e-3)  # LAYOUT_M * severity
+    assert len(lay["applied"]["layout_offsets"]) >= 2
+
+
+def test_image_noise_is_severity_monotone(episode):
+    import cv2
+
+    from sim_eval.perturbations import FOG_COLOUR, GAUSSIAN_SIGMA, blur, fog, gaussian_noise
+
+    img = _reset(episode)["obs"][AGENT_KEY]
+    img = cv2.resize(img, (128, 128), interpolation=cv2.INTER_NEAREST)  # some texture to blur
+    rng = np.random.default_rng(0)
+    stds = [float((gaussian_noise(img, s, rng).astype(np.float32) - img).std()) for s in (1, 2, 4)]
+    assert stds[0] < stds[1] < stds[2]
+    assert stds[0] == pytest.approx(GAUSSIAN_SIGMA, rel=0.35)  # clipping at 0/255 shrinks it a little
+    sharp = [float(cv2.Laplacian(blur(img, s), cv2.CV_32F).var()) for s in (0, 1, 2, 4)]
+    assert sharp[0] > sharp[1] > sharp[2] > sharp[3]
+    haze = [_diff(fog(img, s), np.broadcast_to(np.asarray(FOG_COLOUR, np.float32), img.shape)) for s in (0, 1, 2, 4)]
+    assert haze[0] > haze[1] > haze[2] > haze[3]
+    np.testing.assert_array_equal(fog(img, 0), img)
+    # through the episode: the policy image is noisy, the stored raw render is not
+    noisy = _reset(episode, "gaussian=2")["obs"][AGENT_KEY]
+    assert 5.0 < float((noisy.astype(np.float32) - _reset(episode)["obs"][AGENT_KEY]).std()) < 20.0
+
+
+def test_language_changes_instruction(episode, tmp_path):
+    original = episode.info.language
+    a = _reset(episode, "language=1")["obs"]["task"]
+    again = _reset(episode, "language=1")["obs"]["task"]
+    other_trial = [_reset(episode, "language=3", trial=t)["obs"]["task"] for t in range(3)]
+    assert a != original and a == again  # reproducible per (seed, task, trial)
+    assert all(t != original for t in other_trial)
+    assert _reset(episode)["obs"]["task"] == original
+    user = tmp_path / "para.json"
+    user.write_text(json.dumps({original: ["move the bowl onto the plate"]}))
+    assert _reset(episode, "language=1", paraphrases=str(user))["obs"]["task"] == "move the bowl onto the plate"
