@@ -117,9 +117,22 @@ def _check_jpeg_bytes(ep: Episode, view: str, frames: list) -> None:
             raise BadEpisode(ep.source_file, ep.key, f"images.{view}", f"frame {t} is not a complete JPEG")
 
 
+_SOURCE_CACHE: dict[tuple[str, str], Any] = {}
+
+
+def _source_for(source_name: str, args: argparse.Namespace):
+    """One source instance per (format, options) per process, so expensive state (a simulator, a decoder)
+    is built once per worker rather than once per task."""
+    key = (source_name, repr(sorted(vars(args).items())))
+    if key not in _SOURCE_CACHE:
+        _SOURCE_CACHE.clear()
+        _SOURCE_CACHE[key] = get_source_class(source_name)(args)
+    return _SOURCE_CACHE[key]
+
+
 def process_task(source_name: str, args: argparse.Namespace, task: Task, out: Path) -> dict[str, Any]:
     """Convert one task; returns its sidecar (also written to disk). Runs inside a worker process."""
-    source = get_source_class(source_name)(args)
+    source = _source_for(source_name, args)
     shard_dir = out / SHARD_DIR
     max_bytes = int(args.max_shard_mb * 1024 * 1024)
     encoding, quality = args.image_encoding, args.jpeg_quality

@@ -76,9 +76,10 @@ def lift():
 def replay(lift):
     """The Lift file replayed once (first STEPS steps of each demo at RES px); its source keeps the env."""
     src = make_source()
-    (task,) = src.tasks([str(lift_demo_file())])
-    spec = src.spec(task)
-    episodes = list(src.episodes(task))
+    tasks = src.tasks([str(lift_demo_file())])
+    assert [t.options["demo"] for t in tasks] == ["demo_1", "demo_2", "demo_3"]  # one task per demo
+    spec = src.spec(tasks[0])
+    episodes = [e for t in tasks for e in src.episodes(t)]
     yield src, spec, episodes
     src.close()
 
@@ -173,7 +174,7 @@ def test_second_replay_is_byte_identical(replay):
     """Replaying demo_1 again (after the env has replayed other demos) gives the same bytes; the CLI test
     below compares a replay in a fresh env as well."""
     src, _, episodes = replay
-    (task,) = src.tasks([str(lift_demo_file())])
+    task = src.tasks([str(lift_demo_file())])[0]
     items = src.episodes(task)
     first = next(items)
     items.close()
@@ -280,8 +281,7 @@ def test_bad_demos_are_yielded_in_order(replay, tmp_path, lift):
     }
     path = write_file(tmp_path / "bad" / "demos.hdf5", lift["attrs"], demos)
     src = replay[0]
-    (task,) = src.tasks([str(path)])
-    items = list(src.episodes(task))
+    items = [e for t in src.tasks([str(path)]) for e in src.episodes(t)]
     expected = [
         ("demo_1", "states", "dataset missing"),
         ("demo_2", "actions", "non-finite value nan at step 3, dim 2"),

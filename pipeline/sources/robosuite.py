@@ -286,11 +286,22 @@ class RobosuiteSource(Source):
             _open(str(p)).close()
         options = {"cameras": [[c.camera, c.view, c.role] for c in self.options.cameras], "height": self.options.height,
                    "width": self.options.width, "limit_steps": self.options.limit_steps}
+        # One task per demo: replay is render-bound, so demos of one file run in parallel workers. A file
+        # whose header cannot be read stays one task, so that its error surfaces (or is skipped) there.
         tasks = []
         for p, label in zip(files, unique_labels(resolved)):
             safe = re.sub(r"[^A-Za-z0-9_.-]", "_", label)
             digest = hashlib.sha1(label.encode()).hexdigest()[:8]
-            tasks.append(Task(task_id=f"{safe}-{digest}", paths=(str(p),), options={**options, "label": label}))
+            base = {**options, "label": label}
+            try:
+                with _open(str(p)) as f:
+                    demos = _read_header(str(p), f).demos
+            except BadEpisode:
+                demos = []
+            if not demos:
+                tasks.append(Task(task_id=f"{safe}-{digest}", paths=(str(p),), options=base))
+            for demo in demos:
+                tasks.append(Task(task_id=f"{safe}-{digest}-{demo}", paths=(str(p),), options={**base, "demo": demo}))
         return tasks
 
     def spec(self, task: Task) -> DatasetSpec:
@@ -332,7 +343,10 @@ class RobosuiteSource(Source):
         label = task.options.get("label", Path(path).name)
         with _open(path) as f:
             header = _read_header(path, f)
+            only = task.options.get("demo")
             for name in header.demos:
+                if only is not None and name != only:
+                    continue
                 try:
                     states, actions, model_file = read_demo(path, f["data"][name], name)
                 except BadEpisode as err:

@@ -1,0 +1,147 @@
+"""The training loop in one process with the stand-in model: exact resume (with and without a VGGT cache,
+with grad accumulation), keep-last-k + latest pointer, NaN/inf skip and abort, SIGTERM, bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from test_train_support import REPO, SyntheticCache, make_dataset, standin_config, standin_factory
+from train.checkpoint import CheckpointError, read_meta
+from train.data import DataError
+from train.metrics import read_metrics
+from train.trainer import NonFiniteLossError, run
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    return make_dataset(tmp_path_factory.mktemp("train_loop"))
+
+
+def losses(out):
+    return [(m["step"], m["loss"]) for m in read_metrics(out) if "loss" in m]
+
+
+def cache_for(ds, cfg, lengths=None):
+    from pipeline.dataset import ShardedDataset
+
+    lengths = ShardedDataset(str(ds)).lengths if lengths is None else lengths
+    return [SyntheticCache(lengths, cfg.model.world_model.num_patches, cfg.model.world_model.token_dim)]
+
+
+@pytest.mark.parametrize("with_cache", [False, True])
+def test_resume_gives_the_uninterrupted_loss_sequence(ds, tmp_path, with_cache):
+    extra = ["--optim.grad_accum=2", "--steps=7"]
+    full_cfg = standin_config(ds, tmp_path / "full", *extra)
+    caches = cache_for(ds, full_cfg) if with_cache else None
+    full = run(full_cfg, standin_factory(), caches)
+    part = [*extra, f"--checkpoint.async_save={str(with_cache).lower()}"]
+    first = run(standin_config(ds, tmp_path / "part", *part, "--max_steps_per_run=3"), standin_factory(), caches)
+    assert (first["step"], first["stopped"]) == (3, "max_steps_per_run")
+    second = run(standin_config(ds, tmp_path / "part", *part), standin_factory(), caches)
+    assert (second["start_step"], second["step"]) == (3, 7)
+    assert len(losses(tmp_path / "full")) == 7
+    assert losses(tmp_path / "part") == losses(tmp_path / "full")  # bitwise on CPU
+    for a, b in zip(full["model"].state_dict().values(), second["model"].state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    records = read_metrics(tmp_path / "full")
+    assert ("loss_wm" in records[-1]) == with_cache
+    events = [r["message"] for r in records if r.get("event") == "info"]
+    if with_cache:
+        assert not any("world-model loss OFF" in e for e in events)
+    else:
+        assert any("world-model loss OFF" in e for e in events)
+        torch.manual_seed(full_cfg.seed)
+        fresh = standin_factory()(full_cfg.model, read_meta(tmp_path / "full/checkpoints/step_00000007")["stats"])
+        for name, p in full["model"].world_model.named_parameters():  # frozen: still the initial weights
+            assert torch.equal(p, dict(fresh.world_model.named_parameters())[name])
+    for rec in (r for r in records if "loss" in r):
+        for key in ("lr", "grad_norm", "samples_per_s", "data_wait_max_s", "peak_memory_mib", "loss_action"):
+            assert key in rec and rec[key] == rec[key]
+
+
+def test_keep_last_k_and_latest_pointer(ds, tmp_path):
+    cfg = standin_config(ds, tmp_path / "run", "--steps=7", "--checkpoint.interval=2", "--checkpoint.keep_last=2")
+    run(cfg, standin_factory())
+    ckpts = tmp_path / "run" / "checkpoints"
+    assert sorted(p.name for p in ckpts.iterdir()) == ["latest", "step_00000006", "step_00000007"]
+    assert (ckpts / "latest").read_text().strip() == "step_00000007"
+    meta = read_meta(ckpts / "step_00000007")
+    assert meta["step"] == 7 and meta["reason"] == "final" and meta["sampler"]["position"] == 14
+    assert (ckpts / "step_00000007" / ".metadata").is_file()
+    # a resume of a finished run does no step; a half-written checkpoint is never `latest`
+    (ckpts / "step_00000008.tmp").mkdir()
+    again = run(cfg, standin_factory())
+    assert again["step"] == again["start_step"] == 7
+
+
+def test_nonfinite_step_is_skipped_and_repeated_ones_abort(ds, tmp_path):
+    cfg = standin_config(ds, tmp_path / "nan", "--steps=5", "--max_nonfinite_steps=2")
+    out = run(cfg, standin_factory(nan_calls=(3,)))
+    recs = [r for r in read_metrics(tmp_path / "nan") if "loss" in r]
+    assert [r["skipped"] for r in recs] == [0, 0, 1, 0, 0] and out["skipped_steps"] == 1
+    assert recs[2]["loss"] != recs[2]["loss"] and all(r["loss"] == r["loss"] for r in recs[3:])
+    assert all(bool(torch.isfinite(p).all()) for p in out["model"].parameters())
+    skipped = [r for r in read_metrics(tmp_path / "nan") if r.get("event") == "skipped"]
+    assert len(skipped) == 1 and skipped[0]["step"] == 2
+    # the skipped step left the weights alone: the model equals a run whose step 3 batch made no update
+    with pytest.raises(NonFiniteLossError, match="2 consecutive steps"):
+        run(standin_config(ds, tmp_path / "abort", "--steps=6", "--max_nonfinite_steps=2"),
+            standin_factory(nan_calls=(2, 3)))
+    assert [r["step"] for r in read_metrics(tmp_path / "abort") if "loss" in r] == [1, 2]
+
+
+def test_sigterm_saves_and_resume_continues(ds, tmp_path):
+    steps = ["--steps=24", "--checkpoint.interval=100"]
+    spec = {"ds": str(ds), "runs": [{"out": str(tmp_path / "sig"), "overrides": steps, "sleep": 0.25}]}
+    (tmp_path / "spec.json").write_text(json.dumps(spec))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, str(REPO / "tests" / "test_train_support.py"),
+                             str(tmp_path / "spec.json")], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    metrics = tmp_path / "sig" / "metrics.jsonl"
+    deadline = time.time() + 150
+    while time.time() < deadline and proc.poll() is None:
+        if metrics.exists() and len(losses(tmp_path / "sig")) >= 2:
+            break
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    output, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, output
+    meta = read_meta(tmp_path / "sig" / "checkpoints" / "step_{:08d}".format(len(losses(tmp_path / "sig"))))
+    assert meta["reason"] == "signal" and 2 <= meta["step"] < 24
+    cfg = standin_config(ds, tmp_path / "sig", *steps)
+    assert run(cfg, standin_factory())["step"] == 24
+    run(standin_config(ds, tmp_path / "ref", *steps), standin_factory())
+    assert losses(tmp_path / "sig") == losses(tmp_path / "ref")
+
+
+def test_bad_input_fails_before_any_step(ds, tmp_path):
+    with pytest.raises(DataError, match="does not exist"):
+        run(standin_config(ds, tmp_path / "a", f"--data.roots={tmp_path / 'missing'}"), standin_factory())
+    with pytest.raises(DataError, match="data.roots is empty"):
+        run(standin_config(ds, tmp_path / "a", "--data.roots="), standin_factory())
+    cfg = standin_config(ds, tmp_path / "b")
+    wrong = cache_for(ds, cfg, lengths=[9, 5, 7, 10])  # one frame short in the last episode
+    with pytest.raises(DataError, match="cache has 4 episodes / 31 frames"):
+        run(cfg, standin_factory(), wrong)
+    del wrong[0].episode_lengths  # without the attribute the probe read catches it
+    with pytest.raises(DataError, match="frame counts differ|cannot read episode"):
+        run(cfg, standin_factory(), wrong)
+    other = cache_for(ds, cfg)
+    other[0].layer = 11
+    with pytest.raises(DataError, match="VGGT layer 11"):
+        run(cfg, standin_factory(), other)
+    with pytest.raises(DataError, match="state 15-d / action 7-d, model.state_dim=8"):
+        run(standin_config(ds, tmp_path / "c", "--model.state_dim=8"), standin_factory())
+    with pytest.raises(DataError, match="require_cache"):
+        run(standin_config(ds, tmp_path / "d", "--data.require_cache=true"), standin_factory())
+    assert not any((tmp_path / n / "metrics.jsonl").exists() for n in "abcd")
+    run(standin_config(ds, tmp_path / "e", "--steps=2"), standin_factory())
+    with pytest.raises(CheckpointError, match="model.world_model.depth: checkpoint 2, config 3"):
+        run(standin_config(ds, tmp_path / "e", "--steps=4", "--model.world_model.depth=3"), standin_factory())
