@@ -64,7 +64,9 @@ def euler_integrate(
 def time_embedding(gamma: torch.Tensor, width: int, max_period: float = 10_000.0) -> torch.Tensor:
     """Sinusoidal embedding of gamma [B] in [0, 1] -> float32 [B, width] (scaled by 1000 like DiT)."""
     half = width // 2
-    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=gamma.device, dtype=torch.float32) / half)
+    freqs = torch.exp(
+        -math.log(max_period) * torch.arange(half, device=gamma.device, dtype=torch.float32) / half
+    )
     angles = 1000.0 * gamma.float()[:, None] * freqs[None]  # [B, half]
     emb = torch.cat([angles.cos(), angles.sin()], -1)  # [B, 2*half]
     return F.pad(emb, (0, width - 2 * half))  # [B, width]
@@ -81,7 +83,9 @@ class HeadBlock(nn.Module):
         self.norm_cross = nn.LayerNorm(width)
         self.cross_attn = nn.MultiheadAttention(width, heads, batch_first=True)
         self.norm_mlp = nn.LayerNorm(width)
-        self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, width))
+        self.mlp = nn.Sequential(
+            nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, width)
+        )
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """x [B, 1+T, w], cond [B, N, w] -> [B, 1+T, w]."""
@@ -117,7 +121,7 @@ class FlowMatchingActionHead(nn.Module):
         self, u_gamma: torch.Tensor, gamma: torch.Tensor, cond: torch.Tensor, state: torch.Tensor
     ) -> torch.Tensor:
         """u_gamma [B, T, Da], gamma [B], cond [B, N, H], state [B, Ds] -> v [B, T, Da] (float32)."""
-        batch, steps, _ = u_gamma.shape
+        _batch, steps, _ = u_gamma.shape
         dtype = self.out.weight.dtype
         width = self.cfg.width
         tau = self.time_mlp(time_embedding(gamma, width).to(dtype))  # [B, w]
@@ -148,7 +152,7 @@ class FlowMatchingActionHead(nn.Module):
         actions [B, T, Da] (normalised), action_is_pad bool [B, T], cond [B, N, H], state [B, Ds];
         noise [B, T, Da] and gamma [B] are drawn when not given.
         """
-        batch, steps, action_dim = actions.shape
+        batch, _steps, action_dim = actions.shape
         actions = actions.float()
         if noise is None:
             noise = torch.randn(actions.shape, device=actions.device, generator=generator)  # [B, T, Da]
@@ -176,4 +180,6 @@ class FlowMatchingActionHead(nn.Module):
             shape = (batch, self.horizon, self.action_dim)
             noise = torch.randn(shape, device=cond.device, generator=generator)  # [B, T, Da]
         steps = num_steps or self.cfg.num_inference_steps
-        return euler_integrate(lambda u, g: self.velocity(u, g, cond, state), noise.float(), steps)  # [B, T, Da]
+        return euler_integrate(
+            lambda u, g: self.velocity(u, g, cond, state), noise.float(), steps
+        )  # [B, T, Da]

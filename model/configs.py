@@ -9,7 +9,11 @@ at patch 16) are this project's choices: the GWM-VLA paper does not state them.
 
 from __future__ import annotations
 
+import dataclasses
+import types
+import typing
 from dataclasses import dataclass, field
+from typing import Any
 
 ATTENTION_BACKENDS = ("auto", "flex", "sdpa")
 TARGET_VIEWS = ("wrist", "third_person", "mixed")
@@ -24,7 +28,9 @@ class VLMConfig:
     """Qwen3-VL backbone; the sizes are used only when `pretrained_path` is None (random init)."""
 
     pretrained_path: str | None = None  # local Qwen3-VL dir (config, safetensors, tokenizer, preprocessor)
-    processor_path: str | None = None  # local tokenizer+preprocessor dir for random init; None = tiny tokenizer
+    processor_path: str | None = (
+        None  # local tokenizer+preprocessor dir for random init; None = tiny tokenizer
+    )
     image_size: int = 224  # every view is resized to image_size x image_size (multiple of patch * merge)
     vocab_size: int = 151936  # text vocabulary
     text_hidden_size: int = 2048  # H, the width of the latent actions A
@@ -48,7 +54,9 @@ class VLMConfig:
     def __post_init__(self) -> None:
         factor = self.vision_patch_size * self.vision_merge_size
         if self.image_size % factor:
-            raise ValueError(f"VLMConfig.image_size={self.image_size} must be a multiple of patch*merge={factor}")
+            raise ValueError(
+                f"VLMConfig.image_size={self.image_size} must be a multiple of patch*merge={factor}"
+            )
         if 2 * sum(self.mrope_section) != self.text_head_dim:
             raise ValueError(
                 f"VLMConfig.mrope_section={self.mrope_section} must sum to text_head_dim/2={self.text_head_dim // 2}"
@@ -75,7 +83,9 @@ class WorldModelConfig:
 
     def __post_init__(self) -> None:
         if self.attention not in ATTENTION_BACKENDS:
-            raise ValueError(f"WorldModelConfig.attention={self.attention!r}; expected one of {ATTENTION_BACKENDS}")
+            raise ValueError(
+                f"WorldModelConfig.attention={self.attention!r}; expected one of {ATTENTION_BACKENDS}"
+            )
         if self.width % self.heads:
             raise ValueError(f"WorldModelConfig.width={self.width} not divisible by heads={self.heads}")
 
@@ -93,7 +103,9 @@ class ActionHeadConfig:
 
     def __post_init__(self) -> None:
         if self.time_sampling not in TIME_SAMPLING:
-            raise ValueError(f"ActionHeadConfig.time_sampling={self.time_sampling!r}; expected {TIME_SAMPLING}")
+            raise ValueError(
+                f"ActionHeadConfig.time_sampling={self.time_sampling!r}; expected {TIME_SAMPLING}"
+            )
         if self.num_inference_steps < 1:
             raise ValueError(f"ActionHeadConfig.num_inference_steps={self.num_inference_steps} must be >= 1")
         if self.width % self.heads:
@@ -111,14 +123,18 @@ class GWMVLAConfig:
     queries_per_step: int = 8  # K latent-action queries per step (distinct learnable embeddings)
     state_dim: int = 8  # Ds
     action_dim: int = 7  # Da
-    views: tuple[str, ...] | None = None  # observation.images.<view> fed to the VLM, in order; None = all, sorted
+    views: tuple[str, ...] | None = (
+        None  # observation.images.<view> fed to the VLM, in order; None = all, sorted
+    )
     target_view: str = "wrist"  # world-model target view: "wrist" | "third_person" | "mixed"
     mixed_wrist_prob: float = 0.8  # with target_view="mixed": per-sample probability of the wrist cache
     vggt_layer: int = 23  # VGGT-Omega layer index of the cache (23 = "layer 24"); selects the cache id
     conditioning: str = "direct"  # "direct": head attends to A; "embodied": to extra queries only (VLA-JEPA)
     num_embodied_queries: int = 32  # extra queries of the "embodied" variant
     wm_loss_weight: float = 0.1  # lambda in L = L_action + lambda * L_wm
-    normalization: str = "mean_std"  # state/action normalisation: "mean_std" or "quantile" (q01/q99 -> [-1, 1])
+    normalization: str = (
+        "mean_std"  # state/action normalisation: "mean_std" or "quantile" (q01/q99 -> [-1, 1])
+    )
     gradient_checkpointing: bool = False  # recompute activations of VLM, world model and head blocks
     dtype: str = "float32"  # parameter dtype: "float32" or "bfloat16" (losses are always computed in fp32)
 
@@ -134,6 +150,10 @@ class GWMVLAConfig:
                 raise ValueError(f"GWMVLAConfig.{name}={value!r}; expected one of {allowed}")
         if not 0.0 <= self.mixed_wrist_prob <= 1.0:
             raise ValueError(f"GWMVLAConfig.mixed_wrist_prob={self.mixed_wrist_prob} not in [0, 1]")
+        if not 0 <= self.vggt_layer <= 23:
+            raise ValueError(
+                f"GWMVLAConfig.vggt_layer={self.vggt_layer} not in [0, 23] (VGGT-Omega has 24 layers)"
+            )
         if self.wm_loss_weight < 0:
             raise ValueError(f"GWMVLAConfig.wm_loss_weight={self.wm_loss_weight} must be >= 0")
         for name in ("horizon", "queries_per_step", "state_dim", "action_dim", "num_embodied_queries"):
@@ -194,3 +214,24 @@ def get_config(name: str) -> GWMVLAConfig:
     if name not in CONFIGS:
         raise KeyError(f"unknown model config {name!r}; known: {sorted(CONFIGS)}")
     return CONFIGS[name]()
+
+
+def config_from_dict(cls: type, values: dict[str, Any]) -> Any:
+    """Rebuild a (nested) config dataclass from `dataclasses.asdict` output; JSON lists become tuples."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown fields {unknown}")
+    kwargs = {}
+    for name, value in values.items():
+        hint = hints[name]
+        union = typing.get_origin(hint) in (typing.Union, types.UnionType)
+        options = typing.get_args(hint) if union else (hint,)
+        sub = next((o for o in options if dataclasses.is_dataclass(o)), None)
+        if sub is not None and isinstance(value, dict):
+            value = config_from_dict(sub, value)
+        elif isinstance(value, list) and any(typing.get_origin(o) is tuple for o in options):
+            value = tuple(value)
+        kwargs[name] = value
+    return cls(**kwargs)

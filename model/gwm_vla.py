@@ -16,20 +16,24 @@ Deployment (`predict_action_chunk`): VLM + action head only; no world model, no 
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from safetensors.torch import load_model
 from torch import nn
 
 from model.action_head import FlowMatchingActionHead
-from model.configs import GWMVLAConfig
+from model.configs import GWMVLAConfig, config_from_dict
 from model.processor import GWMProcessor, Normalizer
 from model.vlm import LatentActionVLM, VLMInputBuilder, load_processing, token_ids
 from model.world_model import LatentWorldModel, valid_steps, world_model_loss
 
 WM_KEYS = ("patch_tokens", "register_tokens", "is_pad")
+POLICY_FILES = ("model.safetensors", "config.json", "stats.json")  # the exported policy dir (train.export)
 MIXED_ROLES = ("wrist", "third_person")
 
 
@@ -68,7 +72,9 @@ class GWMVLA(nn.Module):
     def set_gradient_checkpointing(self, enabled: bool) -> None:
         """Recompute activations of the VLM decoder/ViT blocks, world-model blocks and head blocks."""
         if enabled:
-            self.vlm.backbone.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+            self.vlm.backbone.gradient_checkpointing_enable(
+                gradient_checkpointing_kwargs={"use_reentrant": False}
+            )
         else:
             self.vlm.backbone.gradient_checkpointing_disable()
         self.world_model.gradient_checkpointing = enabled
@@ -80,7 +86,9 @@ class GWMVLA(nn.Module):
         hidden = self.vlm(self.processor.vlm_inputs(batch, self.device))  # [B, Q, H]
         batch_size, _, width = hidden.shape
         num_latent = cfg.horizon * cfg.queries_per_step
-        latent = hidden[:, :num_latent].reshape(batch_size, cfg.horizon, cfg.queries_per_step, width)  # [B,T,K,H]
+        latent = hidden[:, :num_latent].reshape(
+            batch_size, cfg.horizon, cfg.queries_per_step, width
+        )  # [B,T,K,H]
         cond = hidden[:, :num_latent] if cfg.conditioning == "direct" else hidden[:, num_latent:]  # [B, N, H]
         return latent, cond
 
@@ -93,7 +101,9 @@ class GWMVLA(nn.Module):
             return {k: torch.as_tensor(batch[f"wm.{k}"]).to(device) for k in WM_KEYS}
         if f"wm.{MIXED_ROLES[0]}.patch_tokens" not in batch:
             return None
-        per_role = {r: {k: torch.as_tensor(batch[f"wm.{r}.{k}"]).to(device) for k in WM_KEYS} for r in MIXED_ROLES}
+        per_role = {
+            r: {k: torch.as_tensor(batch[f"wm.{r}.{k}"]).to(device) for k in WM_KEYS} for r in MIXED_ROLES
+        }
         batch_size = per_role["wrist"]["is_pad"].shape[0]
         use_wrist = torch.rand(batch_size, device=device) < self.cfg.mixed_wrist_prob  # [B]
         out = {}
@@ -122,8 +132,10 @@ class GWMVLA(nn.Module):
         state = self.processor.state(batch, self.device)  # [B, Ds]
         actions, is_pad = self.processor.actions(batch, self.device)  # [B, T, Da], [B, T]
         if actions.shape[1:] != (cfg.horizon, cfg.action_dim):
-            raise ValueError(f"batch['action'] has shape {tuple(actions.shape)}; model expects [B, {cfg.horizon}, "
-                             f"{cfg.action_dim}]")
+            raise ValueError(
+                f"batch['action'] has shape {tuple(actions.shape)}; model expects [B, {cfg.horizon}, "
+                f"{cfg.action_dim}]"
+            )
         loss_action = self.action_head.loss(actions, is_pad, cond, state)
         loss = loss_action
         metrics = {"loss_action": loss_action.detach()}
@@ -159,3 +171,21 @@ class GWMVLA(nn.Module):
             self._generator = None
         else:
             self._generator = torch.Generator(device=self.device).manual_seed(seed)
+
+
+def load_policy(policy_dir: str | Path, device: str | torch.device = "cpu") -> GWMVLA:
+    """An exported policy dir (model.safetensors, config.json {"model": ...}, stats.json) in eval mode.
+
+    The weights load strictly: every key and shape must match the config.
+    """
+    policy_dir = Path(policy_dir)
+    for name in POLICY_FILES:
+        if not (policy_dir / name).is_file():
+            raise FileNotFoundError(f"{policy_dir}: no {name} (not an exported policy dir)")
+    config = json.loads((policy_dir / "config.json").read_text())
+    if "model" not in config:
+        raise KeyError(f"{policy_dir / 'config.json'}: no 'model' entry (keys: {sorted(config)})")
+    cfg = config_from_dict(GWMVLAConfig, config["model"])
+    model = GWMVLA(cfg, json.loads((policy_dir / "stats.json").read_text()))
+    load_model(model, str(policy_dir / "model.safetensors"), strict=True)
+    return model.to(device).eval()

@@ -48,11 +48,15 @@ class Normalizer(nn.Module):
             names = ("mean", "std") if self.mode == "mean_std" else ("q01", "q99")
             for name in names:
                 if name not in entry:
-                    raise KeyError(f"dataset stats[{feature!r}] has no {name!r} (needed by mode {self.mode!r})")
+                    raise KeyError(
+                        f"dataset stats[{feature!r}] has no {name!r} (needed by mode {self.mode!r})"
+                    )
             a, b = (torch.as_tensor(np.asarray(entry[n], dtype=np.float64)).float() for n in names)
             dim = getattr(self, f"{key}_offset").shape[0]
             if a.shape != (dim,) or b.shape != (dim,):
-                raise ValueError(f"dataset stats[{feature!r}][{names}] have shape {tuple(a.shape)}, model expects ({dim},)")
+                raise ValueError(
+                    f"dataset stats[{feature!r}][{names}] have shape {tuple(a.shape)}, model expects ({dim},)"
+                )
             if self.mode == "mean_std":
                 offset, scale = a, b.clamp(min=EPS)
             else:
@@ -63,7 +67,9 @@ class Normalizer(nn.Module):
 
     def _check(self) -> None:
         if not bool(self.loaded):
-            raise RuntimeError("Normalizer has no dataset statistics: pass stats to GWMVLA or load a checkpoint")
+            raise RuntimeError(
+                "Normalizer has no dataset statistics: pass stats to GWMVLA or load a checkpoint"
+            )
 
     def normalize_state(self, state: torch.Tensor) -> torch.Tensor:
         self._check()
@@ -81,7 +87,9 @@ class Normalizer(nn.Module):
 class GWMProcessor:
     """Batch/observation -> model inputs; one instance per model, used by forward and predict."""
 
-    def __init__(self, builder: VLMInputBuilder, normalizer: Normalizer, views: tuple[str, ...] | None) -> None:
+    def __init__(
+        self, builder: VLMInputBuilder, normalizer: Normalizer, views: tuple[str, ...] | None
+    ) -> None:
         self.builder = builder
         self.normalizer = normalizer
         self.views = views
@@ -127,7 +135,9 @@ class GWMProcessor:
                 if value.dim() == expected:
                     value = value[None]
                 elif value.dim() != expected + 1 or value.shape[0] != 1:
-                    raise ValueError(f"observation[{key!r}] has shape {tuple(value.shape)}; expected one sample")
+                    raise ValueError(
+                        f"observation[{key!r}] has shape {tuple(value.shape)}; expected one sample"
+                    )
                 out[key] = value
         task = observation.get("task")
         if task is None:

@@ -1,6 +1,6 @@
 """Parameter counts per module of a named model config, built on the meta device (no memory, no weights).
 
-    python -m model.summary paper
+python -m model.summary paper
 """
 
 from __future__ import annotations
@@ -47,8 +47,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     model = build_on_meta(args.config)
     cfg = model.cfg
-    print(f"config {args.config}: T={cfg.horizon} K={cfg.queries_per_step} conditioning={cfg.conditioning} "
-          f"P={cfg.world_model.num_patches} D={cfg.world_model.token_dim} dtype={cfg.dtype}")
+    print(
+        f"config {args.config}: T={cfg.horizon} K={cfg.queries_per_step} conditioning={cfg.conditioning} "
+        f"P={cfg.world_model.num_patches} D={cfg.world_model.token_dim} dtype={cfg.dtype}"
+    )
     for key, count in parameter_counts(model).items():
         print(f"{key:<22}{count:>16,}  ({count / 1e9:.3f} B)")
 

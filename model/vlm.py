@@ -40,7 +40,9 @@ def preprocess_image(image: torch.Tensor | np.ndarray, size: int) -> torch.Tenso
     """uint8 [..., H, W, 3] -> uint8 [..., 3, size, size] (bilinear, antialiased; aspect not preserved)."""
     image = torch.as_tensor(image)
     if image.dtype != torch.uint8 or image.shape[-1] != 3:
-        raise ValueError(f"preprocess_image: expected uint8 [..., H, W, 3], got {image.dtype} {tuple(image.shape)}")
+        raise ValueError(
+            f"preprocess_image: expected uint8 [..., H, W, 3], got {image.dtype} {tuple(image.shape)}"
+        )
     *lead, height, width, _ = image.shape
     chw = image.reshape(-1, height, width, 3).permute(0, 3, 1, 2).float()  # [N, 3, H, W]
     if (height, width) != (size, size):
@@ -70,49 +72,56 @@ def load_processing(cfg: VLMConfig):
 def token_ids(tokenizer) -> dict[str, int]:
     """Ids of the multimodal special tokens; raises if the tokenizer lacks one."""
     ids = {}
-    for name, token in (("image", IMAGE_TOKEN), ("video", VIDEO_TOKEN), ("start", VISION_START), ("end", VISION_END)):
+    for name, token in (
+        ("image", IMAGE_TOKEN),
+        ("video", VIDEO_TOKEN),
+        ("start", VISION_START),
+        ("end", VISION_END),
+    ):
         index = tokenizer.convert_tokens_to_ids(token)
         if index is None or index == tokenizer.unk_token_id:
             raise ValueError(f"tokenizer {type(tokenizer).__name__} has no special token {token!r}")
         ids[name] = int(index)
     if tokenizer.pad_token_id is None:
-        raise ValueError(f"tokenizer {type(tokenizer).__name__} has no pad token (used as the query placeholder)")
+        raise ValueError(
+            f"tokenizer {type(tokenizer).__name__} has no pad token (used as the query placeholder)"
+        )
     ids["pad"] = int(tokenizer.pad_token_id)
     return ids
 
 
 def qwen3vl_config(cfg: VLMConfig, ids: dict[str, int]) -> Qwen3VLConfig:
     """A transformers Qwen3VLConfig for random init from the VLMConfig sizes."""
-    text = dict(
-        vocab_size=cfg.vocab_size,
-        hidden_size=cfg.text_hidden_size,
-        intermediate_size=cfg.text_intermediate_size,
-        num_hidden_layers=cfg.text_layers,
-        num_attention_heads=cfg.text_heads,
-        num_key_value_heads=cfg.text_kv_heads,
-        head_dim=cfg.text_head_dim,
-        max_position_embeddings=262144,
-        rope_parameters=dict(
-            rope_type="default",
-            rope_theta=cfg.rope_theta,
-            mrope_section=list(cfg.mrope_section),
-            mrope_interleaved=True,
-        ),
-        tie_word_embeddings=True,
-        pad_token_id=ids["pad"],
-    )
-    vision = dict(
-        depth=cfg.vision_depth,
-        hidden_size=cfg.vision_hidden_size,
-        intermediate_size=cfg.vision_intermediate_size,
-        num_heads=cfg.vision_heads,
-        out_hidden_size=cfg.text_hidden_size,
-        patch_size=cfg.vision_patch_size,
-        spatial_merge_size=cfg.vision_merge_size,
-        temporal_patch_size=2,
-        num_position_embeddings=cfg.vision_num_position_embeddings,
-        deepstack_visual_indexes=list(cfg.deepstack_indexes),
-    )
+    text = {
+        "vocab_size": cfg.vocab_size,
+        "hidden_size": cfg.text_hidden_size,
+        "intermediate_size": cfg.text_intermediate_size,
+        "num_hidden_layers": cfg.text_layers,
+        "num_attention_heads": cfg.text_heads,
+        "num_key_value_heads": cfg.text_kv_heads,
+        "head_dim": cfg.text_head_dim,
+        "max_position_embeddings": 262144,
+        "rope_parameters": {
+            "rope_type": "default",
+            "rope_theta": cfg.rope_theta,
+            "mrope_section": list(cfg.mrope_section),
+            "mrope_interleaved": True,
+        },
+        "tie_word_embeddings": True,
+        "pad_token_id": ids["pad"],
+    }
+    vision = {
+        "depth": cfg.vision_depth,
+        "hidden_size": cfg.vision_hidden_size,
+        "intermediate_size": cfg.vision_intermediate_size,
+        "num_heads": cfg.vision_heads,
+        "out_hidden_size": cfg.text_hidden_size,
+        "patch_size": cfg.vision_patch_size,
+        "spatial_merge_size": cfg.vision_merge_size,
+        "temporal_patch_size": 2,
+        "num_position_embeddings": cfg.vision_num_position_embeddings,
+        "deepstack_visual_indexes": list(cfg.deepstack_indexes),
+    }
     return Qwen3VLConfig(
         text_config=text,
         vision_config=vision,
@@ -165,7 +174,9 @@ class VLMInputBuilder:
         images = torch.stack([preprocess_image(v, self.image_size) for v in views], 1)  # [B, V, 3, S, S]
         flat = list(images.flatten(0, 1))  # B*V tensors [3, S, S], sample-major then view
         pixels = self.image_processor(images=flat, do_resize=False, return_tensors="pt")
-        rows = [self.tokenizer(self.prompt(t, num_views), add_special_tokens=False)["input_ids"] for t in tasks]
+        rows = [
+            self.tokenizer(self.prompt(t, num_views), add_special_tokens=False)["input_ids"] for t in tasks
+        ]
         rows = [r + [self.ids["pad"]] * self.num_queries for r in rows]  # query placeholders at the end
         length = max(len(r) for r in rows)
         input_ids = torch.full((batch_size, length), self.ids["pad"], dtype=torch.long)  # [B, L]
@@ -219,7 +230,9 @@ class LatentActionVLM(nn.Module):
         image_embeds = torch.cat(vision.pooler_output, 0).to(embeds.dtype)  # [N_img, H]
         image_mask = input_ids == self.image_token_id  # [B, L]
         if int(image_mask.sum()) != image_embeds.shape[0]:
-            raise ValueError(f"{int(image_mask.sum())} image tokens in the prompt, {image_embeds.shape[0]} features")
+            raise ValueError(
+                f"{int(image_mask.sum())} image tokens in the prompt, {image_embeds.shape[0]} features"
+            )
         embeds = embeds.masked_scatter(image_mask[..., None], image_embeds)  # [B, L, H]
         queries = self.queries.to(embeds.dtype)[None].expand(batch_size, -1, -1)  # [B, Q, H]
         embeds = torch.cat([embeds[:, : length - self.num_queries], queries], 1)  # [B, L, H]

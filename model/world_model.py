@@ -42,18 +42,24 @@ def time_causal_mask(num_steps: int, tokens_per_step: int, device=None) -> torch
     return step[:, None] >= step[None, :]  # [L, L]
 
 
-def time_causal_block_mask(num_steps: int, tokens_per_step: int, device) -> BlockMask:
-    """The same mask as `time_causal_mask` as a FlexAttention BlockMask (shared over batch and heads)."""
-    length = num_steps * tokens_per_step
+def time_causal_mask_mod(tokens_per_step: int):
+    """FlexAttention mask_mod of the time-causal mask: query step >= key step."""
 
     def mask_mod(batch, head, q_idx, kv_idx):
         return q_idx // tokens_per_step >= kv_idx // tokens_per_step
 
+    return mask_mod
+
+
+def time_causal_block_mask(num_steps: int, tokens_per_step: int, device) -> BlockMask:
+    """The same mask as `time_causal_mask` as a FlexAttention BlockMask (shared over batch and heads)."""
+    length = num_steps * tokens_per_step
+    mask_mod = time_causal_mask_mod(tokens_per_step)
     return create_block_mask(mask_mod, B=None, H=None, Q_LEN=length, KV_LEN=length, device=device)
 
 
 def _flex(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, block_mask) -> torch.Tensor:
-    """FlexAttention, compiled on CUDA (fused kernel); eager (unfused reference) elsewhere."""
+    """FlexAttention, compiled on CUDA (fused kernel); eager elsewhere (unfused, and forward-only on CPU)."""
     global _compiled_flex
     if q.is_cuda:
         if _compiled_flex is None:
@@ -91,7 +97,9 @@ class Block(nn.Module):
         self.norm1 = nn.LayerNorm(width)
         self.attn = Attention(width, heads)
         self.norm2 = nn.LayerNorm(width)
-        self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, width))
+        self.mlp = nn.Sequential(
+            nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, width)
+        )
 
     def forward(self, x: torch.Tensor, mask) -> torch.Tensor:
         x = x + self.attn(self.norm1(x), mask)  # [B, L, d]
@@ -120,7 +128,7 @@ class LatentWorldModel(nn.Module):
         self._mask_cache: dict = {}
 
     def backend(self, device: torch.device) -> str:
-        """"flex" or "sdpa" for tensors on `device`."""
+        """ "flex" or "sdpa" for tensors on `device`."""
         if self.cfg.attention == "auto":
             return "flex" if HAS_FLEX and device.type == "cuda" else "sdpa"
         if self.cfg.attention == "flex" and not HAS_FLEX:
@@ -141,8 +149,12 @@ class LatentWorldModel(nn.Module):
     def forward(self, actions: torch.Tensor, registers: torch.Tensor, patches: torch.Tensor) -> torch.Tensor:
         """actions [B, T, K, H], registers [B, T, 17, D], patches [B, T, P, D] -> p_hat [B, T, P, D]."""
         batch, steps, num_queries, _ = actions.shape
-        _, _, num_patches, token_dim = patches.shape
-        if steps > self.horizon or num_queries != self.queries_per_step or num_patches != self.cfg.num_patches:
+        _, _, num_patches, _token_dim = patches.shape
+        if (
+            steps > self.horizon
+            or num_queries != self.queries_per_step
+            or num_patches != self.cfg.num_patches
+        ):
             raise ValueError(
                 f"world model built for T<={self.horizon}, K={self.queries_per_step}, P={self.cfg.num_patches}; "
                 f"got actions {tuple(actions.shape)}, patches {tuple(patches.shape)}"

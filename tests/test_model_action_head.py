@@ -89,7 +89,9 @@ def test_euler_reproduces_exact_solution_of_analytic_field():
     assert visited == pytest.approx([k / 10 for k in range(10)])  # gamma runs from 0 (noise) upwards
     # a constant (linear-in-gamma path) field: x(1) = x0 + c
     c = torch.randn(B, T, DA, generator=g)
-    torch.testing.assert_close(euler_integrate(lambda x, gm: c, x0, num_steps=3), x0 + c, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(
+        euler_integrate(lambda x, gm: c, x0, num_steps=3), x0 + c, atol=1e-6, rtol=1e-6
+    )
 
 
 def test_sampler_integrates_from_noise_to_data():
@@ -123,12 +125,19 @@ def test_bimodal_actions_sampled_in_both_modes_after_training():
     for _ in range(100):
         sign = torch.randint(0, 2, (batch, 1, 1), generator=g).float() * 2 - 1
         actions = sign.expand(batch, 2, 1)
-        loss = head.loss(actions, torch.zeros(batch, 2, dtype=torch.bool), cond.expand(batch, -1, -1),
-                         torch.zeros(batch, DS), generator=g)
+        loss = head.loss(
+            actions,
+            torch.zeros(batch, 2, dtype=torch.bool),
+            cond.expand(batch, -1, -1),
+            torch.zeros(batch, DS),
+            generator=g,
+        )
         opt.zero_grad()
         loss.backward()
         opt.step()
-    samples = head.sample(cond.expand(256, -1, -1), torch.zeros(256, DS), generator=torch.Generator().manual_seed(1))
+    samples = head.sample(
+        cond.expand(256, -1, -1), torch.zeros(256, DS), generator=torch.Generator().manual_seed(1)
+    )
     first = samples[:, 0, 0]
     positive = (first > 0).float().mean().item()
     assert 0.2 < positive < 0.8, positive

@@ -19,10 +19,18 @@ P, D = CFG.world_model.num_patches, CFG.world_model.token_dim
 STATE_MEAN, STATE_STD = np.linspace(-1, 1, DS), np.linspace(0.5, 2, DS)
 ACTION_MEAN, ACTION_STD = np.linspace(-3, 3, DA), np.linspace(0.1, 4, DA)
 STATS = {
-    "observation.state": {"mean": STATE_MEAN.tolist(), "std": STATE_STD.tolist(),
-                          "q01": (STATE_MEAN - 2).tolist(), "q99": (STATE_MEAN + 2).tolist()},
-    "action": {"mean": ACTION_MEAN.tolist(), "std": ACTION_STD.tolist(),
-               "q01": (ACTION_MEAN - ACTION_STD).tolist(), "q99": (ACTION_MEAN + 3 * ACTION_STD).tolist()},
+    "observation.state": {
+        "mean": STATE_MEAN.tolist(),
+        "std": STATE_STD.tolist(),
+        "q01": (STATE_MEAN - 2).tolist(),
+        "q99": (STATE_MEAN + 2).tolist(),
+    },
+    "action": {
+        "mean": ACTION_MEAN.tolist(),
+        "std": ACTION_STD.tolist(),
+        "q01": (ACTION_MEAN - ACTION_STD).tolist(),
+        "q99": (ACTION_MEAN + 3 * ACTION_STD).tolist(),
+    },
 }
 
 
@@ -30,9 +38,14 @@ def make_batch(batch: int = 2, seed: int = 0, cache: bool = True, prefix: str = 
     g = torch.Generator().manual_seed(seed)
     out = {
         "observation.images.wrist": torch.randint(0, 256, (batch, 48, 64, 3), dtype=torch.uint8, generator=g),
-        "observation.images.agentview": torch.randint(0, 256, (batch, 48, 64, 3), dtype=torch.uint8, generator=g),
-        "observation.state": torch.randn(batch, DS, generator=g) * torch.tensor(STATE_STD) + torch.tensor(STATE_MEAN),
-        "action": (torch.randn(batch, T, DA, generator=g) * torch.tensor(ACTION_STD) + torch.tensor(ACTION_MEAN)),
+        "observation.images.agentview": torch.randint(
+            0, 256, (batch, 48, 64, 3), dtype=torch.uint8, generator=g
+        ),
+        "observation.state": torch.randn(batch, DS, generator=g) * torch.tensor(STATE_STD)
+        + torch.tensor(STATE_MEAN),
+        "action": (
+            torch.randn(batch, T, DA, generator=g) * torch.tensor(ACTION_STD) + torch.tensor(ACTION_MEAN)
+        ),
         "action_is_pad": torch.zeros(batch, T, dtype=torch.bool),
         "task": [f"pick up object {i}" for i in range(batch)],
     }
@@ -64,7 +77,8 @@ def test_tiny_forward_backward_is_fast_and_loss_decreases():
         opt.step()
         losses.append(loss.item())
         assert loss.item() == pytest.approx(
-            (metrics["loss_action"] + CFG.wm_loss_weight * metrics["loss_wm"]).item(), rel=1e-5)
+            (metrics["loss_action"] + CFG.wm_loss_weight * metrics["loss_wm"]).item(), rel=1e-5
+        )
     assert min(times[1:]) < 1.0, times
     assert losses[-1] < 0.8 * losses[0], losses
 
@@ -77,8 +91,11 @@ def test_both_losses_reach_queries_and_vlm_and_lambda_zero_freezes_world_model()
     actions, is_pad = model.processor.actions(batch, model.device)
     loss_action = model.action_head.loss(actions, is_pad, cond, state)
     loss_wm = model.world_model_loss(latent, model.world_model_targets(batch))
-    shared = [model.vlm.queries, model.vlm.backbone.language_model.layers[0].mlp.down_proj.weight,
-              model.vlm.backbone.visual.blocks[0].attn.qkv.weight]
+    shared = [
+        model.vlm.queries,
+        model.vlm.backbone.language_model.layers[0].mlp.down_proj.weight,
+        model.vlm.backbone.visual.blocks[0].attn.qkv.weight,
+    ]
     for loss in (loss_action, loss_wm):
         grads = torch.autograd.grad(loss, shared, retain_graph=True)
         assert all(g.abs().sum() > 0 for g in grads)
@@ -128,7 +145,7 @@ def test_embodied_variant_conditions_the_head_on_extra_queries():
         latent, cond = model.encode(batch)
         hidden = model.vlm(model.processor.vlm_inputs(batch, model.device))
     assert latent.shape == (2, T, CFG.queries_per_step, model.vlm.hidden_size)
-    torch.testing.assert_close(cond, hidden[:, -CFG.num_embodied_queries:])
+    torch.testing.assert_close(cond, hidden[:, -CFG.num_embodied_queries :])
     torch.testing.assert_close(latent.flatten(1, 2), hidden[:, : T * CFG.queries_per_step])
 
 
@@ -144,7 +161,9 @@ def test_normalizer_matches_formulas_and_inverts(mode):
         q01, q99 = torch.tensor(a["q01"]), torch.tensor(a["q99"])
         expected = 2 * (x - q01) / (q99 - q01) - 1
     torch.testing.assert_close(norm.normalize_action(x), expected.float(), atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(norm.unnormalize_action(norm.normalize_action(x)), x.float(), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(
+        norm.unnormalize_action(norm.normalize_action(x)), x.float(), atol=1e-5, rtol=1e-5
+    )
     with pytest.raises(KeyError, match="observation.state"):
         Normalizer(DS, DA, mode).set_stats({"action": a})
     with pytest.raises(RuntimeError, match="statistics"):
@@ -190,3 +209,73 @@ def test_config_validation_names_the_field():
         dataclasses.replace(tiny_config(), target_view="left")
     with pytest.raises(KeyError, match="unknown model config"):
         get_config("huge")
+
+
+def test_gradient_checkpointing_recomputes_blocks_with_identical_gradients():
+    batch = make_batch()
+    results = {}
+    for enabled in (False, True):
+        model = make_model(gradient_checkpointing=enabled)
+        blocks = [
+            model.vlm.backbone.language_model.layers[0],
+            model.vlm.backbone.visual.blocks[0],
+            model.world_model.blocks[0],
+            model.action_head.blocks[0],
+        ]
+        calls = [0] * len(blocks)
+
+        def count(index: int, calls: list[int] = calls):
+            return lambda *_: calls.__setitem__(index, calls[index] + 1)
+
+        for i, block in enumerate(blocks):
+            block.register_forward_pre_hook(count(i))  # pre: recomputation may stop early
+        torch.manual_seed(1)
+        loss, _ = model(batch)
+        loss.backward()
+        grads = {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
+        results[enabled] = (calls, grads)
+    assert results[False][0] == [1, 1, 1, 1]
+    assert results[True][0] == [2, 2, 2, 2]  # recomputed in the backward pass
+    assert results[False][1].keys() == results[True][1].keys()
+    for name, grad in results[False][1].items():
+        torch.testing.assert_close(results[True][1][name], grad, msg=name)
+
+
+def test_bfloat16_parameters_with_float32_losses_and_statistics():
+    model = make_model(dtype="bfloat16")
+    assert model.vlm.queries.dtype == torch.bfloat16
+    assert model.world_model.out.weight.dtype == torch.bfloat16
+    assert model.normalizer.action_scale.dtype == torch.float32
+    torch.manual_seed(1)
+    loss, _ = model(make_batch())
+    assert loss.dtype == torch.float32 and torch.isfinite(loss)
+    loss.backward()
+    assert torch.isfinite(model.vlm.queries.grad.float()).all()
+
+
+def test_load_policy_reads_an_exported_policy_dir(tmp_path):
+    """The layout train.export writes: model.safetensors + config.json {"model": ...} + stats.json."""
+    import json
+
+    from safetensors.torch import save_model
+
+    from model.gwm_vla import load_policy
+
+    model = make_model(conditioning="embodied")
+    save_model(model, str(tmp_path / "model.safetensors"))
+    (tmp_path / "config.json").write_text(json.dumps({"model": dataclasses.asdict(model.cfg), "step": 3}))
+    (tmp_path / "stats.json").write_text(json.dumps(STATS))
+    policy = load_policy(tmp_path)
+    assert not policy.training and policy.cfg == model.cfg
+    observation = {
+        k: (v[0].numpy() if isinstance(v, torch.Tensor) else v[0]) for k, v in make_batch(1).items()
+    }
+    model.eval()
+    model.reset(seed=2)
+    policy.reset(seed=2)
+    np.testing.assert_array_equal(
+        policy.predict_action_chunk(observation), model.predict_action_chunk(observation)
+    )
+    (tmp_path / "stats.json").unlink()
+    with pytest.raises(FileNotFoundError, match="stats.json"):
+        load_policy(tmp_path)

@@ -74,7 +74,10 @@ def test_prompt_layout_token_types_and_mrope_positions(parts):
     assert (inputs.mm_token_type_ids[:, -Q:] == 0).all()  # queries are text-type tokens at the end
     assert inputs.attention_mask[1, 0] == 0 and inputs.attention_mask[:, -Q:].all()  # left padding
     positions, _ = vlm.backbone.get_rope_index(
-        inputs.input_ids, inputs.mm_token_type_ids, inputs.image_grid_thw, attention_mask=inputs.attention_mask
+        inputs.input_ids,
+        inputs.mm_token_type_ids,
+        inputs.image_grid_thw,
+        attention_mask=inputs.attention_mask,
     )  # [3, B, L]
     query_pos = positions[:, :, -Q:]
     assert (query_pos.diff(dim=-1) == 1).all()  # sequential text positions after the prompt

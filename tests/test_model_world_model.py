@@ -54,6 +54,7 @@ def test_flex_mask_mod_equals_boolean_mask():
 
 
 @pytest.mark.skipif(not HAS_FLEX, reason="this torch has no FlexAttention")
+@pytest.mark.filterwarnings("ignore:flex_attention called without torch.compile")
 def test_flex_and_sdpa_backends_agree():
     sdpa = make_model("sdpa")
     flex = make_model("flex")
@@ -107,8 +108,12 @@ def test_teacher_forcing_uses_ground_truth_inputs_only():
 
 
 def test_world_model_loss_matches_hand_computation_with_padding():
-    pred = torch.tensor([[[[1.0, 2.0]], [[0.0, 0.0]], [[5.0, 5.0]]], [[[1.0, 1.0]], [[2.0, 2.0]], [[3.0, 3.0]]]])
-    target = torch.tensor([[[[0.0, 0.0]], [[1.0, 3.0]], [[0.0, 0.0]]], [[[1.0, 1.0]], [[0.0, 0.0]], [[0.0, 9.0]]]])
+    pred = torch.tensor(
+        [[[[1.0, 2.0]], [[0.0, 0.0]], [[5.0, 5.0]]], [[[1.0, 1.0]], [[2.0, 2.0]], [[3.0, 3.0]]]]
+    )
+    target = torch.tensor(
+        [[[[0.0, 0.0]], [[1.0, 3.0]], [[0.0, 0.0]]], [[[1.0, 1.0]], [[0.0, 0.0]], [[0.0, 9.0]]]]
+    )
     # pred/target [B=2, T=3, P=1, D=2]; wm.is_pad [B, T+1]: sample 0 ends after frame 2 (step 2 invalid)
     is_pad = torch.tensor([[False, False, False, True], [False, False, False, False]])
     step_valid = valid_steps(is_pad)
@@ -148,7 +153,10 @@ def test_world_model_beats_copy_last_frame_on_toy_dynamics():
         opt.step()
     moves, registers, frames = rollout(256, torch.Generator().manual_seed(99))
     with torch.no_grad():
-        model_loss = world_model_loss(model(moves, registers, frames[:, :T]), frames[:, 1:], valid_steps(
-            torch.zeros(256, T + 1, dtype=torch.bool)))
+        model_loss = world_model_loss(
+            model(moves, registers, frames[:, :T]),
+            frames[:, 1:],
+            valid_steps(torch.zeros(256, T + 1, dtype=torch.bool)),
+        )
     copy_loss = world_model_loss(frames[:, :T], frames[:, 1:], torch.ones(256, T, dtype=torch.bool))
     assert model_loss < 0.5 * copy_loss, (model_loss.item(), copy_loss.item())

@@ -10,7 +10,12 @@ from model.vggt_omega.aggregator import Aggregator
 from model.vggt_omega.checkpoint import IGNORED_PREFIXES, load_aggregator
 from model.vggt_omega.config import AggregatorConfig, BackboneConfig
 from model.vggt_omega.encode import encode_timesteps
-from model.vggt_omega.preprocess import balanced_target_shape, preprocess_image, preprocess_views, preprocessed_shape
+from model.vggt_omega.preprocess import (
+    balanced_target_shape,
+    preprocess_image,
+    preprocess_views,
+    preprocessed_shape,
+)
 
 __all__ = [
     "IGNORED_PREFIXES",

@@ -31,7 +31,9 @@ class Aggregator(nn.Module):
         self.config = config
         dim = config.embed_dim
         self.patch_embed = DinoV3Backbone(config.backbone)
-        self.rope_embed = RopePositionEmbedding(dim // config.num_heads, config.rope_base, config.rope_normalize_coords)
+        self.rope_embed = RopePositionEmbedding(
+            dim // config.num_heads, config.rope_base, config.rope_normalize_coords
+        )
 
         def make_block() -> SelfAttentionBlock:
             return SelfAttentionBlock(
@@ -56,7 +58,9 @@ class Aggregator(nn.Module):
         device = self.camera_token.device if self.camera_token.device.type != "meta" else None
         for name, values in (("_image_mean", self.config.image_mean), ("_image_std", self.config.image_std)):
             self.register_buffer(
-                name, torch.tensor(values, dtype=torch.float32, device=device).view(1, 1, 3, 1, 1), persistent=False
+                name,
+                torch.tensor(values, dtype=torch.float32, device=device).view(1, 1, 3, 1, 1),
+                persistent=False,
             )
 
     def forward(self, images: Tensor, layers: Sequence[int] | None = None) -> list[Tensor | None]:

@@ -38,7 +38,9 @@ class DinoV3Backbone(nn.Module):
         if config.n_storage_tokens > 0:
             self.storage_tokens = nn.Parameter(torch.zeros(1, config.n_storage_tokens, dim))
         self.mask_token = nn.Parameter(torch.zeros(1, dim))
-        self.rope_embed = RopePositionEmbedding(dim // config.num_heads, config.rope_base, config.rope_normalize_coords)
+        self.rope_embed = RopePositionEmbedding(
+            dim // config.num_heads, config.rope_base, config.rope_normalize_coords
+        )
         self.blocks = nn.ModuleList(
             SelfAttentionBlock(
                 dim,

@@ -39,7 +39,9 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
     if path.suffix == ".safetensors":
         return load_file(str(path), device="cpu")
     if path.suffix not in (".pt", ".pth", ".bin"):
-        raise ValueError(f"{path}: unknown checkpoint suffix {path.suffix!r} (use .pt, .pth, .bin or .safetensors)")
+        raise ValueError(
+            f"{path}: unknown checkpoint suffix {path.suffix!r} (use .pt, .pth, .bin or .safetensors)"
+        )
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True, mmap=zipfile.is_zipfile(path))
     except pickle.UnpicklingError as error:
@@ -49,7 +51,7 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
             obj = obj[wrapper]
             break
     if not isinstance(obj, dict):
-        raise ValueError(f"{path}: expected a state dict, got {type(obj).__name__}")
+        raise TypeError(f"{path}: expected a state dict, got {type(obj).__name__}")
     not_tensors = [k for k, v in obj.items() if not isinstance(v, Tensor)]
     if not_tensors:
         raise ValueError(f"{path}: entries that are not tensors: {_listing(not_tensors)}")

@@ -59,7 +59,13 @@ class AggregatorConfig:
     num_heads: int = 16  # attention heads of every aggregator block
     mlp_ratio: float = 4.0  # MLP hidden width = int(embed_dim * mlp_ratio)
     num_register_tokens: int = 16  # register tokens per frame (after the single camera token)
-    register_attention_block_indices: tuple[int, ...] = (2, 6, 9, 14, 20)  # inter-frame blocks on S*17 tokens only
+    register_attention_block_indices: tuple[int, ...] = (
+        2,
+        6,
+        9,
+        14,
+        20,
+    )  # inter-frame blocks on S*17 tokens only
     cached_layer_indices: tuple[int, ...] = (4, 11, 17, 23)  # layers returned by default
     rope_base: float = 100.0  # RoPE period base of the frame blocks
     rope_normalize_coords: RopeNormalization = "max"  # patch coordinate normalisation of the RoPE
@@ -122,9 +128,15 @@ class AggregatorConfig:
                 raise ValueError(f"{name}.rope.dtype={rope.get('dtype')!r}: only float32 RoPE is implemented")
             for key in ("min_period", "max_period"):
                 if rope.get(key) is not None:
-                    raise ValueError(f"{name}.rope.{key}={rope[key]!r}: only base-parametrised RoPE is implemented")
-        if not agg.get("qk_norm", {}).get("enabled", True) or not agg.get("mask_k_bias", {}).get("enabled", True):
-            raise ValueError("aggregator.qk_norm / aggregator.mask_k_bias must be enabled (official Aggregator)")
+                    raise ValueError(
+                        f"{name}.rope.{key}={rope[key]!r}: only base-parametrised RoPE is implemented"
+                    )
+        if not agg.get("qk_norm", {}).get("enabled", True) or not agg.get("mask_k_bias", {}).get(
+            "enabled", True
+        ):
+            raise ValueError(
+                "aggregator.qk_norm / aggregator.mask_k_bias must be enabled (official Aggregator)"
+            )
         num_register_tokens = int(agg["num_register_tokens"])
         if agg.get("patch_token_start", 1 + num_register_tokens) != 1 + num_register_tokens:
             raise ValueError(
@@ -164,7 +176,7 @@ class AggregatorConfig:
 def _section(config: dict[str, Any], name: str) -> dict[str, Any]:
     section = config.get(name)
     if not isinstance(section, dict):
-        raise ValueError(f"fixture config has no '{name}' section (keys: {sorted(config)})")
+        raise TypeError(f"fixture config has no '{name}' section (keys: {sorted(config)})")
     return section
 
 

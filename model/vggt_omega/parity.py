@@ -34,7 +34,9 @@ class FixtureMismatch(ValueError):
     """The fixture cannot be compared with the model (missing file, layer or shape)."""
 
 
-def load_fixture(fixture_dir: str | Path, device: str = "cpu") -> tuple[Aggregator, Tensor, dict[str, Tensor]]:
+def load_fixture(
+    fixture_dir: str | Path, device: str = "cpu"
+) -> tuple[Aggregator, Tensor, dict[str, Tensor]]:
     """-> (strictly loaded model, images [B, S, 3, H, W], outputs dict) for a fixture folder."""
     root = Path(fixture_dir)
     for name in ("config.json", "weights.safetensors", "inputs.safetensors", "outputs.safetensors"):
@@ -54,7 +56,9 @@ def run_parity(fixture_dir: str | Path, device: str = "cpu") -> dict[int, float]
     model, images, outputs = load_fixture(fixture_dir, device)
     expected = {int(m.group(1)): t for k, t in outputs.items() if (m := _LAYER_KEY.fullmatch(k))}
     if not expected:
-        raise FixtureMismatch(f"{fixture_dir}: outputs.safetensors has no layer_<i> tensors ({sorted(outputs)})")
+        raise FixtureMismatch(
+            f"{fixture_dir}: outputs.safetensors has no layer_<i> tensors ({sorted(outputs)})"
+        )
     if "patch_start_idx" in outputs and int(outputs["patch_start_idx"]) != model.patch_token_start:
         raise FixtureMismatch(
             f"patch_start_idx {int(outputs['patch_start_idx'])} != model patch_token_start {model.patch_token_start}"
@@ -76,13 +80,15 @@ def run_parity(fixture_dir: str | Path, device: str = "cpu") -> dict[int, float]
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("fixture_dir", type=Path, help="folder with config.json, weights/inputs/outputs.safetensors")
+    parser.add_argument(
+        "fixture_dir", type=Path, help="folder with config.json, weights/inputs/outputs.safetensors"
+    )
     parser.add_argument("--tol", type=float, default=DEFAULT_TOL, help="max abs error allowed per layer")
     parser.add_argument("--device", default="cpu", help="torch device to run on")
     args = parser.parse_args(argv)
     try:
         errors = run_parity(args.fixture_dir, args.device)
-    except (FixtureMismatch, ValueError, FileNotFoundError) as error:
+    except (ValueError, TypeError, FileNotFoundError) as error:  # FixtureMismatch is a ValueError
         print(f"parity: cannot compare: {error}", file=sys.stderr)
         return 2
     failed = False

@@ -35,7 +35,9 @@ def aspect_crop_box(height: int, width: int) -> tuple[int, int, int, int]:
     return 0, 0, height, width
 
 
-def balanced_target_shape(height: int, width: int, image_resolution: int = 512, patch_size: int = 16) -> tuple[int, int]:
+def balanced_target_shape(
+    height: int, width: int, image_resolution: int = 512, patch_size: int = 16
+) -> tuple[int, int]:
     """Output (H, W) in pixels, multiples of `patch_size`, for an (already aspect-cropped) input size."""
     if image_resolution <= 0 or patch_size <= 0 or image_resolution % patch_size:
         raise ValueError(
@@ -50,7 +52,9 @@ def balanced_target_shape(height: int, width: int, image_resolution: int = 512, 
     return max(1, round(h_patches)) * patch_size, max(1, round(w_patches)) * patch_size
 
 
-def preprocessed_shape(height: int, width: int, image_resolution: int = 512, patch_size: int = 16) -> tuple[int, int]:
+def preprocessed_shape(
+    height: int, width: int, image_resolution: int = 512, patch_size: int = 16
+) -> tuple[int, int]:
     """Output (H, W) for a raw image of `height` x `width` (crop, then balanced resize)."""
     _, _, crop_h, crop_w = aspect_crop_box(height, width)
     return balanced_target_shape(crop_h, crop_w, image_resolution, patch_size)
@@ -63,12 +67,16 @@ def preprocess_image(image: np.ndarray, image_resolution: int = 512, patch_size:
     top, left, crop_h, crop_w = aspect_crop_box(image.shape[0], image.shape[1])
     cropped = image[top : top + crop_h, left : left + crop_w]  # [h0, w0, 3]
     target_h, target_w = balanced_target_shape(crop_h, crop_w, image_resolution, patch_size)
-    resized = Image.fromarray(np.ascontiguousarray(cropped)).resize((target_w, target_h), Image.Resampling.BICUBIC)
+    resized = Image.fromarray(np.ascontiguousarray(cropped)).resize(
+        (target_w, target_h), Image.Resampling.BICUBIC
+    )
     array = np.asarray(resized, dtype=np.float32) / 255.0  # [h, w, 3]
     return torch.from_numpy(array).permute(2, 0, 1).contiguous()  # [3, h, w]
 
 
-def preprocess_views(images: Sequence[np.ndarray], image_resolution: int = 512, patch_size: int = 16) -> Tensor:
+def preprocess_views(
+    images: Sequence[np.ndarray], image_resolution: int = 512, patch_size: int = 16
+) -> Tensor:
     """S uint8 [H, W, 3] views of one timestep -> float32 [S, 3, H', W'] (white-padded to a common size)."""
     if len(images) == 0:
         raise ValueError("preprocess_views needs at least one image")

@@ -32,7 +32,9 @@ class RopePositionEmbedding(nn.Module):
     def reset_periods(self) -> None:
         """Recompute the periods (checkpoints carry the same values)."""
         quarter = self.head_dim // 4
-        exponents = 2 * torch.arange(quarter, dtype=torch.float32, device=self.periods.device) / (self.head_dim // 2)
+        exponents = (
+            2 * torch.arange(quarter, dtype=torch.float32, device=self.periods.device) / (self.head_dim // 2)
+        )
         with torch.no_grad():
             self.periods.copy_(self.base**exponents)  # [d/4]
 
@@ -65,7 +67,9 @@ def apply_rope(q: Tensor, k: Tensor, rope: RopeSinCos) -> tuple[Tensor, Tensor]:
     num_tokens = q.shape[-2]
     prefix = num_tokens - sin.shape[-2]
     if prefix < 0:
-        raise ValueError(f"RoPE grid has {sin.shape[-2]} positions but the sequence has only {num_tokens} tokens")
+        raise ValueError(
+            f"RoPE grid has {sin.shape[-2]} positions but the sequence has only {num_tokens} tokens"
+        )
     rotated = []
     for x in (q, k):
         x32 = x.to(sin.dtype)  # [B, h, N, d] float32
