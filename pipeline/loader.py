@@ -33,7 +33,7 @@ class WindowDataset(Dataset):
         root: str | ShardedDataset,
         horizon: int = 8,
         views: list[str] | None = None,
-        cache: WindowCache | str | None = None,
+        cache: WindowCache | str | dict[str, WindowCache | str] | None = None,
         episodes: list[int] | None = None,
     ):
         if horizon < 1:
@@ -43,11 +43,10 @@ class WindowDataset(Dataset):
         self.views = list(views) if views is not None else self.data.view_names
         for v in self.views:
             self.data.spec.view(v)  # raises on an unknown view
-        if isinstance(cache, str):  # a cache id under DIR/caches/ or a cache directory
-            from pipeline.cache import TokenCache
-
-            cache = TokenCache(self.data, cache)
-        self.cache = cache
+        # One cache (keys wm.<name>) or several by role for the mixed target-view ablation
+        # ({"wrist": ..., "third_person": ...} -> keys wm.wrist.<name>, wm.third_person.<name>).
+        caches = cache if isinstance(cache, dict) else ({"": cache} if cache is not None else {})
+        self.caches = {role: self._open_cache(c) for role, c in caches.items()}
         self.episode_ids = np.arange(len(self.data.episodes)) if episodes is None else np.asarray(episodes)
         lengths = self.data.lengths[self.episode_ids]
         self.starts = np.concatenate([[0], np.cumsum(lengths)])  # window index -> (episode, t)
@@ -79,10 +78,19 @@ class WindowDataset(Dataset):
         item["task"] = ep["task"]
         item["episode_index"] = ep_idx
         item["frame_index"] = t
-        if self.cache is not None:
-            for key, value in self.cache.read_window(ep_idx, t, T).items():
+        for role, cache in self.caches.items():
+            for key, value in cache.read_window(ep_idx, t, T).items():
+                if role:
+                    key = key.replace("wm.", f"wm.{role}.", 1)
                 item[key] = value if isinstance(value, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(value))
         return item
+
+    def _open_cache(self, cache: WindowCache | str) -> WindowCache:
+        if isinstance(cache, str):  # a cache id under DIR/caches/ or a cache directory
+            from pipeline.cache import TokenCache
+
+            return TokenCache(self.data, cache)
+        return cache
 
 
 class WindowSampler(Sampler[int]):
