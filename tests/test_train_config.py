@@ -6,8 +6,8 @@ import sys
 
 import pytest
 import torch
-
 from test_train_support import REPO, StandIn
+
 from train.optim import build_scheduler, lr_factor, param_groups
 from train.overrides import ConfigError, apply_overrides, from_dict, to_dict
 from train.recipes import RECIPES, OptimConfig, TrainConfig, debug, get_recipe
@@ -79,12 +79,12 @@ def test_param_groups_per_module_lr_and_no_decay():
 def test_cli_print_config_and_unknown_field():
     script = str(REPO / "train" / "pretrain.py")
     out = subprocess.run([sys.executable, script, "--config", "ablation_spatial", "--data.batch_size=3",
-                          "--print-config"], capture_output=True, text=True, timeout=120)
+                          "--print-config"], check=False, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert '"batch_size": 3' in out.stdout and '"steps": 10000' in out.stdout
-    bad = subprocess.run([sys.executable, script, "--config=debug", "--optim.lr=1"], capture_output=True,
+    bad = subprocess.run([sys.executable, script, "--config=debug", "--optim.lr=1"], check=False, capture_output=True,
                          text=True, timeout=120)
     assert bad.returncode == 2 and "OptimConfig has no field 'lr'" in bad.stderr
     ft = subprocess.run([sys.executable, str(REPO / "train" / "finetune.py"), "--config=debug"],
-                        capture_output=True, text=True, timeout=120)
+                        check=False, capture_output=True, text=True, timeout=120)
     assert ft.returncode == 2 and "--checkpoint.init_from" in ft.stderr

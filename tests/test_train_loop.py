@@ -10,8 +10,8 @@ import time
 
 import pytest
 import torch
-
 from test_train_support import REPO, SyntheticCache, make_dataset, standin_config, standin_factory
+
 from train.checkpoint import CheckpointError, read_meta
 from train.data import DataError
 from train.metrics import read_metrics
@@ -50,7 +50,7 @@ def test_resume_gives_the_uninterrupted_loss_sequence(ds, tmp_path, with_cache):
     for a, b in zip(full["model"].state_dict().values(), second["model"].state_dict().values(), strict=True):
         assert torch.equal(a, b)
     records = read_metrics(tmp_path / "full")
-    assert ("loss_wm" in records[-1]) == with_cache
+    assert ("loss_wm" in [r for r in records if "loss" in r][-1]) == with_cache
     events = [r["message"] for r in records if r.get("event") == "info"]
     if with_cache:
         assert not any("world-model loss OFF" in e for e in events)
@@ -97,8 +97,8 @@ def test_nonfinite_step_is_skipped_and_repeated_ones_abort(ds, tmp_path):
 
 
 def test_sigterm_saves_and_resume_continues(ds, tmp_path):
-    steps = ["--steps=24", "--checkpoint.interval=100"]
-    spec = {"ds": str(ds), "runs": [{"out": str(tmp_path / "sig"), "overrides": steps, "sleep": 0.25}]}
+    steps = ["--steps=16", "--checkpoint.interval=100"]
+    spec = {"ds": str(ds), "runs": [{"out": str(tmp_path / "sig"), "overrides": steps, "sleep": 0.2}]}
     (tmp_path / "spec.json").write_text(json.dumps(spec))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, str(REPO / "tests" / "test_train_support.py"),
@@ -114,9 +114,9 @@ def test_sigterm_saves_and_resume_continues(ds, tmp_path):
     output, _ = proc.communicate(timeout=120)
     assert proc.returncode == 0, output
     meta = read_meta(tmp_path / "sig" / "checkpoints" / "step_{:08d}".format(len(losses(tmp_path / "sig"))))
-    assert meta["reason"] == "signal" and 2 <= meta["step"] < 24
+    assert meta["reason"] == "signal" and 2 <= meta["step"] < 16
     cfg = standin_config(ds, tmp_path / "sig", *steps)
-    assert run(cfg, standin_factory())["step"] == 24
+    assert run(cfg, standin_factory())["step"] == 16
     run(standin_config(ds, tmp_path / "ref", *steps), standin_factory())
     assert losses(tmp_path / "sig") == losses(tmp_path / "ref")
 

@@ -54,7 +54,7 @@ class StandIn(nn.Module):
                  sleep: float = 0.0):
         super().__init__()
         self.cfg, self.width = cfg, width
-        T, Da, Ds, D = cfg.horizon, cfg.action_dim, cfg.state_dim, cfg.world_model.token_dim
+        Da, Ds, D = cfg.action_dim, cfg.state_dim, cfg.world_model.token_dim
         self.vlm = nn.Linear(3 + Ds, width)
         self.vlm_tower = Tower(width, 2)
         self.action_head = Tower(width, 2)
@@ -68,7 +68,7 @@ class StandIn(nn.Module):
         if self.sleep:
             time.sleep(self.sleep)
         if self.record:
-            rank = int(os.environ.get("RANK", 0))
+            rank = int(os.environ.get("RANK", "0"))
             with open(f"{self.record}.rank{rank}", "a") as f:
                 pairs = zip(batch["episode_index"].tolist(), batch["frame_index"].tolist(), strict=True)
                 f.write(json.dumps([list(p) for p in pairs]) + "\n")
@@ -100,7 +100,8 @@ class SyntheticCache:
     """pipeline.loader.WindowCache over per-episode lengths: deterministic tokens of (episode, frame)."""
 
     def __init__(self, lengths, num_patches: int, dim: int, layer: int = 23):
-        self.episode_lengths = np.asarray(lengths)
+        self._lengths = np.asarray(lengths)
+        self.episode_lengths = self._lengths  # optional attribute of the protocol, checked when present
         self.num_patches, self.dim, self.layer = num_patches, dim, layer
 
     def tokens(self, ep: int, frame: int, n: int) -> np.ndarray:
@@ -108,7 +109,7 @@ class SyntheticCache:
         return np.sin(0.01 * grid + 0.7 * ep + 0.3 * frame).astype(np.float16)  # [n, D]
 
     def read_window(self, episode_index: int, frame_index: int, horizon: int) -> dict[str, np.ndarray]:
-        length = int(self.episode_lengths[episode_index])
+        length = int(self._lengths[episode_index])
         if frame_index >= length:
             raise IndexError(f"frame {frame_index} past episode {episode_index} (length {length})")
         frames = [min(frame_index + k, length - 1) for k in range(horizon + 1)]
@@ -122,6 +123,7 @@ class SyntheticCache:
 def make_dataset(root: Path, lengths=(9, 5, 7, 11)) -> Path:
     """Ingest a LIBERO-layout HDF5 fixture with `pipeline ingest libero` into root/ds."""
     from libero_fixtures import write_libero_file
+
     from pipeline.cli import main
 
     out = root / "ds"

@@ -1,0 +1,1 @@
+"""GWM-VLA training: recipes, distributed wrapping, optimisation, checkpoints, the loop, export."""

@@ -1,0 +1,187 @@
+"""Sharded checkpoints with torch.distributed.checkpoint (DCP).
+
+Layout of <out_dir>/checkpoints/:
+    step_00000010/         DCP files of {"model", "optim"} (any world size can load them: resharding)
+        meta.json          step, scheduler, sampler state, config, counters (rank 0)
+        rng/rank_<r>.safetensors   per-rank torch/numpy/python RNG states
+    latest                 text file naming the newest complete checkpoint (replaced atomically)
+A checkpoint is written to `step_X.tmp/` and renamed once every rank's files are complete, so an
+interrupted save never becomes `latest`. keep-last-k deletes older complete checkpoints.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.distributed.checkpoint as dcp
+from safetensors.torch import load_file, save_file
+from torch.distributed.checkpoint.state_dict import (
+    StateDictOptions,
+    get_model_state_dict,
+    get_optimizer_state_dict,
+    set_model_state_dict,
+    set_optimizer_state_dict,
+)
+
+LATEST = "latest"
+META = "meta.json"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, incomplete or from another config."""
+
+
+def step_name(step: int) -> str:
+    return f"step_{step:08d}"
+
+
+def rng_state() -> dict[str, torch.Tensor]:
+    """torch CPU (+ CUDA) / numpy / python RNG states as tensors."""
+    out = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        out["cuda"] = torch.cuda.get_rng_state()
+    _, keys, pos, has_gauss, gauss = np.random.get_state()
+    out["numpy"] = torch.from_numpy(np.concatenate([keys.astype(np.int64), [pos, has_gauss]]).astype(np.int64))
+    out["numpy_gauss"] = torch.tensor([gauss], dtype=torch.float64)
+    _, state, gauss_py = random.getstate()
+    out["python"] = torch.tensor(list(state), dtype=torch.int64)
+    out["python_gauss"] = torch.tensor([float("nan") if gauss_py is None else gauss_py], dtype=torch.float64)
+    return out
+
+
+def set_rng_state(s: dict[str, torch.Tensor]) -> None:
+    torch.set_rng_state(s["torch"])
+    if "cuda" in s and torch.cuda.is_available():
+        torch.cuda.set_rng_state(s["cuda"])
+    arr = s["numpy"].numpy()
+    np.random.set_state(("MT19937", arr[:624].astype(np.uint32), int(arr[624]), int(arr[625]),
+                         float(s["numpy_gauss"][0])))
+    gauss = float(s["python_gauss"][0])
+    random.setstate((3, tuple(int(v) for v in s["python"].tolist()), None if np.isnan(gauss) else gauss))
+
+
+def _rank() -> int:
+    return dist.get_rank() if dist.is_initialized() else 0
+
+
+def _barrier() -> None:
+    if dist.is_initialized():
+        dist.barrier()
+
+
+class Checkpointer:
+    """Save/load of training state under `root`; `async_save` overlaps writing with training."""
+
+    def __init__(self, root: str | Path, keep_last: int = 3, async_save: bool = False):
+        self.root = Path(root)
+        self.keep_last = keep_last
+        self.async_save = async_save
+        self._pending: tuple[Any, Path, Path] | None = None  # (future, tmp dir, final dir)
+        self._pg = None
+        if async_save and dist.is_initialized():
+            self._pg = dist.new_group(backend="gloo")  # background collectives off the training group
+
+    # ---- save ----
+    def save(self, step: int, model, optimizer, meta: dict[str, Any]) -> Path:
+        """Write step `step`; returns the final directory (complete once `wait()` returns for async saves)."""
+        self.wait()
+        final = self.root / step_name(step)
+        tmp = final.with_name(final.name + ".tmp")
+        if _rank() == 0:
+            shutil.rmtree(tmp, ignore_errors=True)
+            (tmp / "rng").mkdir(parents=True)
+        _barrier()
+        save_file(rng_state(), str(tmp / "rng" / f"rank_{_rank()}.safetensors"))
+        if _rank() == 0:
+            (tmp / META).write_text(json.dumps({**meta, "step": step}, indent=1, sort_keys=True))
+        state = {"model": get_model_state_dict(model), "optim": get_optimizer_state_dict(model, optimizer)}
+        if self.async_save:
+            future = dcp.async_save(state, checkpoint_id=str(tmp), process_group=self._pg)
+            self._pending = (future, tmp, final)
+        else:
+            dcp.save(state, checkpoint_id=str(tmp))
+            self._finalize(tmp, final)
+        return final
+
+    def wait(self) -> None:
+        """Block until a pending async save is complete and published."""
+        if self._pending is None:
+            return
+        future, tmp, final = self._pending
+        self._pending = None
+        future.result()
+        self._finalize(tmp, final)
+
+    def _finalize(self, tmp: Path, final: Path) -> None:
+        _barrier()  # every rank's shard and RNG file is on disk
+        if _rank() == 0:
+            shutil.rmtree(final, ignore_errors=True)
+            os.replace(tmp, final)
+            pointer = self.root / (LATEST + ".tmp")
+            pointer.write_text(final.name + "\n")
+            os.replace(pointer, self.root / LATEST)
+            self._prune()
+        _barrier()
+
+    def _prune(self) -> None:
+        if self.keep_last <= 0:
+            return
+        done = sorted(p for p in self.root.glob("step_*") if p.is_dir() and not p.name.endswith(".tmp"))
+        for old in done[: -self.keep_last]:
+            shutil.rmtree(old, ignore_errors=True)
+
+    # ---- load ----
+    def latest(self) -> Path | None:
+        pointer = self.root / LATEST
+        if not pointer.exists():
+            return None
+        path = self.root / pointer.read_text().strip()
+        if not (path / META).exists():
+            raise CheckpointError(f"{pointer} names {path.name}, which is missing or incomplete")
+        return path
+
+
+def read_meta(path: Path) -> dict[str, Any]:
+    meta_path = Path(path) / META
+    if not meta_path.exists():
+        raise CheckpointError(f"{path}: not a training checkpoint (no {META})")
+    return json.loads(meta_path.read_text())
+
+
+def load_training_state(path: Path, model, optimizer) -> dict[str, Any]:
+    """Load model + optimizer (resharded to this world size) and this rank's RNG; returns meta.json."""
+    meta = read_meta(path)
+    state = {"model": get_model_state_dict(model), "optim": get_optimizer_state_dict(model, optimizer)}
+    dcp.load(state, checkpoint_id=str(path))
+    set_model_state_dict(model, state["model"])
+    set_optimizer_state_dict(model, optimizer, state["optim"])
+    rng_file = Path(path) / "rng" / f"rank_{_rank()}.safetensors"
+    if rng_file.exists():
+        set_rng_state(load_file(str(rng_file)))
+        meta["rng_restored"] = True
+    else:  # a rank that did not exist in the saved run (world size grew): the caller reseeds
+        meta["rng_restored"] = False
+    return meta
+
+
+def load_model_weights(path: Path, model) -> None:
+    """Model weights only (fine-tuning start) from a training checkpoint dir or an exported policy dir."""
+    path = Path(path)
+    if (path / "model.safetensors").is_file():
+        from safetensors.torch import load_model
+
+        load_model(model, str(path / "model.safetensors"), strict=True)
+        return
+    if not (path / ".metadata").is_file():
+        raise CheckpointError(f"{path}: neither a DCP checkpoint (.metadata) nor an export (model.safetensors)")
+    state = {"model": get_model_state_dict(model)}
+    dcp.load(state, checkpoint_id=str(path))
+    set_model_state_dict(model, state["model"], options=StateDictOptions(strict=True))

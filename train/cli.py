@@ -1,0 +1,54 @@
+"""Command line shared by train/pretrain.py and train/finetune.py:
+
+    [torchrun --nproc_per_node=N] train/pretrain.py --config <recipe> [--section.field=value ...]
+    ... --print-config    prints the resolved config as JSON and exits
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from train.overrides import ConfigError, apply_overrides, to_dict
+from train.recipes import RECIPES, TrainConfig, get_recipe
+
+
+def parse_config(argv: list[str], default_recipe: str) -> tuple[TrainConfig, bool]:
+    """(resolved config, print-only flag) from `--config NAME` + overrides."""
+    argv = list(argv)
+    name, print_only = default_recipe, False
+    if "--print-config" in argv:
+        argv.remove("--print-config")
+        print_only = True
+    for i, item in enumerate(argv):
+        if item == "--config" or item.startswith("--config="):
+            name = item.partition("=")[2] if "=" in item else (argv[i + 1] if i + 1 < len(argv) else "")
+            del argv[i : i + (1 if "=" in item else 2)]
+            break
+    if name not in RECIPES:
+        raise ConfigError(f"--config {name!r}: unknown recipe; known: {', '.join(sorted(RECIPES))}")
+    return apply_overrides(get_recipe(name), argv), print_only
+
+
+def main(argv: list[str] | None, default_recipe: str, require_init: bool = False) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        cfg, print_only = parse_config(argv, default_recipe)
+        if require_init and cfg.checkpoint.init_from is None and cfg.checkpoint.resume in ("none", "auto"):
+            raise ConfigError("fine-tuning needs --checkpoint.init_from=<pretrain checkpoint dir>")
+    except (ConfigError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if print_only:
+        print(json.dumps(to_dict(cfg), indent=1))
+        return 0
+    from train.checkpoint import CheckpointError
+    from train.data import DataError
+    from train.trainer import NonFiniteLossError, run
+
+    try:
+        result = run(cfg)
+    except (DataError, CheckpointError, NonFiniteLossError) as e:
+        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    return 0 if result["stopped"] in ("done", "max_steps_per_run", "signal") else 1

@@ -1,0 +1,160 @@
+"""Training data: window datasets (+ VGGT caches) of one or more dataset dirs, a weighted mixture sampler
+with the WindowSampler's resumable state, and checks that fail before any step on bad input."""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import ConcatDataset, DataLoader
+
+from pipeline.loader import WindowCache, WindowDataset, WindowSampler
+from pipeline.schema import FormatError
+from train.recipes import DataConfig
+
+PROBE_EPISODES = 8  # episodes whose last window is read to check a cache against the dataset
+
+
+class DataError(ValueError):
+    """The dataset or cache is missing or does not fit the dataset/model."""
+
+
+class MixtureSampler(WindowSampler):
+    """WindowSampler over concatenated datasets whose epoch order draws windows by dataset weight.
+
+    Per epoch (seed, epoch) fix one global order of `num_samples` indices: the dataset of each position is
+    drawn with the weights, and within a dataset windows follow its own shuffled order (cycling if drawn
+    more often than it has windows). Rank slicing, `advance`, state and resharding are the base class's.
+    """
+
+    def __init__(self, sizes: list[int], weights: list[float], **kwargs):
+        super().__init__(int(sum(sizes)), **kwargs)
+        self.sizes = list(sizes)
+        self.weights = np.asarray(weights, dtype=np.float64) / float(np.sum(weights))
+
+    def _order(self) -> np.ndarray:
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        which = torch.multinomial(torch.as_tensor(self.weights), self.num_samples, True, generator=g).numpy()
+        offsets = np.concatenate([[0], np.cumsum(self.sizes)])
+        perm = np.empty(self.num_samples, dtype=np.int64)
+        for d, size in enumerate(self.sizes):
+            slots = np.flatnonzero(which == d)
+            local = torch.randperm(size, generator=g).numpy() if self.shuffle else np.arange(size)
+            perm[slots] = offsets[d] + local[np.arange(len(slots)) % size]
+        perm = perm[self.offset :]
+        if self.drop_last:
+            perm = perm[: len(perm) - len(perm) % self.world_size]
+        return perm[self.rank :: self.world_size]
+
+
+@dataclass
+class TrainData:
+    dataset: torch.utils.data.Dataset
+    sampler: WindowSampler
+    stats: dict[str, Any]  # normalisation statistics (of the first root)
+    has_cache: bool
+    state_dim: int
+    action_dim: int
+    views: list[str]
+
+
+def open_cache_dir(path: str) -> WindowCache:
+    """A cache directory through `pipeline.cache.open_cache(path)` (the cache-vggt stage's reader)."""
+    if not Path(path).exists():
+        raise DataError(f"data.caches: cache directory {path} does not exist")
+    try:
+        opener = importlib.import_module("pipeline.cache").open_cache
+    except (ImportError, AttributeError) as e:
+        raise DataError(f"data.caches: cannot open {path}: pipeline.cache.open_cache is not available ({e}); "
+                        "pass cache objects to train.trainer.run(caches=...) instead") from e
+    return opener(path)
+
+
+def check_cache(cache: WindowCache, ds: WindowDataset, model_cfg, where: str) -> None:
+    """Counts, shapes and encoder of a cache against the dataset and the model config."""
+    lengths = ds.data.lengths
+    for attr in ("episode_lengths", "lengths"):
+        if hasattr(cache, attr):
+            theirs = np.asarray(getattr(cache, attr))
+            if theirs.shape != lengths.shape or (theirs != lengths).any():
+                raise DataError(f"{where}: cache has {len(theirs)} episodes / {int(theirs.sum())} frames, dataset "
+                                f"{ds.data.root} has {len(lengths)} / {int(lengths.sum())}")
+    layer = getattr(cache, "layer", None)
+    if layer is not None and int(layer) != model_cfg.vggt_layer:
+        raise DataError(f"{where}: cache is of VGGT layer {layer}, model.vggt_layer={model_cfg.vggt_layer}")
+    T, wm = ds.horizon, model_cfg.world_model
+    probe = np.unique(np.linspace(0, len(lengths) - 1, min(PROBE_EPISODES, len(lengths))).round().astype(int))
+    for ep in probe.tolist():
+        t = int(lengths[ep]) - 1
+        try:
+            out = cache.read_window(ep, t, T)
+        except (IndexError, KeyError, ValueError) as e:
+            raise DataError(f"{where}: cache cannot read episode {ep} frame {t} of {ds.data.root} ({e})") from e
+        expected = {"wm.patch_tokens": (T + 1, wm.num_patches, wm.token_dim),
+                    "wm.register_tokens": (T, wm.num_registers, wm.token_dim), "wm.is_pad": (T + 1,)}
+        for key, shape in expected.items():
+            if key not in out:
+                raise DataError(f"{where}: cache window has no {key!r} (keys: {sorted(out)})")
+            if tuple(out[key].shape) != shape:
+                raise DataError(f"{where}: {key} of episode {ep} has shape {tuple(out[key].shape)}, model expects "
+                                f"{shape} (world_model.num_patches/token_dim, horizon)")
+        pad = np.asarray(out["wm.is_pad"]).astype(bool)
+        if pad[0] or not pad[1:].all():
+            raise DataError(f"{where}: wm.is_pad of the last frame of episode {ep} (length {lengths[ep]}) is "
+                            f"{pad.astype(int).tolist()}; expected [0, 1, ...]: cache frame counts differ")
+
+
+def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
+               caches: list[WindowCache] | None = None) -> TrainData:
+    """Datasets, caches and sampler of a run; raises DataError naming the bad root/cache."""
+    if not cfg.roots:
+        raise DataError("data.roots is empty: pass --data.roots=<dataset dir>[,<dir>...]")
+    if caches is None:
+        caches = [open_cache_dir(p) for p in cfg.caches] if cfg.caches else []
+    if caches and len(caches) != len(cfg.roots):
+        raise DataError(f"{len(caches)} caches for {len(cfg.roots)} data.roots")
+    if cfg.require_cache and not caches:
+        raise DataError("data.require_cache=true but no VGGT cache is attached (data.caches is empty)")
+    datasets = []
+    for i, root in enumerate(cfg.roots):
+        if "://" not in root and not Path(root).is_dir():
+            raise DataError(f"data.roots[{i}]: dataset directory {root} does not exist")
+        try:
+            ds = WindowDataset(root, horizon=model_cfg.horizon, views=list(model_cfg.views) if model_cfg.views
+                               else None, cache=caches[i] if caches else None)
+        except (FormatError, FileNotFoundError, KeyError) as e:
+            raise DataError(f"data.roots[{i}]: {root} is not a readable dataset directory ({e})") from e
+        if caches:
+            check_cache(caches[i], ds, model_cfg, f"data.caches[{i}] (for {root})")
+        datasets.append(ds)
+    first = datasets[0]
+    for i, ds in enumerate(datasets[1:], 1):
+        if ds.views != first.views or ds.data.spec.state_names != first.data.spec.state_names:
+            raise DataError(f"data.roots[{i}] ({ds.data.root}) has views {ds.views} / state "
+                            f"{len(ds.data.spec.state_names)}-d; data.roots[0] has {first.views} / "
+                            f"{len(first.data.spec.state_names)}-d")
+    spec = first.data.spec
+    state_dim, action_dim = len(spec.state_names), len(spec.action_names)
+    if (state_dim, action_dim) != (model_cfg.state_dim, model_cfg.action_dim):
+        raise DataError(f"data.roots[0] ({first.data.root}) has state {state_dim}-d / action {action_dim}-d, "
+                        f"model.state_dim={model_cfg.state_dim} / model.action_dim={model_cfg.action_dim}")
+    sizes = [len(ds) for ds in datasets]
+    kw = {"seed": cfg.seed, "rank": rank, "world_size": world_size, "drop_last": True}
+    if len(datasets) == 1:
+        sampler: WindowSampler = WindowSampler(sizes[0], **kw)
+        dataset: torch.utils.data.Dataset = first
+    else:
+        sampler = MixtureSampler(sizes, list(cfg.weights) or [float(s) for s in sizes], **kw)
+        dataset = ConcatDataset(datasets)
+    return TrainData(dataset, sampler, first.data.stats, bool(caches), state_dim, action_dim, first.views)
+
+
+def make_loader(data: TrainData, cfg: DataConfig, generator: torch.Generator | None = None) -> DataLoader:
+    """A fresh DataLoader over the sampler's current position (call again after set_epoch/load_state)."""
+    extra = {"prefetch_factor": cfg.prefetch_factor} if cfg.num_workers > 0 else {}
+    return DataLoader(data.dataset, batch_size=cfg.batch_size, sampler=data.sampler, num_workers=cfg.num_workers,
+                      drop_last=True, generator=generator, **extra)

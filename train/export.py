@@ -1,0 +1,86 @@
+"""Export a training checkpoint as a consolidated policy directory that sim_eval and deployment load:
+
+    policy/model.safetensors   every weight in full (no shards), incl. the normaliser's buffers
+    policy/config.json         {"model": GWMVLAConfig fields, "source": checkpoint, "step": ...}
+    policy/stats.json          the dataset statistics the normaliser was built from
+
+    python -m train.export outputs/debug/checkpoints/latest --out outputs/debug/policy
+Runs in one process (DCP reshards the saved shards into full tensors); `load_policy(dir)` reads it back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from safetensors.torch import load_model, save_model
+from torch import nn
+
+from model.configs import GWMVLAConfig
+from train.checkpoint import Checkpointer, CheckpointError, load_model_weights, read_meta
+from train.overrides import from_dict
+from train.trainer import ModelFactory, gwm_vla_factory
+
+WEIGHTS, CONFIG, STATS = "model.safetensors", "config.json", "stats.json"
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A step dir, a checkpoints/ dir (its `latest`), or `.../checkpoints/latest`."""
+    path = Path(path)
+    if path.name == "latest" and path.is_file():
+        path = path.parent
+    if (path / "latest").is_file():
+        found = Checkpointer(path).latest()
+        if found is None:
+            raise CheckpointError(f"{path}: no complete checkpoint")
+        return found
+    read_meta(path)
+    return path
+
+
+def export_policy(checkpoint: str | Path, out_dir: str | Path, model_factory: ModelFactory | None = None) -> Path:
+    """Write model.safetensors + config.json + stats.json of `checkpoint` into `out_dir`."""
+    ckpt = resolve_checkpoint(checkpoint)
+    meta = read_meta(ckpt)
+    model_cfg = from_dict(GWMVLAConfig, meta["config"]["model"])
+    model = (model_factory or gwm_vla_factory)(model_cfg, meta["stats"])
+    load_model_weights(ckpt, model)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    save_model(model, str(out / WEIGHTS))
+    (out / CONFIG).write_text(json.dumps({"model": meta["config"]["model"], "source": str(ckpt),
+                                          "step": meta["step"], "recipe": meta["config"]["name"]}, indent=1))
+    (out / STATS).write_text(json.dumps(meta["stats"], indent=1))
+    return out
+
+
+def load_policy(policy_dir: str | Path, model_factory: ModelFactory | None = None) -> nn.Module:
+    """The exported policy in eval mode (strict load: every key and shape must match the config)."""
+    policy_dir = Path(policy_dir)
+    for name in (WEIGHTS, CONFIG, STATS):
+        if not (policy_dir / name).is_file():
+            raise FileNotFoundError(f"{policy_dir}: no {name} (not an exported policy dir)")
+    cfg = from_dict(GWMVLAConfig, json.loads((policy_dir / CONFIG).read_text())["model"])
+    model = (model_factory or gwm_vla_factory)(cfg, json.loads((policy_dir / STATS).read_text()))
+    load_model(model, str(policy_dir / WEIGHTS), strict=True)
+    return model.eval()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="export a training checkpoint as a safetensors policy")
+    parser.add_argument("checkpoint", help="step dir, checkpoints/ dir or checkpoints/latest")
+    parser.add_argument("--out", required=True, help="output policy directory")
+    args = parser.parse_args(argv)
+    try:
+        out = export_policy(args.checkpoint, args.out)
+    except (CheckpointError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(f"wrote {out}/{WEIGHTS}, {CONFIG}, {STATS}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

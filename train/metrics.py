@@ -1,0 +1,97 @@
+"""Rank-0 metric sinks: <out_dir>/metrics.jsonl (always), TensorBoard (if installed), wandb offline (opt-in),
+and a tqdm progress bar with ETA."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import resource
+from pathlib import Path
+from typing import Any
+
+import torch
+
+METRICS_FILE = "metrics.jsonl"
+
+
+def peak_memory_mib(device: torch.device) -> float:
+    """Peak allocated CUDA memory, or the process's peak resident set size on CPU, in MiB."""
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # ru_maxrss is KiB on Linux
+
+
+def read_metrics(out_dir: str | Path) -> list[dict[str, Any]]:
+    """Records of metrics.jsonl; a resumed run's records follow the interrupted run's."""
+    path = Path(out_dir) / METRICS_FILE
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+class MetricsLogger:
+    """Writes metric records on rank 0; a no-op on other ranks."""
+
+    def __init__(self, out_dir: str | Path, enabled: bool, total_steps: int, start_step: int,
+                 tensorboard: bool = True, wandb: bool = False, progress: bool = True, run_name: str = "run"):
+        self.enabled = enabled
+        self.out_dir = Path(out_dir)
+        self._file = self._tb = self._wandb = self._bar = None
+        self.backends = ["jsonl"]
+        if not enabled:
+            return
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.out_dir / METRICS_FILE, "a")  # noqa: SIM115 (closed in close())
+        if tensorboard and importlib.util.find_spec("tensorboard") is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.out_dir / "tensorboard"))
+            self.backends.append("tensorboard")
+        if wandb and importlib.util.find_spec("wandb") is not None:
+            import wandb as wb
+
+            os.environ.setdefault("WANDB_MODE", "offline")
+            self._wandb = wb.init(project="gwm-vla", name=run_name, dir=str(self.out_dir), resume="allow")
+            self.backends.append("wandb")
+        if progress:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total_steps, initial=start_step, desc=run_name, unit="step", dynamic_ncols=True)
+
+    def event(self, step: int, kind: str, message: str) -> None:
+        """A non-metric line (world-model loss off, skipped step, checkpoint, preemption)."""
+        if not self.enabled:
+            return
+        line = f"[step {step}] {kind}: {message}"
+        if self._bar is not None:
+            self._bar.write(line)
+        else:
+            print(line, flush=True)
+        self._file.write(json.dumps({"step": step, "event": kind, "message": message}) + "\n")
+        self._file.flush()
+
+    def log(self, step: int, values: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        self._file.write(json.dumps({"step": step, **values}) + "\n")
+        self._file.flush()
+        if self._tb is not None:
+            for key, value in values.items():
+                self._tb.add_scalar(key, value, step)
+        if self._wandb is not None:
+            self._wandb.log(values, step=step)
+        if self._bar is not None:
+            self._bar.set_postfix({k: f"{values[k]:.4g}" for k in ("loss", "lr") if k in values})
+
+    def advance(self, n: int = 1) -> None:
+        if self._bar is not None:
+            self._bar.update(n)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+        if self._tb is not None:
+            self._tb.close()
+        if self._wandb is not None:
+            self._wandb.finish()
+        if self._file is not None:
+            self._file.close()
