@@ -69,9 +69,10 @@ class WindowDataset(Dataset):
         is_pad = steps >= length
         chunk = action[np.minimum(steps, length - 1)]  # [T, Da]
         ep = self.data.episodes[ep_idx]
-        item: dict[str, Any] = {
-            f"observation.images.{v}": torch.from_numpy(self.data.frame(ep_idx, v, t).copy()) for v in self.views
-        }
+        item: dict[str, Any] = {}
+        for v in self.views:
+            img = self.data.frame(ep_idx, v, t)  # [H, W, 3] uint8, freshly decoded (raw frames: read-only view)
+            item[f"observation.images.{v}"] = torch.from_numpy(img if img.flags.writeable else img.copy())
         item["observation.state"] = torch.from_numpy(state[t].copy())
         item["action"] = torch.from_numpy(chunk.copy())
         item["action_is_pad"] = torch.from_numpy(is_pad)

@@ -56,7 +56,7 @@ def decode_image(data: bytes, encoding: str, height: int, width: int) -> np.ndar
         raise ValueError("not a decodable JPEG")
     if img.shape[:2] != (height, width):
         raise ValueError(f"JPEG is {img.shape[1]}x{img.shape[0]}, expected {width}x{height}")
-    return np.ascontiguousarray(img[:, :, ::-1])
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=img)  # in place: no strided copy
 
 
 class ShardWriter:
