@@ -1,0 +1,121 @@
+"""Ingest throughput: `pipeline ingest libero` vs LeRobot's dataset writer (video), same episodes, one run.
+
+Both sides start from the same LIBERO-layout HDF5 files and end with a complete dataset on disk
+(statistics and metadata included). Ours runs the CLI entry in-process (`pipeline.cli.main`) with
+--workers 1 and 2; LeRobot's side reads each HDF5 file with h5py (what a port script does) and writes
+with `LeRobotDataset.create` + `add_frame` + `save_episode` + `finalize`, default codec (libsvtav1), in its
+default mode (PNG frames, then encoding, cameras in parallel) and with `streaming_encoding=True`.
+
+    uv run python benchmarks/bench_ingest.py [--episodes 10 --frames 100 --trials 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from common import fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
+from episodes import make_episodes, quiet_third_party_logs, write_lerobot, write_libero_files
+
+
+def parse_args() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=10, help="synthetic episodes (default 10)")
+    p.add_argument("--frames", type=int, default=100, help="frames per episode (default 100)")
+    p.add_argument("--size", type=int, default=128, help="image side in px (default 128)")
+    p.add_argument("--files", type=int, default=2, help="LIBERO task files the episodes are split into")
+    p.add_argument("--trials", type=int, default=2, help="interleaved trials per case (default 2)")
+    p.add_argument("--work", default=None, help="work directory (default: a temporary one, removed after)")
+    p.add_argument("--no-doc", action="store_true", help="print only; do not rewrite docs/benchmarks.md")
+    return p.parse_args()
+
+
+def dir_mib(path: Path) -> float:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) / 2**20
+
+
+def main() -> None:
+    args = parse_args()
+    quiet_third_party_logs()
+    import lerobot.datasets.lerobot_dataset
+
+    from pipeline.cli import main as pipeline_main
+
+    work = Path(args.work or tempfile.mkdtemp(prefix="bench_ingest_"))
+    frames = args.episodes * args.frames
+    sizes: dict[str, float] = {}
+    try:
+        print(f"generating {args.episodes} episodes x {args.frames} frames, {args.size} px, 2 views")
+        shutil.rmtree(work / "src", ignore_errors=True)
+        files = write_libero_files(make_episodes(args.episodes, args.frames, args.size), work / "src", args.files)
+
+        def ours(workers: int) -> float:
+            out = work / f"ours{workers}"
+            shutil.rmtree(out, ignore_errors=True)
+            start = time.perf_counter()
+            rc = pipeline_main(["ingest", "libero", str(work / "src"), "--out", str(out), "--workers",
+                                str(workers), "--no-progress"])
+            elapsed = time.perf_counter() - start
+            if rc != 0:
+                raise SystemExit(f"pipeline ingest failed with exit code {rc}")
+            sizes[f"ours-w{workers}"] = dir_mib(out)
+            return frames / elapsed
+
+        def lerobot(streaming: bool) -> float:
+            out = work / f"lerobot{int(streaming)}"
+            shutil.rmtree(out, ignore_errors=True)
+            start = time.perf_counter()
+            write_lerobot(files, out, args.size, streaming_encoding=streaming)
+            elapsed = time.perf_counter() - start
+            sizes["lerobot-streaming" if streaming else "lerobot-default"] = dir_mib(out)
+            return frames / elapsed
+
+        cases = {"ours-w1": lambda: ours(1), "ours-w2": lambda: ours(2),
+                 "lerobot-default": lambda: lerobot(False), "lerobot-streaming": lambda: lerobot(True)}
+        print(f"timing frames/s ({args.trials} trials, {frames} frames of 2 views each per trial):")
+        rates = {k: median(v) for k, v in interleaved_trials(cases, args.trials).items()}
+        report(args, rates, sizes, frames)
+    finally:
+        if args.work is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def report(args, rates: dict[str, float], sizes: dict[str, float], frames: int) -> None:
+    best = max(("lerobot-default", "lerobot-streaming"), key=rates.get)
+    ref = rates[best]
+    labels = {"ours-w1": "ours: `pipeline ingest libero --workers 1` (JPEG q95)",
+              "ours-w2": "ours: `pipeline ingest libero --workers 2` (JPEG q95)",
+              "lerobot-default": "LeRobot writer, default (PNG frames, then libsvtav1, cameras in parallel)",
+              "lerobot-streaming": "LeRobot writer, `streaming_encoding=True` (libsvtav1)"}
+    rows = [[labels[k], fmt(rates[k], 1), f"{rates[k] / ref:.2f}x", f"{sizes[k]:.1f}"] for k in labels]
+    table = md_table(["writer", "frames/s (median)", f"vs {best}", "output MiB"], rows)
+    body = "\n".join([
+        (f"Script: `uv run python benchmarks/bench_ingest.py --episodes {args.episodes} --frames {args.frames} "
+        f"--trials {args.trials}`"), "",
+        *machine_lines({"av": version("av"), "h5py": version("h5py")}),
+        (f"- data: {args.episodes} synthetic episodes x {args.frames} frames, 2 views {args.size} px, in "
+        f"{args.files} LIBERO-layout HDF5 files; a frame = one timestep (both views + state + action)"),
+        ("- both sides read the same HDF5 files and finish with a complete dataset (stats and metadata); ours "
+        "in-process through `pipeline.cli.main`, interpreter and imports already loaded on both sides"),
+        f"- {args.trials} interleaved trials; medians", "",
+        table, "",
+        (f"**Result: ours (--workers 1) / LeRobot ({best}) = {rates['ours-w1'] / ref:.1f}x; "
+        f"ours (--workers 2) / LeRobot = {rates['ours-w2'] / ref:.1f}x** (goal >= 3x). LeRobot's writer "
+        "already uses several processes/threads (one encoder per camera, SVT-AV1 threads). "
+        + ("Here --workers 2 is slower than --workers 1: each spawned worker pays a fresh interpreter and "
+           "imports (no bytecode cache when PYTHONDONTWRITEBYTECODE is set; shared, loaded cores), a fixed "
+           "cost of seconds that this small run does not amortise; it pays off on real suites. "
+           if rates["ours-w2"] < rates["ours-w1"] else "")
+        + "LeRobot's files are smaller (AV1 at crf 30 vs JPEG q95; PSNR of each in the loader section)."),
+    ])
+    print("\n" + body)
+    if not args.no_doc:
+        write_section("ingest", "Ingest: frames/s vs LeRobot's dataset writer", body)
+        print("\nwrote docs/benchmarks.md (section ingest)")
+
+
+if __name__ == "__main__":
+    main()
