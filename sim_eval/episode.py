@@ -32,8 +32,11 @@ class EpisodeTrace:
     """What an episode leaves behind besides its outcome (for --record and --video)."""
 
     states: list[np.ndarray] = field(default_factory=list)  # flattened MuJoCo state before each action
-    actions: list[np.ndarray] = field(default_factory=list)  # [7] every executed action, settle steps included
+    actions: list[np.ndarray] = field(
+        default_factory=list
+    )  # [7] every executed action, settle steps included
     frames: list[np.ndarray] = field(default_factory=list)  # policy agentview images [H, W, 3]
+    model_xml: str = ""  # the MuJoCo model XML of the episode (raw demos' `model_file`)
 
 
 class LiberoEpisode:
@@ -52,6 +55,7 @@ class LiberoEpisode:
         self.keep_frames = False
         self.steps = 0
         self.env_seconds = 0.0
+        self.last_raw: dict[str, np.ndarray] = {}
 
     def reset(self, trial: int, condition: Condition, keep_frames: bool = False) -> dict[str, Any]:
         """Start trial `trial` (init state `trial % N`) under `condition`; returns the first policy obs."""
@@ -64,6 +68,8 @@ class LiberoEpisode:
         self.env.reset()
         self.env.set_init_state(self.init_states[trial % n_init])
         inner = self.env.env  # the robosuite env
+        if self.record:
+            self.trace.model_xml = inner.sim.model.get_xml()
         self.perturber.apply_sim(inner, AGENTVIEW)
         inner._update_observables(force=True)
         self.goal = [list(g) for g in inner.parsed_problem["goal_state"]]
@@ -85,6 +91,7 @@ class LiberoEpisode:
         return out
 
     def _policy_obs(self, raw: dict[str, np.ndarray]) -> dict[str, Any]:
+        self.last_raw = raw  # the robosuite observation the policy obs was made from
         obs = to_policy_obs(raw, self.instruction, self.goal)
         assert self.perturber is not None
         for key in IMAGE_KEYS.values():
@@ -101,6 +108,11 @@ class LiberoEpisode:
             raise ValueError(f"action must be finite with shape ({ACTION_DIM},), got {action.shape}")
         raw, _, done, _ = self._step_raw(action)
         self.steps += 1
+        if done and self.record:
+            # raw demos pair states[k] with actions[k]; close the demo with the successful state and a hold
+            # action (no motion, same gripper) so that its last state satisfies the goal, as LIBERO's demos do
+            self.trace.states.append(self.env.get_sim_state().copy())
+            self.trace.actions.append(np.array([0, 0, 0, 0, 0, 0, action[-1]], dtype=np.float64))
         return self._policy_obs(raw), bool(done)
 
     @property

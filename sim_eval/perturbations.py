@@ -21,8 +21,15 @@ import numpy as np
 
 # perturbation name -> LIBERO-Plus dimension (column of the report table)
 DIMENSIONS = {
-    "camera": "Camera", "robot": "Robot", "language": "Language", "light": "Light",
-    "background": "Background", "noise": "Noise", "gaussian": "Noise", "blur": "Noise", "fog": "Noise",
+    "camera": "Camera",
+    "robot": "Robot",
+    "language": "Language",
+    "light": "Light",
+    "background": "Background",
+    "noise": "Noise",
+    "gaussian": "Noise",
+    "blur": "Noise",
+    "fog": "Noise",
     "layout": "Layout",
 }
 TABLE_COLUMNS = ("Camera", "Robot", "Language", "Light", "Background", "Noise", "Layout")
@@ -45,9 +52,17 @@ FOG_COLOUR = (200.0, 200.0, 205.0)
 BACKGROUND_MATERIALS = ("floorplane", "walls_mat", "table_mat", "table_legs")
 
 SYNONYMS = (
-    (r"\bpick up\b", "grab"), (r"\bpick\b", "take"), (r"\bplace\b", "put"), (r"\bput\b", "set"),
-    (r"\bturn on\b", "switch on"), (r"\bturn off\b", "switch off"), (r"\bopen\b", "pull open"),
-    (r"\bclose\b", "shut"), (r"\bpush\b", "shove"), (r"\bon\b", "onto"), (r"\bin\b", "into"),
+    (r"\bpick up\b", "grab"),
+    (r"\bpick\b", "take"),
+    (r"\bplace\b", "put"),
+    (r"\bput\b", "set"),
+    (r"\bturn on\b", "switch on"),
+    (r"\bturn off\b", "switch off"),
+    (r"\bopen\b", "pull open"),
+    (r"\bclose\b", "shut"),
+    (r"\bpush\b", "shove"),
+    (r"\bon\b", "onto"),
+    (r"\bin\b", "into"),
 )
 TEMPLATES = ("please {x}", "can you {x}?", "{x}, thanks", "your task: {x}", "now {x}")
 PREFIXES = ("robot, ", "hey robot, ", "carefully ", "as soon as you can, ")
@@ -163,7 +178,9 @@ def perturb_camera(model, data, cam_name: str, severity: float, rng: np.random.G
     elev = np.arcsin(offset[2] / radius) + np.deg2rad(CAMERA_ELEVATION_DEG * severity * rng.choice([-1, 1]))
     elev = float(np.clip(elev, np.deg2rad(5), np.deg2rad(85)))
     radius *= 1.0 + CAMERA_DISTANCE_FRAC * severity * rng.choice([-1, 1])
-    new_pos = target + radius * np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
+    new_pos = target + radius * np.array(
+        [np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)]
+    )
     new_quat = _look_at_quat(new_pos, target)
     # camera pose is stored relative to its parent body
     body = model.cam_bodyid[cam]
@@ -211,7 +228,9 @@ def perturb_background(model, severity: float, rng: np.random.Generator) -> dict
             model.mat_texid[mat] = -1
         changed.append(name)
     if not changed:
-        raise ValueError(f"background perturbation: none of the materials {BACKGROUND_MATERIALS} is in the model")
+        raise ValueError(
+            f"background perturbation: none of the materials {BACKGROUND_MATERIALS} is in the model"
+        )
     return {"background_materials": changed}
 
 
@@ -279,7 +298,9 @@ def load_paraphrases(path: str | Path) -> dict[str, list[str]]:
     return {k.strip().lower(): [str(x) for x in v] for k, v in data.items()}
 
 
-def paraphrase(text: str, severity: float, rng: np.random.Generator, user: dict[str, list[str]] | None = None) -> str:
+def paraphrase(
+    text: str, severity: float, rng: np.random.Generator, user: dict[str, list[str]] | None = None
+) -> str:
     """Level 1: synonyms; 2: + a template; 3+: + a prefix. A user paraphrase of the instruction wins."""
     if severity <= 0:
         return text
@@ -337,7 +358,11 @@ class EpisodePerturber:
             kind = p.name if p.name != "noise" else NOISE_KINDS[self.trial % len(NOISE_KINDS)]
             self.applied["noise_kind"] = kind
             if kind == "gaussian":
-                img = gaussian_noise(img, p.severity, self.condition.rng(self.seed, self.task_id, self.trial * 100_003 + step, kind))
+                img = gaussian_noise(
+                    img,
+                    p.severity,
+                    self.condition.rng(self.seed, self.task_id, self.trial * 100_003 + step, kind),
+                )
             elif kind == "blur":
                 img = blur(img, p.severity)
             else:

@@ -17,7 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from sim_eval.libero_env import ACTION_DIM, SETTLE_ACTION, STATE_KEY
+from sim_eval.libero_env import ACTION_DIM, SETTLE_ACTION
 
 
 class Policy(Protocol):
@@ -147,11 +147,15 @@ class CheckpointPolicy:
     def __init__(self, inner: Any, source: str):
         for attr in ("predict_action_chunk", "reset"):
             if not callable(getattr(inner, attr, None)):
-                raise PolicyLoadError(f"{source}: loaded object {type(inner).__name__} has no callable {attr}()")
+                raise PolicyLoadError(
+                    f"{source}: loaded object {type(inner).__name__} has no callable {attr}()"
+                )
         self.inner, self.source = inner, source
 
     def predict_action_chunk(self, observation: dict[str, Any]) -> np.ndarray:
-        public = {k: v for k, v in observation.items() if k != "privileged"}  # a learned policy sees no sim state
+        public = {
+            k: v for k, v in observation.items() if k != "privileged"
+        }  # a learned policy sees no sim state
         return np.asarray(self.inner.predict_action_chunk(public), dtype=np.float32)
 
     def reset(self) -> None:
@@ -193,7 +197,9 @@ def load_checkpoint(path_text: str) -> Any:
     try:
         return loader(path)
     except Exception as e:  # the model package raises its own types for bad files; name the checkpoint
-        raise PolicyLoadError(f"--policy checkpoint:{path_text}: failed to load ({type(e).__name__}: {e})") from e
+        raise PolicyLoadError(
+            f"--policy checkpoint:{path_text}: failed to load ({type(e).__name__}: {e})"
+        ) from e
 
 
 def load_python_factory(spec: str) -> Callable[[], Any]:
@@ -235,7 +241,9 @@ def make_policy_factory(spec: str, seed: int = 7) -> PolicySpec:
     if spec.startswith("python:"):
         factory = load_python_factory(spec.split(":", 1)[1])
         return PolicySpec(spec, lambda slot: CheckpointPolicy(factory(), spec))
-    raise PolicyLoadError(f"--policy {spec!r}: choose checkpoint:PATH, scripted, noop, random or python:MODULE:ATTR")
+    raise PolicyLoadError(
+        f"--policy {spec!r}: choose checkpoint:PATH, scripted, noop, random or python:MODULE:ATTR"
+    )
 
 
 def validate_chunk(chunk: Any) -> tuple[np.ndarray | None, str | None]:
@@ -251,7 +259,3 @@ def validate_chunk(chunk: Any) -> tuple[np.ndarray | None, str | None]:
     if not np.all(np.isfinite(arr)):
         return None, "policy output contains NaN or inf"
     return arr, None
-
-
-def state_of(observation: dict[str, Any]) -> np.ndarray:
-    return np.asarray(observation[STATE_KEY], dtype=np.float32)  # [8]

@@ -11,8 +11,18 @@ from sim_eval.report import markdown, read_results, summarize, write_reports
 
 
 def _rec(task, trial, cond, success, dim=None, err=None):
-    return {"suite": "libero_spatial", "task_id": task, "task": f"task_{task}", "trial": trial, "condition": cond,
-            "dimension": dim, "success": success, "steps": 10, "env_seconds": 0.5, "error": err}
+    return {
+        "suite": "libero_spatial",
+        "task_id": task,
+        "task": f"task_{task}",
+        "trial": trial,
+        "condition": cond,
+        "dimension": dim,
+        "success": success,
+        "steps": 10,
+        "env_seconds": 0.5,
+        "error": err,
+    }
 
 
 def test_tables_from_known_results(tmp_path):
@@ -21,9 +31,12 @@ def test_tables_from_known_results(tmp_path):
         *[_rec(0, i, "none", s) for i, s in enumerate([True, True, True, False])],
         *[_rec(1, i, "none", s) for i, s in enumerate([True, False])],
         # camera: severity 1 and 2 pooled -> 1/4 ; noise 2/2 ; light 0/2
-        _rec(0, 0, "camera=1", True, "Camera"), _rec(0, 1, "camera=1", False, "Camera"),
-        _rec(0, 0, "camera=2", False, "Camera"), _rec(0, 1, "camera=2", False, "Camera"),
-        _rec(0, 0, "fog=1", True, "Noise"), _rec(0, 1, "gaussian=3", True, "Noise"),
+        _rec(0, 0, "camera=1", True, "Camera"),
+        _rec(0, 1, "camera=1", False, "Camera"),
+        _rec(0, 0, "camera=2", False, "Camera"),
+        _rec(0, 1, "camera=2", False, "Camera"),
+        _rec(0, 0, "fog=1", True, "Noise"),
+        _rec(0, 1, "gaussian=3", True, "Noise"),
         _rec(0, 0, "light=1", False, "Light", err="policy output contains NaN or inf"),
         _rec(0, 1, "light=1", False, "Light"),
     ]
@@ -78,7 +91,14 @@ def test_condition_parsing():
     assert parse_condition("camera=2+fog=1").dimension is None  # two dimensions: not a table column
     assert parse_condition("gaussian=1+blur=2").dimension == "Noise"
     assert [c.label for c in expand_conditions(["all=1"])] == [
-        "camera=1", "robot=1", "language=1", "light=1", "background=1", "noise=1", "layout=1"]
+        "camera=1",
+        "robot=1",
+        "language=1",
+        "light=1",
+        "background=1",
+        "noise=1",
+        "layout=1",
+    ]
     assert expand_conditions([])[0].label == "none"
     with pytest.raises(ValueError, match="unknown perturbation 'zoom'"):
         parse_condition("zoom=1")

@@ -1,0 +1,225 @@
+"""Reports from results.jsonl: summary.json, summary.md (per-task / per-suite and LIBERO-Plus tables),
+a bar chart PNG (matplotlib) and MP4 videos (PyAV).
+
+Rates: a task's rate is successes / episodes of that task; a suite's rate is the mean of its task rates
+(equal to the episode mean when every task has the same number of trials). A LIBERO-Plus column is the
+success rate over every episode whose condition perturbs only that dimension (all severities pooled);
+`Avg` is the mean of the columns that have episodes.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim_eval.perturbations import TABLE_COLUMNS
+
+RESULTS_FILE = "results.jsonl"
+
+
+def episode_key(r: dict[str, Any]) -> tuple[str, int, int, str]:
+    return (r["suite"], int(r["task_id"]), int(r["trial"]), r["condition"])
+
+
+def read_results(path: Path) -> list[dict[str, Any]]:
+    """Episode records of a results.jsonl; a later line for the same episode replaces an earlier one."""
+    by_key: dict[tuple, dict[str, Any]] = {}
+    if not path.exists():
+        return []
+    with open(path) as f:
+        for lineno, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                # a run killed mid-write leaves a truncated last line; anything else is corruption
+                rest = f.read()
+                if rest.strip():
+                    raise ValueError(f"{path}:{lineno}: not valid JSON: {line[:80]!r}") from None
+                break
+            for k in ("suite", "task_id", "trial", "condition", "success"):
+                if k not in rec:
+                    raise ValueError(f"{path}:{lineno}: episode record lacks key {k!r}")
+            by_key[episode_key(rec)] = rec
+    return list(by_key.values())
+
+
+def _rate(successes: int, episodes: int) -> float | None:
+    return successes / episodes if episodes else None
+
+
+def summarize(results: list[dict[str, Any]], settings: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Per-condition / per-suite / per-task rates and the LIBERO-Plus row."""
+    tasks: dict[tuple[str, str, int], list[bool]] = defaultdict(list)
+    names: dict[tuple[str, int], str] = {}
+    dims: dict[str, list[bool]] = defaultdict(list)
+    errors: dict[str, int] = defaultdict(int)
+    for r in results:
+        tasks[(r["condition"], r["suite"], int(r["task_id"]))].append(bool(r["success"]))
+        if r.get("task"):
+            names[(r["suite"], int(r["task_id"]))] = r["task"]
+        if r.get("dimension"):
+            dims[r["dimension"]].append(bool(r["success"]))
+        if r.get("error"):
+            errors[str(r["error"])] += 1
+    conditions: dict[str, Any] = {}
+    for (cond, suite, task_id), outcomes in sorted(tasks.items()):
+        entry = conditions.setdefault(cond, {"suites": {}})
+        suite_entry = entry["suites"].setdefault(suite, {"tasks": {}})
+        suite_entry["tasks"][str(task_id)] = {
+            "task": names.get((suite, task_id)),
+            "episodes": len(outcomes),
+            "successes": int(sum(outcomes)),
+            "success_rate": _rate(int(sum(outcomes)), len(outcomes)),
+        }
+    for entry in conditions.values():
+        for suite_entry in entry["suites"].values():
+            rates = [t["success_rate"] for t in suite_entry["tasks"].values()]
+            suite_entry["success_rate"] = float(np.mean(rates))
+            suite_entry["episodes"] = sum(t["episodes"] for t in suite_entry["tasks"].values())
+            suite_entry["successes"] = sum(t["successes"] for t in suite_entry["tasks"].values())
+    plus = {col: _rate(int(sum(dims[col])), len(dims[col])) for col in TABLE_COLUMNS}
+    present = [v for v in plus.values() if v is not None]
+    plus["Avg"] = float(np.mean(present)) if present else None
+    return {
+        "settings": settings or {},
+        "episodes": len(results),
+        "successes": int(sum(bool(r["success"]) for r in results)),
+        "conditions": conditions,
+        "libero_plus": plus,
+        "libero_plus_episodes": {col: len(dims[col]) for col in TABLE_COLUMNS},
+        "errors": dict(errors),
+        "timing": _timing(results),
+    }
+
+
+def _timing(results: list[dict[str, Any]]) -> dict[str, float | None]:
+    steps = sum(int(r.get("steps", 0)) for r in results)
+    env_s = sum(float(r.get("env_seconds", 0.0)) for r in results)
+    return {"policy_steps": steps, "env_seconds_per_step": env_s / steps if steps else None}
+
+
+def _pct(x: float | None) -> str:
+    return "–" if x is None else f"{100 * x:.1f}"
+
+
+def markdown(summary: dict[str, Any]) -> str:
+    lines = ["# sim_eval summary", ""]
+    settings = summary.get("settings") or {}
+    if settings:
+        lines += ["| setting | value |", "|---|---|"]
+        lines += [
+            f"| {k} | `{json.dumps(v) if not isinstance(v, str) else v}` |"
+            for k, v in sorted(settings.items())
+        ]
+        lines.append("")
+    for cond, entry in summary["conditions"].items():
+        for suite, suite_entry in entry["suites"].items():
+            lines += [
+                f"## {suite} · condition `{cond}`",
+                "",
+                "| task | name | episodes | successes | success % |",
+                "|---:|---|---:|---:|---:|",
+            ]
+            for task_id, t in suite_entry["tasks"].items():
+                lines.append(
+                    f"| {task_id} | {t['task'] or ''} | {t['episodes']} | {t['successes']} | {_pct(t['success_rate'])} |"
+                )
+            lines.append(
+                f"| **all** | **{suite}** | {suite_entry['episodes']} | {suite_entry['successes']} | "
+                f"**{_pct(suite_entry['success_rate'])}** |"
+            )
+            lines.append("")
+    plus = summary["libero_plus"]
+    cols = list(TABLE_COLUMNS) + ["Avg"]
+    lines += [
+        "## LIBERO-Plus-style robustness (success %)",
+        "",
+        "| " + " | ".join(cols) + " |",
+        "|" + "---:|" * len(cols),
+        "| " + " | ".join(_pct(plus[c]) for c in cols) + " |",
+        "",
+    ]
+    if summary.get("errors"):
+        lines += ["## Episode errors", "", "| reason | episodes |", "|---|---:|"]
+        lines += [f"| {k} | {v} |" for k, v in sorted(summary["errors"].items())]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def bar_chart(summary: dict[str, Any], path: Path) -> Path | None:
+    """Per-task success bars for every condition (+ the LIBERO-Plus row); None if matplotlib is absent."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    groups = [
+        (f"{suite}/{tid}", cond, t["success_rate"])
+        for cond, e in summary["conditions"].items()
+        for suite, s in e["suites"].items()
+        for tid, t in s["tasks"].items()
+    ]
+    labels = sorted({g for g, _, _ in groups}, key=lambda x: (x.split("/")[0], int(x.split("/")[1])))
+    conds = list(summary["conditions"])
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [3, 1]})
+    width = 0.8 / max(1, len(conds))
+    for i, cond in enumerate(conds):
+        vals = {g: r for g, c, r in groups if c == cond}
+        axes[0].bar(
+            np.arange(len(labels)) + i * width,
+            [100 * (vals.get(g) or 0.0) for g in labels],
+            width,
+            label=cond,
+        )
+    axes[0].set_xticks(np.arange(len(labels)) + 0.4 - width / 2, labels, rotation=45, ha="right")
+    axes[0].set_ylabel("success %")
+    axes[0].set_ylim(0, 100)
+    axes[0].legend(fontsize=7)
+    plus = summary["libero_plus"]
+    cols = list(TABLE_COLUMNS) + ["Avg"]
+    axes[1].bar(cols, [100 * (plus[c] or 0.0) for c in cols])
+    axes[1].set_ylim(0, 100)
+    axes[1].tick_params(axis="x", rotation=45)
+    axes[1].set_title("LIBERO-Plus-style")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: int = 20) -> Path:
+    """H.264 MP4 of uint8 [H, W, 3] frames (PyAV)."""
+    import av
+
+    if not frames:
+        raise ValueError(f"video {path}: no frames")
+    height, width, _ = frames[0].shape
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), mode="w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height = width - width % 2, height - height % 2
+        stream.pix_fmt = "yuv420p"
+        for frame in frames:
+            img = np.ascontiguousarray(frame[: stream.height, : stream.width])
+            for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return path
+
+
+def write_reports(out_dir: Path, settings: dict[str, Any] | None = None) -> dict[str, Any]:
+    """summary.json, summary.md and summary.png from out_dir/results.jsonl; returns the summary."""
+    summary = summarize(read_results(out_dir / RESULTS_FILE), settings)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    (out_dir / "summary.md").write_text(markdown(summary))
+    bar_chart(summary, out_dir / "summary.png")
+    return summary

@@ -1,0 +1,239 @@
+"""`python sim_eval/run.py`: evaluate a policy on LIBERO in robosuite (standard protocol + perturbations).
+
+    python sim_eval/run.py --policy scripted --suite libero_spatial --tasks 0,3 --trials 10 --workers 2 \
+        --perturb none camera=2 all=1 --out runs/eval_scripted
+
+Writes OUT/settings.json (every protocol setting; a rerun with other settings is refused), OUT/results.jsonl
+(one JSON line per episode, appended as episodes finish; a rerun skips finished episodes), OUT/summary.json,
+OUT/summary.md, OUT/summary.png, OUT/run_log.jsonl (wall time, steps/s per invocation), OUT/videos/*.mp4
+(first --video episodes) and, with --record DIR, raw demos under DIR.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):  # run as a script from anywhere: make the repo root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sim_eval.libero_env import MAX_STEPS, RENDER_RESOLUTION, SEED, SETTLE_STEPS, SUITES, setup_libero
+from sim_eval.perturbations import expand_conditions
+
+# settings that change episode outcomes: a rerun into the same --out must match them
+PROTOCOL_KEYS = (
+    "policy",
+    "checkpoint_sha256",
+    "suite",
+    "seed",
+    "settle_steps",
+    "max_steps",
+    "replan_steps",
+    "resolution",
+    "render",
+    "paraphrases",
+)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="sim_eval/run.py", description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--policy", required=True, help="checkpoint:PATH | scripted | noop | random | python:MODULE:ATTR"
+    )
+    p.add_argument("--suite", required=True, choices=SUITES)
+    p.add_argument("--tasks", default="all", help="comma-separated task ids, or 'all'")
+    p.add_argument("--trials", type=int, default=50, help="trials per task (init state = trial %% 50)")
+    p.add_argument("--workers", type=int, default=1, help="env worker processes")
+    p.add_argument(
+        "--replan-steps", type=int, default=5, help="actions of each chunk executed before re-querying"
+    )
+    p.add_argument(
+        "--perturb",
+        nargs="*",
+        default=[],
+        metavar="NAME=SEVERITY",
+        help="conditions, each NAME=S or NAME=S+NAME=S (joint); 'none' = standard; 'all=S' = every dimension",
+    )
+    p.add_argument("--paraphrases", default=None, help="JSON {instruction: [paraphrase, ...]} for language")
+    p.add_argument(
+        "--record", default=None, metavar="DIR", help="save rollouts as raw robosuite demos under DIR"
+    )
+    p.add_argument("--record-failures", action="store_true", help="with --record, keep failed episodes too")
+    p.add_argument(
+        "--video", "--videos", dest="video", type=int, default=0, help="MP4s of the first N episodes"
+    )
+    p.add_argument("--out", required=True, help="output folder (results.jsonl, summary.*)")
+    p.add_argument("--resolution", type=int, default=RENDER_RESOLUTION, help="render size (px, square)")
+    p.add_argument("--no-render", action="store_true", help="no cameras (privileged-state policies only)")
+    p.add_argument("--seed", type=int, default=SEED)
+    p.add_argument("--settle-steps", type=int, default=SETTLE_STEPS)
+    p.add_argument(
+        "--max-steps", type=int, default=None, help=f"policy steps per episode (default {MAX_STEPS})"
+    )
+    args = p.parse_args(argv)
+    for name in ("trials", "workers", "replan_steps"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    return args
+
+
+def parse_tasks(text: str, n_tasks: int, suite: str) -> list[int]:
+    if text == "all":
+        return list(range(n_tasks))
+    try:
+        ids = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise SystemExit(f"--tasks {text!r}: expected comma-separated integers or 'all'") from None
+    bad = [i for i in ids if not 0 <= i < n_tasks]
+    if bad or not ids:
+        raise SystemExit(f"--tasks {text!r}: suite {suite} has tasks 0..{n_tasks - 1}; bad ids {bad or text}")
+    return ids
+
+
+def check_settings(out: Path, settings: dict[str, Any]) -> None:
+    """Refuse to append to an OUT whose earlier results came from different protocol settings."""
+    path = out / "settings.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        diff = {k: (old.get(k), settings.get(k)) for k in PROTOCOL_KEYS if old.get(k) != settings.get(k)}
+        if diff:
+            raise SystemExit(
+                f"{path}: earlier results used other settings {diff} (old, new); use another --out"
+            )
+    path.write_text(json.dumps(settings, indent=1, sort_keys=True) + "\n")
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    libero_settings = setup_libero(render=not args.no_render)
+    from tqdm import tqdm
+
+    from sim_eval.libero_env import list_tasks
+    from sim_eval.policies import PolicyLoadError, make_policy_factory
+    from sim_eval.record import DemoRecorder
+    from sim_eval.report import RESULTS_FILE, episode_key, read_results, write_reports, write_video
+    from sim_eval.workers import EpisodeJob, WorkerPool, WorkerSettings
+
+    tasks_info = list_tasks(args.suite)
+    task_ids = parse_tasks(args.tasks, len(tasks_info), args.suite)
+    try:
+        conditions = expand_conditions(args.perturb, args.paraphrases)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    try:
+        policy = make_policy_factory(args.policy, seed=args.seed)
+    except PolicyLoadError as e:
+        raise SystemExit(str(e)) from None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = {
+        "policy": args.policy,
+        "checkpoint_sha256": policy.checkpoint_sha256,
+        "suite": args.suite,
+        "tasks": task_ids,
+        "trials": args.trials,
+        "workers": args.workers,
+        "replan_steps": args.replan_steps,
+        "conditions": [c.label for c in conditions],
+        "paraphrases": args.paraphrases,
+        "seed": args.seed,
+        "settle_steps": args.settle_steps,
+        "max_steps": args.max_steps or MAX_STEPS[args.suite],
+        "resolution": args.resolution,
+        "render": not args.no_render,
+        "rotate_180": True,
+        "mujoco_gl": libero_settings["mujoco_gl"],
+        "libero_config": libero_settings["config_file"],
+        "record": args.record,
+        "video": args.video,
+    }
+    check_settings(out, settings)
+    print("sim_eval settings: " + json.dumps(settings, sort_keys=True), flush=True)
+
+    done = {episode_key(r) for r in read_results(out / RESULTS_FILE)}
+    all_jobs = [
+        EpisodeJob(args.suite, t, trial, cond)
+        for cond in conditions
+        for t in task_ids
+        for trial in range(args.trials)
+    ]
+    video_keys = {j.key for j in all_jobs[: args.video]} if not args.no_render else set()
+    jobs = [
+        EpisodeJob(
+            j.suite,
+            j.task_id,
+            j.trial,
+            j.condition,
+            keep_frames=j.key in video_keys,
+            record=args.record is not None,
+        )
+        for j in all_jobs
+        if j.key not in done
+    ]
+    print(
+        f"{len(all_jobs)} episodes, {len(all_jobs) - len(jobs)} already in {out / RESULTS_FILE}, {len(jobs)} to run",
+        flush=True,
+    )
+    recorder = DemoRecorder(Path(args.record), success_only=not args.record_failures) if args.record else None
+    worker_settings = WorkerSettings(
+        args.resolution, not args.no_render, args.seed, args.settle_steps, args.max_steps, args.replan_steps
+    )
+    start = time.perf_counter()
+    counts = {"steps": 0, "successes": 0, "episodes": 0}
+    bar = tqdm(total=len(jobs), desc=f"{args.suite} {args.policy}", unit="ep", dynamic_ncols=True)
+    with open(out / RESULTS_FILE, "a") as results_file:
+
+        def on_result(result: dict[str, Any], trace) -> None:
+            results_file.write(json.dumps(result, sort_keys=True) + "\n")
+            results_file.flush()
+            counts["steps"] += int(result["steps"])
+            counts["successes"] += int(result["success"])
+            counts["episodes"] += 1
+            if trace is not None and recorder is not None and trace.states:
+                recorder.add(result, trace.states, trace.actions, trace.model_xml)
+            if trace is not None and trace.frames:
+                name = f"{result['suite']}_task{result['task_id']}_trial{result['trial']}_{result['condition']}.mp4"
+                write_video(trace.frames, out / "videos" / name.replace("=", "-").replace("+", "_"))
+            elapsed = time.perf_counter() - start
+            bar.set_postfix(
+                success=f"{counts['successes']}/{counts['episodes']}",
+                steps_s=f"{counts['steps'] / max(elapsed, 1e-9):.1f}",
+            )
+            bar.update(1)
+
+        pool = WorkerPool(args.workers, worker_settings, policy.factory) if jobs else None
+        try:
+            if pool is not None:
+                pool.run(jobs, on_result)
+        finally:
+            if pool is not None:
+                pool.close()
+            bar.close()
+    wall = time.perf_counter() - start
+    run_log = {
+        "workers": args.workers,
+        "episodes": counts["episodes"],
+        "policy_steps": counts["steps"],
+        "wall_seconds": round(wall, 3),
+        "steps_per_second": round(counts["steps"] / wall, 3) if wall else None,
+        "policy_seconds": round(pool.policy_seconds, 3) if pool else 0.0,
+        "worker_restarts": pool.restarts if pool else 0,
+    }
+    with open(out / "run_log.jsonl", "a") as f:
+        f.write(json.dumps(run_log, sort_keys=True) + "\n")
+    summary = write_reports(out, settings)
+    summary["last_run"] = run_log
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+    print(f"done: {summary['successes']}/{summary['episodes']} successes; {run_log}", flush=True)
+    print(f"reports: {out / 'summary.md'}", flush=True)
+    return summary
+
+
+if __name__ == "__main__":
+    main()

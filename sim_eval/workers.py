@@ -1,0 +1,284 @@
+"""Env worker processes with policy inference batched in the main process.
+
+Each worker owns one LIBERO env (rebuilt when the task changes) and runs whole episodes; whenever it needs
+actions it sends the policy observation to the main process and waits for a chunk. The main process
+collects the observations of every waiting worker, runs the policies for all of them in one pass, and
+sends each worker its chunk, which the worker executes open-loop for `replan_steps` steps.
+
+Messages: main -> worker `("episode", job)`, `("chunk", array [K, 7])`, `("abort", reason)`, `("stop",)`;
+worker -> main `("ready",)`, `("obs", obs)`, `("done", result, trace)`, `("error", text)`.
+A worker that dies (EOF on its pipe, or no message within `stall_timeout_s`) is replaced and its episode
+retried once; a second failure is reported as a failed episode with the reason.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
+from pathlib import Path
+from typing import Any
+
+from sim_eval.libero_env import EnvConfig, setup_libero
+from sim_eval.perturbations import Condition
+from sim_eval.policies import Policy, validate_chunk
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    """One (task, trial, condition) episode."""
+
+    suite: str
+    task_id: int
+    trial: int
+    condition: Condition
+    keep_frames: bool = False  # return the agentview frames (for a video)
+    record: bool = False  # return states/actions (for --record)
+
+    @property
+    def key(self) -> tuple[str, int, int, str]:
+        return (self.suite, self.task_id, self.trial, self.condition.label)
+
+
+@dataclass(frozen=True)
+class WorkerSettings:
+    """What every worker needs to build envs and run episodes."""
+
+    resolution: int
+    render: bool
+    seed: int
+    settle_steps: int
+    max_steps: int | None
+    replan_steps: int
+    config_dir: str | None = None
+    stall_timeout_s: float = 600.0  # a worker silent this long is considered hung and replaced
+
+
+def _worker_main(conn: Connection, settings: WorkerSettings) -> None:
+    """Worker loop (child process)."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    setup_libero(Path(settings.config_dir) if settings.config_dir else None, render=settings.render)
+    from sim_eval.episode import LiberoEpisode
+
+    episode: LiberoEpisode | None = None
+    conn.send(("ready",))
+    while True:
+        msg = conn.recv()
+        if msg[0] == "stop":
+            break
+        job: EpisodeJob = msg[1]
+        try:
+            cfg = EnvConfig(
+                job.suite,
+                job.task_id,
+                settings.resolution,
+                settings.render,
+                seed=settings.seed,
+                settle_steps=settings.settle_steps,
+                max_steps=settings.max_steps,
+            )
+            if episode is None or episode.cfg != cfg or episode.record != job.record:
+                if episode is not None:
+                    episode.close()
+                episode = LiberoEpisode(cfg, record=job.record)
+            result, trace = _run_episode(conn, episode, job, settings.replan_steps)
+            conn.send(("done", result, trace))
+        except Exception:  # noqa: BLE001 - any episode failure is reported to the main process
+            conn.send(("error", traceback.format_exc()))
+    if episode is not None:
+        episode.close()
+
+
+def _run_episode(conn: Connection, episode, job: EpisodeJob, replan_steps: int):
+    start = time.perf_counter()
+    obs = episode.reset(job.trial, job.condition, keep_frames=job.keep_frames)
+    done, reason, queries = False, None, 0
+    while not done and not episode.out_of_steps:
+        conn.send(("obs", obs))
+        queries += 1
+        msg = conn.recv()
+        if msg[0] == "abort":
+            reason = msg[1]
+            break
+        for action in msg[1][:replan_steps]:
+            obs, done = episode.step(action)
+            if done or episode.out_of_steps:
+                break
+    result = {
+        "suite": job.suite,
+        "task_id": job.task_id,
+        "task": episode.info.name,
+        "trial": job.trial,
+        "init_state": job.trial % len(episode.init_states),
+        "condition": job.condition.label,
+        "dimension": job.condition.dimension,
+        "instruction": episode.instruction,
+        "success": bool(done),
+        "steps": episode.steps,
+        "policy_queries": queries,
+        "error": reason,
+        "env_seconds": round(episode.env_seconds, 4),
+        "episode_seconds": round(time.perf_counter() - start, 4),
+        "perturbation": episode.perturber.applied if episode.perturber else {},
+    }
+    trace = episode.trace if (job.record or job.keep_frames) else None
+    return result, trace
+
+
+@dataclass
+class _Slot:
+    index: int
+    process: Any
+    conn: Connection
+    job: EpisodeJob | None = None
+    last_message: float = field(default_factory=time.monotonic)
+    waiting_obs: Any = None
+
+
+class WorkerPool:
+    """N env workers; `run(jobs, on_result)` drives all episodes to completion."""
+
+    def __init__(
+        self,
+        n_workers: int,
+        settings: WorkerSettings,
+        policy_factory: Callable[[int], Policy],
+        start_method: str = "spawn",
+    ):
+        if n_workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {n_workers}")
+        self.settings = settings
+        self.ctx = mp.get_context(start_method)
+        self.policies = [policy_factory(i) for i in range(n_workers)]
+        self.slots = [self._spawn(i) for i in range(n_workers)]
+        self.policy_seconds = 0.0
+        self.restarts = 0
+
+    def _spawn(self, index: int) -> _Slot:
+        parent, child = self.ctx.Pipe()
+        proc = self.ctx.Process(
+            target=_worker_main, args=(child, self.settings), daemon=True, name=f"sim_eval-worker-{index}"
+        )
+        proc.start()
+        child.close()
+        return _Slot(index, proc, parent)
+
+    def _replace(self, slot: _Slot) -> None:
+        if slot.process.is_alive():
+            slot.process.kill()
+        slot.process.join(timeout=10)
+        fresh = self._spawn(slot.index)
+        slot.process, slot.conn, slot.job, slot.waiting_obs = fresh.process, fresh.conn, None, None
+        slot.last_message = time.monotonic()
+        self.restarts += 1
+
+    def run(self, jobs: Iterable[EpisodeJob], on_result: Callable[[dict, Any], None]) -> None:
+        queue: deque[EpisodeJob] = deque(jobs)
+        retries: dict[tuple, int] = {}
+        idle = {s.index: False for s in self.slots}  # True once a worker said ready / finished a job
+        while queue or any(s.job is not None for s in self.slots):
+            for slot in self.slots:
+                if idle[slot.index] and slot.job is None and queue:
+                    slot.job = queue.popleft()
+                    idle[slot.index] = False
+                    self.policies[slot.index].reset()
+                    slot.conn.send(("episode", slot.job))
+            ready = wait([s.conn for s in self.slots], timeout=5.0)
+            now = time.monotonic()
+            for slot in self.slots:
+                if slot.conn in ready:
+                    try:
+                        msg = slot.conn.recv()
+                    except (EOFError, OSError):
+                        self._on_crash(slot, queue, retries, on_result, "worker process died")
+                        idle[slot.index] = False
+                        continue
+                    slot.last_message = now
+                    idle[slot.index] = self._handle(slot, msg, on_result) or idle[slot.index]
+                elif slot.job is not None and now - slot.last_message > self.settings.stall_timeout_s:
+                    self._on_crash(
+                        slot, queue, retries, on_result, f"worker silent for {self.settings.stall_timeout_s}s"
+                    )
+                elif not slot.process.is_alive() and slot.job is not None:
+                    self._on_crash(slot, queue, retries, on_result, "worker process died")
+            self._infer_batch()
+
+    def _handle(self, slot: _Slot, msg: tuple, on_result) -> bool:
+        """Process one worker message; True when the worker is now idle."""
+        kind = msg[0]
+        if kind == "ready":
+            return True
+        if kind == "obs":
+            slot.waiting_obs = msg[1]
+            return False
+        job, slot.job = slot.job, None
+        if kind == "done":
+            on_result(msg[1], msg[2])
+        else:  # "error": the episode raised inside the worker; report it, the worker carries on
+            assert job is not None
+            on_result(_failed_result(job, msg[1].strip().splitlines()[-1], msg[1]), None)
+        return True
+
+    def _on_crash(self, slot: _Slot, queue: deque, retries: dict, on_result, why: str) -> None:
+        job = slot.job
+        self._replace(slot)
+        if job is None:
+            return
+        retries[job.key] = retries.get(job.key, 0) + 1
+        if retries[job.key] <= 1:
+            queue.appendleft(job)
+        else:
+            on_result(_failed_result(job, f"{why} twice (episode retried once)", None), None)
+
+    def _infer_batch(self) -> None:
+        """One policy pass over every worker waiting for actions."""
+        waiting = [s for s in self.slots if s.waiting_obs is not None]
+        if not waiting:
+            return
+        start = time.perf_counter()
+        for slot in waiting:
+            obs, slot.waiting_obs = slot.waiting_obs, None
+            try:
+                chunk, reason = validate_chunk(self.policies[slot.index].predict_action_chunk(obs))
+            except Exception as e:  # noqa: BLE001 - a policy bug fails this episode, not the run
+                chunk, reason = None, f"policy raised {type(e).__name__}: {e}"
+            slot.conn.send(("chunk", chunk) if chunk is not None else ("abort", reason))
+        self.policy_seconds += time.perf_counter() - start
+
+    def close(self) -> None:
+        for slot in self.slots:
+            try:
+                slot.conn.send(("stop",))
+            except (BrokenPipeError, OSError):
+                pass
+        for slot in self.slots:
+            slot.process.join(timeout=20)
+            if slot.process.is_alive():
+                slot.process.kill()
+                slot.process.join(timeout=5)
+
+
+def _failed_result(job: EpisodeJob, reason: str, detail: str | None) -> dict[str, Any]:
+    return {
+        "suite": job.suite,
+        "task_id": job.task_id,
+        "task": None,
+        "trial": job.trial,
+        "init_state": None,
+        "condition": job.condition.label,
+        "dimension": job.condition.dimension,
+        "instruction": None,
+        "success": False,
+        "steps": 0,
+        "policy_queries": 0,
+        "error": reason,
+        "error_detail": detail,
+        "env_seconds": 0.0,
+        "episode_seconds": 0.0,
+        "perturbation": {},
+    }
