@@ -215,6 +215,8 @@ def main() -> None:
 
 def hours(frames_per_s: float) -> str:
     h = DROID_FRAMES / frames_per_s / 3600
+    if h < 1:
+        return f"{h * 60:,.0f} min"
     return f"{h:,.1f} h" if h < 48 else f"{h / 24:,.1f} d"
 
 
@@ -254,7 +256,9 @@ def report(args, trials: dict[str, list[float]], out_mib: dict[str, float], data
         table, "",
         (f"Passthrough / decode + re-encode (steady): {speed[1]:.1f}x at 1 worker, {speed[2]:.1f}x at 2 workers. "
         f"Scaling 1 -> 2 workers (steady): passthrough {scale['passthrough']:.2f}x, decode + re-encode "
-        f"{scale['decode']:.2f}x, on 2 logical cores shared with other jobs. The end-to-end column is far "
+        f"{scale['decode']:.2f}x, on 2 logical cores shared with other jobs (when the load average is above 2, "
+        "the second worker competes for a busy core, so this understates what free cores give and the "
+        "per-worker rate at 2 workers used below is a pessimistic CPU share). The end-to-end column is far "
         "lower at 2 workers because each spawned worker imports torch (`from tfrecord import example_pb2` "
         "runs `tfrecord/__init__`, which imports `tfrecord.torch`), seconds per worker on this loaded machine; "
         "over DROID's 2048 shards that start-up is amortised."), "",

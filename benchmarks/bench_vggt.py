@@ -240,7 +240,9 @@ def main() -> None:
     body += (f"### Forward per timestep on CPU ({args.threads} thread(s), fp32, token budget {args.resolution}, "
              f"B = 1, median of {args.trials})\n\nRandom weights in the fixture-A recipe (fixture A: its "
              "stored weights). Peak = increase of the process's peak RSS during the forwards (fresh process per "
-             "case). One thread: on this shared 2-core machine 2 threads ran ~15x slower (OpenMP contention).\n\n")
+             "case). One thread: on this shared 2-core machine 2 threads ran ~15x slower (OpenMP contention). "
+             "Other jobs load the machine unevenly (load average above), so single cases are noisy: compare "
+             "orders of magnitude, not the last digit.\n\n")
     body += md_table(["config", "params", "S", "patches/view", "ms/timestep", "timesteps/s", "peak MiB"], cpu)
     body += "\n\n### Full 1B model on CUDA (bf16 autocast, fp32 weights)\n\n"
     if gpu is None:
@@ -259,7 +261,7 @@ def main() -> None:
     worst = min(float(r[5].split()[0]) for r in int8)
     body += (f"\n\nGoal int8 = 1/4 of fp32 bytes at cosine >= 0.999: int8 is {max(float(r[4]) for r in int8):.3f} "
              f"x fp32 at worst (the float32 per-token scale adds 1 / (2D)) with mean cosine >= {worst:.6f}: "
-             f"{'met' if worst >= 0.999 else 'NOT met'} on these outputs.\n")
+             f"{'met' if worst >= 0.999 else 'NOT met'} on these outputs.")
     body += "\n\nFor the 1B model (2D = 2048), MiB per frame by arithmetic (same formula as `--dry-run`):\n\n"
     body += md_table(["budget", "pool", "tokens"] + [f"{d} MiB" for d in DTYPES], full_model_bytes())
     print(body)

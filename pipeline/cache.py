@@ -182,6 +182,8 @@ def run_cache_vggt(args: argparse.Namespace, encoder: Encoder | None = None) -> 
         raise ValueError("--frame-stride, --pool and --batch-timesteps must be >= 1")
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
                           ("cpu" if args.device == "auto" else args.device))
+    if device.type == "cuda" and device.index is None and "LOCAL_RANK" in os.environ:
+        device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))  # one GPU per torchrun rank
     precision = args.precision if args.precision != "auto" else ("bf16" if device.type == "cuda" else "fp32")
     autocast = torch.bfloat16 if precision == "bf16" else None
     views = resolve_view_order(ds, args.target_view)
@@ -207,32 +209,41 @@ def run_cache_vggt(args: argparse.Namespace, encoder: Encoder | None = None) -> 
     cache_dir = Path(ds.path) / CACHE_DIR / cache_id(opts)
     rank, world = distributed_rank()
     group = process_group(world)
+    try:
+        if not write_rank_shards(encoder, ds, views, opts, cache_dir, rank, world, device, args.progress, group):
+            return {"complete": False, "cache_dir": str(cache_dir), "rank": rank}
+    finally:
+        if group == "created":
+            dist.destroy_process_group()
+    descriptor = load_json(cache_dir / CACHE_DESCRIPTOR)
+    return {"complete": True, "cache_dir": str(cache_dir), "rank": rank, **descriptor}
+
+
+def write_rank_shards(encoder: Encoder, ds: ShardedDataset, views: list[str], opts: dict[str, Any],
+                      cache_dir: Path, rank: int, world: int, device: torch.device, progress: bool,
+                      group: str | None) -> bool:
+    """This rank's shards, then `cache.json`: True when it exists. On a failure before any shard is
+    complete, the directories this call created are removed again."""
     created = [d for d in (cache_dir.parent, cache_dir) if not d.exists()]
     cache_dir.mkdir(parents=True, exist_ok=True)
     try:
-        cache_shards(encoder, ds, views, opts, cache_dir, rank, world, device, args.progress)
+        cache_shards(encoder, ds, views, opts, cache_dir, rank, world, device, progress)
     except BaseException:
         for d in reversed(created):  # leave nothing behind when no shard was completed
             if d.exists() and not any(d.iterdir()):
                 d.rmdir()
         raise
     rows = ds.manifest["shards"]
-    if group is not None:
-        dist.barrier()  # every rank's shards are complete
-        if rank == 0:
-            write_descriptor(ds, opts, cache_dir)
-        dist.barrier()  # every rank returns after rank 0 wrote cache.json
-        if group == "created":
-            dist.destroy_process_group()
-        missing = [r["file"] for r in rows if not shard_sidecar(cache_dir, r["file"]).exists()]
-        if missing:
-            raise FormatError(f"{cache_dir}: no sidecar for shards {missing} after every rank finished")
-    elif not all(shard_sidecar(cache_dir, r["file"]).exists() for r in rows):
-        return {"complete": False, "cache_dir": str(cache_dir), "rank": rank}
-    else:
+    if group is None:  # file fallback: whoever finds every sidecar writes (identical bytes, atomic)
+        return write_descriptor(ds, opts, cache_dir)
+    dist.barrier()  # every rank's shards are complete
+    if rank == 0:
         write_descriptor(ds, opts, cache_dir)
-    descriptor = load_json(cache_dir / CACHE_DESCRIPTOR)
-    return {"complete": True, "cache_dir": str(cache_dir), "rank": rank, **descriptor}
+    dist.barrier()  # every rank returns after rank 0 wrote cache.json
+    missing = [r["file"] for r in rows if not shard_sidecar(cache_dir, r["file"]).exists()]
+    if missing:
+        raise FormatError(f"{cache_dir}: no sidecar for shards {missing} after every rank finished")
+    return True
 
 
 def process_group(world: int) -> str | None:
@@ -335,6 +346,8 @@ class TokenCache:
             raise FormatError(f"{path}: cache has {d['episodes']} episodes / {d['frames']} frames, dataset has "
                               f"{len(dataset.episodes)} / {dataset.num_frames}")
         self.dtype, self.stride = d["dtype"], d["frame_stride"]
+        self.layer = d["layer"]  # the trainer checks it against model.vggt_layer
+        self.episode_lengths = dataset.lengths.copy()  # of the dataset this cache was verified against
         self._files = {f["shard"]: f["file"] for f in d["files"]}
         self._readers: dict[str, TokenFileReader] = {}
 
@@ -367,3 +380,13 @@ class TokenCache:
             "wm.register_tokens": reg[idx[:horizon]],  # [T, 17, D]
             "wm.is_pad": torch.from_numpy(is_pad),  # [T+1]
         }
+
+
+def open_cache(path: str, dataset: ShardedDataset | str | None = None) -> TokenCache:
+    """Open a cache directory `<dataset>/caches/<cache-id>`; the dataset defaults to the directory two
+    levels up (where `pipeline cache-vggt` writes it). Raises FormatError when they do not belong together."""
+    if dataset is None:
+        dataset = str(Path(path).resolve().parent.parent)
+    if isinstance(dataset, str):
+        dataset = ShardedDataset(dataset)
+    return TokenCache(dataset, str(path))

@@ -12,10 +12,10 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from safetensors.torch import load_file, save_file
-
 from conftest import REPO, shared_path
 from libero_fixtures import write_libero_file
+from safetensors.torch import load_file, save_file
+
 from pipeline.cache import CACHE_DESCRIPTOR, Encoder, run_cache_vggt
 from pipeline.cache_format import TokenFileReader
 from pipeline.cli import build_parser, main
@@ -82,7 +82,7 @@ def synthetic_dataset(tmp_path_factory):
     ckpt.write_bytes(b"synthetic encoder: names the cache id only")
     out = tmp / "ds"
     assert main(["ingest", "libero", str(src.parent), "--out", str(out), "--image-encoding", "raw",
-                 "--no-progress"]) == 0
+                 "--max-shard-mb", "0.001", "--no-progress"]) == 0  # one shard per episode
     return out, ckpt
 
 
@@ -132,6 +132,32 @@ def test_tokens_of_frame_t_belong_to_frame_t(synthetic_dataset, stride, pool):
     assert demos_seen == set(range(len(LENGTHS))) and padded > 0
 
 
+def test_ranks_without_process_group_fall_back_to_last_writer(synthetic_dataset, tmp_path, monkeypatch):
+    """RANK / WORLD_SIZE without a torchrun rendezvous: rank 0 leaves cache.json to the rank that finishes
+    last; the result equals a single-process run byte for byte (sidecars aside from rank / world_size)."""
+    import shutil
+
+    ds_path, ckpt = synthetic_dataset
+    args = ("--dtype", "int8", "--layer", 0, "--frame-stride", 2)
+    split, single = tmp_path / "split", tmp_path / "single"
+    for dst in (split, single):
+        shutil.copytree(ds_path, dst, ignore=shutil.ignore_patterns("caches"))
+    single_res = run_cache_vggt(cache_args(single, ckpt, *args), encoder=synthetic_encoder())
+    monkeypatch.delenv("MASTER_ADDR", raising=False)
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "0")
+    first = run_cache_vggt(cache_args(split, ckpt, *args), encoder=synthetic_encoder())
+    cdir = Path(first["cache_dir"])
+    assert not first["complete"] and not (cdir / CACHE_DESCRIPTOR).exists()
+    monkeypatch.setenv("RANK", "1")
+    assert run_cache_vggt(cache_args(split, ckpt, *args), encoder=synthetic_encoder())["complete"]
+    shards = [r["file"] for r in load_json(split / "manifest.json")["shards"]]
+    ranks = {load_json(p)["shard"]: load_json(p)["rank"] for p in cdir.glob("*.tokens.json")}
+    assert len(shards) == len(LENGTHS) and ranks == {s: i % 2 for i, s in enumerate(shards)}
+    drop = ("rank", "world_size")
+    assert cache_files(cdir, drop) == cache_files(Path(single_res["cache_dir"]), drop)
+
+
 def test_failed_run_leaves_nothing(synthetic_dataset, tmp_path):
     ds_path, ckpt = synthetic_dataset
     before = sorted(p.name for p in (ds_path / "caches").iterdir()) if (ds_path / "caches").exists() else []
@@ -159,9 +185,18 @@ def sharded(tmp_path_factory):
     argv = ["--checkpoint", str(fixture / "weights.safetensors"), "--config", str(fixture / "config.json"),
             "--resolution", "96", "--batch-timesteps", "2", "--dtype", "int8", "--no-progress"]
     reference = copy_dataset(pristine, tmp / "reference")
-    subprocess.run([sys.executable, "-m", "pipeline.cli", "cache-vggt", str(reference), *argv], check=True,
-                   cwd=REPO, env=SUBPROCESS_ENV, capture_output=True, timeout=120)
+    cache_in_process(reference, argv)
     return pristine, argv, only_cache(reference)
+
+
+def cache_in_process(ds: Path, argv: list[str]) -> None:
+    """`pipeline cache-vggt` in this process with one thread, as the subprocesses run (OMP_NUM_THREADS=1)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        assert main(["cache-vggt", str(ds), *argv]) == 0
+    finally:
+        torch.set_num_threads(threads)
 
 
 def copy_dataset(src: Path, dst: Path) -> Path:
@@ -214,7 +249,7 @@ def test_resume_after_sigkill_gives_identical_bytes(sharded, tmp_path):
             assert len(TokenFileReader(str(cdir / n)).footer["episodes"]) == 1
         else:
             assert n.startswith(".") and n.endswith(".tmp"), n  # temporaries only
-    subprocess.run(cmd, check=True, cwd=REPO, env=SUBPROCESS_ENV, capture_output=True, timeout=120)
+    cache_in_process(ds, argv)  # the rerun skips the recorded shards and rebuilds the rest
     assert cache_files(cdir) == cache_files(reference)
 
 
@@ -224,7 +259,8 @@ def test_torchrun_two_ranks_partition_shards(sharded, tmp_path):
     torchrun = Path(sys.executable).with_name("torchrun")
     launcher = [str(torchrun)] if torchrun.exists() else [sys.executable, "-m", "torch.distributed.run"]
     run = subprocess.run([*launcher, "--standalone", "--nproc_per_node=2", "-m", "pipeline.cli", "cache-vggt",
-                          str(ds), *argv], cwd=REPO, env=SUBPROCESS_ENV, capture_output=True, text=True, timeout=180)
+                          str(ds), *argv], check=False, cwd=REPO, env=SUBPROCESS_ENV, capture_output=True, text=True,
+                         timeout=180)
     assert run.returncode == 0, run.stderr[-3000:]
     assert run.stdout.count("wrote ") == 2  # after the gloo barrier both ranks report the complete cache
     cdir = only_cache(ds)
