@@ -71,6 +71,7 @@ class LiberoEpisode:
         if self.record:
             self.trace.model_xml = inner.sim.model.get_xml()
         self.perturber.apply_sim(inner, AGENTVIEW)
+        inner.sim.forward()  # derived quantities (camera/light poses) must reflect the edited model before rendering
         inner._update_observables(force=True)
         self.goal = [list(g) for g in inner.parsed_problem["goal_state"]]
         self.instruction = self.perturber.apply_language(self.info.language)

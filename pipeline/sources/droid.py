@@ -3,7 +3,8 @@
 - rlds:    TFDS shards (`droid-train.tfrecord-XXXXX-of-02048`, `droid_100`); one task per shard file.
 - raw:     `<lab>/{success,failure}/<date>/<timestamp>/` folders; one task per date folder, split into groups
            of at most --raw-group-size episodes.
-- lerobot: a local LeRobot v3 root (`lerobot/droid_1.0.1` layout); one task per data chunk.
+- lerobot: a local LeRobot v3 root (`lerobot/droid_1.0.1` layout), or a v2.1 root
+           (`IPEC-COMMUNITY/droid_lerobot`) converted first into --lerobot-convert-dir; one task per data chunk.
 Views: exterior_1_left, exterior_2_left -> third_person; wrist_left -> wrist. State/action spaces, the
 success filter, language and idle ranges: see droid_common.py. The format is detected from the files
 when --format is not given (a SRC with meta/info.json is lerobot, *.tfrecord* files are rlds, folders
@@ -61,7 +62,7 @@ class DroidSource(Source):
     """DROID RLDS shards, raw DROID folders, or a LeRobot-format port."""
 
     name = "droid"
-    non_content_args = DRY_RUN_ARGS
+    non_content_args = (*DRY_RUN_ARGS, "lerobot_convert_dir")  # where the v2.1 copy lives: same bytes out
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -130,7 +131,7 @@ class DroidSource(Source):
         tasks, budget = [], self.opts.limit_episodes or None
         roots = [Path(s) for s in srcs]
         for r, root in enumerate(roots):
-            for chunk, episodes in droid_lerobot.chunk_episodes(root).items():
+            for chunk, episodes in droid_lerobot.chunk_episodes(root, self.opts).items():
                 if budget is not None:
                     if budget <= 0:
                         break

@@ -87,6 +87,7 @@ class DroidOptions:
     limit_episodes: int = 0  # 0 = all; else only the first N input episodes in task order
     image_size: tuple[int, int] | None = None  # resize frames to (H, W); None keeps the native size
     decode_jpeg: bool = False  # RLDS: decode JPEGs (so the writer re-encodes) instead of passing them through
+    lerobot_convert_dir: str | None = None  # lerobot: where v2.1 roots get their v3.0 copy (droid_lerobot.py)
 
     def __post_init__(self) -> None:
         if self.state_space not in STATE_SPACES:
@@ -121,6 +122,9 @@ def add_droid_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--raw-group-size", type=int, default=32, help="raw: episode folders per task (max)")
     g.add_argument("--lerobot-state-key", default=None, help="lerobot: column used as the state (override)")
     g.add_argument("--lerobot-action-key", default=None, help="lerobot: column used as the action (override)")
+    g.add_argument("--lerobot-convert-dir", default=None,
+                   help="lerobot: a v2.1 root (IPEC-COMMUNITY/droid_lerobot) is converted to v3.0 by lerobot's "
+                        "converter into DIR/<root>-<hash>/ (about the input's size; reused on rerun)")
 
 
 def load_annotations(path: str) -> dict[str, list[str]]:
@@ -175,6 +179,7 @@ def options_from_args(args: argparse.Namespace, fmt: str) -> DroidOptions:
         limit_episodes=int(getattr(args, "limit_episodes", 0) or 0),
         image_size=parse_image_size(size_text),
         decode_jpeg=bool(getattr(args, "decode_jpeg", False)),
+        lerobot_convert_dir=getattr(args, "lerobot_convert_dir", None),
     )
 
 
