@@ -2,7 +2,9 @@
 
 `predict_action_chunk(observation) -> float32 [T, 7]` and `reset()`. The observation is the dict made by
 `libero_env.to_policy_obs` (rotated images, 8-d state, `task`, and `privileged` simulator state that only
-the scripted expert reads). `make_policy_factory(spec)` turns a `--policy` value into a factory that builds
+the scripted expert reads). A `checkpoint:` policy whose export records its training `dataset` spec gets
+that observation rebuilt in its training layout instead (view names, orientation, resolution, state by
+name: sim_eval/obs_adapter.py). `make_policy_factory(spec)` turns a `--policy` value into a factory that builds
 one policy per env slot (policies may keep per-episode state); heavy models are loaded once and shared.
 """
 
@@ -18,6 +20,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from sim_eval.libero_env import ACTION_DIM, SETTLE_ACTION
+from sim_eval.obs_adapter import PROTOCOL_OBSERVATION, ObsAdapter, ObservationError, load_obs_adapter
 
 
 class Policy(Protocol):
@@ -142,20 +145,25 @@ class ScriptedPickPlace:
 
 
 class CheckpointPolicy:
-    """Adapter over a model policy object (model.gwm_vla): checks the contract, shares one loaded model."""
+    """Adapter over a model policy object (model.gwm_vla): checks the contract, shares one loaded model.
 
-    def __init__(self, inner: Any, source: str):
+    With an `ObsAdapter` the observation is rebuilt in the training layout; without, the protocol
+    observation minus the privileged simulator state is passed on.
+    """
+
+    def __init__(self, inner: Any, source: str, adapter: ObsAdapter | None = None):
         for attr in ("predict_action_chunk", "reset"):
             if not callable(getattr(inner, attr, None)):
                 raise PolicyLoadError(
                     f"{source}: loaded object {type(inner).__name__} has no callable {attr}()"
                 )
-        self.inner, self.source = inner, source
+        self.inner, self.source, self.adapter = inner, source, adapter
 
     def predict_action_chunk(self, observation: dict[str, Any]) -> np.ndarray:
-        public = {
-            k: v for k, v in observation.items() if k != "privileged"
-        }  # a learned policy sees no sim state
+        if self.adapter is not None:
+            public = self.adapter.from_protocol(observation)
+        else:  # a learned policy sees no sim state
+            public = {k: v for k, v in observation.items() if k != "privileged"}
         return np.asarray(self.inner.predict_action_chunk(public), dtype=np.float32)
 
     def reset(self) -> None:
@@ -223,6 +231,11 @@ class PolicySpec:
     name: str
     factory: Callable[[int], Policy]  # slot index -> policy
     checkpoint_sha256: str | None = None
+    observation: dict[str, Any] | None = None  # the observation layout it gets (ObsAdapter.describe)
+
+    def __post_init__(self) -> None:
+        if self.observation is None:
+            self.observation = dict(PROTOCOL_OBSERVATION)
 
 
 def make_policy_factory(spec: str, seed: int = 7) -> PolicySpec:
@@ -234,10 +247,15 @@ def make_policy_factory(spec: str, seed: int = 7) -> PolicySpec:
         return PolicySpec(spec, lambda slot: ScriptedPickPlace())
     if spec.startswith("checkpoint:"):
         path = spec.split(":", 1)[1]
+        try:
+            adapter = load_obs_adapter(Path(path))  # before the model: a bad spec fails fast
+        except ObservationError as e:
+            raise PolicyLoadError(f"--policy {spec}: {e}") from e
         inner = load_checkpoint(path)
-        shared = CheckpointPolicy(inner, spec)
+        shared = CheckpointPolicy(inner, spec, adapter)
         # one model for all slots: slots share it, so its reset() is called per episode by each slot
-        return PolicySpec(spec, lambda slot: shared, checkpoint_hash(Path(path)))
+        observation = adapter.describe() if adapter is not None else None
+        return PolicySpec(spec, lambda slot: shared, checkpoint_hash(Path(path)), observation)
     if spec.startswith("python:"):
         factory = load_python_factory(spec.split(":", 1)[1])
         return PolicySpec(spec, lambda slot: CheckpointPolicy(factory(), spec))

@@ -37,6 +37,7 @@ PROTOCOL_KEYS = (
     "resolution",
     "render",
     "paraphrases",
+    "observation",
 )
 
 
@@ -130,6 +131,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         policy = make_policy_factory(args.policy, seed=args.seed)
     except PolicyLoadError as e:
         raise SystemExit(str(e)) from None
+    observation = policy.observation or {}
+    if args.no_render and observation.get("layout") == "dataset":
+        raise SystemExit(
+            f"--policy {args.policy}: its training views {sorted(observation['images'])} need "
+            "rendered cameras; drop --no-render"
+        )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     settings = {
@@ -147,7 +154,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "max_steps": args.max_steps or MAX_STEPS[args.suite],
         "resolution": args.resolution,
         "render": not args.no_render,
-        "rotate_180": True,
+        "rotate_180": observation.get("orientation") == "rotate180",  # what the policy's images are
+        "observation": observation,
         "mujoco_gl": libero_settings["mujoco_gl"],
         "libero_config": libero_settings["config_file"],
         "record": args.record,
@@ -155,6 +163,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
     check_settings(out, settings)
     print("sim_eval settings: " + json.dumps(settings, sort_keys=True), flush=True)
+    print(
+        f"policy observation ({observation.get('layout')}): orientation {observation.get('orientation')}, "
+        f"images {observation.get('images')}, state {observation.get('state')}",
+        flush=True,
+    )
 
     done = {episode_key(r) for r in read_results(out / RESULTS_FILE)}
     all_jobs = [

@@ -48,3 +48,14 @@ def test_cache_of_another_dataset_is_refused(cached_dataset, tmp_path):
     shutil.copytree(cache_dir, other / "caches" / cache_dir.name)
     with pytest.raises(FormatError, match="another dataset"):
         open_cache(str(other / "caches" / cache_dir.name))
+
+
+def test_trainer_refuses_a_cache_of_another_root(cached_dataset, tmp_path):
+    ds, cache_dir = cached_dataset
+    write_libero_file(tmp_path / "src" / "c_demo.hdf5", num_demos=2, lengths=[6, 5], size=32, seed=3)
+    other = tmp_path / "other"
+    assert pipeline_main(["ingest", "libero", str(tmp_path / "src"), "--out", str(other), "--no-progress"]) == 0
+    argv = ["--config", "debug", f"--data.roots={other}", f"--data.caches={cache_dir}", f"--out_dir={tmp_path / 'r'}",
+            "--steps=1", "--log.progress=false", "--log.tensorboard=false", "--model.vggt_layer=3",
+            "--model.world_model.token_dim=128", "--model.world_model.num_patches=16"]
+    assert train_main(argv, default_recipe="debug") != 0

@@ -3,8 +3,9 @@ with the WindowSampler's resumable state, and checks that fail before any step o
 
 from __future__ import annotations
 
+import copy
 import importlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -60,10 +61,17 @@ class TrainData:
     state_dim: int
     action_dim: int
     views: list[str]
+    spec: dict[str, Any] = field(default_factory=dict)  # dataset.json `spec` of the first root, notes included
 
 
-def open_cache_dir(path: str) -> WindowCache:
-    """A cache directory through `pipeline.cache.open_cache(path)` (the cache-vggt stage's reader)."""
+def orientation_of(spec) -> str:
+    """How a dataset's images are oriented: `notes.orientation`, else "upright" (docs/format.md's default)."""
+    return str(spec.notes.get("orientation", "upright"))
+
+
+def open_cache_dir(path: str, root: str | None = None) -> WindowCache:
+    """A cache directory through `pipeline.cache.open_cache(path, root)`, which refuses a cache built from
+    another dataset than `root` (shard checksums)."""
     if not Path(path).exists():
         raise DataError(f"data.caches: cache directory {path} does not exist")
     try:
@@ -71,7 +79,10 @@ def open_cache_dir(path: str) -> WindowCache:
     except (ImportError, AttributeError) as e:
         raise DataError(f"data.caches: cannot open {path}: pipeline.cache.open_cache is not available ({e}); "
                         "pass cache objects to train.trainer.run(caches=...) instead") from e
-    return opener(path)
+    try:
+        return opener(path, root)
+    except (FormatError, FileNotFoundError) as e:
+        raise DataError(f"data.caches: {path}: {e}") from e
 
 
 def check_cache(cache: WindowCache, ds: WindowDataset, model_cfg, where: str) -> None:
@@ -114,7 +125,7 @@ def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
     if not cfg.roots:
         raise DataError("data.roots is empty: pass --data.roots=<dataset dir>[,<dir>...]")
     if caches is None:
-        caches = [open_cache_dir(p) for p in cfg.caches] if cfg.caches else []
+        caches = [open_cache_dir(p, r) for p, r in zip(cfg.caches, cfg.roots, strict=False)] if cfg.caches else []
     if caches and len(caches) != len(cfg.roots):
         raise DataError(f"{len(caches)} caches for {len(cfg.roots)} data.roots")
     if cfg.require_cache and not caches:
@@ -137,6 +148,10 @@ def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
             raise DataError(f"data.roots[{i}] ({ds.data.root}) has views {ds.views} / state "
                             f"{len(ds.data.spec.state_names)}-d; data.roots[0] has {first.views} / "
                             f"{len(first.data.spec.state_names)}-d")
+        if orientation_of(ds.data.spec) != orientation_of(first.data.spec):
+            raise DataError(f"data.roots[{i}] ({ds.data.root}) stores images {orientation_of(ds.data.spec)!r}; "
+                            f"data.roots[0] ({first.data.root}) stores them {orientation_of(first.data.spec)!r} "
+                            "(spec.notes.orientation): re-ingest one of them with the other --orientation")
     spec = first.data.spec
     state_dim, action_dim = len(spec.state_names), len(spec.action_names)
     if (state_dim, action_dim) != (model_cfg.state_dim, model_cfg.action_dim):
@@ -150,7 +165,8 @@ def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
     else:
         sampler = MixtureSampler(sizes, list(cfg.weights) or [float(s) for s in sizes], **kw)
         dataset = ConcatDataset(datasets)
-    return TrainData(dataset, sampler, first.data.stats, bool(caches), state_dim, action_dim, first.views)
+    return TrainData(dataset, sampler, first.data.stats, bool(caches), state_dim, action_dim, first.views,
+                     copy.deepcopy(first.data.descriptor["spec"]))
 
 
 def make_loader(data: TrainData, cfg: DataConfig, generator: torch.Generator | None = None) -> DataLoader:

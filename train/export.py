@@ -1,11 +1,15 @@
 """Export a training checkpoint as a consolidated policy directory that sim_eval and deployment load:
 
     policy/model.safetensors   every weight in full (no shards), incl. the normaliser's buffers
-    policy/config.json         {"model": GWMVLAConfig fields, "source": checkpoint, "step": ...}
+    policy/config.json         {"model": GWMVLAConfig fields, "source": checkpoint, "step": ..., "recipe": ...,
+                                "dataset": the training data's dataset.json `spec` (views with name/role/
+                                resolution, state_names, action_names, notes incl. orientation)}
     policy/stats.json          the dataset statistics the normaliser was built from
 
     python -m train.export outputs/debug/checkpoints/latest --out outputs/debug/policy
 Runs in one process (DCP reshards the saved shards into full tensors); `load_policy(dir)` reads it back.
+`dataset` is the observation layout the policy was trained on (sim_eval builds its observations from it);
+checkpoints written before it was recorded export without the key.
 """
 
 from __future__ import annotations
@@ -50,8 +54,11 @@ def export_policy(checkpoint: str | Path, out_dir: str | Path, model_factory: Mo
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     save_model(model, str(out / WEIGHTS))
-    (out / CONFIG).write_text(json.dumps({"model": meta["config"]["model"], "source": str(ckpt),
-                                          "step": meta["step"], "recipe": meta["config"]["name"]}, indent=1))
+    config = {"model": meta["config"]["model"], "source": str(ckpt), "step": meta["step"],
+              "recipe": meta["config"]["name"]}
+    if meta.get("dataset"):
+        config["dataset"] = meta["dataset"]
+    (out / CONFIG).write_text(json.dumps(config, indent=1))
     (out / STATS).write_text(json.dumps(meta["stats"], indent=1))
     return out
 

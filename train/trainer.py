@@ -178,7 +178,7 @@ def _loop(cfg, info: DistInfo, data: TrainData, model, optimizer, scheduler, ckp
     def save(reason: str) -> None:
         meta = {"config": config_dict, "scheduler": scheduler.state_dict(), "sampler": sampler.state_dict(),
                 "skipped_steps": skipped, "nonfinite_run": nonfinite_run, "world_size": info.world_size,
-                "reason": reason, "stats": data.stats}
+                "reason": reason, "stats": data.stats, "dataset": data.spec}
         path = ckpt.save(step, model, optimizer, meta)
         logger.event(step, "checkpoint", f"{reason}: {path}")
 
