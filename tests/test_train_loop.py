@@ -115,9 +115,15 @@ def test_sigterm_saves_and_resume_continues(ds, tmp_path):
     assert proc.returncode == 0, output
     meta = read_meta(tmp_path / "sig" / "checkpoints" / "step_{:08d}".format(len(losses(tmp_path / "sig"))))
     assert meta["reason"] == "signal" and 2 <= meta["step"] < 16
-    cfg = standin_config(ds, tmp_path / "sig", *steps)
-    assert run(cfg, standin_factory())["step"] == 16
-    run(standin_config(ds, tmp_path / "ref", *steps), standin_factory())
+    # The interrupted part ran with one intra-op thread; so must the rest, for bitwise-equal reductions.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        cfg = standin_config(ds, tmp_path / "sig", *steps)
+        assert run(cfg, standin_factory())["step"] == 16
+        run(standin_config(ds, tmp_path / "ref", *steps), standin_factory())
+    finally:
+        torch.set_num_threads(threads)
     assert losses(tmp_path / "sig") == losses(tmp_path / "ref")
 
 
