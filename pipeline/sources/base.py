@@ -9,6 +9,7 @@ shards, and merges the per-task results into the dataset directory. Sources neve
 from __future__ import annotations
 
 import argparse
+from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -67,8 +68,8 @@ class Episode:
         return int(self.action.shape[0])
 
 
-class Source:
-    """Base class of recording formats. Subclasses set `name` and implement the three methods."""
+class Source(ABC):
+    """Base class of recording formats. Subclasses set `name` and implement the three abstract methods."""
 
     name: str = ""
     non_content_args: tuple[str, ...] = ()  # options that do not change the bytes written (dry-run knobs)
@@ -80,18 +81,18 @@ class Source:
     def __init__(self, args: argparse.Namespace):
         self.args = args
 
+    @abstractmethod
     def tasks(self, srcs: list[str]) -> list[Task]:
         """Enumerate the work (deterministic order). Raise BadEpisode for unreadable inputs."""
-        raise NotImplementedError
 
+    @abstractmethod
     def spec(self, task: Task) -> DatasetSpec:
         """The dataset spec the episodes of this task follow (must agree across tasks)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def episodes(self, task: Task) -> Iterator[Episode | BadEpisode]:
         """Yield the task's episodes in a deterministic order; yield (not raise) a BadEpisode for a bad
         episode so that --skip-bad can continue with the next one; raise BadEpisode for a bad file."""
-        raise NotImplementedError
 
 
 def check_episode(ep: Episode, spec: DatasetSpec) -> None:
