@@ -17,9 +17,10 @@ joint positions (7 for Panda, rad). Action: the file's `actions[k]` as float32 (
 gripper for robosuite's Lift demos). fps: `env_info["control_freq"]` (robosuite's default 20 when absent).
 success: `env._check_success()` at the last recorded state (of the whole demo, even with --limit-steps).
 
-Scope: the env must be one of robosuite's registered single-arm environments. LIBERO's raw demos name
-LIBERO problem classes (built from a BDDL file by LIBERO's own code), which this source rejects with a
-BadEpisode on `env_info.env_name`; only their `problem_info` instruction handling is shared.
+Scope: the env must be one of robosuite's registered single-arm environments, or a LIBERO problem: raw
+LIBERO demos (data attrs `bddl_file_name` / `bddl_file_content`, env_name a LIBERO problem class) are
+rebuilt from their BDDL file with LIBERO's OffScreenRenderEnv and replayed the same way
+(robosuite_libero.py); their instruction is `problem_info.language_instruction`.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ import h5py
 import numpy as np
 
 from pipeline.schema import DatasetSpec, ViewSpec
+from pipeline.sources import robosuite_libero as rl
 from pipeline.sources import robosuite_replay as rr  # sets MUJOCO_GL=egl when unset, before robosuite loads
 from pipeline.sources.base import BadEpisode, Episode, Source, Task
 
@@ -169,6 +171,7 @@ class FileHeader:
     instruction: str  # problem_info.language_instruction, else the env_name template
     instruction_source: str  # "problem_info" | "env_name template"
     recorded_with: str | None  # attr repository_version (robosuite version of the recording)
+    libero: rl.LiberoProblem | None  # the BDDL attrs of a raw LIBERO demo; None for robosuite's own tasks
 
 
 def _read_header(path: str, f: h5py.File) -> FileHeader:
@@ -188,7 +191,8 @@ def _read_header(path: str, f: h5py.File) -> FileHeader:
         instruction, source = str(problem_info["language_instruction"]), "problem_info"
     else:
         instruction, source = rr.instruction_for(str(env_info["env_name"])), "env_name template"
-    return FileHeader(env_info, tuple(demos), instruction, source, _attr_str(data.attrs, "repository_version"))
+    return FileHeader(env_info, tuple(demos), instruction, source, _attr_str(data.attrs, "repository_version"),
+                      rl.read_problem(data.attrs, env_info))
 
 
 def read_demo(path: str, group: h5py.Group, name: str) -> tuple[np.ndarray, np.ndarray, str]:
@@ -248,14 +252,19 @@ class RobosuiteSource(Source):
 
     # -- environment ----------------------------------------------------------------------------------
 
-    def env_for(self, path: str, env_info: dict[str, Any]):
-        """The replay env of a file (kept while consecutive files share the same env_info)."""
-        key = json.dumps(env_info, sort_keys=True)
+    def env_for(self, path: str, header: FileHeader):
+        """The replay env of a file (kept while consecutive files share the same env_info and BDDL)."""
+        env_info, libero = header.env_info, header.libero
+        key = json.dumps(env_info, sort_keys=True) + (libero.cache_key() if libero else "")
         if self._held["env"] is not None and self._held["key"] == key:
             return self._held["env"]
         self.close()
+        cams, height, width = self.options.cameras, self.options.height, self.options.width
         try:
-            env = rr.make_env(env_info, self.options.cameras, self.options.height, self.options.width)
+            if libero is not None:
+                env = rl.make_env(env_info, libero, cams, height, width)
+            else:
+                env = rr.make_env(env_info, cams, height, width)
             try:
                 rr.check_cameras(env, self.options.cameras)
             except rr.ReplayError:
@@ -317,7 +326,7 @@ class RobosuiteSource(Source):
                     break
             if action_dim is None:
                 raise BadEpisode(path, "-", "actions", "no demo has a [T, Da] actions dataset")
-        env = self.env_for(path, env_info)
+        env = self.env_for(path, header)
         views = tuple(ViewSpec(name=c.view, role=c.role, height=self.options.height, width=self.options.width)
                       for c in self.options.cameras)
         robots = env_info.get("robots")
@@ -352,7 +361,7 @@ class RobosuiteSource(Source):
                 except BadEpisode as err:
                     yield err
                     continue
-                env = self.env_for(path, header.env_info)
+                env = self.env_for(path, header)
                 try:
                     yield self._replay(env, path, f"{label}:{name}", name, states, actions, model_file, header)
                 except BadEpisode as err:
@@ -364,7 +373,7 @@ class RobosuiteSource(Source):
                 model_file: str, header: FileHeader) -> Episode:
         """Force states[:N] of one demo, rendering every camera; states float64 [T, S], actions [T, Da]."""
         try:
-            rr.load_model(env, model_file)
+            rr.load_model(env, model_file, edit=None if header.libero is None else rl.edit_model_xml)
         except Exception as e:  # MuJoCo/XML errors come as ValueError, ParseError, ... : name the key
             raise BadEpisode(path, demo, "model_file", f"model does not load: {type(e).__name__}: {e}") from e
         width = rr.state_width(env)
@@ -400,5 +409,6 @@ class RobosuiteSource(Source):
                 "instruction_source": header.instruction_source,
                 "success_source": "env._check_success() at the last recorded state",
                 "recorded_with_robosuite": header.recorded_with,
+                **({} if header.libero is None else {"bddl_file_name": header.libero.bddl_file_name}),
             },
         )

@@ -22,6 +22,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -111,7 +112,8 @@ def make_env(env_info: dict[str, Any], cameras: tuple[Camera, ...], height: int,
         raise ReplayError(
             "env_info.env_name",
             f"{env_name!r} is not a registered robosuite {robosuite.__version__} environment "
-            f"(registered: {sorted(REGISTERED_ENVS)}); LIBERO problem classes are not supported by this source",
+            f"(registered: {sorted(REGISTERED_ENVS)}); a LIBERO problem needs the data attr bddl_file_name or "
+            "bddl_file_content",
         )
     kwargs = dict(env_info)
     kwargs.update(
@@ -146,14 +148,15 @@ def check_cameras(env, cameras: tuple[Camera, ...]) -> None:
             raise ReplayError("cameras", f"camera {c.camera!r} not in the model; cameras are {names}")
 
 
-def load_model(env, model_file: str) -> None:
+def load_model(env, model_file: str, edit: Callable[[str], str] | None = None) -> None:
     """Reload `env` from a demo's recorded model XML, as robosuite 1.4's playback script does.
 
-    `env.edit_model_xml` rewrites every mesh/texture path after its last "robosuite" component onto the
-    installed robosuite package, so a model recorded on another machine (absolute asset paths) loads here.
+    `edit` (default `env.edit_model_xml`) rewrites the recorded asset paths onto this machine: robosuite's
+    rule puts every mesh/texture path after its last "robosuite" component onto the installed robosuite
+    package, so a model recorded on another machine (absolute asset paths) loads here.
     """
     env.reset()
-    xml = env.edit_model_xml(model_file)
+    xml = (edit or env.edit_model_xml)(model_file)
     env.reset_from_xml_string(xml)
     env.sim.reset()
 
