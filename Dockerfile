@@ -4,7 +4,7 @@ FROM nvidia/cuda:12.8.1-cudnn-runtime-ubuntu24.04
 
 ENV DEBIAN_FRONTEND=noninteractive \
     UV_LINK_MODE=copy \
-    UV_PYTHON_PREFERENCE=only-managed \
+    UV_PYTHON=python3.12 \
     MUJOCO_GL=egl \
     PYOPENGL_PLATFORM=egl
 

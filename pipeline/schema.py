@@ -12,8 +12,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline import SCHEMA_VERSION
-
 VIEW_ROLES = ("wrist", "third_person")
 IMAGE_ENCODINGS = ("jpeg", "raw")
 

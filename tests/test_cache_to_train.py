@@ -4,9 +4,9 @@ attached through `--data.caches` turns the world-model loss on, and a cache of a
 import shutil
 
 import pytest
-
 from conftest import shared_path
 from libero_fixtures import write_libero_file
+
 from pipeline.cache import open_cache
 from pipeline.cli import main as pipeline_main
 from pipeline.schema import FormatError

@@ -6,9 +6,9 @@ import shutil
 import numpy as np
 import pytest
 import torch
-
 from conftest import shared_path
 from libero_fixtures import write_libero_file
+
 from pipeline.cache import TokenCache, projected_size
 from pipeline.cache_format import dequantize, fidelity, pool_patches, quantize
 from pipeline.cli import main

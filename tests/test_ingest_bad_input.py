@@ -6,8 +6,8 @@ import shutil
 import h5py
 import numpy as np
 import pytest
-
 from libero_fixtures import write_libero_file
+
 from pipeline.cli import main
 from pipeline.dataset import ShardedDataset
 from pipeline.inspect import verify

@@ -1,12 +1,11 @@
 """LIBERO processed HDF5 -> shards -> window loader: exact round trip and format guarantees."""
 
-from pathlib import Path
 
 import fsspec
 import numpy as np
 import pytest
-
 from libero_fixtures import INSTRUCTION, write_libero_file
+
 from pipeline.cli import main
 from pipeline.dataset import ShardedDataset
 from pipeline.loader import WindowDataset

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from libero_fixtures import write_libero_file
+
 from pipeline.cli import main
 
 REPO = Path(__file__).resolve().parents[1]

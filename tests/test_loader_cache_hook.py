@@ -1,8 +1,8 @@
 """The loader's cache hook: any WindowCache object, one or several by role."""
 
 import numpy as np
-
 from libero_fixtures import write_libero_file
+
 from pipeline.cli import main
 from pipeline.loader import WindowDataset
 

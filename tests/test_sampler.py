@@ -2,9 +2,9 @@
 
 import numpy as np
 import torch
+from libero_fixtures import write_libero_file
 from torch.utils.data import DataLoader
 
-from libero_fixtures import write_libero_file
 from pipeline.cli import main
 from pipeline.loader import WindowDataset, WindowSampler
 
