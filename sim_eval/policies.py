@@ -1,6 +1,8 @@
 """Policies the harness can evaluate, all behind the DESIGN.md policy contract.
 
-`predict_action_chunk(observation) -> float32 [T, 7]` and `reset()`. The observation is the dict made by
+`predict_action_chunk(observation) -> float32 [T, 7]` and `reset()`; optionally
+`predict_action_chunks(list[observation]) -> list[float32 [T, 7]]`, which the worker pool calls once per round
+with every waiting observation of the envs that share the policy object (sim_eval/workers.py). The observation is the dict made by
 `libero_env.to_policy_obs` (rotated images, 8-d state, `task`, and `privileged` simulator state that only
 the scripted expert reads). A `checkpoint:` policy whose export records its training `dataset` spec gets
 that observation rebuilt in its training layout instead (view names, orientation, resolution, state by
@@ -29,6 +31,16 @@ class Policy(Protocol):
     def reset(self) -> None: ...
 
 
+class BatchedPolicy(Policy, Protocol):
+    # float32 [T, 7] per observation, in order
+    def predict_action_chunks(self, observations: list[dict[str, Any]]) -> list[np.ndarray]: ...
+
+
+def loop_chunks(policy: Policy, observations: list[dict[str, Any]]) -> list[np.ndarray]:
+    """The batched call for policies without a batched forward: one predict_action_chunk per observation."""
+    return [policy.predict_action_chunk(obs) for obs in observations]
+
+
 class PolicyLoadError(RuntimeError):
     """A --policy value that does not give a usable policy."""
 
@@ -38,6 +50,9 @@ class NoopPolicy:
 
     def predict_action_chunk(self, observation: dict[str, Any]) -> np.ndarray:
         return np.asarray([SETTLE_ACTION], dtype=np.float32)  # [1, 7]
+
+    def predict_action_chunks(self, observations: list[dict[str, Any]]) -> list[np.ndarray]:
+        return loop_chunks(self, observations)
 
     def reset(self) -> None:
         pass
@@ -53,6 +68,9 @@ class RandomPolicy:
 
     def predict_action_chunk(self, observation: dict[str, Any]) -> np.ndarray:
         return self.rng.uniform(-1.0, 1.0, size=(self.chunk, ACTION_DIM)).astype(np.float32)  # [T, 7]
+
+    def predict_action_chunks(self, observations: list[dict[str, Any]]) -> list[np.ndarray]:
+        return loop_chunks(self, observations)
 
     def reset(self) -> None:
         self.episode += 1
@@ -73,6 +91,11 @@ class ScriptedConfig:
     gain: float = 40.0  # action = clip(gain * (target - eef)), i.e. (target - eef) / 0.05 * 2
     tolerance: float = 0.01  # waypoint reached when the eef is this close (m)
     max_phase_steps: int = 60  # give up on a waypoint after this many steps and move on
+    stall_steps: int = 8  # approach/descend: eef moved < stall_distance over this many steps -> blocked
+    stall_distance: float = 0.003  # (m) progress under which the eef counts as blocked
+    near_distance: float = 0.03  # (m) a descend stalled this close to the grasp point closes there
+    min_lift: float = 0.04  # after lifting, the object must have risen this much (m), else it was not held
+    max_attempts: int = 3  # grasp attempts; each retry grasps the rim from the other side (y offset negated)
 
 
 class ScriptedPickPlace:
@@ -88,6 +111,25 @@ class ScriptedPickPlace:
         self.phase = 0
         self.phase_steps = 0
         self.grasp_z = 0.0
+        self.attempt = 0  # retries flip the grasp side: something (a fixture) blocked the hand or the lift
+        self.obj_z0: float | None = None  # object height when the attempt's lift began
+        self.recent: list[np.ndarray] = []  # eef positions of the current phase (stall detection)
+
+    def _retry(self) -> bool:
+        """Start over from `approach` on the other side of the rim; False when the attempts are used up."""
+        if self.attempt + 1 >= self.cfg.max_attempts:
+            return False
+        self.attempt += 1
+        self.phase, self.phase_steps, self.recent = 0, 0, []
+        return True
+
+    def _stalled(self, eef: np.ndarray) -> bool:
+        """The eef moved less than `stall_distance` over the last `stall_steps` steps of this phase."""
+        cfg = self.cfg
+        self.recent.append(eef)
+        if len(self.recent) <= cfg.stall_steps:
+            return False
+        return float(np.linalg.norm(eef - self.recent[-1 - cfg.stall_steps])) < cfg.stall_distance
 
     def _goal(self, priv: dict[str, Any]) -> tuple[str, str]:
         goal = priv.get("goal_state") or []
@@ -102,7 +144,8 @@ class ScriptedPickPlace:
     def _waypoint(self, priv: dict[str, Any]) -> tuple[np.ndarray, float]:
         cfg = self.cfg
         obj, target = self._goal(priv)
-        offset = np.array([0.0, cfg.grasp_offset_y, 0.0])
+        side = -1.0 if self.attempt % 2 else 1.0
+        offset = np.array([0.0, side * cfg.grasp_offset_y, 0.0])
         obj_pos, target_pos = np.asarray(priv[f"{obj}_pos"]), np.asarray(priv[f"{target}_pos"])
         name = self.PHASES[self.phase]
         grasp = obj_pos + offset + np.array([0.0, 0.0, cfg.grasp_height])
@@ -129,19 +172,37 @@ class ScriptedPickPlace:
         eef = np.asarray(priv["robot0_eef_pos"], dtype=np.float64)
         target, gripper = self._waypoint(priv)
         name = self.PHASES[self.phase]
+        obj_z = float(np.asarray(priv[f"{self._goal(priv)[0]}_pos"])[2])
+        # stalled far from the waypoint: blocked (retry on the other side); stalled near it while descending:
+        # resting on the surface under the object (a stove, a box), so close there
+        stalled = name in ("approach", "descend") and self._stalled(eef)
+        near = float(np.linalg.norm(target - eef)) < cfg.near_distance
+        blocked = stalled and not near
+        dropped = name == "carry" and self.obj_z0 is not None and obj_z - self.obj_z0 < cfg.min_lift
+        if (blocked or dropped) and self._retry():
+            target, gripper = self._waypoint(priv)
+            name = self.PHASES[self.phase]
         timed = {"close": cfg.close_steps, "release": cfg.open_steps}
         reached = (
             self.phase_steps >= timed[name] if name in timed else np.linalg.norm(target - eef) < cfg.tolerance
         )
+        reached = reached or (stalled and near and name == "descend")
         if (reached or self.phase_steps >= cfg.max_phase_steps) and self.phase < len(self.PHASES) - 1:
             if name == "descend":
                 self.grasp_z = float(eef[2])
+            if name == "close":
+                self.obj_z0 = obj_z
             self.phase += 1
             self.phase_steps = 0
+            self.recent = []
             target, gripper = self._waypoint(priv)
         self.phase_steps += 1
         delta = np.clip(cfg.gain * (target - eef), -1.0, 1.0)
         return np.asarray([[*delta, 0.0, 0.0, 0.0, gripper]], dtype=np.float32)  # [1, 7]
+
+    def predict_action_chunks(self, observations: list[dict[str, Any]]) -> list[np.ndarray]:
+        """One object per env slot (it keeps the episode's phase), so the pool hands it that env's obs only."""
+        return loop_chunks(self, observations)
 
 
 class CheckpointPolicy:
@@ -160,11 +221,23 @@ class CheckpointPolicy:
         self.inner, self.source, self.adapter = inner, source, adapter
 
     def predict_action_chunk(self, observation: dict[str, Any]) -> np.ndarray:
+        return np.asarray(self.inner.predict_action_chunk(self._public(observation)), dtype=np.float32)
+
+    def predict_action_chunks(self, observations: list[dict[str, Any]]) -> list[np.ndarray]:
+        """Every waiting env's observation in one call: the model's batched call if it has one, else a loop."""
+        public = [self._public(obs) for obs in observations]
+        batched = getattr(self.inner, "predict_action_chunks", None)
+        if callable(batched):
+            chunks = batched(public)
+        else:
+            chunks = [self.inner.predict_action_chunk(o) for o in public]
+        return [np.asarray(c, dtype=np.float32) for c in chunks]
+
+    def _public(self, observation: dict[str, Any]) -> dict[str, Any]:
         if self.adapter is not None:
-            public = self.adapter.from_protocol(observation)
-        else:  # a learned policy sees no sim state
-            public = {k: v for k, v in observation.items() if k != "privileged"}
-        return np.asarray(self.inner.predict_action_chunk(public), dtype=np.float32)
+            return self.adapter.from_protocol(observation)
+        # a learned policy sees no sim state
+        return {k: v for k, v in observation.items() if k != "privileged"}
 
     def reset(self) -> None:
         self.inner.reset()

@@ -5,6 +5,12 @@ actions it sends the policy observation to the main process and waits for a chun
 collects the observations of every waiting worker, runs the policies for all of them in one pass, and
 sends each worker its chunk, which the worker executes open-loop for `replan_steps` steps.
 
+Batching: workers whose slots share one policy object (a `checkpoint:` model) form a group. When that
+object has `predict_action_chunks(list[obs]) -> list[float32 [T, 7]]`, the group's waiting observations go
+to it in ONE call per round; the round waits up to `batch_wait_s` for busy workers of the group that have
+not sent their observation yet (they run in step with each other after the first rounds). Per-slot policies
+(scripted, noop, random: one object per env, they keep per-episode state) form groups of one.
+
 Messages: main -> worker `("episode", job)`, `("chunk", array [K, 7])`, `("abort", reason)`, `("stop",)`;
 worker -> main `("ready",)`, `("obs", obs)`, `("done", result, trace)`, `("error", text)`.
 A worker that dies (EOF on its pipe, or no message within `stall_timeout_s`) is replaced and its episode
@@ -57,6 +63,7 @@ class WorkerSettings:
     replan_steps: int
     config_dir: str | None = None
     stall_timeout_s: float = 600.0  # a worker silent this long is considered hung and replaced
+    batch_wait_s: float = 0.1  # wait this long for the rest of a shared policy's workers before inferring
 
 
 def _worker_main(conn: Connection, settings: WorkerSettings) -> None:
@@ -138,6 +145,7 @@ class _Slot:
     job: EpisodeJob | None = None
     last_message: float = field(default_factory=time.monotonic)
     waiting_obs: Any = None
+    waiting_since: float = 0.0  # monotonic time its observation arrived
 
 
 class WorkerPool:
@@ -158,6 +166,7 @@ class WorkerPool:
         self.slots = [self._spawn(i) for i in range(n_workers)]
         self.policy_seconds = 0.0
         self.restarts = 0
+        self.idle = {s.index: False for s in self.slots}  # True once a worker said ready / finished a job
 
     def _spawn(self, index: int) -> _Slot:
         parent, child = self.ctx.Pipe()
@@ -180,7 +189,7 @@ class WorkerPool:
     def run(self, jobs: Iterable[EpisodeJob], on_result: Callable[[dict, Any], None]) -> None:
         queue: deque[EpisodeJob] = deque(jobs)
         retries: dict[tuple, int] = {}
-        idle = {s.index: False for s in self.slots}  # True once a worker said ready / finished a job
+        idle = self.idle  # kept across run() calls: a pool can run several job lists
         while queue or any(s.job is not None for s in self.slots):
             for slot in self.slots:
                 if idle[slot.index] and slot.job is None and queue:
@@ -188,7 +197,7 @@ class WorkerPool:
                     idle[slot.index] = False
                     self.policies[slot.index].reset()
                     slot.conn.send(("episode", slot.job))
-            ready = wait([s.conn for s in self.slots], timeout=5.0)
+            ready = wait([s.conn for s in self.slots], timeout=self._wait_timeout())
             now = time.monotonic()
             for slot in self.slots:
                 if slot.conn in ready:
@@ -215,6 +224,7 @@ class WorkerPool:
             return True
         if kind == "obs":
             slot.waiting_obs = msg[1]
+            slot.waiting_since = time.monotonic()
             return False
         job, slot.job = slot.job, None
         if kind == "done":
@@ -235,19 +245,46 @@ class WorkerPool:
         else:
             on_result(_failed_result(job, f"{why} twice (episode retried once)", None), None)
 
-    def _infer_batch(self) -> None:
-        """One policy pass over every worker waiting for actions."""
-        waiting = [s for s in self.slots if s.waiting_obs is not None]
+    def _groups(self) -> list[list[_Slot]]:
+        """Slots grouped by the policy object they share (in slot order)."""
+        groups: dict[int, list[_Slot]] = {}
+        for slot in self.slots:
+            groups.setdefault(id(self.policies[slot.index]), []).append(slot)
+        return list(groups.values())
+
+    def _group_due(self, group: list[_Slot], now: float) -> bool:
+        """True when the group's waiting observations should be inferred now."""
+        waiting = [s for s in group if s.waiting_obs is not None]
         if not waiting:
-            return
+            return False
+        busy = [s for s in group if s.job is not None]
+        oldest = min(s.waiting_since for s in waiting)
+        return len(waiting) >= len(busy) or now - oldest >= self.settings.batch_wait_s
+
+    def _wait_timeout(self) -> float:
+        """How long the main loop may block: until the earliest group's batch wait runs out."""
+        timeout = 5.0
+        now = time.monotonic()
+        for group in self._groups():
+            waiting = [s.waiting_since for s in group if s.waiting_obs is not None]
+            if waiting:
+                timeout = min(timeout, max(0.0, min(waiting) + self.settings.batch_wait_s - now))
+        return timeout
+
+    def _infer_batch(self) -> None:
+        """One policy pass over every due group of waiting workers (one batched call per group)."""
+        now = time.monotonic()
         start = time.perf_counter()
-        for slot in waiting:
-            obs, slot.waiting_obs = slot.waiting_obs, None
-            try:
-                chunk, reason = validate_chunk(self.policies[slot.index].predict_action_chunk(obs))
-            except Exception as e:  # noqa: BLE001 - a policy bug fails this episode, not the run
-                chunk, reason = None, f"policy raised {type(e).__name__}: {e}"
-            slot.conn.send(("chunk", chunk) if chunk is not None else ("abort", reason))
+        for group in self._groups():
+            if not self._group_due(group, now):
+                continue
+            waiting = [s for s in group if s.waiting_obs is not None]
+            observations = [s.waiting_obs for s in waiting]
+            for slot in waiting:
+                slot.waiting_obs = None
+            policy = self.policies[waiting[0].index]
+            for slot, (chunk, reason) in zip(waiting, _predict(policy, observations), strict=True):
+                slot.conn.send(("chunk", chunk) if chunk is not None else ("abort", reason))
         self.policy_seconds += time.perf_counter() - start
 
     def close(self) -> None:
@@ -261,6 +298,27 @@ class WorkerPool:
             if slot.process.is_alive():
                 slot.process.kill()
                 slot.process.join(timeout=5)
+
+
+def _predict(policy: Policy, observations: list[Any]) -> list[tuple[Any, str | None]]:
+    """(chunk float32 [T, 7], None) or (None, reason) per observation; batched when the policy can."""
+    batched = getattr(policy, "predict_action_chunks", None)
+    if not callable(batched):
+        out = []
+        for obs in observations:
+            try:
+                out.append(validate_chunk(policy.predict_action_chunk(obs)))
+            except Exception as e:  # noqa: BLE001 - a policy bug fails this episode, not the run
+                out.append((None, f"policy raised {type(e).__name__}: {e}"))
+        return out
+    try:
+        chunks = list(batched(observations))
+    except Exception as e:  # noqa: BLE001 - a policy bug fails these episodes, not the run
+        return [(None, f"policy raised {type(e).__name__}: {e}")] * len(observations)
+    if len(chunks) != len(observations):
+        reason = f"predict_action_chunks returned {len(chunks)} chunks for {len(observations)} observations"
+        return [(None, reason)] * len(observations)
+    return [validate_chunk(c) for c in chunks]
 
 
 def _failed_result(job: EpisodeJob, reason: str, detail: str | None) -> dict[str, Any]:
