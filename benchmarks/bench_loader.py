@@ -34,6 +34,8 @@ from episodes import (
 )
 from torch.utils.data import DataLoader, RandomSampler
 
+from pipeline.loader import collate_windows
+
 
 def parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -78,11 +80,15 @@ def probe_backend(dataset, name: str) -> str | None:
     return None
 
 
-def loader_rate(dataset, args: argparse.Namespace, seed: int) -> float:
-    """Windows/s through a DataLoader, random order, timed after a warm-up of 2 batches per worker."""
+def loader_rate(dataset, args: argparse.Namespace, seed: int, collate_fn=None) -> float:
+    """Windows/s through a DataLoader, random order, timed after a warm-up of 2 batches per worker.
+
+    Each side uses its own library's batching: ours `pipeline.loader.collate_windows` (one shared-memory
+    segment per batch), LeRobot torch's default collate (what its training script uses)."""
     sampler = RandomSampler(dataset, replacement=True, num_samples=10**7,
                             generator=torch.Generator().manual_seed(seed))
-    loader = DataLoader(dataset, batch_size=args.batch_size, sampler=sampler, num_workers=args.workers)
+    loader = DataLoader(dataset, batch_size=args.batch_size, sampler=sampler, num_workers=args.workers,
+                        collate_fn=collate_fn)
     it = iter(loader)
     for _ in range(2 * max(args.workers, 1)):
         next(it)
@@ -185,7 +191,7 @@ def main() -> None:
         print(f"same windows on both sides; PSNR vs truth: ours {fidelity['ours']:.1f} dB, "
               f"LeRobot {fidelity['lerobot']:.1f} dB")
 
-        cases = {"ours": lambda: loader_rate(ours, args, seed=0)}
+        cases = {"ours": lambda: loader_rate(ours, args, seed=0, collate_fn=collate_windows)}
         def lerobot_case(b: str) -> float:
             if b in failed:
                 return float("nan")
@@ -249,7 +255,8 @@ def report(args, rates, backends, failed, fidelity, window_bytes, bandwidth, dec
         f"LeRobot: v3 written by `LeRobotDataset.create/add_frame/save_episode` from the same arrays (default "
         f"codec libsvtav1, {sizes['lerobot']:.1f} MiB)"),
         (f"- window: T={args.horizon} action chunk (`delta_timestamps` on LeRobot's side), state, both views at t; "
-        f"random order, torch DataLoader batch {args.batch_size}, {args.workers} workers; LeRobot with "
+        f"random order, torch DataLoader batch {args.batch_size}, {args.workers} workers (ours batched with "
+        "`pipeline.loader.collate_windows`, LeRobot with torch's default collate); LeRobot with "
         f"`return_uint8=True`; fastest LeRobot decoder here: **{best}**"),
         (f"- check: both sides return the same (episode, frame) and action chunk for 16 random indices; image "
         f"PSNR vs the generated truth: ours {fidelity['ours']:.1f} dB, LeRobot {fidelity['lerobot']:.1f} dB"),
@@ -259,8 +266,9 @@ def report(args, rates, backends, failed, fidelity, window_bytes, bandwidth, dec
         table, "",
         (f"**Result: ours / LeRobot ({best}) = {rates['ours'] / ref:.1f}x** (goal >= 10x). Ours reaches "
         f"{rates['ours'] / decode_bound:.0%} of the bare JPEG-decode bound for {procs} processes on {cores} "
-        "cores; the memcpy ceiling shows that bytes are not the limit: JPEG decoding, the BGR->RGB copy in "
-        "`decode_image`, and per-item Python + DataLoader collation/IPC are."),
+        "cores; the memcpy ceiling shows that bytes are not the limit: JPEG decoding, per-item Python and the "
+        "DataLoader's worker-to-main transfer are (collate_windows sends one shared-memory segment per batch "
+        "instead of one per key)."),
     ])
     print("\n" + body)
     if not args.no_doc:

@@ -11,7 +11,7 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset, Sampler
+from torch.utils.data import Dataset, Sampler, get_worker_info
 
 from pipeline.dataset import ShardedDataset
 
@@ -152,3 +152,43 @@ class WindowSampler(Sampler[int]):
             # Another world size: every rank had consumed `position` indices, i.e. the first
             # position * old_world entries of the epoch's permutation; split the rest anew.
             self.offset, self.position = state["offset"] + state["position"] * state["world_size"], 0
+
+
+ALIGN = 64  # bytes; every key's block in the batch buffer starts on this boundary
+
+
+def collate_windows(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Batch windows like `default_collate` (same keys, shapes [B, ...] and dtypes; ints as int64 tensors,
+    strings as lists), but with every tensor a contiguous typed view of ONE byte buffer.
+
+    A DataLoader worker hands a batch to the main process through one shared-memory segment per storage;
+    with the default collate that is one per key (7+ per window batch), which costs more than decoding the
+    images. Here it is one per batch.
+    """
+    if not items:
+        raise ValueError("collate_windows needs at least one item")
+    batch = len(items)
+
+    def as_tensor(value):
+        return torch.tensor(int(value)) if isinstance(value, int | np.integer) else value
+
+    columns = {key: [as_tensor(it[key]) for it in items] for key in items[0]}  # key -> B values
+    layout, total = {}, 0
+    for key, values in columns.items():
+        if isinstance(values[0], torch.Tensor):
+            layout[key] = total
+            total += -(-batch * values[0].numel() * values[0].element_size() // ALIGN) * ALIGN
+    buffer = torch.empty(total, dtype=torch.uint8)  # [bytes] one storage for the whole batch
+    if get_worker_info() is not None:
+        buffer.share_memory_()
+    out: dict[str, Any] = {}
+    for key, values in columns.items():
+        if key not in layout:
+            out[key] = values
+            continue
+        first = values[0]
+        nbytes = batch * first.numel() * first.element_size()
+        block = buffer[layout[key] : layout[key] + nbytes].view(first.dtype).view(batch, *first.shape)  # [B, ...]
+        torch.stack(values, out=block)
+        out[key] = block
+    return out

@@ -73,3 +73,29 @@ def test_dataloader_with_workers_matches_direct_reads(tmp_path):
             np.testing.assert_array_equal(batch["action"][j].numpy(), direct["action"].numpy())
             seen.append((e, t))
     assert len(seen) == len(ds) == 21
+
+
+def test_collate_windows_equals_default_collate_with_shared_storages(tmp_path):
+    from torch.utils.data import default_collate
+
+    from pipeline.loader import collate_windows
+
+    write_libero_file(tmp_path / "src" / "a_demo.hdf5", num_demos=2, lengths=[9, 5])
+    assert main(["ingest", "libero", str(tmp_path / "src"), "--out", str(tmp_path / "ds"), "--no-progress"]) == 0
+    ds = WindowDataset(str(tmp_path / "ds"), horizon=4)
+    items = [ds[i] for i in (0, 3, 8, 12)]
+    ours, ref = collate_windows(items), default_collate(items)
+    assert list(ours) == list(ref)
+    for key, value in ref.items():
+        if isinstance(value, torch.Tensor):
+            assert ours[key].dtype == value.dtype and ours[key].shape == value.shape and ours[key].is_contiguous()
+            assert torch.equal(ours[key], value), key
+        else:
+            assert ours[key] == value
+    storage = ours["observation.images.agentview"].untyped_storage().data_ptr()
+    assert ours["observation.images.eye_in_hand"].untyped_storage().data_ptr() == storage
+    assert ours["observation.state"].untyped_storage().data_ptr() == ours["action"].untyped_storage().data_ptr()
+    loader = DataLoader(ds, batch_size=4, num_workers=2, collate_fn=collate_windows)
+    batches = list(loader)
+    assert sum(len(b["task"]) for b in batches) == len(ds)
+    assert torch.equal(batches[0]["action"], default_collate([ds[i] for i in range(4)])["action"])

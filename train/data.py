@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch.utils.data import ConcatDataset, DataLoader
 
-from pipeline.loader import WindowCache, WindowDataset, WindowSampler
+from pipeline.loader import collate_windows, WindowCache, WindowDataset, WindowSampler
 from pipeline.schema import FormatError
 from train.recipes import DataConfig
 
@@ -173,4 +173,4 @@ def make_loader(data: TrainData, cfg: DataConfig, generator: torch.Generator | N
     """A fresh DataLoader over the sampler's current position (call again after set_epoch/load_state)."""
     extra = {"prefetch_factor": cfg.prefetch_factor} if cfg.num_workers > 0 else {}
     return DataLoader(data.dataset, batch_size=cfg.batch_size, sampler=data.sampler, num_workers=cfg.num_workers,
-                      drop_last=True, generator=generator, **extra)
+                      drop_last=True, generator=generator, collate_fn=collate_windows, **extra)
