@@ -127,6 +127,37 @@ def test_sigterm_saves_and_resume_continues(ds, tmp_path):
     assert losses(tmp_path / "sig") == losses(tmp_path / "ref")
 
 
+def test_kill9_then_resume_continues_the_exact_sequence(ds, tmp_path):
+    """SIGKILL (no chance to save) mid-run: the resume starts from the last periodic checkpoint, and every
+    step it runs reproduces the uninterrupted run's loss bitwise."""
+    steps = ["--steps=12", "--checkpoint.interval=3"]
+    spec = {"ds": str(ds), "runs": [{"out": str(tmp_path / "k"), "overrides": steps, "sleep": 0.2}]}
+    (tmp_path / "spec.json").write_text(json.dumps(spec))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, str(REPO / "tests" / "test_train_support.py"), str(tmp_path / "spec.json")],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 150
+    while time.time() < deadline and proc.poll() is None:
+        if (tmp_path / "k" / "metrics.jsonl").exists() and len(losses(tmp_path / "k")) >= 5:
+            break
+        time.sleep(0.05)
+    proc.kill()
+    proc.communicate(timeout=60)
+    killed_at = len(losses(tmp_path / "k"))
+    assert 5 <= killed_at < 12, "the run finished before it could be killed"
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the killed part ran with one intra-op thread
+    try:
+        resumed = run(standin_config(ds, tmp_path / "k", *steps), standin_factory())
+        run(standin_config(ds, tmp_path / "ref", *steps), standin_factory())
+    finally:
+        torch.set_num_threads(threads)
+    assert resumed["start_step"] % 3 == 0 and resumed["start_step"] <= killed_at and resumed["step"] == 12
+    reference = dict(losses(tmp_path / "ref"))
+    for step, loss in losses(tmp_path / "k"):  # both the killed run's steps and the resumed ones
+        assert loss == reference[step], step
+
+
 def test_bad_input_fails_before_any_step(ds, tmp_path):
     with pytest.raises(DataError, match="does not exist"):
         run(standin_config(ds, tmp_path / "a", f"--data.roots={tmp_path / 'missing'}"), standin_factory())
