@@ -106,3 +106,18 @@ def test_condition_parsing():
         parse_condition("camera=-1")
     with pytest.raises(ValueError, match="NAME=SEVERITY"):
         parse_condition("camera")
+
+
+def test_write_video_round_trips_through_pyav(tmp_path):
+    import av
+    import numpy as np
+
+    from sim_eval.report import write_video
+
+    frames = [np.full((64, 64, 3), 10 * i, np.uint8) for i in range(12)]
+    path = write_video(frames, tmp_path / "ep.mp4")
+    with av.open(str(path)) as container:
+        decoded = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    assert len(decoded) == 12 and decoded[0].shape == (64, 64, 3)
+    brightness = [float(f.mean()) for f in decoded]
+    assert brightness[-1] > brightness[0] + 80  # the frames' content, in order
