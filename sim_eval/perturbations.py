@@ -31,6 +31,7 @@ DIMENSIONS = {
     "blur": "Noise",
     "fog": "Noise",
     "layout": "Layout",
+    "distractor": "Layout",
 }
 TABLE_COLUMNS = ("Camera", "Robot", "Language", "Light", "Background", "Noise", "Layout")
 NOISE_KINDS = ("gaussian", "blur", "fog")
@@ -45,6 +46,8 @@ LIGHT_DIR_DEG = 10.0
 LIGHT_POS_M = 0.1
 BACKGROUND_BLEND = 0.2
 LAYOUT_M = 0.015
+DISTRACTOR_RING_M = 0.16  # distractors are placed on a ring around the target object, closer with severity
+DISTRACTOR_STEP_M = 0.015
 GAUSSIAN_SIGMA = 5.0  # uint8 levels
 BLUR_SIGMA_PX = 0.6  # at 256 px; scaled with the image width
 FOG_BLEND = 0.15
@@ -133,7 +136,7 @@ def expand_conditions(specs: list[str], paraphrase_file: str | None = None) -> l
     for spec in specs or ["none"]:
         if spec.startswith("all="):
             sev = spec.split("=", 1)[1]
-            names = ("camera", "robot", "language", "light", "background", "noise", "layout")
+            names = ("camera", "robot", "language", "light", "background", "noise", "layout", "distractor")
             out.extend(parse_condition(f"{n}={sev}", paraphrase_file) for n in names)
         else:
             out.append(parse_condition(spec, paraphrase_file))
@@ -262,6 +265,43 @@ def perturb_layout(env, severity: float, rng: np.random.Generator) -> dict[str, 
     return {"layout_offsets": moved}
 
 
+def _free_qpos_addr(env, obj) -> int | None:
+    if not obj.joints:
+        return None
+    addr = env.sim.model.get_joint_qpos_addr(obj.joints[-1])
+    if not isinstance(addr, tuple) or addr[1] - addr[0] != 7:
+        return None  # not a free joint (articulated fixture)
+    return addr[0]
+
+
+def perturb_distractor(env, severity: float, rng: np.random.Generator) -> dict[str, Any]:
+    """Distractors where the scene allows: move up to round(severity) of the scene's free objects that the
+    goal does not name onto a ring around the goal's first object (radius shrinking with severity)."""
+    sim = env.sim
+    goal = env.parsed_problem.get("goal_state", [])
+    named = {arg for pred in goal for arg in pred[1:]}
+    target = next((arg for pred in goal for arg in pred[1:] if arg in env.objects_dict), None)
+    if target is None or _free_qpos_addr(env, env.objects_dict[target]) is None:
+        return {"distractors": {}, "distractor_note": "no free goal object to crowd in this scene"}
+    target_addr = _free_qpos_addr(env, env.objects_dict[target])
+    centre = sim.data.qpos[target_addr : target_addr + 2].copy()  # [2] x, y of the target object
+    candidates = sorted(n for n, o in env.objects_dict.items() if n not in named and _free_qpos_addr(env, o) is not None)
+    count = min(len(candidates), max(1, int(round(severity))))
+    chosen = [candidates[i] for i in rng.permutation(len(candidates))[:count]]
+    radius = max(0.06, DISTRACTOR_RING_M - DISTRACTOR_STEP_M * severity)
+    start = rng.uniform(0, 2 * np.pi)
+    moved = {}
+    for i, name in enumerate(chosen):
+        addr = _free_qpos_addr(env, env.objects_dict[name])
+        angle = start + 2 * np.pi * i / max(count, 1)
+        xy = centre + radius * np.array([np.cos(angle), np.sin(angle)])
+        sim.data.qpos[addr : addr + 2] = xy
+        moved[name] = xy.round(4).tolist()
+    sim.forward()
+    note = {} if candidates else {"distractor_note": "the scene has no free object outside the goal"}
+    return {"distractors": moved, "distractor_target": target, **note}
+
+
 # ---------------------------------------------------------------- images (policy images, after rotation)
 def gaussian_noise(img: np.ndarray, severity: float, rng: np.random.Generator) -> np.ndarray:
     noise = rng.normal(0.0, GAUSSIAN_SIGMA * severity, size=img.shape)
@@ -350,6 +390,8 @@ class EpisodePerturber:
                 self.applied.update(perturb_robot(env, p.severity, rng))
             elif p.name == "layout":
                 self.applied.update(perturb_layout(env, p.severity, rng))
+            elif p.name == "distractor":
+                self.applied.update(perturb_distractor(env, p.severity, rng))
 
     def apply_image(self, img: np.ndarray, step: int) -> np.ndarray:
         for p in self.condition.items:

@@ -218,6 +218,24 @@ def test_robot_and_layout_perturb_state(episode, base):
     assert len(lay["applied"]["layout_offsets"]) >= 2
 
 
+def test_distractors_crowd_the_goal_object(episode, base):
+    dis = _reset(episode, "distractor=2")
+    applied = dis["applied"]
+    inner = episode.env.env
+    goal_objects = {arg for pred in inner.parsed_problem["goal_state"] for arg in pred[1:]}
+    assert applied["distractor_target"] in goal_objects and len(applied["distractors"]) == 2
+    start, _ = inner.sim.model.get_joint_qpos_addr(inner.objects_dict[applied["distractor_target"]].joints[-1])
+    centre = dis["qpos"][start : start + 2]
+    for name, xy in applied["distractors"].items():
+        assert name not in goal_objects
+        addr, _ = inner.sim.model.get_joint_qpos_addr(inner.objects_dict[name].joints[-1])
+        np.testing.assert_allclose(dis["qpos"][addr : addr + 2], xy, atol=1e-4)
+        assert np.linalg.norm(np.asarray(xy) - centre) == pytest.approx(0.13, abs=1e-3)  # ring radius at severity 2
+        before = base["qpos"][addr : addr + 2]
+        assert np.linalg.norm(np.asarray(xy) - before) > 0.01  # it really moved
+    np.testing.assert_array_equal(dis["qpos"][start : start + 2], base["qpos"][start : start + 2])
+
+
 def test_image_noise_is_severity_monotone(episode, base):
     import cv2
 

@@ -98,7 +98,9 @@ def test_condition_parsing():
         "background=1",
         "noise=1",
         "layout=1",
+        "distractor=1",
     ]
+    assert parse_condition("distractor=2").dimension == "Layout"
     assert expand_conditions([])[0].label == "none"
     with pytest.raises(ValueError, match="unknown perturbation 'zoom'"):
         parse_condition("zoom=1")
