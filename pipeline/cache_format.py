@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pipeline.fsutil import RangedFile
 from pipeline.schema import FormatError, dumps
 
 MAGIC = b"GWMCACH1"
@@ -125,33 +126,14 @@ class TokenFileReader:
 
     def __init__(self, path: str, fs=None):
         self.path, self.fs = path, fs
-        self._f, self._pid = None, None
+        self.file = RangedFile(path, fs)
         self.footer = self._load_footer()
 
-    def __getstate__(self):
-        return {"path": self.path, "fs": self.fs, "footer": self.footer}
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self._f, self._pid = None, None
-
-    def _file(self):
-        if self._f is None or self._pid != os.getpid():
-            self._f = self.fs.open(self.path, "rb") if self.fs is not None else open(self.path, "rb", buffering=0)
-            self._pid = os.getpid()
-        return self._f
-
     def _read(self, offset: int, size: int) -> bytes:
-        f = self._file()
-        f.seek(offset)
-        data = f.read(size)
-        if len(data) != size:
-            raise FormatError(f"{self.path}: truncated (wanted {size} bytes at {offset})")
-        return data
+        return self.file.read(offset, size)
 
     def _load_footer(self) -> dict[str, Any]:
-        f = self._file()
-        size = f.seek(0, os.SEEK_END)
+        size = self.file.size()
         if size < len(MAGIC) + TAIL.size or self._read(0, len(MAGIC)) != MAGIC:
             raise FormatError(f"{self.path}: not a token cache file")
         length, magic = TAIL.unpack(self._read(size - TAIL.size, TAIL.size))

@@ -16,7 +16,6 @@ independent of episode length and shard size). Written streaming to a temporary 
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
 import struct
@@ -28,6 +27,7 @@ import cv2
 import numpy as np
 
 from pipeline import SCHEMA_VERSION
+from pipeline.fsutil import RangedFile
 from pipeline.schema import FormatError, dumps
 
 MAGIC = b"GWMSHRD1"
@@ -150,35 +150,19 @@ class ShardReader:
 
     def __init__(self, path: str, fs=None):
         self.path, self.fs = path, fs
-        self._f = None
-        self._pid = None
+        self.file = RangedFile(path, fs)
+        self._read = self.file.read
         self.footer, self.episodes = self._load()
 
     def __getstate__(self):
-        return {"path": self.path, "fs": self.fs, "footer": self.footer, "episodes": self.episodes}
+        return {"path": self.path, "fs": self.fs, "file": self.file, "footer": self.footer, "episodes": self.episodes}
 
     def __setstate__(self, state):
         self.__dict__.update(state)
-        self._f, self._pid = None, None
-
-    def _file(self):
-        if self._f is None or self._pid != os.getpid():
-            self._f = self.fs.open(self.path, "rb") if self.fs is not None else open(self.path, "rb", buffering=0)
-            self._pid = os.getpid()
-        return self._f
-
-    def _read(self, offset: int, size: int) -> bytes:
-        f = self._file()
-        f.seek(offset)
-        data = f.read(size)
-        if len(data) != size:
-            raise FormatError(f"{self.path}: truncated (wanted {size} bytes at offset {offset})")
-        return data
+        self._read = self.file.read
 
     def _load(self) -> tuple[dict[str, Any], list[EpisodeArrays]]:
-        f = self._file()
-        f.seek(0, io.SEEK_END)
-        size = f.tell()
+        size = self.file.size()
         if size < len(MAGIC) + TAIL.size:
             raise FormatError(f"{self.path}: too small to be a shard ({size} bytes)")
         if self._read(0, len(MAGIC)) != MAGIC:
@@ -221,6 +205,4 @@ class ShardReader:
         return self._read(start, end - start)
 
     def close(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
+        self.file.close()
