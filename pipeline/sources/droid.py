@@ -1,6 +1,6 @@
 """`pipeline ingest droid SRC... [--format rlds|raw|lerobot]`: DROID in every form users hold it.
 
-- rlds:    TFDS shards (`droid-train.tfrecord-XXXXX-of-02048`, `droid_100`); one task per shard file.
+- rlds:    TFDS shards (`droid-train.tfrecord-NNNNN-of-02048`, `droid_100`); one task per shard file.
 - raw:     `<lab>/{success,failure}/<date>/<timestamp>/` folders; one task per date folder, split into groups
            of at most --raw-group-size episodes.
 - lerobot: a local LeRobot v3 root (`lerobot/droid_1.0.1` layout), or a v2.1 root

@@ -1,4 +1,4 @@
-"""DROID RLDS/TFDS shards (`droid-train.tfrecord-XXXXX-of-02048`, `droid_100`) without TensorFlow.
+"""DROID RLDS/TFDS shards (`droid-train.tfrecord-NNNNN-of-02048`, `droid_100`) without TensorFlow.
 
 A TFRecord file is a sequence of records framed as
   uint64 length | uint32 masked_crc32c(length) | data[length] | uint32 masked_crc32c(data)
