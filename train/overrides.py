@@ -12,6 +12,8 @@ import types
 import typing
 from typing import Any
 
+from model.configs import config_from_dict
+
 TRUE, FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
 
 
@@ -109,20 +111,9 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 
 
 def from_dict(cls: type, values: dict[str, Any]) -> Any:
-    """Rebuild a nested dataclass from `to_dict` output (lists become tuples where annotated so)."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ConfigError(f"{cls.__name__}: unknown fields {unknown}")
-    kwargs = {}
-    for name, value in values.items():
-        hint = hints[name]
-        options = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
-        sub = next((o for o in options if dataclasses.is_dataclass(o)), None)
-        if sub is not None and isinstance(value, dict):
-            value = from_dict(sub, value)
-        elif isinstance(value, list) and any(typing.get_origin(o) is tuple for o in options):
-            value = tuple(value)
-        kwargs[name] = value
-    return cls(**kwargs)
+    """Rebuild a nested dataclass from `to_dict` output (model.configs.config_from_dict, which also rebuilds
+    the model configs of checkpoints); unknown fields raise ConfigError."""
+    try:
+        return config_from_dict(cls, values)
+    except ValueError as e:
+        raise ConfigError(str(e)) from e
