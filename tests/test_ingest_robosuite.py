@@ -217,10 +217,10 @@ def test_foreign_asset_paths_replay(replay, lift, tmp_path):
 
     src, _, episodes = replay
     demo = lift["demos"]["demo_1"]
-    xml = re.sub(r'file="[^"]*/robosuite/models/assets/', 'file="/home/someone/robosuite/models/assets/',
+    xml = re.sub(r'file="[^"]*/robosuite/models/assets/', 'file="/mnt/other-machine/robosuite/models/assets/',
                  demo["model_file"])
     files = re.findall(r'file="([^"]+)"', xml)
-    assert files and all(f.startswith("/home/someone/") and not os.path.exists(f) for f in files)
+    assert files and all(f.startswith("/mnt/other-machine/") and not os.path.exists(f) for f in files)
     with pytest.raises(ValueError):  # as recorded, MuJoCo cannot load it: the rewrite is what makes it work
         mujoco.MjModel.from_xml_string(xml)
     attrs = dict(lift["attrs"])
