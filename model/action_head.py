@@ -5,7 +5,9 @@
 gamma = 0 is pure noise and gamma = 1 the data; inference integrates d u / d gamma = v from gamma = 0 to 1
 with N Euler steps. (openpi uses the opposite direction: x_t = t * noise + (1 - t) * a, target noise - a,
 integrating from t = 1 to 0.) gamma ~ U(0, 1) as in the paper; "beta" samples gamma = 1 - s with
-s ~ Beta(1.5, 1), i.e. openpi's noise-heavy Beta(1.5, 1) expressed in this convention.
+s ~ Beta(1.5, 1), i.e. openpi's noise-heavy Beta(1.5, 1) expressed in this convention. `noise_samples` = n
+draws n (gamma, eps) pairs per window and averages their losses: the same objective E_{gamma, eps}[...] with
+n times fewer noisy gradient samples of the head, while the conditioning (VLM) is computed once per window.
 
 Network: the sequence [s_0 token, T action tokens]. Action token t = MLP([W_a u_gamma,t ; tau(gamma)])
 (tau: sinusoidal time embedding + MLP, as in pi0), plus a learned position embedding. Each block: self-
@@ -149,9 +151,15 @@ class FlowMatchingActionHead(nn.Module):
     ) -> torch.Tensor:
         """MSE(v(u_gamma), u - eps) over non-padded steps: sum of squares / (valid steps * Da), float32.
 
-        actions [B, T, Da] (normalised), action_is_pad bool [B, T], cond [B, N, H], state [B, Ds];
-        noise [B, T, Da] and gamma [B] are drawn when not given.
+        actions [B, T, Da] (normalised), action_is_pad bool [B, T], cond [B, N, H], state [B, Ds]. With
+        cfg.noise_samples = n > 1 every window is repeated n times (sample-major) and gets n (gamma, eps) draws;
+        noise [B*n, T, Da] and gamma [B*n] are drawn when not given.
         """
+        repeats = self.cfg.noise_samples
+        if repeats > 1:  # [B, ...] -> [B*n, ...]
+            actions, action_is_pad, cond, state = (
+                x.repeat_interleave(repeats, 0) for x in (actions, action_is_pad, cond, state)
+            )
         batch, _steps, action_dim = actions.shape
         actions = actions.float()
         if noise is None:

@@ -100,12 +100,17 @@ class ActionHeadConfig:
     mlp_ratio: float = 4.0  # MLP hidden = mlp_ratio * width
     num_inference_steps: int = 10  # Euler steps N at inference
     time_sampling: str = "uniform"  # "uniform": gamma ~ U(0,1) (paper); "beta": gamma = 1 - Beta(1.5, 1)
+    # (gamma, eps) draws per window in the loss, averaged: an unbiased estimate of the same L_action with a
+    # lower variance; the VLM and the world model still run once per window (only the head repeats)
+    noise_samples: int = 1
 
     def __post_init__(self) -> None:
         if self.time_sampling not in TIME_SAMPLING:
             raise ValueError(
                 f"ActionHeadConfig.time_sampling={self.time_sampling!r}; expected {TIME_SAMPLING}"
             )
+        if self.noise_samples < 1:
+            raise ValueError(f"ActionHeadConfig.noise_samples={self.noise_samples} must be >= 1")
         if self.num_inference_steps < 1:
             raise ValueError(f"ActionHeadConfig.num_inference_steps={self.num_inference_steps} must be >= 1")
         if self.width % self.heads:
@@ -135,6 +140,12 @@ class GWMVLAConfig:
     normalization: str = (
         "mean_std"  # state/action normalisation: "mean_std" or "quantile" (q01/q99 -> [-1, 1])
     )
+    # training-only regularisers of a policy trained from scratch (0 = off, the paper's setting): with
+    # probability state_dropout a sample's s_0 is replaced by the dataset mean (normalised 0), so the latent
+    # actions must carry what the images show; image_shift translates each view by up to +-image_shift
+    # pixels (edge-replicated), per sample
+    state_dropout: float = 0.0
+    image_shift: int = 0
     gradient_checkpointing: bool = False  # recompute activations of VLM, world model and head blocks
     dtype: str = "float32"  # parameter dtype: "float32" or "bfloat16" (losses are always computed in fp32)
 
@@ -153,6 +164,11 @@ class GWMVLAConfig:
         if not 0 <= self.vggt_layer <= 23:
             raise ValueError(
                 f"GWMVLAConfig.vggt_layer={self.vggt_layer} not in [0, 23] (VGGT-Omega has 24 layers)"
+            )
+        if not 0.0 <= self.state_dropout <= 1.0 or self.image_shift < 0:
+            raise ValueError(
+                f"GWMVLAConfig.state_dropout={self.state_dropout} must be in [0, 1] and image_shift="
+                f"{self.image_shift} >= 0"
             )
         if self.wm_loss_weight < 0:
             raise ValueError(f"GWMVLAConfig.wm_loss_weight={self.wm_loss_weight} must be >= 0")

@@ -28,7 +28,7 @@ from torch import nn
 
 from model.action_head import FlowMatchingActionHead
 from model.configs import GWMVLAConfig, config_from_dict
-from model.processor import GWMProcessor, Normalizer
+from model.processor import IMAGE_PREFIX, GWMProcessor, Normalizer
 from model.vlm import LatentActionVLM, VLMInputBuilder, load_processing, token_ids
 from model.world_model import LatentWorldModel, valid_steps, world_model_loss
 
@@ -125,11 +125,30 @@ class GWMVLA(nn.Module):
         pred = self.world_model(latent, registers, patches[:, :steps])  # [B, T, P, D]
         return world_model_loss(pred, patches[:, 1:], valid_steps(wm["is_pad"].bool()))
 
+    def augment(self, batch: Mapping[str, Any]) -> dict[str, Any]:
+        """Training-time image shift (cfg.image_shift): each view of each sample translated by a random
+        (dy, dx) in [-s, s]^2 with edge replication; other keys unchanged."""
+        shift = self.cfg.image_shift
+        out = dict(batch)
+        for key in [k for k in batch if k.startswith(IMAGE_PREFIX)]:
+            images = torch.as_tensor(batch[key])  # uint8 [B, H, W, 3]
+            batch_size, height, width, _ = images.shape
+            offsets = torch.randint(-shift, shift + 1, (batch_size, 2))  # [B, 2] (dy, dx)
+            rows = (offsets[:, :1] + torch.arange(height)[None]).clamp(0, height - 1)  # [B, H], edge-replicated
+            cols = (offsets[:, 1:] + torch.arange(width)[None]).clamp(0, width - 1)  # [B, W]
+            out[key] = images[torch.arange(batch_size)[:, None, None], rows[:, :, None], cols[:, None, :]]  # [B, H, W, 3]
+        return out
+
     def forward(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """-> (L = L_action + lambda L_wm, metrics of detached 0-d tensors)."""
         cfg = self.cfg
+        if self.training and cfg.image_shift > 0:
+            batch = self.augment(batch)
         latent, cond = self.encode(batch)
         state = self.processor.state(batch, self.device)  # [B, Ds]
+        if self.training and cfg.state_dropout > 0:
+            keep = torch.rand(state.shape[0], 1, device=state.device) >= cfg.state_dropout  # [B, 1]
+            state = state * keep  # dropped samples see the dataset mean (0 after normalisation)
         actions, is_pad = self.processor.actions(batch, self.device)  # [B, T, Da], [B, T]
         if actions.shape[1:] != (cfg.horizon, cfg.action_dim):
             raise ValueError(
@@ -162,6 +181,8 @@ class GWMVLA(nn.Module):
         batch = self.processor.batch_observation(observation)
         _, cond = self.encode(batch)
         state = self.processor.state(batch, self.device)  # [1, Ds]
+        if self.cfg.state_dropout >= 1.0:  # trained without s_0: deploy without it too
+            state = torch.zeros_like(state)
         chunk = self.action_head.sample(cond, state, generator=self._generator)  # [1, T, Da], normalised
         return self.normalizer.unnormalize_action(chunk)[0].cpu().numpy().astype(np.float32)  # [T, Da]
 

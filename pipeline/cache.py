@@ -7,7 +7,9 @@ Under torchrun each rank takes shards i % WORLD_SIZE; a shard whose sidecar and 
 skipped on rerun (resumable after a kill); `cache.json` is written once every shard is complete: by rank 0
 after a gloo barrier when a torch.distributed group is (or can be) initialised, otherwise by whichever rank
 finds every sidecar present after its own shards (each writes identical bytes atomically).
-The encoder is injectable (`Encoder`): `load_encoder` builds the VGGT-Omega one from `--checkpoint`.
+The encoder is injectable (`Encoder`): `load_encoder` builds the VGGT-Omega one from `--checkpoint`, or with
+`--encoder embedded` the reduced, randomly initialised model of `model.vggt_omega.embedded` (no weights to
+download; its tokens are random image features, not pretrained VGGT-Omega, and the descriptor says so).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import argparse
 import datetime
 import hashlib
 import os
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +47,7 @@ from pipeline.shards import sha256_file
 
 CACHE_DESCRIPTOR = "cache.json"
 ENCODER_NAME = "vggt-omega"
+ENCODERS = ("vggt-omega", "embedded")  # --encoder: the checkpoint's model, or the embedded random-init one
 BARRIER_TIMEOUT = datetime.timedelta(hours=24)  # a barrier waits for the slowest rank's shards
 
 
@@ -55,11 +59,18 @@ class Encoder:
     # -> (patch tokens [B, P, D], camera+register tokens [B, 17, D]) of view 0 (the target view)
     depth: int  # number of layers: --layer must lie in [0, depth)
     patch_size: int = 16  # pixels per patch side: the patch grid is (H / p) x (W / p), pooled by --pool
+    name: str = ENCODER_NAME  # first part of the cache id
+    weights_sha256: str | None = None  # names the cache when there is no --checkpoint file (embedded)
+    note: str | None = None  # written into the descriptor (e.g. "random init, not pretrained")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", help="dataset directory written by `pipeline ingest`")
-    p.add_argument("--checkpoint", required=True, help="VGGT-Omega checkpoint (.pt state dict or .safetensors)")
+    p.add_argument("--encoder", choices=ENCODERS, default="vggt-omega",
+                   help="vggt-omega: the model of --checkpoint; embedded: the reduced VGGT-Omega aggregator with "
+                        "a fixed-seed RANDOM init (model/vggt_omega/embedded.py; no download, not pretrained)")
+    p.add_argument("--checkpoint", default=None,
+                   help="VGGT-Omega checkpoint (.pt state dict or .safetensors); required with --encoder vggt-omega")
     p.add_argument("--config", default=None,
                    help="config.json of a reduced model (fixture layout); default: the 1B-512 architecture")
     p.add_argument("--target-view", default="wrist", help="view name, or a role (wrist / third_person)")
@@ -76,10 +87,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dry-run", action="store_true", help="print the projected cache size and exit")
 
 
-def projected_size(ds: ShardedDataset, args: argparse.Namespace, token_dim: int = 2048) -> dict[str, Any]:
+def encoder_token_dim(args: argparse.Namespace) -> int:
+    """Token width 2D of the chosen encoder (2048 for the 1B model)."""
+    from model.vggt_omega.config import AggregatorConfig
+
+    if getattr(args, "encoder", ENCODER_NAME) == "embedded":
+        from model.vggt_omega.embedded import embedded_config
+
+        return 2 * embedded_config().embed_dim
+    if getattr(args, "config", None):
+        return 2 * AggregatorConfig.from_fixture_config(load_json(args.config)).embed_dim
+    return 2 * AggregatorConfig().embed_dim
+
+
+def projected_size(ds: ShardedDataset, args: argparse.Namespace, token_dim: int | None = None) -> dict[str, Any]:
     """Cache size from the arithmetic of REFERENCE.md §2: frames x (P + 17) x D x bytes (+ int8 scales)."""
     from model.vggt_omega.preprocess import preprocessed_shape
 
+    token_dim = encoder_token_dim(args) if token_dim is None else token_dim
     view = ds.spec.view(resolve_view_order(ds, args.target_view)[0])
     h, w = preprocessed_shape(view.height, view.width, args.resolution)
     grid_h, grid_w = h // 16 // args.pool, w // 16 // args.pool
@@ -88,7 +113,7 @@ def projected_size(ds: ShardedDataset, args: argparse.Namespace, token_dim: int 
     per_value = 1 if args.dtype == "int8" else 2
     per_frame = tokens * token_dim * per_value + (tokens * 4 if args.dtype == "int8" else 0)
     return {"frames": frames, "input_shape": [h, w], "patch_tokens": grid_h * grid_w, "tokens_per_frame": tokens,
-            "bytes_per_frame": per_frame, "total_bytes": frames * per_frame}
+            "token_dim": token_dim, "bytes_per_frame": per_frame, "total_bytes": frames * per_frame}
 
 
 def resolve_view_order(ds: ShardedDataset, target: str) -> list[str]:
@@ -105,7 +130,7 @@ def resolve_view_order(ds: ShardedDataset, target: str) -> list[str]:
 
 
 def cache_id(opts: dict[str, Any]) -> str:
-    return (f"{ENCODER_NAME}-{opts['checkpoint_sha256'][:12]}-L{opts['layer']}-r{opts['resolution']}-"
+    return (f"{opts['encoder']}-{opts['checkpoint_sha256'][:12]}-L{opts['layer']}-r{opts['resolution']}-"
             f"{opts['target_view']}-pool{opts['pool']}-s{opts['frame_stride']}-{opts['dtype']}")
 
 
@@ -117,11 +142,23 @@ def dataset_fingerprint(ds: ShardedDataset) -> str:
 
 
 def load_encoder(args: argparse.Namespace, device: torch.device, autocast: torch.dtype | None) -> Encoder:
-    """The VGGT-Omega aggregator of `--checkpoint` (strict load; `--config` for reduced models)."""
+    """The VGGT-Omega aggregator of `--checkpoint` (strict load; `--config` for reduced models), or the
+    embedded random-init one (`--encoder embedded`)."""
     from model.vggt_omega.checkpoint import load_aggregator
     from model.vggt_omega.config import AggregatorConfig
     from model.vggt_omega.encode import encode_timesteps
 
+    if getattr(args, "encoder", ENCODER_NAME) == "embedded":
+        from model.vggt_omega.embedded import EMBEDDED_NOTE, EMBEDDED_SEED, build_embedded, weights_sha256
+
+        embedded = build_embedded(EMBEDDED_SEED, device)
+
+        def encode_embedded(images: Tensor, layer: int) -> tuple[Tensor, Tensor]:
+            return encode_timesteps(embedded, images, layer, 0, autocast)  # [B, P, D], [B, 17, D]
+
+        return Encoder(encode_embedded, embedded.config.depth, embedded.config.patch_size,
+                       name="vggt-omega-embedded", weights_sha256=weights_sha256(embedded),
+                       note=EMBEDDED_NOTE.format(seed=EMBEDDED_SEED))
     config = None
     if args.config:
         config = AggregatorConfig.from_fixture_config(load_json(args.config))
@@ -187,14 +224,22 @@ def run_cache_vggt(args: argparse.Namespace, encoder: Encoder | None = None) -> 
     precision = args.precision if args.precision != "auto" else ("bf16" if device.type == "cuda" else "fp32")
     autocast = torch.bfloat16 if precision == "bf16" else None
     views = resolve_view_order(ds, args.target_view)
+    embedded = getattr(args, "encoder", ENCODER_NAME) == "embedded"
+    if not embedded and not args.checkpoint:
+        raise ValueError("cache-vggt: --checkpoint is required with --encoder vggt-omega (or use --encoder embedded)")
+    if embedded and args.checkpoint:
+        raise ValueError("cache-vggt: --encoder embedded takes no --checkpoint (its weights are built from a seed)")
     if encoder is None:
         encoder = load_encoder(args, device, autocast)
+    if encoder.note:
+        print(f"[cache-vggt] {encoder.note}", file=sys.stderr, flush=True)
     layer = encoder.depth - 1 if args.layer is None else args.layer
     if not 0 <= layer < encoder.depth:
         raise ValueError(f"--layer {layer} outside [0, {encoder.depth})")
     opts = {
-        "encoder": ENCODER_NAME,
-        "checkpoint_sha256": sha256_file(args.checkpoint),
+        "encoder": encoder.name,
+        "encoder_note": encoder.note,
+        "checkpoint_sha256": encoder.weights_sha256 or sha256_file(args.checkpoint),
         "layer": layer,
         "resolution": args.resolution,
         "target_view": views[0],

@@ -1,4 +1,4 @@
-"""The `pipeline` command: ingest, merge, inspect, verify, demo (see docs/cli.md)."""
+"""The `pipeline` command: ingest, merge, inspect, verify, cache-vggt (see docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -52,11 +52,6 @@ def build_parser(ingest_source: str | None = None) -> argparse.ArgumentParser:
     from pipeline.cache import add_arguments as add_cache_arguments
 
     add_cache_arguments(c)
-    d = sub.add_parser("demo", help="the embedded default job: robosuite's shipped Lift demos end to end")
-    d.add_argument("--out", default="outputs/demo", help="work directory (default outputs/demo)")
-    d.add_argument("--resolution", default="128", help="render resolution (default 128)")
-    d.add_argument("--limit-steps", type=int, default=0, help="steps per demo (0 = all)")
-    d.add_argument("--workers", type=int, default=2)
     return parser
 
 
@@ -111,12 +106,6 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    from pipeline.demo import run_demo
-
-    return run_demo(args)
-
-
 def cmd_cache_vggt(args: argparse.Namespace) -> int:
     from pipeline.cache import projected_size, run_cache_vggt
     from pipeline.dataset import ShardedDataset
@@ -124,7 +113,7 @@ def cmd_cache_vggt(args: argparse.Namespace) -> int:
     if args.dry_run:
         p = projected_size(ShardedDataset(args.dataset), args)
         print(f"projected cache: {p['frames']} frames x {p['tokens_per_frame']} tokens "
-              f"({p['patch_tokens']} patches at {p['input_shape'][0]}x{p['input_shape'][1]} + 17) x 2048 "
+              f"({p['patch_tokens']} patches at {p['input_shape'][0]}x{p['input_shape'][1]} + 17) x {p['token_dim']} "
               f"{args.dtype} = {p['bytes_per_frame'] / 2**20:.2f} MiB/frame, {p['total_bytes'] / 2**30:.2f} GiB")
         return 0
     res = run_cache_vggt(args)
@@ -139,7 +128,7 @@ def cmd_cache_vggt(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"ingest": cmd_ingest, "merge": cmd_merge, "inspect": cmd_inspect, "verify": cmd_verify,
-            "demo": cmd_demo, "cache-vggt": cmd_cache_vggt}
+            "cache-vggt": cmd_cache_vggt}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,8 +1,13 @@
 """One evaluation episode under the standard protocol: reset, init state, perturb, settle, step.
 
-Protocol (REFERENCE.md §4): `env.seed(7)` at build; per trial `reset()` then `set_init_state(init[trial])`;
-`settle_steps` steps with `[0,0,0,0,0,0,-1]` (not counted); then up to `max_steps` policy steps; success is
-the env's `done`. Images are rendered at `resolution` and rotated 180° before the policy sees them.
+Protocol (REFERENCE.md §4): `env.seed(7)` at build; per trial `np.random.seed(reset_seed(7, trial))` (it
+places the fixed fixtures), `reset()`, then `set_init_state(init[trial])`; `settle_steps` steps with
+`[0,0,0,0,0,0,-1]` (not counted); then up to `max_steps` policy steps; success is the env's `done`. Images
+are rendered at `resolution` and rotated 180° before the policy sees them.
+
+Collection (sim_eval/collect.py) resets with a recorded seed and keeps the placement that LIBERO's own
+samplers drew (no init-state file); with `collect=True` the trace holds, for every policy step, the
+observation (raw renders and proprioception) beside the action the environment received from it.
 """
 
 from __future__ import annotations
@@ -19,17 +24,29 @@ from sim_eval.libero_env import (
     IMAGE_KEYS,
     SETTLE_ACTION,
     EnvConfig,
+    apply_render_quality,
     load_init_states,
     make_env,
+    reset_seed,
     task_info,
     to_policy_obs,
 )
 from sim_eval.perturbations import Condition, EpisodePerturber
 
+# raw robosuite observation keys a collected step keeps (images as rendered: rows bottom-up)
+COLLECT_KEYS = (
+    "agentview_image",
+    "robot0_eye_in_hand_image",
+    "robot0_eef_pos",
+    "robot0_eef_quat",
+    "robot0_gripper_qpos",
+    "robot0_joint_pos",
+)
+
 
 @dataclass
 class EpisodeTrace:
-    """What an episode leaves behind besides its outcome (for --record and --video)."""
+    """What an episode leaves behind besides its outcome (for --record, --video and collection)."""
 
     states: list[np.ndarray] = field(default_factory=list)  # flattened MuJoCo state before each action
     actions: list[np.ndarray] = field(
@@ -37,17 +54,25 @@ class EpisodeTrace:
     )  # [7] every executed action, settle steps included
     frames: list[np.ndarray] = field(default_factory=list)  # policy agentview images [H, W, 3]
     model_xml: str = ""  # the MuJoCo model XML of the episode (raw demos' `model_file`)
+    # collection: per policy step k, the raw observation actions[k] was chosen from (COLLECT_KEYS) and
+    # the flattened MuJoCo state at that moment; settle steps are not part of it
+    observations: list[dict[str, np.ndarray]] = field(default_factory=list)
+    policy_actions: list[np.ndarray] = field(default_factory=list)  # [7] float64, as the env received them
+    expert_actions: list[np.ndarray] = field(default_factory=list)  # [7] float64, the policy's own (noise-free)
+    policy_states: list[np.ndarray] = field(default_factory=list)  # [S] float64
+    init_state: np.ndarray | None = None  # flattened MuJoCo state right after the reset (before settling)
 
 
 class LiberoEpisode:
     """An env for one task, reused across its trials."""
 
-    def __init__(self, cfg: EnvConfig, record: bool = False):
+    def __init__(self, cfg: EnvConfig, record: bool = False, collect: bool = False):
         self.cfg = cfg
         self.info = task_info(cfg.suite, cfg.task_id)
         self.init_states = load_init_states(cfg.suite, cfg.task_id)  # [N, S]
         self.env = make_env(cfg)
         self.record = record
+        self.collect = collect
         self.instruction = self.info.language
         self.goal: list[list[str]] = []
         self.perturber: EpisodePerturber | None = None
@@ -56,19 +81,35 @@ class LiberoEpisode:
         self.steps = 0
         self.env_seconds = 0.0
         self.last_raw: dict[str, np.ndarray] = {}
+        self.seed_used = 0
 
-    def reset(self, trial: int, condition: Condition, keep_frames: bool = False) -> dict[str, Any]:
-        """Start trial `trial` (init state `trial % N`) under `condition`; returns the first policy obs."""
+    def reset(
+        self, trial: int, condition: Condition, keep_frames: bool = False, sampled_seed: int | None = None
+    ) -> dict[str, Any]:
+        """Start trial `trial` under `condition`; returns the first policy obs.
+
+        Official init state `trial % N` by default; with `sampled_seed`, the placement LIBERO's samplers
+        draw after `np.random.seed(sampled_seed)` (a new initial state, for collecting demonstrations).
+        """
         n_init = len(self.init_states)
         self.perturber = EpisodePerturber(condition, self.cfg.seed, self.cfg.task_id, trial)
         self.trace = EpisodeTrace()
         self.keep_frames = keep_frames
         self.steps = 0
         self.env_seconds = 0.0
+        self.seed_used = reset_seed(self.cfg.seed, trial) if sampled_seed is None else int(sampled_seed)
+        np.random.seed(self.seed_used)
         self.env.reset()
-        self.env.set_init_state(self.init_states[trial % n_init])
+        apply_render_quality(self.env, self.cfg.render_quality)
         inner = self.env.env  # the robosuite env
-        if self.record:
+        if sampled_seed is None:
+            self.env.set_init_state(self.init_states[trial % n_init])
+        elif self.cfg.robot_init_noise > 0:  # LIBERO's reset leaves the arm exactly at its init qpos
+            joints = inner.robots[0]._ref_joint_pos_indexes
+            inner.sim.data.qpos[joints] += np.random.randn(len(joints)) * self.cfg.robot_init_noise
+            inner.sim.forward()
+        self.trace.init_state = self.env.get_sim_state().copy()
+        if self.record or self.collect:
             self.trace.model_xml = inner.sim.model.get_xml()
         self.perturber.apply_sim(inner, AGENTVIEW)
         inner.sim.forward()  # derived quantities (camera/light poses) must reflect the edited model before rendering
@@ -102,11 +143,20 @@ class LiberoEpisode:
             self.trace.frames.append(obs[IMAGE_KEYS[AGENTVIEW]])
         return obs
 
-    def step(self, action: np.ndarray) -> tuple[dict[str, Any], bool]:
-        """One policy step; returns (policy obs, done)."""
+    def step(self, action: np.ndarray, chosen: np.ndarray | None = None) -> tuple[dict[str, Any], bool]:
+        """One policy step; returns (policy obs, done). `chosen`: the policy's own action when `action` is a
+        perturbed version of it (collection with action noise); recorded beside the executed one."""
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_DIM,) or not np.all(np.isfinite(action)):
             raise ValueError(f"action must be finite with shape ({ACTION_DIM},), got {action.shape}")
+        if self.collect:  # the observation this action was chosen from, and the action as the env gets it
+            missing = [k for k in COLLECT_KEYS if k not in self.last_raw]
+            if missing:
+                raise KeyError(f"collection needs {missing} in the robosuite observation (cameras rendered?)")
+            self.trace.observations.append({k: np.array(self.last_raw[k]) for k in COLLECT_KEYS})
+            self.trace.policy_states.append(self.env.get_sim_state().copy())
+            self.trace.policy_actions.append(action.copy())
+            self.trace.expert_actions.append(np.asarray(action if chosen is None else chosen, np.float64).copy())
         raw, _, done, _ = self._step_raw(action)
         self.steps += 1
         if done and self.record:
@@ -115,6 +165,19 @@ class LiberoEpisode:
             self.trace.states.append(self.env.get_sim_state().copy())
             self.trace.actions.append(np.array([0, 0, 0, 0, 0, 0, action[-1]], dtype=np.float64))
         return self._policy_obs(raw), bool(done)
+
+    def official_init_distance(self) -> float:
+        """Smallest, over the official init states, of the largest movable-object displacement (m) between it
+        and the current episode's initial state: how new a sampled placement is."""
+        inner = self.env.env
+        rows = []
+        for obj in inner.objects_dict.values():
+            start, _ = inner.sim.model.get_joint_qpos_addr(obj.joints[-1])
+            rows.append(1 + int(start) + np.arange(3))  # flattened state = [time, qpos, qvel]
+        idx = np.stack(rows)  # [objects, 3]
+        assert self.trace.init_state is not None
+        delta = self.init_states[:, idx] - self.trace.init_state[idx][None]  # [N, objects, 3]
+        return float(np.linalg.norm(delta, axis=-1).max(axis=1).min())
 
     @property
     def out_of_steps(self) -> bool:

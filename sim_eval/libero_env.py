@@ -32,6 +32,11 @@ MAX_STEPS = {
 }
 SEED = 7
 SETTLE_STEPS = 10
+RENDER_QUALITIES = ("standard", "fast")
+# "fast": no multisampling, 1024 px shadow maps instead of LIBERO's 4096, no reflections. llvmpipe renders a
+# camera in ~1/2-1/3 of the time (the cost barely depends on the image size); images differ by a few grey
+# levels (edges, shadow softness). A policy must be evaluated at the quality its training data was rendered at.
+FAST_RENDER = {"offsamples": 0, "shadowsize": 1024, "reflection": False}
 SETTLE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
 RENDER_RESOLUTION = 256
 ACTION_DIM = 7
@@ -105,10 +110,16 @@ class EnvConfig:
     seed: int = SEED
     settle_steps: int = SETTLE_STEPS
     max_steps: int | None = None  # policy steps per episode; None = the suite's protocol value
+    render_quality: str = "standard"  # "standard" (LIBERO's own settings) or "fast" (FAST_RENDER)
+    # sampled initial states only (collection): gaussian noise (rad) on the arm joints after the reset, as
+    # robosuite's default `initialization_noise` (0.02); the official init states have it (std ~0.02 rad)
+    robot_init_noise: float = 0.0
 
     def __post_init__(self) -> None:
         if self.suite not in SUITES:
             raise ValueError(f"unknown suite {self.suite!r}; choose one of {SUITES}")
+        if self.render_quality not in RENDER_QUALITIES:
+            raise ValueError(f"render_quality={self.render_quality!r}; expected one of {RENDER_QUALITIES}")
         if self.resolution < 8:
             raise ValueError(f"resolution must be >= 8 px, got {self.resolution}")
         if self.settle_steps < 0 or (self.max_steps is not None and self.max_steps < 1):
@@ -142,6 +153,39 @@ def make_env(cfg: EnvConfig):
     env = OffScreenRenderEnv(**kwargs)
     env.seed(cfg.seed)
     return env
+
+
+def reset_seed(seed: int, trial: int) -> int:
+    """The `np.random` seed set before the reset of trial `trial`.
+
+    LIBERO's reset places the fixed fixtures (cabinets, stoves, ...) with `np.random` and the init-state files
+    do not hold them, so without a per-trial seed the scene of a trial would depend on which trials its
+    worker ran before. With it, a (seed, trial) episode is the same whatever the worker count.
+    """
+    return seed * 100_003 + trial
+
+
+def apply_render_quality(env, quality: str) -> None:
+    """Set the offscreen render context of a LIBERO env to `quality` (after every reset: LIBERO's hard reset
+    builds a new simulator and render context each time). "standard" leaves LIBERO's settings untouched."""
+    if quality == "standard":
+        return
+    if quality != "fast":
+        raise ValueError(f"render quality {quality!r}; expected one of {RENDER_QUALITIES}")
+    import mujoco
+
+    sim = env.env.sim if hasattr(env, "env") else env.sim
+    ctx = sim._render_context_offscreen
+    if ctx is None or getattr(ctx, "render_quality", None) == quality:
+        return
+    vis = sim.model.vis.quality
+    vis.offsamples, vis.shadowsize = FAST_RENDER["offsamples"], FAST_RENDER["shadowsize"]
+    ctx.gl_ctx.make_current()
+    ctx.con.free()
+    ctx.con = mujoco.MjrContext(sim.model._model, mujoco.mjtFontScale.mjFONTSCALE_150)  # new shadow/MSAA buffers
+    mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, ctx.con)
+    ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(FAST_RENDER["reflection"])
+    ctx.render_quality = quality
 
 
 def quat2axisangle(quat: np.ndarray) -> np.ndarray:

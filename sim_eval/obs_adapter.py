@@ -135,6 +135,9 @@ class ObsAdapter:
         self.where = where
         notes = spec.get("notes") or {}
         self.orientation = str(notes.get("orientation", DEFAULT_ORIENTATION))
+        # how the training frames were rendered, when the data says (sim_eval/collect.py demos):
+        # {"resolution": px, "quality": "standard" | "fast"}; run.py renders the same unless told otherwise
+        self.render = dict(notes["render"]) if isinstance(notes.get("render"), dict) else None
         if self.orientation not in ORIENTATIONS:
             raise ObservationError(
                 f"{where}: dataset.notes.orientation={self.orientation!r}; "
@@ -214,6 +217,7 @@ class ObsAdapter:
         return {
             "layout": "dataset",
             "orientation": self.orientation,
+            **({"render": self.render} if self.render else {}),
             "images": {
                 IMAGE_PREFIX + v.name: f"{v.camera} ({v.role}) -> {v.height}x{v.width}" for v in self.views
             },

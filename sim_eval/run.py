@@ -22,7 +22,15 @@ from typing import Any
 if __package__ in (None, ""):  # run as a script from anywhere: make the repo root importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sim_eval.libero_env import MAX_STEPS, RENDER_RESOLUTION, SEED, SETTLE_STEPS, SUITES, setup_libero
+from sim_eval.libero_env import (
+    MAX_STEPS,
+    RENDER_QUALITIES,
+    RENDER_RESOLUTION,
+    SEED,
+    SETTLE_STEPS,
+    SUITES,
+    setup_libero,
+)
 from sim_eval.perturbations import expand_conditions
 
 # settings that change episode outcomes: a rerun into the same --out must match them
@@ -36,9 +44,12 @@ PROTOCOL_KEYS = (
     "replan_steps",
     "resolution",
     "render",
+    "render_quality",
+    "reset_seeding",
     "paraphrases",
     "observation",
 )
+RESET_SEEDING = "per_trial"  # np.random.seed(libero_env.reset_seed(seed, trial)) before every reset
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -48,7 +59,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--suite", required=True, choices=SUITES)
     p.add_argument("--tasks", default="all", help="comma-separated task ids, or 'all'")
-    p.add_argument("--trials", type=int, default=50, help="trials per task (init state = trial %% 50)")
+    p.add_argument(
+        "--trials",
+        default="50",
+        help="trials per task: N (trials 0..N-1), A-B (trials A..B) or a comma list; init state = trial %% 50",
+    )
     p.add_argument("--workers", type=int, default=1, help="env worker processes")
     p.add_argument(
         "--replan-steps", type=int, default=5, help="actions of each chunk executed before re-querying"
@@ -69,7 +84,25 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--video", "--videos", dest="video", type=int, default=0, help="MP4s of the first N episodes"
     )
     p.add_argument("--out", required=True, help="output folder (results.jsonl, summary.*)")
-    p.add_argument("--resolution", type=int, default=RENDER_RESOLUTION, help="render size (px, square)")
+    p.add_argument(
+        "--resolution",
+        type=int,
+        default=None,
+        help=f"render size (px, square); default: the policy's training render if it records one, else "
+        f"{RENDER_RESOLUTION} (protocol)",
+    )
+    p.add_argument(
+        "--render-quality",
+        choices=RENDER_QUALITIES,
+        default=None,
+        help="standard (LIBERO's) or fast (no MSAA/reflections, small shadow maps); default: the policy's "
+        "training render if it records one, else standard",
+    )
+    p.add_argument(
+        "--allow-render-mismatch",
+        action="store_true",
+        help="evaluate a policy at another render resolution/quality than its training data (robustness runs)",
+    )
     p.add_argument("--no-render", action="store_true", help="no cameras (privileged-state policies only)")
     p.add_argument("--seed", type=int, default=SEED)
     p.add_argument("--settle-steps", type=int, default=SETTLE_STEPS)
@@ -77,10 +110,51 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--max-steps", type=int, default=None, help=f"policy steps per episode (default {MAX_STEPS})"
     )
     args = p.parse_args(argv)
-    for name in ("trials", "workers", "replan_steps"):
+    for name in ("workers", "replan_steps"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    try:
+        args.trial_ids = parse_trials(args.trials)
+    except ValueError as e:
+        p.error(str(e))
     return args
+
+
+def parse_trials(text: str) -> list[int]:
+    """"20" -> 0..19; "30-49" -> 30..49; "0,5,7" -> [0, 5, 7] (sorted, unique)."""
+    text = str(text).strip()
+    try:
+        if "-" in text and "," not in text:
+            first, last = (int(x) for x in text.split("-", 1))
+            ids = list(range(first, last + 1))
+        elif "," in text:
+            ids = sorted({int(x) for x in text.split(",") if x.strip()})
+        else:
+            ids = list(range(int(text)))
+    except ValueError:
+        raise ValueError(f"--trials {text!r}: expected N, A-B or a comma-separated list of integers") from None
+    if not ids or min(ids) < 0:
+        raise ValueError(f"--trials {text!r}: needs at least one trial, all >= 0")
+    return ids
+
+
+def resolve_render(args: argparse.Namespace, observation: dict[str, Any]) -> tuple[int, str]:
+    """(resolution, quality) of the cameras: the flags, else the policy's training render, else the protocol.
+
+    A policy whose training data records its render (collected demos) is refused at another resolution or
+    quality unless --allow-render-mismatch: its images would not be the ones it learned from.
+    """
+    trained = observation.get("render") or {}
+    resolution = args.resolution or int(trained.get("resolution", RENDER_RESOLUTION))
+    quality = args.render_quality or str(trained.get("quality", "standard"))
+    if trained and not args.allow_render_mismatch and not args.no_render:
+        want = (int(trained.get("resolution", resolution)), str(trained.get("quality", quality)))
+        if (resolution, quality) != want:
+            raise SystemExit(
+                f"--policy {args.policy}: trained on renders at {want[0]} px, quality {want[1]!r}; this run "
+                f"renders at {resolution} px, quality {quality!r} (pass --allow-render-mismatch to evaluate anyway)"
+            )
+    return resolution, quality
 
 
 def parse_tasks(text: str, n_tasks: int, suite: str) -> list[int]:
@@ -137,6 +211,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             f"--policy {args.policy}: its training views {sorted(observation['images'])} need "
             "rendered cameras; drop --no-render"
         )
+    resolution, render_quality = resolve_render(args, observation)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     settings = {
@@ -144,7 +219,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "checkpoint_sha256": policy.checkpoint_sha256,
         "suite": args.suite,
         "tasks": task_ids,
-        "trials": args.trials,
+        "trials": args.trial_ids,
         "workers": args.workers,
         "replan_steps": args.replan_steps,
         "conditions": [c.label for c in conditions],
@@ -152,8 +227,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "seed": args.seed,
         "settle_steps": args.settle_steps,
         "max_steps": args.max_steps or MAX_STEPS[args.suite],
-        "resolution": args.resolution,
+        "resolution": resolution,
         "render": not args.no_render,
+        "render_quality": render_quality,
+        "reset_seeding": RESET_SEEDING,
         "rotate_180": observation.get("orientation") == "rotate180",  # what the policy's images are
         "observation": observation,
         "mujoco_gl": libero_settings["mujoco_gl"],
@@ -174,7 +251,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         EpisodeJob(args.suite, t, trial, cond)
         for cond in conditions
         for t in task_ids
-        for trial in range(args.trials)
+        for trial in args.trial_ids
     ]
     video_keys = {j.key for j in all_jobs[: args.video]} if not args.no_render else set()
     jobs = [
@@ -195,7 +272,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     recorder = DemoRecorder(Path(args.record), success_only=not args.record_failures) if args.record else None
     worker_settings = WorkerSettings(
-        args.resolution, not args.no_render, args.seed, args.settle_steps, args.max_steps, args.replan_steps
+        resolution,
+        not args.no_render,
+        args.seed,
+        args.settle_steps,
+        args.max_steps,
+        args.replan_steps,
+        render_quality=render_quality,
     )
     start = time.perf_counter()
     counts = {"steps": 0, "successes": 0, "episodes": 0}

@@ -30,6 +30,8 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from sim_eval.libero_env import EnvConfig, setup_libero
 from sim_eval.perturbations import Condition
 from sim_eval.policies import Policy, validate_chunk
@@ -45,6 +47,9 @@ class EpisodeJob:
     condition: Condition
     keep_frames: bool = False  # return the agentview frames (for a video)
     record: bool = False  # return states/actions (for --record)
+    sampled_seed: int | None = None  # reset with this np.random seed and keep LIBERO's sampled placement
+    collect: bool = False  # return every policy step's observation and action (sim_eval/collect.py)
+    action_noise: float = 0.0  # std of gaussian noise on the executed xyz action (collection; DART-style)
 
     @property
     def key(self) -> tuple[str, int, int, str]:
@@ -62,6 +67,8 @@ class WorkerSettings:
     max_steps: int | None
     replan_steps: int
     config_dir: str | None = None
+    render_quality: str = "standard"  # libero_env.RENDER_QUALITIES
+    robot_init_noise: float = 0.0  # rad, sampled initial states only (EnvConfig.robot_init_noise)
     stall_timeout_s: float = 600.0  # a worker silent this long is considered hung and replaced
     batch_wait_s: float = 0.1  # wait this long for the rest of a shared policy's workers before inferring
 
@@ -88,11 +95,18 @@ def _worker_main(conn: Connection, settings: WorkerSettings) -> None:
                 seed=settings.seed,
                 settle_steps=settings.settle_steps,
                 max_steps=settings.max_steps,
+                render_quality=settings.render_quality,
+                robot_init_noise=settings.robot_init_noise,
             )
-            if episode is None or episode.cfg != cfg or episode.record != job.record:
+            if (
+                episode is None
+                or episode.cfg != cfg
+                or episode.record != job.record
+                or episode.collect != job.collect
+            ):
                 if episode is not None:
                     episode.close()
-                episode = LiberoEpisode(cfg, record=job.record)
+                episode = LiberoEpisode(cfg, record=job.record, collect=job.collect)
             result, trace = _run_episode(conn, episode, job, settings.replan_steps)
             conn.send(("done", result, trace))
         except Exception:  # noqa: BLE001 - any episode failure is reported to the main process
@@ -103,8 +117,11 @@ def _worker_main(conn: Connection, settings: WorkerSettings) -> None:
 
 def _run_episode(conn: Connection, episode, job: EpisodeJob, replan_steps: int):
     start = time.perf_counter()
-    obs = episode.reset(job.trial, job.condition, keep_frames=job.keep_frames)
+    obs = episode.reset(job.trial, job.condition, keep_frames=job.keep_frames, sampled_seed=job.sampled_seed)
     done, reason, queries = False, None, 0
+    # noise on the executed translation (never on the policy's own action, which is recorded beside it): its
+    # own stream per episode, so the kept set depends on the seeds only
+    noise_rng = np.random.default_rng(job.sampled_seed if job.sampled_seed is not None else job.trial)
     while not done and not episode.out_of_steps:
         conn.send(("obs", obs))
         queries += 1
@@ -113,7 +130,12 @@ def _run_episode(conn: Connection, episode, job: EpisodeJob, replan_steps: int):
             reason = msg[1]
             break
         for action in msg[1][:replan_steps]:
-            obs, done = episode.step(action)
+            if job.action_noise > 0:
+                executed = np.array(action, dtype=np.float64)
+                executed[:3] = np.clip(executed[:3] + noise_rng.normal(0.0, job.action_noise, 3), -1.0, 1.0)
+                obs, done = episode.step(executed, chosen=action)
+            else:
+                obs, done = episode.step(action)
             if done or episode.out_of_steps:
                 break
     result = {
@@ -121,7 +143,8 @@ def _run_episode(conn: Connection, episode, job: EpisodeJob, replan_steps: int):
         "task_id": job.task_id,
         "task": episode.info.name,
         "trial": job.trial,
-        "init_state": job.trial % len(episode.init_states),
+        "init_state": job.trial % len(episode.init_states) if job.sampled_seed is None else "sampled",
+        "reset_seed": episode.seed_used,
         "condition": job.condition.label,
         "dimension": job.condition.dimension,
         "instruction": episode.instruction,
@@ -133,7 +156,9 @@ def _run_episode(conn: Connection, episode, job: EpisodeJob, replan_steps: int):
         "episode_seconds": round(time.perf_counter() - start, 4),
         "perturbation": episode.perturber.applied if episode.perturber else {},
     }
-    trace = episode.trace if (job.record or job.keep_frames) else None
+    if job.sampled_seed is not None:  # how far the sampled placement is from every official init state
+        result["official_init_min_distance"] = round(episode.official_init_distance(), 6)
+    trace = episode.trace if (job.record or job.keep_frames or job.collect) else None
     return result, trace
 
 

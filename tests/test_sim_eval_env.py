@@ -279,3 +279,55 @@ def test_language_changes_instruction(episode, tmp_path):
     obs = _reset(episode, "language=2")["obs"]
     assert obs["task"] == para("language=2") != original
     assert episode.info.language == original
+
+
+def test_trial_scene_does_not_depend_on_earlier_trials(libero_settings):
+    """Fixture placements (drawn by LIBERO's reset, absent from init-state files) are a function of the trial,
+    not of the trials a worker ran before: a worker that ran trial 0 first sees trial 3 like a fresh one."""
+    from sim_eval.episode import LiberoEpisode
+    from sim_eval.perturbations import Condition
+
+    cfg = EnvConfig("libero_spatial", 0, render=False, settle_steps=0, max_steps=1)
+    busy, fresh = LiberoEpisode(cfg), LiberoEpisode(cfg)
+    try:
+        busy.reset(0, Condition(()))
+        busy.step(np.zeros(7))
+        busy.reset(3, Condition(()))
+        fresh.reset(3, Condition(()))
+        for a, b in ((busy.env.env.sim.model.body_pos, fresh.env.env.sim.model.body_pos),
+                     (busy.env.get_sim_state(), fresh.env.get_sim_state())):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        other = LiberoEpisode(cfg)
+        try:
+            other.reset(4, Condition(()))  # another trial: the fixtures move
+            assert not np.array_equal(np.asarray(other.env.env.sim.model.body_pos),
+                                      np.asarray(fresh.env.env.sim.model.body_pos))
+        finally:
+            other.close()
+    finally:
+        busy.close()
+        fresh.close()
+
+
+def test_fast_render_quality_is_applied_after_every_reset(libero_settings):
+    from sim_eval.episode import LiberoEpisode
+    from sim_eval.libero_env import FAST_RENDER
+    from sim_eval.perturbations import Condition
+
+    frames = {}
+    for quality in ("standard", "fast"):
+        ep = LiberoEpisode(EnvConfig("libero_spatial", 0, resolution=RES, settle_steps=0, max_steps=1,
+                                     render_quality=quality))
+        try:
+            for trial in (0, 1):  # LIBERO's hard reset builds a new render context each time
+                obs = ep.reset(trial, Condition(()))
+                vis = ep.env.env.sim.model.vis.quality
+                if quality == "fast":
+                    assert (vis.offsamples, vis.shadowsize) == (FAST_RENDER["offsamples"], FAST_RENDER["shadowsize"])
+                else:
+                    assert vis.shadowsize == 4096  # LIBERO's own setting, untouched
+            frames[quality] = obs[AGENT_KEY].astype(np.int16)
+        finally:
+            ep.close()
+    diff = np.abs(frames["fast"] - frames["standard"])
+    assert 0 < diff.mean() < 10  # the same scene, rendered with cheaper settings

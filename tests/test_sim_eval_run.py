@@ -172,3 +172,28 @@ def test_worker_crash_and_bad_policy_output(mode):
         )  # retried once, then completed
     else:
         assert res["success"] is False and "NaN" in res["error"] and res["steps"] == 0
+
+
+def test_trials_option_and_render_of_a_collected_policy():
+    import argparse
+
+    from sim_eval.run import parse_trials, resolve_render
+
+    assert parse_trials("3") == [0, 1, 2]
+    assert parse_trials("30-32") == [30, 31, 32]
+    assert parse_trials("5,1,5") == [1, 5]
+    with pytest.raises(ValueError, match="--trials 'x'"):
+        parse_trials("x")
+    trained = {"render": {"resolution": 128, "quality": "fast"}}
+
+    def args(**kw):
+        base = {"resolution": None, "render_quality": None, "allow_render_mismatch": False, "no_render": False,
+                "policy": "checkpoint:p"}
+        return argparse.Namespace(**{**base, **kw})
+
+    assert resolve_render(args(), trained) == (128, "fast")  # defaults follow the training data
+    assert resolve_render(args(), {}) == (256, "standard")  # the protocol otherwise
+    with pytest.raises(SystemExit, match=r"trained on renders at 128 px, quality 'fast'; this run renders at "
+                                         r"256 px, quality 'fast'"):
+        resolve_render(args(resolution=256), trained)
+    assert resolve_render(args(resolution=256, allow_render_mismatch=True), trained) == (256, "fast")

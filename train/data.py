@@ -52,6 +52,30 @@ class MixtureSampler(WindowSampler):
         return perm[self.rank :: self.world_size]
 
 
+def fit_model_config(model_cfg, spec, descriptor: dict[str, Any] | None) -> tuple[Any, list[str]]:
+    """A copy of `model_cfg` whose data-given sizes come from the data (torchtitan's update_from_config):
+    state/action dims from the dataset spec, patch count / token width / register count / VGGT layer from
+    the cache descriptor. Returns (config, one note per changed field)."""
+    fitted = copy.deepcopy(model_cfg)
+    notes: list[str] = []
+
+    def put(obj, name: str, value, label: str, source: str) -> None:
+        old = getattr(obj, name)
+        if old != value:
+            setattr(obj, name, value)
+            notes.append(f"{label}: {old} -> {value} (from the {source})")
+
+    put(fitted, "state_dim", len(spec.state_names), "model.state_dim", "dataset spec")
+    put(fitted, "action_dim", len(spec.action_names), "model.action_dim", "dataset spec")
+    if descriptor:
+        wm = fitted.world_model
+        put(wm, "num_patches", int(descriptor["num_patch_tokens"]), "model.world_model.num_patches", "cache")
+        put(wm, "token_dim", int(descriptor["token_dim"]), "model.world_model.token_dim", "cache")
+        put(wm, "num_registers", int(descriptor["num_register_tokens"]), "model.world_model.num_registers", "cache")
+        put(fitted, "vggt_layer", int(descriptor["layer"]), "model.vggt_layer", "cache")
+    return type(fitted)(**{f: getattr(fitted, f) for f in fitted.__dataclass_fields__}), notes
+
+
 @dataclass
 class TrainData:
     dataset: torch.utils.data.Dataset
@@ -62,6 +86,8 @@ class TrainData:
     action_dim: int
     views: list[str]
     spec: dict[str, Any] = field(default_factory=dict)  # dataset.json `spec` of the first root, notes included
+    model_cfg: Any = None  # the model config the data was checked against (fitted to the data when asked)
+    notes: list[str] = field(default_factory=list)  # what fitting changed
 
 
 def orientation_of(spec) -> str:
@@ -120,8 +146,10 @@ def check_cache(cache: WindowCache, ds: WindowDataset, model_cfg, where: str) ->
 
 
 def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
-               caches: list[WindowCache] | None = None) -> TrainData:
-    """Datasets, caches and sampler of a run; raises DataError naming the bad root/cache."""
+               caches: list[WindowCache] | None = None, fit: bool = False) -> TrainData:
+    """Datasets, caches and sampler of a run; raises DataError naming the bad root/cache. With `fit`, the
+    model's data-given sizes are taken from the first root and its cache (`fit_model_config`) and every
+    other root/cache is checked against them."""
     if not cfg.roots:
         raise DataError("data.roots is empty: pass --data.roots=<dataset dir>[,<dir>...]")
     if caches is None:
@@ -130,7 +158,7 @@ def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
         raise DataError(f"{len(caches)} caches for {len(cfg.roots)} data.roots")
     if cfg.require_cache and not caches:
         raise DataError("data.require_cache=true but no VGGT cache is attached (data.caches is empty)")
-    datasets = []
+    datasets, notes = [], []
     for i, root in enumerate(cfg.roots):
         if "://" not in root and not Path(root).is_dir():
             raise DataError(f"data.roots[{i}]: dataset directory {root} does not exist")
@@ -139,6 +167,9 @@ def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
                                else None, cache=caches[i] if caches else None)
         except (FormatError, FileNotFoundError, KeyError) as e:
             raise DataError(f"data.roots[{i}]: {root} is not a readable dataset directory ({e})") from e
+        if fit and i == 0:
+            descriptor = getattr(caches[0], "descriptor", None) if caches else None
+            model_cfg, notes = fit_model_config(model_cfg, ds.data.spec, descriptor)
         if caches:
             check_cache(caches[i], ds, model_cfg, f"data.caches[{i}] (for {root})")
         datasets.append(ds)
@@ -166,7 +197,7 @@ def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
         sampler = MixtureSampler(sizes, list(cfg.weights) or [float(s) for s in sizes], **kw)
         dataset = ConcatDataset(datasets)
     return TrainData(dataset, sampler, first.data.stats, bool(caches), state_dim, action_dim, first.views,
-                     copy.deepcopy(first.data.descriptor["spec"]))
+                     copy.deepcopy(first.data.descriptor["spec"]), model_cfg, notes)
 
 
 def make_loader(data: TrainData, cfg: DataConfig, generator: torch.Generator | None = None) -> DataLoader:

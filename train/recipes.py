@@ -1,4 +1,4 @@
-"""Typed training configs and the named recipes (code, not YAML): debug, paper_pretrain_droid,
+"""Typed training configs and the named recipes (code, not YAML): debug, main_job, paper_pretrain_droid,
 paper_finetune_libero, ablation_spatial. Select one with `--config <name>`, change fields with
 `--section.field=value` (train.overrides)."""
 
@@ -6,7 +6,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from model.configs import GWMVLAConfig, paper_config, tiny_config
+from model.configs import (
+    ActionHeadConfig,
+    GWMVLAConfig,
+    VLMConfig,
+    WorldModelConfig,
+    paper_config,
+    tiny_config,
+)
 
 PARALLEL_MODES = ("ddp", "fsdp")
 DTYPES = ("float32", "bfloat16")
@@ -121,6 +128,9 @@ class TrainConfig:
     max_nonfinite_steps: int = 5  # abort after this many consecutive steps with NaN/inf loss or grad norm
     max_steps_per_run: int = 0  # checkpoint and stop after this many steps of one invocation (0 = no limit)
     device: str = "auto"  # "auto" (cuda:<local_rank> if available else cpu), "cpu" or "cuda"
+    # take model.state_dim/action_dim from the dataset and the world model's num_patches/token_dim/
+    # num_registers and model.vggt_layer from the attached cache (each change is logged); false: they must match
+    sizes_from_data: bool = True
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.max_nonfinite_steps < 1 or self.max_steps_per_run < 0:
@@ -138,6 +148,33 @@ def debug() -> TrainConfig:
         data=DataConfig(batch_size=4, num_workers=0),
         optim=OptimConfig(lr_vlm=1e-3, lr_world_model=1e-3, lr_action_head=1e-3, lr_other=1e-3, warmup_steps=2),
         checkpoint=CheckpointConfig(interval=4, keep_last=2),
+    )
+
+
+def main_job() -> TrainConfig:
+    """The README's main job on a CPU: a small GWM-VLA trained from scratch on collected LIBERO demos (2
+    processes, world-model loss on). Sizes are this project's choice for a 2-core machine: 128 px views as
+    16 VLM tokens each (patch 16, 2x2 merge), a 2-layer 128-wide decoder, T = 8 steps of K = 2 latent actions.
+    state/action dims and the cache's token shapes come from the data (sizes_from_data)."""
+    model = tiny_config()
+    model.vlm = VLMConfig(
+        image_size=128, vocab_size=272, text_hidden_size=128, text_layers=2, text_heads=4, text_kv_heads=2,
+        text_head_dim=32, text_intermediate_size=256, rope_theta=10_000.0, mrope_section=(6, 5, 5),
+        vision_depth=2, vision_hidden_size=64, vision_heads=4, vision_intermediate_size=128,
+        vision_num_position_embeddings=64, deepstack_indexes=(0,),
+    )
+    model.world_model = WorldModelConfig(depth=2, width=64, heads=4)
+    model.action_head = ActionHeadConfig(depth=3, width=128, heads=4, num_inference_steps=10,
+                                         time_sampling="beta", noise_samples=8)
+    model.horizon, model.queries_per_step = 8, 2
+    # from scratch on ~40 demos: without state dropout the VLM learns to ignore the images (docs/design_notes.md)
+    model.state_dropout, model.image_shift = 0.5, 4
+    return TrainConfig(
+        name="main_job", out_dir="outputs/main_job/train", model=model, steps=3000,
+        data=DataConfig(batch_size=8, num_workers=0, require_cache=True),
+        optim=OptimConfig(lr_vlm=1e-3, lr_world_model=1e-3, lr_action_head=1e-3, lr_other=1e-3, warmup_steps=100),
+        checkpoint=CheckpointConfig(interval=500, keep_last=2),
+        log=LogConfig(interval=10, tensorboard=False),
     )
 
 
@@ -177,7 +214,7 @@ def ablation_spatial() -> TrainConfig:
     return cfg
 
 
-RECIPES = {f.__name__: f for f in (debug, paper_pretrain_droid, paper_finetune_libero, ablation_spatial)}
+RECIPES = {f.__name__: f for f in (debug, main_job, paper_pretrain_droid, paper_finetune_libero, ablation_spatial)}
 
 
 def get_recipe(name: str) -> TrainConfig:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import os
 import signal
 import time
@@ -108,15 +109,16 @@ def run(cfg: TrainConfig, model_factory: ModelFactory | None = None, caches: lis
     out_dir = Path(cfg.out_dir)
     ckpt = Checkpointer(out_dir / "checkpoints", cfg.checkpoint.keep_last, cfg.checkpoint.async_save)
     resume_path = resolve_resume(cfg, ckpt)
+    data: TrainData = build_data(cfg.data, cfg.model, info.rank, info.world_size, caches, fit=cfg.sizes_from_data)
+    cfg = dataclasses.replace(cfg, model=data.model_cfg)  # sizes from the data: what checkpoints record
     config_dict = to_dict(cfg)
     if resume_path is not None:
         diffs = model_config_diff(read_meta(resume_path)["config"]["model"], config_dict["model"])
         if diffs:
             raise CheckpointError(f"{resume_path} was written with another model config: " + "; ".join(diffs))
 
-    data: TrainData = build_data(cfg.data, cfg.model, info.rank, info.world_size, caches)
     model_cfg = copy.deepcopy(cfg.model)
-    notes = []
+    notes = list(data.notes)
     if not data.has_cache and model_cfg.wm_loss_weight > 0:
         notes.append(f"world-model loss OFF: no VGGT cache attached (model.wm_loss_weight={model_cfg.wm_loss_weight} "
                      "not used; the world model is frozen)")

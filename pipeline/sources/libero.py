@@ -7,9 +7,14 @@ Conversions (recorded in the dataset descriptor's `spec.notes`):
   eye_in_hand -> view "eye_in_hand" (wrist).
 - state: the concatenation of `--state-keys` from `obs/` (default ee_pos(3) + ee_ori(3, axis-angle) +
   gripper_states(2) + joint_states(7) = 15 dims; names in the descriptor).
-- action: `actions` [T, 7] (OSC_POSE deltas + gripper), unchanged.
+- action: `actions` [T, 7] (OSC_POSE deltas + gripper), unchanged (`--action-key` picks another dataset, e.g.
+  `expert_actions` of collected files).
 - pairing: `recorded` (default) keeps obs[k] with actions[k] as stored; `next` pairs obs[k] with
-  actions[k+1] (obs[k] is recorded after actions[k] was executed; the last step is dropped).
+  actions[k+1] (obs[k] is recorded after actions[k] was executed; the last step is dropped). Files that
+  declare `data.attrs["obs_alignment"] = "before_action"` (sim_eval/collect.py: obs[k] is the observation
+  actions[k] was chosen from) are already paired: `recorded` is exact for them and `next` is refused.
+- render: a file's `data.attrs["render"]` (JSON: resolution, quality, cameras of a collection) is kept in
+  `spec.notes.render`; sim_eval renders the same for a policy trained on it.
 - `--drop-noops`: removes steps whose action is a no-op as OpenVLA's regenerated LIBERO sets do
   (|action[:6]| < 1e-4 and the gripper command unchanged from the previous kept step).
 - instructions: `problem_info.language_instruction`, then the file-name-derived task language.
@@ -75,6 +80,10 @@ class LiberoSource(Source):
         parser.add_argument("--pairing", choices=["recorded", "next"], default="recorded",
                             help="recorded: obs[k] with actions[k]; next: obs[k] with actions[k+1]")
         parser.add_argument("--drop-noops", action="store_true", help="remove no-op steps (OpenVLA style)")
+        parser.add_argument("--action-key", default="actions",
+                            help="per-demo dataset holding the action labels: actions (default; what the env "
+                                 "received) or expert_actions (sim_eval/collect.py --action-noise: the expert's own "
+                                 "noise-free commands, DART-style labels)")
 
     def tasks(self, srcs: list[str]) -> list[Task]:
         files = expand_inputs(srcs)
@@ -86,6 +95,7 @@ class LiberoSource(Source):
     def spec(self, task: Task) -> DatasetSpec:
         path = task.paths[0]
         with open_hdf5(path) as f:
+            declared = self._declared(f, path)
             demos = demo_names(f, path)
             if not demos:
                 raise BadEpisode(path, "-", "data", "no demo_* groups")
@@ -109,8 +119,33 @@ class LiberoSource(Source):
             state_names=tuple(state_names), action_names=ACTION_NAMES,
             notes={"orientation": self.args.orientation, "stored_convention": "opengl (upside-down)",
                    "pairing": self.args.pairing, "drop_noops": bool(self.args.drop_noops),
-                   "state_keys": self._state_keys()},
+                   "state_keys": self._state_keys(), "action_key": getattr(self.args, "action_key", "actions"),
+                   **declared},
         )
+
+    def _declared(self, f, path: str) -> dict:
+        """What a collected file declares about itself (obs alignment, render), checked against --pairing."""
+        data = f["data"] if "data" in f else None
+        if data is None:
+            return {}
+        out = {}
+        alignment = data.attrs.get("obs_alignment")
+        if alignment is not None:
+            alignment = alignment.decode() if isinstance(alignment, bytes) else str(alignment)
+            if alignment != "before_action":
+                raise BadEpisode(path, "-", "data.attrs.obs_alignment",
+                                 f"{alignment!r}; the only declared alignment is 'before_action'")
+            if self.args.pairing == "next":
+                raise BadEpisode(path, "-", "data.attrs.obs_alignment",
+                                 "'before_action': obs[k] already pairs with actions[k]; --pairing next "
+                                 "would shift the actions by one step (use --pairing recorded)")
+            out["obs_alignment"] = alignment
+        render = json_attr(data, "render", path)
+        if render is not None:
+            if not isinstance(render, dict) or "resolution" not in render:
+                raise BadEpisode(path, "-", "data.attrs.render", f"expected a JSON object with 'resolution', got {render!r}")
+            out["render"] = render
+        return out
 
     def episodes(self, task: Task) -> Iterator[Episode | BadEpisode]:
         path = task.paths[0]
@@ -128,9 +163,10 @@ class LiberoSource(Source):
                     yield err
 
     def _episode(self, g, path: str, demo: str, instructions: list[str], extra: dict) -> Episode:
-        actions = np.asarray(read_array(g, "actions", path, demo), dtype=np.float32)  # [T, 7]
+        key = getattr(self.args, "action_key", "actions")
+        actions = np.asarray(read_array(g, key, path, demo), dtype=np.float32)  # [T, 7]
         if actions.ndim != 2 or actions.shape[0] == 0:
-            raise BadEpisode(path, demo, "actions", f"expected a non-empty [T, 7] array, got {list(actions.shape)}")
+            raise BadEpisode(path, demo, key, f"expected a non-empty [T, 7] array, got {list(actions.shape)}")
         if "obs" not in g:
             raise BadEpisode(path, demo, "obs", "group missing")
         obs = g["obs"]

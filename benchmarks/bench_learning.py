@@ -1,0 +1,175 @@
+"""Does the main job learn? Success on ALL 50 official init states vs training steps, lambda = 0.1 vs 0 (world
+model off), several seeds, and one multi-task run (>= 3 libero_spatial tasks trained together, per-task success,
+so that the instruction must pick the task).
+
+    uv run python benchmarks/bench_learning.py [--steps 3000 --eval-at 1000,2000,3000 --seeds 0,1
+        --lambdas 0.1,0 --multitask 0,1,2 --episodes 40 --trials 50 --workers 2 --out outputs/bench_learning]
+
+The stages are the main job's own (scripts/main_job.py: collect on new initial states -> ingest -> embedded
+VGGT-Omega cache -> torchrun training with the `main_job` recipe -> export -> sim_eval), so the numbers are
+those of the README's command at more steps and trials. Every stage resumes: rerun the same command after an
+interruption. Each finished benchmark run is stored as docs/bench_learning/<date>-<id>.json (never
+overwritten); the `learning` section of docs/benchmarks.md and docs/bench_learning/curve.png are rendered from
+every stored run, so earlier results stay visible. `--no-doc` prints without writing docs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+
+from benchmarks.common import REPO, machine_lines, md_table, write_section  # noqa: E402
+import main_job  # noqa: E402  (scripts/main_job.py)
+
+RESULTS_DIR = REPO / "docs" / "bench_learning"
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", default="outputs/bench_learning")
+    p.add_argument("--task", type=int, default=0, help="single-task runs: this libero_spatial task")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--eval-at", default="1000,2000,3000", help="checkpoint steps evaluated (the curve)")
+    p.add_argument("--seeds", default="0,1")
+    p.add_argument("--lambdas", default="0.1,0")
+    p.add_argument("--multitask", default="0,1,2", help="tasks trained together ('' = skip the multi-task run)")
+    p.add_argument("--multitask-steps", type=int, default=None, help="default: --steps")
+    p.add_argument("--episodes", type=int, default=40, help="demos per task")
+    p.add_argument("--trials", default="50", help="official init states per task and checkpoint")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--nproc", type=int, default=2)
+    p.add_argument("--no-doc", action="store_true")
+    args = p.parse_args(argv)
+    args.eval_at = sorted(int(x) for x in args.eval_at.split(",") if x)
+    if max(args.eval_at) > args.steps:
+        p.error(f"--eval-at {args.eval_at} goes past --steps {args.steps}")
+    return args
+
+
+def job_args(args: argparse.Namespace, tasks: str, steps: int, lam: float = 0.1, seed: int = 0) -> argparse.Namespace:
+    return main_job.parse_args(["--tasks", tasks, "--episodes", str(args.episodes), "--steps", str(steps),
+                                "--trials", args.trials, "--workers", str(args.workers), "--nproc", str(args.nproc),
+                                "--wm-loss-weight", str(lam), "--seed", str(seed)])
+
+
+def run_one(args, job, data_dir: Path, name: str, stages, eval_at: list[int]) -> dict:
+    """Train one configuration (keeping the checkpoints of eval_at) and evaluate each of them."""
+    out = Path(args.out)
+    dataset, cache = main_job.prepare_data(job, data_dir, stages)
+    train_dir = out / name
+    interval = eval_at[0] if len(eval_at) == 1 else min(b - a for a, b in zip([0, *eval_at], eval_at))
+    main_job.train_policy(job, dataset, cache, train_dir, stages, name=f"train {name}",
+                          extra=[f"--checkpoint.interval={interval}", "--checkpoint.keep_last=0"])
+    points = []
+    for step in eval_at:
+        ckpt = train_dir / "checkpoints" / f"step_{step:08d}"
+        policy = train_dir / f"policy_{step:08d}"
+        stages.run(f"export {name}@{step}", main_job.py("-m", "train.export", str(ckpt), "--out", str(policy)))
+        summary = main_job.evaluate(job, f"checkpoint:{policy}", job.trials, train_dir / f"eval_{step:08d}", stages,
+                                    f"eval {name}@{step}")
+        tasks = summary["conditions"]["none"]["suites"][job.suite]["tasks"]
+        points.append({"step": step, "successes": summary["successes"], "episodes": summary["episodes"],
+                       "per_task": {t: [v["successes"], v["episodes"]] for t, v in tasks.items()}})
+    metrics = [json.loads(x) for x in (train_dir / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    last = [m for m in metrics if "loss_action" in m][-1]
+    return {"name": name, "tasks": job.tasks, "lambda": job.wm_loss_weight, "seed": job.seed, "points": points,
+            "final_loss_action": last["loss_action"], "final_loss_wm": last.get("loss_wm"),
+            "train_seconds": stages.times.get(f"train {name}")}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stages = main_job.Stages(out)
+    started = time.perf_counter()
+    runs = []
+    for lam in [float(x) for x in args.lambdas.split(",")]:
+        for seed in [int(x) for x in args.seeds.split(",")]:
+            job = job_args(args, str(args.task), args.steps, lam, seed)
+            runs.append(run_one(args, job, out / f"data_task{args.task}", f"task{args.task}_lambda{lam:g}_seed{seed}",
+                                stages, args.eval_at))
+    if args.multitask:
+        steps = args.multitask_steps or args.steps
+        job = job_args(args, args.multitask, steps)
+        runs.append(run_one(args, job, out / f"data_tasks{args.multitask.replace(',', '-')}",
+                            f"tasks{args.multitask.replace(',', '-')}_lambda0.1_seed0", stages, [steps]))
+    noop = main_job.evaluate(job_args(args, ",".join(sorted({str(args.task), *args.multitask.split(",")} - {""})),
+                                      args.steps), "noop", args.trials, out / "eval_noop", stages, "eval noop",
+                             no_render=True)
+    result = {"date": datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"),
+              "machine": machine_lines(), "settings": {k: v for k, v in vars(args).items() if k != "no_doc"},
+              "runs": runs, "noop": {"successes": noop["successes"], "episodes": noop["episodes"]},
+              "stage_seconds": stages.times, "wall_seconds": round(time.perf_counter() - started, 1)}
+    print(json.dumps({r["name"]: [(p["step"], p["successes"], p["episodes"]) for p in r["points"]] for r in runs},
+                     indent=1))
+    if not args.no_doc:
+        RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+        stamp = datetime.datetime.now().strftime("%Y-%m-%dT%H%M")
+        (RESULTS_DIR / f"{stamp}-learning.json").write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
+        render_docs()
+    return result
+
+
+def render_docs() -> None:
+    """docs/benchmarks.md `learning` section + curve.png from every stored run (oldest first)."""
+    stored = [json.loads(p.read_text()) for p in sorted(RESULTS_DIR.glob("*-learning.json"))]
+    parts = []
+    for res in stored:
+        rows = []
+        for run in res["runs"]:
+            for p in run["points"]:
+                per_task = ", ".join(f"task {t}: {s}/{n}" for t, (s, n) in sorted(p["per_task"].items()))
+                rows.append([run["name"], run["tasks"], f"{run['lambda']:g}", str(run["seed"]), str(p["step"]),
+                             f"{p['successes']}/{p['episodes']}", f"{100 * p['successes'] / max(1, p['episodes']):.0f} %",
+                             per_task])
+        s = res["settings"]
+        parts += [f"### Run of {res['date']}", "", *res["machine"],
+                  f"- settings: {s['episodes']} demos per task (new initial states), recipe `main_job`, "
+                  f"{s['nproc']} training processes, evaluation on official init states `--trials {s['trials']}`, "
+                  f"{s['workers']} env workers; wall {res['wall_seconds'] / 3600:.1f} h",
+                  f"- noop on the same init states: {res['noop']['successes']}/{res['noop']['episodes']}", "",
+                  md_table(["run", "tasks", "lambda", "seed", "step", "success", "rate", "per task"], rows), ""]
+    body = "\n".join([
+        "`benchmarks/bench_learning.py`: the main job (scripted demos on new initial states -> shards -> embedded "
+        "VGGT-Omega cache -> 2-process training -> export -> sim_eval) evaluated on all official init states. "
+        "The embedded encoder is a random-init reduced VGGT-Omega (not pretrained), so lambda = 0.1 vs 0 measures "
+        "the world-model loss on random image features, not on VGGT-Omega's geometry. Every stored run is listed "
+        "(docs/bench_learning/*.json), oldest first; the curve is docs/bench_learning/curve.png.", "", *parts])
+    write_section("learning", "Learning: success of the main job's policy (LIBERO-Spatial, official init states)", body)
+    plot_curve(stored[-1] if stored else None)
+
+
+def plot_curve(result: dict | None) -> None:
+    if result is None:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for run in result["runs"]:
+        steps = [p["step"] for p in run["points"]]
+        rates = [100 * p["successes"] / max(1, p["episodes"]) for p in run["points"]]
+        ax.plot(steps, rates, marker="o", label=f"{run['name']}")
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("success on official init states (%)")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title(f"main job learning curve ({result['date']})", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(RESULTS_DIR / "curve.png", dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

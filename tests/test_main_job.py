@@ -1,0 +1,227 @@
+"""The main job's chain at CI size: collect (scripted expert, new initial states) -> `pipeline ingest libero` ->
+cache-vggt (embedded encoder) -> train with L_wm on -> export -> sim_eval, checking every stage's contract.
+
+Rendering costs ~0.15 s per step here, so the collection keeps 2 demos of libero_spatial task 0 (~90 steps
+each) at 32 px, and evaluation runs a few steps. Success rates belong to benchmarks/bench_learning.py.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+RES = 32  # collection / training resolution (px)
+TASK = 0
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    from sim_eval.collect import main
+
+    out = tmp_path_factory.mktemp("collect") / "demos"
+    argv = ["--suite", "libero_spatial", "--tasks", str(TASK), "--episodes", "2", "--resolution", str(RES),
+            "--workers", "1", "--action-noise", "0.3", "--out", str(out), "--no-progress"]
+    report = main(argv)
+    return {"out": out, "argv": argv, "report": report}
+
+
+def test_collection_keeps_successes_on_new_init_states_and_resumes(collected):
+    from sim_eval.collect import ATTEMPTS_FILE, collect_seed, main
+    from sim_eval.libero_env import load_init_states
+
+    out, report = collected["out"], collected["report"]
+    files = sorted(out.rglob("*_demo.hdf5"))
+    assert report["kept"] == 2 == len(files)
+    attempts = [json.loads(x) for x in (out / ATTEMPTS_FILE).read_text().splitlines()]
+    assert len(attempts) == report["attempts"] >= 2
+    assert sum(a["success"] for a in attempts) == 2
+    official = load_init_states("libero_spatial", TASK)
+    for a in attempts:
+        assert a["seed"] == collect_seed(0, TASK, a["attempt"])
+        # a new placement: no official init state within 1 mm for every movable object
+        assert a["official_init_min_distance"] > 1e-3
+    for path in files:
+        with h5py.File(path, "r") as f:
+            data = f["data"]
+            assert data.attrs["obs_alignment"] == "before_action"
+            assert json.loads(data.attrs["render"])["resolution"] == RES
+            demo = data["demo_0"]
+            init = np.asarray(demo.attrs["init_state"])
+            assert init.shape == official.shape[1:]
+            assert np.abs(official - init[None]).max(axis=1).min() > 1e-3  # not an official init state
+            steps = demo["actions"].shape[0]
+            assert demo["obs/agentview_rgb"].shape == (steps, RES, RES, 3)
+            assert demo["obs/joint_states"].shape == (steps, 7)
+            assert int(demo["dones"][-1]) == 1
+    before = {p: _sha(p) for p in files}
+    again = main(collected["argv"])  # rerun: every attempt is already in attempts.jsonl
+    assert again["attempts"] == report["attempts"]
+    assert len((out / ATTEMPTS_FILE).read_text().splitlines()) == len(attempts)
+    assert {p: _sha(p) for p in files} == before
+
+
+def test_collected_demos_ingest_with_the_actions_the_env_received(collected, tmp_path):
+    from pipeline.cli import main
+    from pipeline.dataset import ShardedDataset
+
+    ds_dir = tmp_path / "ds"
+    assert main(["ingest", "libero", str(collected["out"]), "--out", str(ds_dir), "--image-encoding", "raw",
+                 "--no-progress"]) == 0
+    ds = ShardedDataset(str(ds_dir))
+    assert ds.spec.notes["obs_alignment"] == "before_action"
+    assert ds.spec.notes["render"]["quality"] == "fast"
+    files = sorted(collected["out"].rglob("*_demo.hdf5"))
+    by_key = {e["key"].split(":")[0].split("/")[-1]: e["episode_index"] for e in ds.episodes}
+    for path in files:
+        with h5py.File(path, "r") as f:
+            demo = f["data/demo_0"]
+            index = by_key[path.name]
+            state, action = ds.arrays(index)
+            np.testing.assert_array_equal(action, demo["actions"][()].astype(np.float32))
+            np.testing.assert_array_equal(state[:, :3], demo["obs/ee_pos"][()].astype(np.float32))
+            wrist = ds.frame(index, "eye_in_hand", 5)
+            np.testing.assert_array_equal(wrist, demo["obs/eye_in_hand_rgb"][5][::-1])  # stored bottom-up
+            # --action-noise perturbs the executed translation only; the expert's own command is kept beside it
+            executed, expert = demo["actions"][()], demo["expert_actions"][()]
+            assert np.abs(executed[:, :3] - expert[:, :3]).max() > 0.05
+            np.testing.assert_array_equal(executed[:, 3:], expert[:, 3:])
+            assert np.abs(executed).max() <= 1.0
+    labels = tmp_path / "labels"
+    assert main(["ingest", "libero", str(collected["out"]), "--out", str(labels), "--action-key", "expert_actions",
+                 "--image-encoding", "raw", "--no-progress"]) == 0
+    ds2 = ShardedDataset(str(labels))
+    assert ds2.spec.notes["action_key"] == "expert_actions"
+    for path in files:
+        with h5py.File(path, "r") as f:
+            index = {e["key"].split(":")[0].split("/")[-1]: e["episode_index"] for e in ds2.episodes}[path.name]
+            np.testing.assert_array_equal(ds2.arrays(index)[1], f["data/demo_0/expert_actions"][()].astype(np.float32))
+    # the pairing that would shift a before_action file by one step is refused
+    rc = main(["ingest", "libero", str(files[0]), "--out", str(tmp_path / "next"), "--pairing", "next",
+               "--no-progress"])
+    assert rc == 2 and not (tmp_path / "next" / "dataset.json").exists()
+
+
+def test_evaluation_observation_is_the_training_observation(tmp_path):
+    """One rollout recorded by the collector; its training windows (ingest, raw images) must equal, tensor
+    for tensor, what sim_eval hands the exported policy from the same simulator observations."""
+    from model.vlm import preprocess_image
+    from pipeline.cli import main
+    from pipeline.dataset import ShardedDataset
+    from sim_eval.demo_file import write_demo
+    from sim_eval.episode import LiberoEpisode
+    from sim_eval.libero_env import EnvConfig, setup_libero, task_info
+    from sim_eval.obs_adapter import ObsAdapter
+    from sim_eval.perturbations import Condition
+    from sim_eval.policies import CheckpointPolicy, ScriptedPickPlace
+
+    setup_libero()
+    episode = LiberoEpisode(EnvConfig("libero_spatial", TASK, resolution=RES, render_quality="fast",
+                                      robot_init_noise=0.02), collect=True)
+    try:
+        obs = episode.reset(0, Condition(()), sampled_seed=123)
+        expert, protocol_obs = ScriptedPickPlace(), []
+        for _ in range(12):
+            protocol_obs.append(obs)
+            obs, _ = episode.step(expert.predict_action_chunk(obs)[0])
+        trace, info = episode.trace, task_info("libero_spatial", TASK)
+    finally:
+        episode.close()
+    record = {"attempt": 0, "seed": 123, "official_init_min_distance": 0.0}
+    settings = {"resolution": RES, "render_quality": "fast", "policy": "scripted", "settle_steps": 10}
+    write_demo(tmp_path / "src" / "t_demo.hdf5", info, trace, record, settings)
+    ds_dir = tmp_path / "ds"
+    assert main(["ingest", "libero", str(tmp_path / "src"), "--out", str(ds_dir), "--image-encoding", "raw",
+                 "--no-progress"]) == 0
+    ds = ShardedDataset(str(ds_dir))
+    seen = []
+
+    class Recorder:  # stands in for the model: keeps what the policy adapter hands it
+        def predict_action_chunk(self, observation):
+            seen.append(observation)
+            return np.zeros((1, 7), dtype=np.float32)
+
+        def reset(self):
+            pass
+
+    policy = CheckpointPolicy(Recorder(), "test", ObsAdapter(ds.descriptor["spec"], "test"))
+    state, _ = ds.arrays(0)
+    for t, obs in enumerate(protocol_obs):
+        policy.predict_action_chunk(obs)
+        got = seen[-1]
+        for view in ds.view_names:
+            train_img = ds.frame(0, view, t)  # [H, W, 3] as the loader gives it
+            np.testing.assert_array_equal(got[f"observation.images.{view}"], train_img)
+            np.testing.assert_array_equal(preprocess_image(got[f"observation.images.{view}"], 64),
+                                          preprocess_image(train_img, 64))
+        np.testing.assert_array_equal(got["observation.state"], state[t])
+        assert got["task"] == ds.episodes[0]["task"]
+
+
+@pytest.fixture(scope="module")
+def cached(collected, tmp_path_factory):
+    from pipeline.cli import main
+
+    ds_dir = tmp_path_factory.mktemp("cached") / "ds"
+    assert main(["ingest", "libero", str(collected["out"]), "--out", str(ds_dir), "--no-progress"]) == 0
+    assert main(["cache-vggt", str(ds_dir), "--encoder", "embedded", "--resolution", "32", "--dtype", "bf16",
+                 "--no-progress"]) == 0
+    cache = next((ds_dir / "caches").iterdir())
+    return ds_dir, cache
+
+
+def test_embedded_cache_says_what_it_is_and_the_trainer_takes_its_shapes(cached, tmp_path):
+    from train.overrides import apply_overrides
+    from train.recipes import debug
+    from train.trainer import run
+
+    ds_dir, cache = cached
+    descriptor = json.loads((cache / "cache.json").read_text())
+    assert descriptor["encoder"] == "vggt-omega-embedded" and cache.name.startswith("vggt-omega-embedded-")
+    assert "NOT the pretrained VGGT-Omega" in descriptor["encoder_note"]
+    assert descriptor["token_dim"] == 128 and descriptor["num_patch_tokens"] == 4  # (32 / 16)^2
+    cfg = apply_overrides(debug(), [f"--data.roots={ds_dir}", f"--data.caches={cache}",
+                                    f"--out_dir={tmp_path / 'run'}", "--steps=3", "--checkpoint.interval=3",
+                                    "--data.batch_size=2", "--log.progress=false", "--log.tensorboard=false"])
+    assert (cfg.model.world_model.num_patches, cfg.model.world_model.token_dim) == (16, 32)  # the recipe's
+    result = run(cfg)
+    assert any("num_patches: 16 -> 4 (from the cache)" in n for n in result["notes"])
+    records = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    wm = [r["loss_wm"] for r in records if "loss_wm" in r]
+    assert wm and all(np.isfinite(wm)) and min(wm) > 0
+    meta = json.loads(next((tmp_path / "run" / "checkpoints").glob("step_*/meta.json")).read_text())
+    assert meta["config"]["model"]["world_model"]["token_dim"] == 128  # the checkpoint records fitted sizes
+
+
+def test_a_cache_that_does_not_fit_the_model_is_refused(cached, tmp_path):
+    from train.data import DataError
+    from train.overrides import apply_overrides
+    from train.recipes import debug
+    from train.trainer import run
+
+    ds_dir, cache = cached
+    cfg = apply_overrides(debug(), [f"--data.roots={ds_dir}", f"--data.caches={cache}", "--sizes_from_data=false", "--model.vggt_layer=3",
+                                    f"--out_dir={tmp_path / 'run'}", "--steps=1", "--log.progress=false"])
+    with pytest.raises(DataError, match=r"wm.patch_tokens of episode 0 has shape \(5, 4, 128\), model expects "
+                                        r"\(5, 16, 32\)"):
+        run(cfg)
+
+
+def test_collection_without_a_success_stops_and_keeps_no_demo(tmp_path):
+    from sim_eval.collect import main
+
+    out = tmp_path / "none"
+    with pytest.raises(SystemExit, match=r"no successful episode for task\(s\) \[0\] of libero_spatial"):
+        main(["--suite", "libero_spatial", "--tasks", "0", "--episodes", "1", "--max-attempts", "1",
+              "--max-steps", "3", "--resolution", str(RES), "--out", str(out), "--no-progress"])
+    assert not list(out.rglob("*.hdf5"))
+    with pytest.raises(SystemExit, match=r"suite libero_spatial has tasks 0..9; bad ids \[12\]"):
+        main(["--suite", "libero_spatial", "--tasks", "12", "--out", str(tmp_path / "bad"), "--no-progress"])
