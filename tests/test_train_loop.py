@@ -174,11 +174,13 @@ def test_bad_input_fails_before_any_step(ds, tmp_path):
     other[0].layer = 11
     with pytest.raises(DataError, match="VGGT layer 11"):
         run(cfg, standin_factory(), other)
-    with pytest.raises(DataError, match="state 15-d / action 7-d, model.state_dim=8"):
-        run(standin_config(ds, tmp_path / "c", "--model.state_dim=8"), standin_factory())
+    with pytest.raises(DataError, match="state 15-d / action 7-d, model.state_dim=8"):  # fitting off: refused
+        run(standin_config(ds, tmp_path / "c", "--model.state_dim=8", "--sizes_from_data=false"), standin_factory())
     with pytest.raises(DataError, match="require_cache"):
         run(standin_config(ds, tmp_path / "d", "--data.require_cache=true"), standin_factory())
     assert not any((tmp_path / n / "metrics.jsonl").exists() for n in "abcd")
+    fitted = run(standin_config(ds, tmp_path / "f", "--model.state_dim=8", "--steps=1"), standin_factory())
+    assert any("state_dim: 8 -> 15 (from the dataset spec)" in n for n in fitted["notes"])  # fitting on (default)
     run(standin_config(ds, tmp_path / "e", "--steps=2"), standin_factory())
     with pytest.raises(CheckpointError, match="model.world_model.depth: checkpoint 2, config 3"):
         run(standin_config(ds, tmp_path / "e", "--steps=4", "--model.world_model.depth=3"), standin_factory())
