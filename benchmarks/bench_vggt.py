@@ -24,7 +24,7 @@ from common import REPO, fmt, machine_lines, md_table, median, write_section
 from episodes import make_episodes
 from torch import nn
 
-FIXTURE = REPO.parent / "shared" / "fixtures" / "vggt_omega_parity_a"
+FIXTURE = REPO / "tests" / "artifacts" / "vggt_omega_parity_a"
 DTYPES = ("fp32", "bf16", "fp16", "int8")  # fp32 is the reference (not a cache dtype)
 
 

@@ -5,19 +5,16 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
+ARTIFACTS = REPO / "tests" / "artifacts"  # reference data kept in the repository (copied from the shared fixtures)
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-def shared_path(*parts: str) -> Path:
-    """A path under ../shared; skip (or fail under CI=true) when the folder is absent."""
-    path = SHARED.joinpath(*parts)
+def artifact(*parts: str) -> Path:
+    """A reference file under tests/artifacts; a missing one fails the test (never a skip)."""
+    path = ARTIFACTS.joinpath(*parts)
     if not path.exists():
-        msg = f"{path} is absent (the project's shared fixtures folder, expected beside the repository)"
-        if os.environ.get("CI") == "true":
-            pytest.fail(msg)
-        pytest.skip(msg)
+        pytest.fail(f"{path} is absent: the repository's test artifacts are incomplete")
     return path
 
 

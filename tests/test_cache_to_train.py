@@ -4,7 +4,7 @@ attached through `--data.caches` turns the world-model loss on, and a cache of a
 import shutil
 
 import pytest
-from conftest import shared_path
+from conftest import artifact
 from libero_fixtures import write_libero_file
 
 from pipeline.cache import open_cache
@@ -16,7 +16,7 @@ from train.metrics import read_metrics
 
 @pytest.fixture(scope="module")
 def cached_dataset(tmp_path_factory):
-    fixture = shared_path("fixtures", "vggt_omega_parity_a")
+    fixture = artifact("vggt_omega_parity_a")
     root = tmp_path_factory.mktemp("cache_to_train")
     write_libero_file(root / "src" / "a_demo.hdf5", num_demos=2, lengths=[6, 5], size=32)
     ds = root / "ds"

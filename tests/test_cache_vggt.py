@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from conftest import shared_path
+from conftest import artifact
 from libero_fixtures import write_libero_file
 
 from pipeline.cache import TokenCache, projected_size
@@ -18,7 +18,7 @@ from pipeline.loader import WindowDataset
 
 @pytest.fixture(scope="module")
 def fixture_model():
-    d = shared_path("fixtures", "vggt_omega_parity_a")
+    d = artifact("vggt_omega_parity_a")
     return d / "weights.safetensors", d / "config.json"
 
 

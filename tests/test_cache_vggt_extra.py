@@ -12,7 +12,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from conftest import REPO, shared_path
+from conftest import REPO, artifact
 from libero_fixtures import write_libero_file
 from safetensors.torch import load_file, save_file
 
@@ -175,7 +175,7 @@ NUM_SHARDS = 8
 @pytest.fixture(scope="module")
 def sharded(tmp_path_factory):
     """A dataset of 8 one-episode shards and the cache of one uninterrupted single-process run."""
-    fixture = shared_path("fixtures", "vggt_omega_parity_a")
+    fixture = artifact("vggt_omega_parity_a")
     tmp = tmp_path_factory.mktemp("sharded")
     write_libero_file(tmp / "src" / "a_demo.hdf5", num_demos=NUM_SHARDS, lengths=[6] * NUM_SHARDS, size=32)
     pristine = tmp / "pristine"
@@ -295,7 +295,7 @@ def refused(capsys, ds: Path, ckpt: Path, *extra: str, config: Path | None = Non
 
 
 def test_bad_checkpoints_and_views_are_refused(small_dataset, tmp_path, capsys):
-    fixture = shared_path("fixtures", "vggt_omega_parity_a")
+    fixture = artifact("vggt_omega_parity_a")
     config = fixture / "config.json"
     err = refused(capsys, small_dataset, tmp_path / "absent.safetensors", config=config)
     assert "checkpoint not found" in err and "absent.safetensors" in err

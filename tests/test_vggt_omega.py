@@ -29,18 +29,15 @@ from model.vggt_omega.parity import load_fixture
 from model.vggt_omega.parity import main as parity_main
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO / ".." / "shared"
-FIXTURE = SHARED / "fixtures" / "vggt_omega_parity_a"
-KEYS_JSON = SHARED / "fixtures" / "vggt_omega_1b_512_keys.json"
+ARTIFACTS = REPO / "tests" / "artifacts"  # copied from the shared fixtures (official reduced-size outputs)
+FIXTURE = ARTIFACTS / "vggt_omega_parity_a"
+KEYS_JSON = ARTIFACTS / "vggt_omega_1b_512_keys.json"
 ATOL = 2e-5  # fixture README: a faithful fp32 re-implementation matches within ~1e-5
 
 
 def _require(path: Path) -> Path:
     if not path.exists():
-        message = f"shared fixture {path} is absent"
-        if os.environ.get("CI") == "true":
-            pytest.fail(message + " (CI=true requires it)")
-        pytest.skip(message)
+        pytest.fail(f"test artifact {path} is absent")  # never a skip: parity must run in every clone
     return path
 
 
