@@ -111,21 +111,13 @@ def check_settings(out: Path, settings: dict[str, Any]) -> None:
 
 def read_attempts(path: Path) -> dict[tuple[int, int], dict[str, Any]]:
     """(task_id, attempt) -> record; a truncated last line (a killed run) is ignored."""
-    done: dict[tuple[int, int], dict[str, Any]] = {}
-    if not path.exists():
-        return done
-    lines = path.read_text().splitlines()
-    for lineno, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            if lineno == len(lines):
-                break
-            raise CollectError(f"{path}:{lineno}: not valid JSON: {line[:80]!r}") from None
-        done[(int(rec["task_id"]), int(rec["attempt"]))] = rec
-    return done
+    from sim_eval.report import read_jsonl
+
+    try:
+        records = read_jsonl(path)
+    except ValueError as e:
+        raise CollectError(str(e)) from None
+    return {(int(rec["task_id"]), int(rec["attempt"])): rec for _, rec in records}
 
 
 def kept_count(records: dict[tuple[int, int], dict[str, Any]], task_id: int, out: Path) -> int:

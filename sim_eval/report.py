@@ -25,27 +25,33 @@ def episode_key(r: dict[str, Any]) -> tuple[str, int, int, str]:
     return (r["suite"], int(r["task_id"]), int(r["trial"]), r["condition"])
 
 
-def read_results(path: Path) -> list[dict[str, Any]]:
-    """Episode records of a results.jsonl; a later line for the same episode replaces an earlier one."""
-    by_key: dict[tuple, dict[str, Any]] = {}
+def read_jsonl(path: Path) -> list[tuple[int, dict[str, Any]]]:
+    """(line number, record) of an append-only JSONL log; [] when absent. A truncated last line (a run killed
+    mid-write) is dropped; an invalid line anywhere else raises ValueError naming the file and line."""
+    out: list[tuple[int, dict[str, Any]]] = []
     if not path.exists():
-        return []
+        return out
     with open(path) as f:
         for lineno, line in enumerate(f, 1):
             if not line.strip():
                 continue
             try:
-                rec = json.loads(line)
+                out.append((lineno, json.loads(line)))
             except json.JSONDecodeError:
-                # a run killed mid-write leaves a truncated last line; anything else is corruption
-                rest = f.read()
-                if rest.strip():
+                if f.read().strip():
                     raise ValueError(f"{path}:{lineno}: not valid JSON: {line[:80]!r}") from None
                 break
-            for k in ("suite", "task_id", "trial", "condition", "success"):
-                if k not in rec:
-                    raise ValueError(f"{path}:{lineno}: episode record lacks key {k!r}")
-            by_key[episode_key(rec)] = rec
+    return out
+
+
+def read_results(path: Path) -> list[dict[str, Any]]:
+    """Episode records of a results.jsonl; a later line for the same episode replaces an earlier one."""
+    by_key: dict[tuple, dict[str, Any]] = {}
+    for lineno, rec in read_jsonl(path):
+        for k in ("suite", "task_id", "trial", "condition", "success"):
+            if k not in rec:
+                raise ValueError(f"{path}:{lineno}: episode record lacks key {k!r}")
+        by_key[episode_key(rec)] = rec
     return list(by_key.values())
 
 
