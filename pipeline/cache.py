@@ -40,7 +40,7 @@ from pipeline.cache_format import (
     pool_patches,
 )
 from pipeline.dataset import ShardedDataset
-from pipeline.fsutil import TMP_SUFFIX, atomic_write_bytes, join
+from pipeline.fsutil import SHARD_NAME, TMP_SUFFIX, TOKEN_FILE_NAME, atomic_write_bytes, join, member
 from pipeline.ingest import distributed_rank
 from pipeline.schema import CACHE_DIR, FormatError, dumps, load_json
 from pipeline.shards import sha256_file
@@ -205,7 +205,7 @@ def shard_complete(cache_dir: Path, shard_file: str) -> bool:
         meta = load_json(side)
     except FormatError:
         return False
-    path = cache_dir / meta["file"]
+    path = Path(member(str(cache_dir), meta.get("file"), TOKEN_FILE_NAME, str(side)))
     return path.exists() and sha256_file(path) == meta["sha256"]
 
 
@@ -393,12 +393,17 @@ class TokenCache:
         self.dtype, self.stride = d["dtype"], d["frame_stride"]
         self.layer = d["layer"]  # the trainer checks it against model.vggt_layer
         self.episode_lengths = dataset.lengths.copy()  # of the dataset this cache was verified against
-        self._files = {f["shard"]: f["file"] for f in d["files"]}
+        where = join(path, CACHE_DESCRIPTOR)
+        self._files = {}
+        for i, f in enumerate(d["files"]):
+            member(dataset.path, f.get("shard"), SHARD_NAME, f"{where} files[{i}].shard", dataset.fs)
+            self._files[f["shard"]] = member(path, f.get("file"), TOKEN_FILE_NAME, f"{where} files[{i}].file",
+                                             dataset.fs)
         self._readers: dict[str, TokenFileReader] = {}
 
     def _reader(self, shard: str) -> TokenFileReader:
         if shard not in self._readers:
-            self._readers[shard] = TokenFileReader(join(self.path, self._files[shard]), self.dataset.fs)
+            self._readers[shard] = TokenFileReader(self._files[shard], self.dataset.fs)
         return self._readers[shard]
 
     def _array(self, reader, position, name, start, count):

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from pipeline import SCHEMA_VERSION
-from pipeline.fsutil import join, open_fs
+from pipeline.fsutil import SHARD_NAME, join, member, open_fs
 from pipeline.schema import (
     DESCRIPTOR_FILE,
     EPISODES_FILE,
@@ -40,6 +40,7 @@ class ShardedDataset:
         self.manifest = load_json(join(self.path, MANIFEST_FILE), self.fs)
         self.stats = load_json(join(self.path, STATS_FILE), self.fs)
         self.episodes = self._load_episodes()
+        self._check_names()
         self.lengths = np.array([e["length"] for e in self.episodes], dtype=np.int64)
         self._readers: dict[str, ShardReader] = {}
 
@@ -60,6 +61,14 @@ class ShardedDataset:
             if episodes[-1]["episode_index"] != i:
                 raise FormatError(f"{path}: line {i + 1} has episode_index {episodes[-1]['episode_index']}")
         return episodes
+
+    def _check_names(self) -> None:
+        """Every shard name in manifest.json and episodes.jsonl is a name the writer makes, inside the dir."""
+        for i, row in enumerate(self.manifest.get("shards", [])):
+            member(self.path, row.get("file"), SHARD_NAME, f"{join(self.path, MANIFEST_FILE)} shards[{i}].file", self.fs)
+        for ep in self.episodes:
+            member(self.path, ep.get("shard"), SHARD_NAME,
+                   f"{join(self.path, EPISODES_FILE)} line {ep['episode_index'] + 1} 'shard'", self.fs)
 
     def __getstate__(self):
         state = self.__dict__.copy()

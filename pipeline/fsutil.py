@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import fsspec
@@ -34,6 +35,34 @@ def open_fs(root: str | os.PathLike) -> tuple[fsspec.AbstractFileSystem | None, 
 
 def join(root: str, *parts: str) -> str:
     return "/".join([root.rstrip("/"), *parts])
+
+
+# The names this project's writers put into dataset and cache files (pipeline.ingest, pipeline.cache).
+SHARD_NAME = re.compile(r"shards/[^/\\\x00]+-\d{3,}\.gwms")
+TOKEN_FILE_NAME = re.compile(r"[^/\\\x00]+\.tokens")
+
+
+NAME_FORMS = {SHARD_NAME.pattern: "shards/<task>-NNN.gwms", TOKEN_FILE_NAME.pattern: "<shard>-NNN.tokens"}
+
+
+def member(root: str, name: object, pattern: re.Pattern, where: str, fs=None) -> str:
+    """`root/name` for a file name read from a dataset or cache file, refused (FormatError naming `where`)
+    unless it is a name the writer makes: `pattern`, no absolute path, no `..` or hidden component, no fsspec
+    protocol, and (local paths) no symlink that resolves outside `root`."""
+    ok = (isinstance(name, str) and pattern.fullmatch(name) is not None and not name.startswith("/")
+          and "://" not in name and "::" not in name
+          and all(part not in ("", ".", "..") and not part.startswith(".") for part in name.split("/")))
+    if not ok:
+        form = NAME_FORMS.get(pattern.pattern, pattern.pattern)
+        raise FormatError(f"{where}: file name {name!r} is not one this project writes (expected {form} inside "
+                          f"{root}); refusing a path that could leave the directory")
+    path = join(root, name)
+    if fs is None and os.path.lexists(path):
+        real_root = os.path.realpath(root)
+        if os.path.commonpath([real_root, os.path.realpath(path)]) != real_root:
+            raise FormatError(f"{where}: {name} resolves to {os.path.realpath(path)}, outside {root} "
+                              "(a symlink out of the directory); refusing it")
+    return path
 
 
 class RangedFile:

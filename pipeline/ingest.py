@@ -25,7 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline import SCHEMA_VERSION, stats
-from pipeline.fsutil import TMP_SUFFIX, atomic_write_bytes
+from pipeline.fsutil import SHARD_NAME, TMP_SUFFIX, atomic_write_bytes, member
 from pipeline.schema import (
     DESCRIPTOR_FILE,
     EPISODES_FILE,
@@ -85,7 +85,7 @@ def task_complete(out: Path, task_id: str, verify: bool = True) -> bool:
     except FormatError:
         return False
     for row in side["shards"]:
-        shard = out / row["file"]
+        shard = Path(member(str(out), row.get("file"), SHARD_NAME, f"{path} shards[].file"))
         if not shard.exists() or shard.stat().st_size != row["bytes"]:
             return False
         if verify and sha256_file(shard) != row["sha256"]:

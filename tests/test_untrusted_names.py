@@ -1,0 +1,95 @@
+"""File names read from a dataset or cache (manifest.json `file`, episodes.jsonl `shard`, cache.json `files`)
+must be names the writers make, inside their directory: `..`, absolute paths, fsspec protocol switches and
+symlinks out are refused with a message naming the file and the entry, by the reader and by `pipeline verify`."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import pytest
+from conftest import artifact
+from libero_fixtures import write_libero_file
+
+from pipeline.cache import TokenCache
+from pipeline.cli import main as pipeline_main
+from pipeline.dataset import ShardedDataset
+from pipeline.schema import FormatError
+
+BAD_NAMES = ["../outside.gwms", "../../../../etc/passwd", "/etc/passwd", "shards/../../x-000.gwms",
+             "memory://x/shards/a-000.gwms", "shards/.hidden-000.gwms", "shards/a-000.gwms::s3://b/c"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("names")
+    write_libero_file(root / "src" / "a_demo.hdf5", num_demos=2, lengths=[5, 4], size=32)
+    ds = root / "ds"
+    assert pipeline_main(["ingest", "libero", str(root / "src"), "--out", str(ds), "--no-progress"]) == 0
+    fixture = artifact("vggt_omega_parity_a")
+    assert pipeline_main(["cache-vggt", str(ds), "--checkpoint", str(fixture / "weights.safetensors"), "--config",
+                          str(fixture / "config.json"), "--resolution", "64", "--dtype", "int8",
+                          "--no-progress"]) == 0
+    return ds
+
+
+def copy_of(ds, tmp_path):
+    out = tmp_path / "ds"
+    shutil.copytree(ds, out, symlinks=True)
+    return out
+
+
+def edit_json(path, change):
+    data = json.loads(path.read_text())
+    change(data)
+    path.write_text(json.dumps(data))
+
+
+@pytest.mark.parametrize("bad", BAD_NAMES)
+def test_manifest_file_names_outside_the_dataset_are_refused(dataset, tmp_path, bad, capsys):
+    ds = copy_of(dataset, tmp_path)
+    (tmp_path / "outside.gwms").write_bytes((ds / json.loads((ds / "manifest.json").read_text())["shards"][0]["file"])
+                                            .read_bytes())  # a real shard outside: must still not be read
+    edit_json(ds / "manifest.json", lambda m: m["shards"][0].update(file=bad))
+    with pytest.raises(FormatError, match=r"manifest\.json shards\[0\]\.file: file name .* not one this project writes"):
+        ShardedDataset(str(ds))
+    assert pipeline_main(["verify", str(ds), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "manifest.json" in err and repr(bad) in err
+
+
+@pytest.mark.parametrize("bad", BAD_NAMES[:3])
+def test_episode_shard_names_outside_the_dataset_are_refused(dataset, tmp_path, bad):
+    ds = copy_of(dataset, tmp_path)
+    lines = (ds / "episodes.jsonl").read_text().splitlines()
+    first = json.loads(lines[1])
+    first["shard"] = bad
+    lines[1] = json.dumps(first)
+    (ds / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    with pytest.raises(FormatError, match=r"episodes\.jsonl line 2 'shard'"):
+        ShardedDataset(str(ds))
+
+
+def test_a_shard_symlinked_out_of_the_dataset_is_refused(dataset, tmp_path):
+    ds = copy_of(dataset, tmp_path)
+    name = json.loads((ds / "manifest.json").read_text())["shards"][0]["file"]
+    outside = tmp_path / "elsewhere.gwms"
+    shutil.move(ds / name, outside)
+    os.symlink(outside, ds / name)
+    with pytest.raises(FormatError, match="outside .*symlink"):
+        ShardedDataset(str(ds))
+    inside = ds / "shards" / "real.bin"  # a symlink that stays inside the directory is fine
+    shutil.move(outside, inside)
+    os.unlink(ds / name)
+    os.symlink(inside, ds / name)
+    assert len(ShardedDataset(str(ds)).episodes) == 2
+
+
+@pytest.mark.parametrize("bad", ["../../outside.tokens", "/etc/passwd", "sub/x.tokens", "memory://x/a.tokens"])
+def test_cache_file_names_outside_the_cache_are_refused(dataset, tmp_path, bad):
+    ds = copy_of(dataset, tmp_path)
+    (cache_dir,) = (ds / "caches").iterdir()
+    edit_json(cache_dir / "cache.json", lambda d: d["files"][0].update(file=bad))
+    with pytest.raises(FormatError, match=r"cache\.json files\[0\]\.file: file name"):
+        TokenCache(ShardedDataset(str(ds)), str(cache_dir))
