@@ -187,6 +187,7 @@ class FlowMatchingActionHead(nn.Module):
         if noise is None:
             shape = (batch, self.horizon, self.action_dim)
             noise = torch.randn(shape, device=cond.device, generator=generator)  # [B, T, Da]
+            noise = noise * self.cfg.inference_noise_scale
         steps = num_steps or self.cfg.num_inference_steps
         return euler_integrate(
             lambda u, g: self.velocity(u, g, cond, state), noise.float(), steps

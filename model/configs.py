@@ -103,8 +103,15 @@ class ActionHeadConfig:
     # (gamma, eps) draws per window in the loss, averaged: an unbiased estimate of the same L_action with a
     # lower variance; the VLM and the world model still run once per window (only the head repeats)
     noise_samples: int = 1
+    # inference only: the sampler starts from inference_noise_scale * eps (1 = the flow's prior N(0, I); 0 = one
+    # deterministic chunk per observation, integrated from the prior's mean)
+    inference_noise_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.inference_noise_scale <= 1.0:
+            raise ValueError(
+                f"ActionHeadConfig.inference_noise_scale={self.inference_noise_scale} must be in [0, 1]"
+            )
         if self.time_sampling not in TIME_SAMPLING:
             raise ValueError(
                 f"ActionHeadConfig.time_sampling={self.time_sampling!r}; expected {TIME_SAMPLING}"

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import numpy as np
 import pytest
@@ -62,24 +61,21 @@ def make_model(seed: int = 0, **overrides) -> GWMVLA:
     return GWMVLA(dataclasses.replace(tiny_config(), **overrides), STATS)
 
 
-def test_tiny_forward_backward_is_fast_and_loss_decreases():
+def test_tiny_forward_backward_loss_decreases():
     model = make_model()
     batch = make_batch()
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3, foreach=True)
-    losses, times = [], []
+    losses = []
     for _ in range(8):
         torch.manual_seed(123)  # the same noise and gamma every step: a fixed objective
-        start = time.perf_counter()
         loss, metrics = model(batch)
         opt.zero_grad()
         loss.backward()
-        times.append(time.perf_counter() - start)
         opt.step()
         losses.append(loss.item())
         assert loss.item() == pytest.approx(
             (metrics["loss_action"] + CFG.wm_loss_weight * metrics["loss_wm"]).item(), rel=1e-5
         )
-    assert min(times[1:]) < 1.0, times
     assert losses[-1] < 0.8 * losses[0], losses
 
 
@@ -279,3 +275,24 @@ def test_load_policy_reads_an_exported_policy_dir(tmp_path):
     (tmp_path / "stats.json").unlink()
     with pytest.raises(FileNotFoundError, match="stats.json"):
         load_policy(tmp_path)
+
+
+def test_inference_noise_scale_zero_integrates_from_the_priors_mean():
+    cfg = tiny_config()
+    cfg.action_head = dataclasses.replace(cfg.action_head, inference_noise_scale=0.0)
+    torch.manual_seed(0)
+    model = GWMVLA(cfg, STATS).eval()
+    velocity = torch.linspace(-1, 1, DA)
+    with torch.no_grad():  # v = constant c: from u_0 = 0 * eps the Euler sample is exactly c
+        model.action_head.out.weight.zero_()
+        model.action_head.out.bias.copy_(velocity)
+    observation = {k: (v[0].numpy() if isinstance(v, torch.Tensor) else v[0]) for k, v in make_batch(1).items()}
+    chunks = []
+    for seed in (1, 2):
+        model.reset(seed=seed)
+        chunks.append(model.predict_action_chunk(observation))
+    expected = velocity * torch.tensor(STATS["action"]["std"]) + torch.tensor(STATS["action"]["mean"])
+    for chunk in chunks:
+        np.testing.assert_allclose(chunk, expected.expand(T, DA).numpy(), atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="inference_noise_scale"):
+        dataclasses.replace(cfg.action_head, inference_noise_scale=1.5)

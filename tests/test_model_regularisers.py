@@ -38,6 +38,8 @@ def test_state_dropout_hides_s0_in_training_only():
     assert _state_grad(keep, batch).abs().sum() > 0  # p = 0: the head reads s_0
     dropped = model_with(wm_loss_weight=0.0, state_dropout=1.0).train()
     assert _state_grad(dropped, batch).abs().sum() == 0  # p = 1: no gradient can reach s_0
+    # eval-mode forward (validation losses) reads s_0 whatever p is
+    assert _state_grad(model_with(wm_loss_weight=0.0, state_dropout=1.0).eval(), batch).abs().sum() > 0
     # p = 1 is deployed without s_0 too: the chunk is the same whatever the state
     dropped.eval()
     obs = {k: v[0] for k, v in batch.items() if k.startswith("observation")} | {"task": batch["task"][0]}

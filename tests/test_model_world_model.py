@@ -94,6 +94,20 @@ def test_tokens_within_a_step_see_each_other():
         assert (model(actions, r2, patches)[:, 2] - base[:, 2]).abs().max() > 1e-4
 
 
+def test_steps_with_identical_inputs_are_told_apart_by_the_step_embedding():
+    """The same (A, r, p) at every step: only the learned step embedding separates the predictions (under the
+    block-causal mask alone, attending to t+1 identical groups equals attending to one)."""
+    model = make_model()
+    actions, registers, patches = inputs(batch=1)
+    same = [x[:, :1].expand(-1, T, *x.shape[2:]).contiguous() for x in (actions, registers, patches)]
+    with torch.no_grad():
+        out = model(*same)  # [1, T, P, D]
+        assert (out[:, 1] - out[:, 0]).abs().max() > 1e-4 and (out[:, 2] - out[:, 1]).abs().max() > 1e-4
+        model.step_pos.zero_()  # without it the steps are indistinguishable
+        out = model(*same)
+    torch.testing.assert_close(out[:, 1], out[:, 0], rtol=1e-5, atol=1e-5)
+
+
 def test_teacher_forcing_uses_ground_truth_inputs_only():
     """GWMVLA feeds patches[:, :T] (ground truth p_0..p_{T-1}); the last frame p_T is a target, never an input."""
     model = make_model()

@@ -34,6 +34,14 @@ def launched(tmp_path_factory):
                                            "--checkpoint.async_save=true"], "cache": True, "record": "ids"},
         {"out": "fsdp_part", "overrides": ["--parallel.mode=fsdp", keep], "cache": True},
     ]
+    real = ["--steps=4", "--checkpoint.interval=2"]  # the real tiny GWM-VLA, not the stand-in
+    for mode in ("ddp", "fsdp"):
+        runs += [
+            {"out": f"real_{mode}_full", "overrides": [f"--parallel.mode={mode}", *real], "cache": True, "real": True},
+            {"out": f"real_{mode}_part", "overrides": [f"--parallel.mode={mode}", *real, "--max_steps_per_run=2"],
+             "cache": True, "real": True},
+            {"out": f"real_{mode}_part", "overrides": [f"--parallel.mode={mode}", *real], "cache": True, "real": True},
+        ]
     for r in runs:
         r["out"] = str(root / r["out"])
         if "record" in r:
@@ -43,7 +51,7 @@ def launched(tmp_path_factory):
     torchrun = Path(sys.executable).with_name("torchrun")
     out = subprocess.run([str(torchrun), "--nproc_per_node=2", "--master_port=0", "--rdzv_backend=c10d",
                           "--rdzv_endpoint=localhost:0", str(REPO / "tests" / "test_train_support.py"),
-                          str(root / "spec.json")], env=env, check=False, capture_output=True, text=True, timeout=400)
+                          str(root / "spec.json")], env=env, check=False, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-5000:]
     return root, ds
 
@@ -60,6 +68,19 @@ def test_ddp_and_fsdp_resume_exactly_and_agree(launched):
     assert all("loss_wm" in m for m in read_metrics(root / "fsdp_full") if "loss" in m)
     resumed = [m["message"] for m in read_metrics(root / "fsdp_part") if m.get("event") == "info"]
     assert any("saved by 2 ranks, now 2" in m for m in resumed)
+
+
+def test_the_real_tiny_model_resumes_exactly_under_ddp_and_fsdp2(launched):
+    root, _ = launched
+    for mode in ("ddp", "fsdp"):
+        full = losses(root / f"real_{mode}_full")
+        assert [s for s, _ in full] == [1, 2, 3, 4]
+        assert losses(root / f"real_{mode}_part") == full  # bitwise, across a stop and a restart
+        recs = [m for m in read_metrics(root / f"real_{mode}_full") if "loss" in m]
+        assert all(m["loss_wm"] > 0 for m in recs)  # the world-model loss is on
+    ddp, fsdp = losses(root / "real_ddp_full"), losses(root / "real_fsdp_full")
+    for (_, a), (_, b) in zip(ddp, fsdp, strict=True):
+        assert abs(a - b) <= 1e-4 * abs(a)
 
 
 def test_two_rank_checkpoint_resumes_on_one_rank_and_covers_the_epoch(launched, tmp_path):

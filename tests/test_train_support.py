@@ -160,7 +160,8 @@ def worker(spec_path: str) -> None:
 
             lengths = ShardedDataset(spec["ds"]).lengths
             cache = [SyntheticCache(lengths, cfg.model.world_model.num_patches, cfg.model.world_model.token_dim)]
-        factory = standin_factory(record=item.get("record"), sleep=item.get("sleep", 0.0))
+        # "real": the tiny GWM-VLA itself (the trainer's default factory), not the stand-in
+        factory = None if item.get("real") else standin_factory(record=item.get("record"), sleep=item.get("sleep", 0.0))
         run(cfg, factory, cache)
 
 

@@ -185,3 +185,76 @@ def load_model_weights(path: Path, model) -> None:
     state = {"model": get_model_state_dict(model)}
     dcp.load(state, checkpoint_id=str(path))
     set_model_state_dict(model, state["model"], options=StateDictOptions(strict=True))
+
+
+# Fine-tuning (`--checkpoint.init_from`) between embodiments: tensors whose shape depends on the robot's
+# state/action sizes or on the cache's patch count start fresh when the shapes differ; the normaliser never
+# transfers (the fine-tune dataset's statistics win). Everything else (VLM, queries, world model, head
+# trunk) must match exactly.
+REINIT_WHEN_SHAPE_DIFFERS = (
+    "action_head.state_proj.",  # [w, Ds]
+    "action_head.action_in.",  # [w, Da]
+    "action_head.out.",  # [Da, w]
+    "world_model.within_step_pos",  # [K + 17 + P, d]: P = patches of the cache
+)
+NEVER_TRANSFERRED = ("normalizer.",)
+
+
+def read_model_tensors(path: Path) -> dict[str, torch.Tensor]:
+    """The model tensors of an exported policy dir (safetensors) or a DCP training checkpoint, at the shapes
+    they were saved with (no model needed)."""
+    path = Path(path)
+    if (path / "model.safetensors").is_file():
+        return load_file(str(path / "model.safetensors"))
+    if not (path / ".metadata").is_file():
+        raise CheckpointError(f"{path}: neither a DCP checkpoint (.metadata) nor an export (model.safetensors)")
+    from torch.distributed.checkpoint.metadata import TensorStorageMetadata
+
+    metadata = dcp.FileSystemReader(str(path)).read_metadata()
+    model = {
+        key[len("model."):]: torch.empty(tuple(md.size), dtype=md.properties.dtype)
+        for key, md in metadata.state_dict_metadata.items()
+        if key.startswith("model.") and isinstance(md, TensorStorageMetadata)
+    }
+    if not model:
+        raise CheckpointError(f"{path}: the DCP checkpoint has no model tensors")
+    state = {"model": model}
+    dcp.load(state, checkpoint_id=str(path))
+    return state["model"]
+
+
+def transfer_model_weights(path: Path, model) -> list[str]:
+    """Initialise `model` from another run's weights (fine-tuning); returns log lines naming every tensor
+    that was NOT taken from the checkpoint and why. Raises CheckpointError on any other difference."""
+    path = Path(path)
+    source = read_model_tensors(path)
+    target = model.state_dict()
+    keep = [k for k in target if k.startswith(NEVER_TRANSFERRED)]
+    missing = sorted(k for k in target if k not in source and k not in keep)
+    unexpected = sorted(k for k in source if k not in target and not k.startswith(NEVER_TRANSFERRED))
+    if missing or unexpected:
+        raise CheckpointError(f"{path}: not this model's weights: missing {missing[:5]}, unexpected {unexpected[:5]}"
+                              f" ({len(missing)} missing, {len(unexpected)} unexpected)")
+    load, fresh = {}, []
+    for key, tensor in target.items():
+        if key in keep:
+            continue
+        saved = source[key]
+        if saved.shape == tensor.shape:
+            load[key] = saved
+        elif key.startswith(REINIT_WHEN_SHAPE_DIFFERS):
+            fresh.append(f"{key} {tuple(saved.shape)} -> {tuple(tensor.shape)}")
+        else:
+            raise CheckpointError(
+                f"{path}: {key} has shape {tuple(saved.shape)} in the checkpoint and {tuple(tensor.shape)} in this "
+                f"model; only {', '.join(REINIT_WHEN_SHAPE_DIFFERS)} may differ (they are re-initialised)"
+            )
+    result = model.load_state_dict(load, strict=False)
+    assert not result.unexpected_keys, result.unexpected_keys
+    notes = [f"init_from {path}: {len(load)} of {len(target)} tensors loaded"]
+    if fresh:
+        notes.append("re-initialised (shape differs from the checkpoint): " + "; ".join(fresh))
+    if keep:
+        notes.append(f"kept from this run's dataset statistics (never transferred): {', '.join(keep)}")
+    return notes
+

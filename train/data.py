@@ -111,9 +111,29 @@ def open_cache_dir(path: str, root: str | None = None) -> WindowCache:
         raise DataError(f"data.caches: {path}: {e}") from e
 
 
-def check_cache(cache: WindowCache, ds: WindowDataset, model_cfg, where: str) -> None:
-    """Counts, shapes and encoder of a cache against the dataset and the model config."""
+def check_cache(cache: WindowCache, ds: WindowDataset, model_cfg, where: str, role: str | None = None) -> None:
+    """Counts, shapes, encoder, target-view role and frame stride of a cache against the dataset and the model
+    config. `role`: the view role the cache must be of (default: model.target_view)."""
     lengths = ds.data.lengths
+    descriptor = getattr(cache, "descriptor", None) or {}
+    stride = int(descriptor.get("frame_stride", getattr(cache, "stride", 1)))
+    if stride != 1:
+        raise DataError(f"{where}: cache has frame_stride={stride}: each world-model step would span {stride} frames "
+                        "while each latent action A_t and action step spans one, and no mapping between them is "
+                        "defined; rebuild the cache with `pipeline cache-vggt --frame-stride 1`")
+    want = role or model_cfg.target_view
+    if "target_view" in descriptor:
+        try:
+            have = ds.data.spec.view(descriptor["target_view"]).role
+        except KeyError as e:
+            raise DataError(f"{where}: cache target view {descriptor['target_view']!r} is not a view of "
+                            f"{ds.data.root} ({e})") from e
+        if want == "mixed":
+            raise DataError(f"{where}: model.target_view='mixed' needs a wrist and a third-person cache per root: "
+                            "data.caches=<wrist caches> and data.third_person_caches=<third-person caches>")
+        if have != want:
+            raise DataError(f"{where}: cache is of view {descriptor['target_view']!r} (role {have!r}), "
+                            f"the model's world-model target is {want!r} (model.target_view)")
     for attr in ("episode_lengths", "lengths"):
         if hasattr(cache, attr):
             theirs = np.asarray(getattr(cache, attr))
@@ -152,10 +172,20 @@ def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
     other root/cache is checked against them."""
     if not cfg.roots:
         raise DataError("data.roots is empty: pass --data.roots=<dataset dir>[,<dir>...]")
+    mixed = model_cfg.target_view == "mixed"
     if caches is None:
         caches = [open_cache_dir(p, r) for p, r in zip(cfg.caches, cfg.roots, strict=False)] if cfg.caches else []
+        if cfg.third_person_caches:
+            if not mixed:
+                raise DataError("data.third_person_caches is set but model.target_view="
+                                f"{model_cfg.target_view!r} (it is for target_view='mixed')")
+            third = [open_cache_dir(p, r) for p, r in zip(cfg.third_person_caches, cfg.roots, strict=False)]
+            caches = [{"wrist": w, "third_person": t} for w, t in zip(caches, third, strict=True)]
     if caches and len(caches) != len(cfg.roots):
         raise DataError(f"{len(caches)} caches for {len(cfg.roots)} data.roots")
+    if mixed and caches and not all(isinstance(c, dict) for c in caches):
+        raise DataError("model.target_view='mixed' needs a wrist and a third-person cache per root: "
+                        "data.caches=<wrist caches> and data.third_person_caches=<third-person caches>")
     if cfg.require_cache and not caches:
         raise DataError("data.require_cache=true but no VGGT cache is attached (data.caches is empty)")
     datasets, notes = [], []
@@ -167,11 +197,13 @@ def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
                                else None, cache=caches[i] if caches else None)
         except (FormatError, FileNotFoundError, KeyError) as e:
             raise DataError(f"data.roots[{i}]: {root} is not a readable dataset directory ({e})") from e
+        by_role = (caches[i] if isinstance(caches[i], dict) else {None: caches[i]}) if caches else {}
         if fit and i == 0:
-            descriptor = getattr(caches[0], "descriptor", None) if caches else None
+            descriptor = getattr(next(iter(by_role.values())), "descriptor", None) if by_role else None
             model_cfg, notes = fit_model_config(model_cfg, ds.data.spec, descriptor)
-        if caches:
-            check_cache(caches[i], ds, model_cfg, f"data.caches[{i}] (for {root})")
+        for role, cache in by_role.items():
+            name = "data.caches" if role in (None, "wrist") else "data.third_person_caches"
+            check_cache(cache, ds, model_cfg, f"{name}[{i}] (for {root})", role)
         datasets.append(ds)
     first = datasets[0]
     for i, ds in enumerate(datasets[1:], 1):

@@ -26,6 +26,8 @@ class DataConfig:
     roots: tuple[str, ...] = ()  # dataset directories (`pipeline ingest` outputs), local paths or fsspec URLs
     weights: tuple[float, ...] = ()  # sampling weight per root; empty = proportional to window counts
     caches: tuple[str, ...] = ()  # VGGT cache dir per root (caches/<cache-id>/); empty = world-model loss off
+    # with model.target_view="mixed": the third-person cache per root (data.caches then holds the wrist ones)
+    third_person_caches: tuple[str, ...] = ()
     require_cache: bool = False  # refuse to start without caches (paper recipes: L_wm must be on)
     batch_size: int = 4  # per-rank micro-batch (global = batch_size * world_size * grad_accum)
     num_workers: int = 0  # DataLoader worker processes per rank
@@ -39,6 +41,9 @@ class DataConfig:
             raise ValueError(f"data.weights={self.weights} must all be > 0")
         if self.caches and len(self.caches) != len(self.roots):
             raise ValueError(f"data.caches has {len(self.caches)} entries for {len(self.roots)} data.roots")
+        if self.third_person_caches and len(self.third_person_caches) != len(self.caches):
+            raise ValueError(f"data.third_person_caches has {len(self.third_person_caches)} entries for "
+                             f"{len(self.caches)} data.caches (one per root)")
         if self.batch_size < 1 or self.num_workers < 0:
             raise ValueError(f"data.batch_size={self.batch_size} must be >= 1, num_workers={self.num_workers} >= 0")
 

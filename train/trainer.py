@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from train.checkpoint import Checkpointer, CheckpointError, load_model_weights, load_training_state, read_meta
+from train.checkpoint import Checkpointer, CheckpointError, load_training_state, read_meta, transfer_model_weights
 from train.data import DataError, TrainData, build_data, make_loader
 from train.distributed import DistInfo, all_reduce, init_distributed, parallelize, unwrap
 from train.metrics import MetricsLogger, peak_memory_mib
@@ -129,8 +129,7 @@ def run(cfg: TrainConfig, model_factory: ModelFactory | None = None, caches: lis
     if not data.has_cache and hasattr(module, "world_model"):
         module.world_model.requires_grad_(False)
     if cfg.checkpoint.init_from and resume_path is None:
-        load_model_weights(Path(cfg.checkpoint.init_from), module)
-        notes.append(f"initialised model weights from {cfg.checkpoint.init_from}")
+        notes.extend(transfer_model_weights(Path(cfg.checkpoint.init_from), module))
     model = parallelize(module, cfg.parallel, info)
     optimizer = build_optimizer(model, cfg.optim)
     scheduler = build_scheduler(optimizer, cfg.optim, cfg.steps)
