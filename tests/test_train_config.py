@@ -88,3 +88,19 @@ def test_cli_print_config_and_unknown_field():
     ft = subprocess.run([sys.executable, str(REPO / "train" / "finetune.py"), "--config=debug"],
                         check=False, capture_output=True, text=True, timeout=120)
     assert ft.returncode == 2 and "--checkpoint.init_from" in ft.stderr
+
+
+@pytest.mark.parametrize("flag", ["--help", "-h"])
+def test_help_lists_recipes_and_every_field_in_override_syntax(flag, capsys):
+    from train.cli import main
+    from train.overrides import apply_overrides, to_dict
+    from train.recipes import RECIPES, get_recipe
+
+    assert main([flag, "--config", "main_job"], default_recipe="debug") == 0
+    out = capsys.readouterr().out
+    assert all(name in out for name in RECIPES)
+    fields = [line.strip() for line in out.splitlines() if line.startswith("  --")]
+    # every printed line is a valid override, and applying them all gives the recipe back
+    settable = [f for f in fields if not f.endswith("=")]  # empty tuples (data.roots=) print as nothing
+    rebuilt = apply_overrides(get_recipe("debug"), settable)
+    assert to_dict(rebuilt) == to_dict(get_recipe("main_job"))

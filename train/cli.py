@@ -30,8 +30,46 @@ def parse_config(argv: list[str], default_recipe: str) -> tuple[TrainConfig, boo
     return apply_overrides(get_recipe(name), argv), print_only
 
 
+def flat_fields(values: dict, prefix: str = "") -> list[tuple[str, object]]:
+    """("a.b", value) for every leaf of a `to_dict` config."""
+    out = []
+    for key, value in values.items():
+        if isinstance(value, dict):
+            out += flat_fields(value, f"{prefix}{key}.")
+        else:
+            out.append((f"{prefix}{key}", value))
+    return out
+
+
+def override_text(value: object) -> str:
+    """A value as the override syntax writes it: none, true/false, a,b,c for lists."""
+    if value is None:
+        return "none"
+    if isinstance(value, list | tuple):
+        return ",".join(override_text(v) for v in value)
+    return value if isinstance(value, str) else json.dumps(value)
+
+
+def usage(argv: list[str], default_recipe: str) -> str:
+    """--help: how to call, the recipes, and every field of the chosen recipe with its value."""
+    rest = [a for a in argv if a not in ("-h", "--help")]
+    try:
+        cfg, _ = parse_config(rest, default_recipe)
+    except (ConfigError, KeyError):
+        cfg = get_recipe(default_recipe)
+    lines = [(__doc__ or "").strip(), "", f"recipes (--config NAME, default {default_recipe}):"]
+    for name, factory in sorted(RECIPES.items()):
+        lines.append(f"  {name:<24}{(factory.__doc__ or '').strip().splitlines()[0]}")
+    lines += ["", f"fields of --config {cfg.name} (override any with --section.field=value; lists as a,b,c):"]
+    lines += [f"  --{key}={override_text(value)}" for key, value in flat_fields(to_dict(cfg))]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None, default_recipe: str, require_init: bool = False) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if "-h" in argv or "--help" in argv:
+        print(usage(list(argv), default_recipe))
+        return 0
     try:
         cfg, print_only = parse_config(argv, default_recipe)
         if require_init and cfg.checkpoint.init_from is None and cfg.checkpoint.resume in ("none", "auto"):
