@@ -156,6 +156,8 @@ def test_kill9_then_resume_continues_the_exact_sequence(ds, tmp_path):
     reference = dict(losses(tmp_path / "ref"))
     for step, loss in losses(tmp_path / "k"):  # both the killed run's steps and the resumed ones
         assert loss == reference[step], step
+    # the steps logged after the last checkpoint were run again: metrics.jsonl holds each step once
+    assert [s for s, _ in losses(tmp_path / "k")] == list(range(1, 13))
 
 
 def test_bad_input_fails_before_any_step(ds, tmp_path):

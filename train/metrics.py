@@ -23,9 +23,28 @@ def peak_memory_mib(device: torch.device) -> float:
 
 
 def read_metrics(out_dir: str | Path) -> list[dict[str, Any]]:
-    """Records of metrics.jsonl; a resumed run's records follow the interrupted run's."""
+    """Records of metrics.jsonl; a resumed run's records follow the interrupted run's up to its resume step."""
     path = Path(out_dir) / METRICS_FILE
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def truncate_metrics(path: Path, start_step: int) -> None:
+    """Keep only the records of steps <= start_step (the step a run resumes from; 0 for a fresh run): the steps a
+    killed run logged after its last checkpoint are run again, and a curve must not show them twice. A torn last
+    line (kill -9 mid-write) goes too. Atomic (temporary file + rename)."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if int(record.get("step", 0)) <= start_step:
+            kept.append(line)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text("".join(f"{line}\n" for line in kept))
+    os.replace(tmp, path)
 
 
 class MetricsLogger:
@@ -40,11 +59,13 @@ class MetricsLogger:
         if not enabled:
             return
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        truncate_metrics(self.out_dir / METRICS_FILE, start_step)
         self._file = open(self.out_dir / METRICS_FILE, "a")  # noqa: SIM115 (closed in close())
         if tensorboard and importlib.util.find_spec("tensorboard") is not None:
             from torch.utils.tensorboard import SummaryWriter
 
-            self._tb = SummaryWriter(str(self.out_dir / "tensorboard"))
+            # purge_step: TensorBoard drops the killed run's events from this step on, like the JSONL
+            self._tb = SummaryWriter(str(self.out_dir / "tensorboard"), purge_step=start_step + 1 if start_step else None)
             self.backends.append("tensorboard")
         if wandb and importlib.util.find_spec("wandb") is not None:
             import wandb as wb
