@@ -264,10 +264,36 @@ def run_ingest(source_name: str, srcs: list[str], args: argparse.Namespace) -> d
         "tasks": [{"task_id": t.task_id, "paths": list(t.paths)} for t in tasks],
     }
     rank, world = distributed_rank()
+    fresh = not out.exists() or not any(out.iterdir())  # this call creates the output directory
     if rank == 0 or not (out / PLAN_FILE).exists():
         _prepare_out(out, plan, args.overwrite)
     elif load_json(out / PLAN_FILE) != plan:
         raise IngestError(f"{out}/{PLAN_FILE}: rank {rank} planned different tasks than rank 0")
+    try:
+        return _convert_and_merge(source_name, args, tasks, out, rank, world)
+    except BaseException:
+        if world == 1 and not any(sidecar_path(out, t.task_id).exists() for t in tasks):
+            _remove_unfinished_output(out, tasks, fresh)  # nothing was completed: leave nothing that blocks a rerun
+        raise
+
+
+def _remove_unfinished_output(out: Path, tasks: list[Task], fresh: bool) -> None:
+    """After a run that completed no task: its temporaries, plan.json and the empty shards/ go (the whole
+    directory when this run created it), so the corrected command starts clean without --overwrite."""
+    for t in tasks:
+        remove_task_files(out, t.task_id)
+    if fresh:
+        shutil.rmtree(out, ignore_errors=True)
+        return
+    (out / PLAN_FILE).unlink(missing_ok=True)
+    shard_dir = out / SHARD_DIR
+    if shard_dir.is_dir() and not any(shard_dir.iterdir()):
+        shard_dir.rmdir()
+
+
+def _convert_and_merge(source_name: str, args: argparse.Namespace, tasks: list[Task], out: Path, rank: int,
+                       world: int) -> dict[str, Any]:
+    """This rank's share of the tasks (resuming complete ones), then the merge when every task is complete."""
     mine = [t for i, t in enumerate(tasks) if i % world == rank]
     todo = []
     for t in mine:
@@ -333,8 +359,11 @@ def merge_dataset(out: Path) -> dict[str, Any]:
         elif side["spec"] != spec_json:
             raise IngestError(f"task {side['task_id']}: dataset spec differs from the first task's "
                               f"({side['spec']} vs {spec_json})")
-    if spec_json is None:
-        raise IngestError(f"{out}: no episode was converted (see {REPORT_FILE})")
+    if spec_json is None:  # every episode was skipped (--skip-bad): the report says why, per episode
+        skipped = [item for side in sides for item in side["skipped"]]
+        atomic_write_bytes(out / REPORT_FILE, dumps({"skipped": skipped}))
+        raise IngestError(f"{out}: no episode was converted: all {len(skipped)} were skipped as bad input "
+                          f"(see {out / REPORT_FILE})")
     spec = DatasetSpec.from_json(spec_json)
     lines, shards, skipped = [], [], []
     frame_offset = 0

@@ -73,8 +73,8 @@ def test_bad_episode_fails_then_skips(tmp_path, capsys, how):
     assert rc == 2
     assert str(src / BAD) in err and demo in err and key in err, err
     no_partial_output(out)
-    # the failed task left nothing of its own
-    assert not [p for p in (out / "shards").iterdir() if "pick_up_the_bowl" in p.name]
+    # the failed task left nothing of its own (and a run that completed no task leaves no directory at all)
+    assert not (out / "shards").exists() or not [p for p in (out / "shards").iterdir() if "pick_up_the_bowl" in p.name]
 
     rc = main(["ingest", "libero", str(src), "--out", str(tmp_path / "skip"), "--skip-bad", "--no-progress"])
     assert rc == 0
@@ -143,3 +143,32 @@ def test_refuses_foreign_output_dir(tmp_path, capsys):
     assert main(["ingest", "libero", str(src), "--out", str(out), "--jpeg-quality", "80", "--overwrite",
                  "--no-progress"]) == 0
     assert ShardedDataset(str(out)).descriptor["jpeg_quality"] == 80
+
+
+def test_a_failed_ingest_that_completed_nothing_leaves_nothing_behind(tmp_path, capsys):
+    """The corrected command then runs without --overwrite; --skip-bad with every episode bad writes the
+    report its message points at."""
+    src = tmp_path / "src"
+    write_libero_file(src / BAD, num_demos=2, seed=1)
+    corrupt(src / BAD, "demo_0", sorted(CASES)[0])
+    out = tmp_path / "out"
+    assert main(["ingest", "libero", str(src), "--out", str(out), "--no-progress"]) == 2
+    assert not out.exists()  # created by the failed run, removed by it
+    (tmp_path / "kept").mkdir()
+    (tmp_path / "kept" / "note.txt").write_text("mine")  # an existing, non-empty --out is refused as before
+    assert main(["ingest", "libero", str(src), "--out", str(tmp_path / "kept"), "--no-progress"]) == 2
+    assert sorted(p.name for p in (tmp_path / "kept").iterdir()) == ["note.txt"]
+    capsys.readouterr()
+    (src / BAD).unlink()  # the input fixed (a new file at the same path): the same command just works
+    write_libero_file(src / BAD, num_demos=2, seed=1)
+    assert main(["ingest", "libero", str(src), "--out", str(out), "--no-progress"]) == 0
+    assert len(ShardedDataset(str(out)).episodes) == 2
+
+    for demo in ("demo_0", "demo_1"):  # every episode bad, with --skip-bad
+        corrupt(src / BAD, demo, sorted(CASES)[0])
+    skip = tmp_path / "skip"
+    assert main(["ingest", "libero", str(src), "--out", str(skip), "--skip-bad", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "all 2 were skipped" in err and str(skip / "ingest_report.json") in err
+    report = json.loads((skip / "ingest_report.json").read_text())["skipped"]
+    assert sorted(r["episode"].split("/")[-1] for r in report) == ["demo_0", "demo_1"]
