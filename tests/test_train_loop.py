@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -186,3 +187,56 @@ def test_bad_input_fails_before_any_step(ds, tmp_path):
     run(standin_config(ds, tmp_path / "e", "--steps=2"), standin_factory())
     with pytest.raises(CheckpointError, match="model.world_model.depth: checkpoint 2, config 3"):
         run(standin_config(ds, tmp_path / "e", "--steps=4", "--model.world_model.depth=3"), standin_factory())
+
+
+def test_one_writer_per_run_directory(ds, tmp_path):
+    from train.checkpoint import RunLock, RunLockError
+
+    held = RunLock(tmp_path / "r")  # another run holds the directory
+    with pytest.raises(RunLockError, match=rf"being written by pid {os.getpid()} on host .*lock"):
+        run(standin_config(ds, tmp_path / "r", "--steps=2"), standin_factory())
+    assert not (tmp_path / "r" / "checkpoints").exists() and not (tmp_path / "r" / "metrics.jsonl").exists()
+    held.release()
+    assert run(standin_config(ds, tmp_path / "r", "--steps=2"), standin_factory())["step"] == 2
+    # the lock is released when a run ends: the same directory resumes in the next run
+    assert run(standin_config(ds, tmp_path / "r", "--steps=4"), standin_factory())["start_step"] == 2
+
+
+def test_workers_of_a_killed_launcher_save_and_stop(ds, tmp_path):
+    """kill -9 of torchrun (its agent): the orphaned worker notices, saves a checkpoint and exits; the rerun
+    resumes from that step and may take the run directory's lock."""
+    steps = ["--steps=200", "--checkpoint.interval=1000"]
+    spec = {"ds": str(ds), "runs": [{"out": str(tmp_path / "o"), "overrides": steps, "sleep": 0.2}]}
+    (tmp_path / "spec.json").write_text(json.dumps(spec))
+    torchrun = REPO / ".venv" / "bin" / "torchrun"
+    torchrun = torchrun if torchrun.exists() else Path(sys.executable).with_name("torchrun")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([str(torchrun), "--nproc_per_node=1", "--master_port=0", "--rdzv_backend=c10d",
+                             "--rdzv_endpoint=localhost:0", str(REPO / "tests" / "test_train_support.py"),
+                             str(tmp_path / "spec.json")], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 150
+    while time.time() < deadline and len(losses(tmp_path / "o") if (tmp_path / "o" / "metrics.jsonl").exists()
+                                         else []) < 3:
+        time.sleep(0.1)
+    os.kill(proc.pid, signal.SIGKILL)  # the launcher only; its worker lives on in the session
+    proc.wait(timeout=30)
+    deadline = time.time() + 120
+    stopped = []
+    while time.time() < deadline and not stopped:
+        time.sleep(0.2)
+        stopped = [m for m in read_metrics(tmp_path / "o") if m.get("event") == "stopped"]
+    assert stopped and "launcher_gone" in stopped[0]["message"], "the orphaned worker kept training"
+    at = stopped[0]["step"]
+    assert 3 <= at < 200 and (tmp_path / "o" / "checkpoints" / "latest").read_text().strip() == f"step_{at:08d}"
+    deadline = time.time() + 60  # the worker exits after its save: the lock becomes free
+    while time.time() < deadline:
+        try:
+            from train.checkpoint import RunLock
+
+            RunLock(tmp_path / "o").release()
+            break
+        except Exception:
+            time.sleep(0.2)
+    else:
+        raise AssertionError("the orphaned worker did not exit")

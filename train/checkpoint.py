@@ -39,6 +39,42 @@ class CheckpointError(RuntimeError):
     """A checkpoint is missing, incomplete or from another config."""
 
 
+class RunLockError(RuntimeError):
+    """Another process is writing the same run directory."""
+
+
+LOCK_FILE = ".lock"
+
+
+class RunLock:
+    """An exclusive `flock` on <out_dir>/.lock for the life of a run: one writer per run directory. The lock file
+    names the holder (pid, host); the kernel releases the lock when the holder exits, also after kill -9, so a
+    lock file left behind never blocks a rerun."""
+
+    def __init__(self, out_dir: Path) -> None:
+        import fcntl
+        import socket
+
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.path = out_dir / LOCK_FILE
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(self._fd, 512, 0).decode(errors="replace").strip() or "an unknown process"
+            os.close(self._fd)
+            raise RunLockError(f"{out_dir} is being written by {holder} (lock {self.path}); wait for that run to "
+                               "finish or stop it, or choose another --out_dir") from None
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, f"pid {os.getpid()} on host {socket.gethostname()}\n".encode(), 0)
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor drops the flock
+            self._fd = None
+
+
 def step_name(step: int) -> str:
     return f"step_{step:08d}"
 

@@ -80,13 +80,13 @@ def main(argv: list[str] | None, default_recipe: str, require_init: bool = False
     if print_only:
         print(json.dumps(to_dict(cfg), indent=1))
         return 0
-    from train.checkpoint import CheckpointError
+    from train.checkpoint import CheckpointError, RunLockError
     from train.data import DataError
     from train.trainer import NonFiniteLossError, run
 
     try:
         result = run(cfg)
-    except (DataError, CheckpointError, NonFiniteLossError) as e:
+    except (DataError, CheckpointError, NonFiniteLossError, RunLockError) as e:
         print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
-    return 0 if result["stopped"] in ("done", "max_steps_per_run", "signal") else 1
+    return 0 if result["stopped"] in ("done", "max_steps_per_run", "signal", "launcher_gone") else 1

@@ -21,7 +21,15 @@ from typing import Any
 import torch
 from torch import nn
 
-from train.checkpoint import Checkpointer, CheckpointError, load_training_state, read_meta, transfer_model_weights
+from train.checkpoint import (
+    Checkpointer,
+    CheckpointError,
+    RunLock,
+    RunLockError,
+    load_training_state,
+    read_meta,
+    transfer_model_weights,
+)
 from train.data import DataError, TrainData, build_data, make_loader
 from train.distributed import DistInfo, all_reduce, init_distributed, parallelize, unwrap
 from train.metrics import MetricsLogger, peak_memory_mib
@@ -43,11 +51,22 @@ def gwm_vla_factory(model_cfg, stats: dict) -> nn.Module:
 
 
 class StopFlag:
-    """Set by SIGTERM/SIGUSR1 (preemption); the loop checks it once per step on every rank."""
+    """Set by SIGTERM/SIGUSR1 (preemption), or by the launcher's death: a torchrun worker whose parent (the
+    agent) is gone was orphaned by a kill -9 of the launcher and must not keep training. The loop checks it once
+    per step on every rank."""
 
     def __init__(self) -> None:
         self.signal: int | None = None
         self._previous: dict[int, Any] = {}
+        self._parent = os.getppid() if "TORCHELASTIC_RUN_ID" in os.environ else None  # set by torchrun
+
+    @property
+    def orphaned(self) -> bool:
+        return self._parent is not None and os.getppid() != self._parent
+
+    @property
+    def requested(self) -> bool:
+        return self.signal is not None or self.orphaned
 
     def __enter__(self) -> StopFlag:  # noqa: PYI034
         for sig in (signal.SIGTERM, signal.SIGUSR1):
@@ -102,8 +121,28 @@ def micro_sync(model: nn.Module, last: bool):
 
 
 def run(cfg: TrainConfig, model_factory: ModelFactory | None = None, caches: list | None = None) -> dict[str, Any]:
-    """Train `cfg` (resuming per cfg.checkpoint.resume); returns a summary dict (rank-local)."""
+    """Train `cfg` (resuming per cfg.checkpoint.resume); returns a summary dict (rank-local). Rank 0 holds an
+    exclusive lock on cfg.out_dir for the whole run; a second writer is refused on every rank."""
     info = init_distributed(cfg.device)
+    lock, error = None, None
+    if info.is_main:
+        try:
+            lock = RunLock(Path(cfg.out_dir))
+        except RunLockError as e:
+            error = e
+    failed = error is not None
+    if info.world_size > 1:
+        failed = bool(all_reduce([float(failed)], "max", info.device)[0])
+    if failed:
+        raise error or RunLockError(f"{cfg.out_dir}: rank 0 could not lock the run directory (see its message)")
+    try:
+        return _run(cfg, info, model_factory, caches)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _run(cfg: TrainConfig, info: DistInfo, model_factory: ModelFactory | None, caches: list | None) -> dict[str, Any]:
     set_determinism(cfg)
     factory = model_factory or gwm_vla_factory
     out_dir = Path(cfg.out_dir)
@@ -206,7 +245,7 @@ def _loop(cfg, info: DistInfo, data: TrainData, model, optimizer, scheduler, ckp
         grad_norm = float(clip_grad_norm(model, cfg.optim.grad_clip))
         finite = all(torch.isfinite(torch.tensor(v)) for v in metric_sums.values()) and torch.isfinite(
             torch.tensor(grad_norm))
-        wait_max, bad_any, stop_any = all_reduce([data_wait, float(not finite), float(stop.signal is not None)],
+        wait_max, bad_any, stop_any = all_reduce([data_wait, float(not finite), float(stop.requested)],
                                                  "max", info.device)
         lrs = {g["name"]: g["lr"] for g in optimizer.param_groups}
         if bad_any:
@@ -236,7 +275,7 @@ def _loop(cfg, info: DistInfo, data: TrainData, model, optimizer, scheduler, ckp
                       "epoch": sampler.epoch}
             logger.log(step, record)
         if stop_any:
-            stop_reason = "signal"
+            stop_reason = "launcher_gone" if stop.orphaned else "signal"
         elif cfg.max_steps_per_run and run_steps >= cfg.max_steps_per_run and step < cfg.steps:
             stop_reason = "max_steps_per_run"
         if stop_reason != "done" or step % cfg.checkpoint.interval == 0 or step == cfg.steps:
