@@ -52,8 +52,23 @@ PROTOCOL_KEYS = (
 RESET_SEEDING = "per_trial"  # np.random.seed(libero_env.reset_seed(seed, trial)) before every reset
 
 
+class DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """--help shows each default, except where None/False/[] mean "derived" or "off" (the help says which)."""
+
+    def _get_help_string(self, action):
+        if action.default in (None, False, []) or action.help is None:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="sim_eval/run.py", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="sim_eval/run.py", description=__doc__.split("\n\n")[0],
+        formatter_class=DefaultsFormatter,
+        epilog="The defaults evaluate every task of the suite on 50 trials each: 500 episodes for a 10-task suite, "
+        "hours on a CPU (measured on a 2-core machine: ~3.5 min per 10 episodes of libero_spatial at 128 px, "
+        "fast render, 2 workers); narrow it with --tasks and --trials.",
+    )
     p.add_argument(
         "--policy", required=True, help="checkpoint:PATH | scripted | noop | random | python:MODULE:ATTR"
     )
@@ -104,10 +119,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="evaluate a policy at another render resolution/quality than its training data (robustness runs)",
     )
     p.add_argument("--no-render", action="store_true", help="no cameras (privileged-state policies only)")
-    p.add_argument("--seed", type=int, default=SEED)
-    p.add_argument("--settle-steps", type=int, default=SETTLE_STEPS)
+    p.add_argument("--seed", type=int, default=SEED, help="evaluation seed (per-trial reset seeds derive from it)")
+    p.add_argument("--settle-steps", type=int, default=SETTLE_STEPS,
+                   help="no-op steps after each reset before the policy acts (LIBERO protocol)")
     p.add_argument(
-        "--max-steps", type=int, default=None, help=f"policy steps per episode (default {MAX_STEPS})"
+        "--max-steps", type=int, default=None, help=f"policy steps per episode (default per suite: {MAX_STEPS})"
     )
     args = p.parse_args(argv)
     for name in ("workers", "replan_steps"):

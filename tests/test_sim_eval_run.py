@@ -197,3 +197,14 @@ def test_trials_option_and_render_of_a_collected_policy():
                                          r"256 px, quality 'fast'"):
         resolve_render(args(resolution=256), trained)
     assert resolve_render(args(resolution=256, allow_render_mismatch=True), trained) == (256, "fast")
+
+
+def test_help_shows_defaults_and_what_the_default_run_costs(capsys):
+    from sim_eval.run import parse_args
+
+    with pytest.raises(SystemExit) as e:
+        parse_args(["--help"])
+    assert e.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "(default: 50)" in out and "(default: 5)" in out and "(default: 7)" in out  # trials, replan, seed
+    assert "500 episodes" in out and "(default: None)" not in out
