@@ -8,6 +8,8 @@ The setup lives in pipeline because raw LIBERO demo ingest needs it too (docs/de
 
 from __future__ import annotations
 
+import contextlib
+import io
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -64,7 +66,8 @@ def _benchmark(suite: str):
         raise ValueError(f"unknown suite {suite!r}; choose one of {SUITES}")
     from libero.libero import benchmark
 
-    return benchmark.get_benchmark_dict()[suite]()
+    with contextlib.redirect_stdout(io.StringIO()):  # LIBERO prints "[info] using task orders [...]" every time
+        return benchmark.get_benchmark_dict()[suite]()
 
 
 def list_tasks(suite: str) -> list[TaskInfo]:

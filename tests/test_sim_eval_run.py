@@ -43,8 +43,9 @@ def scripted_run(tmp_path_factory):
     return root, summary
 
 
-def test_scripted_succeeds_noop_fails(scripted_run, tmp_path):
+def test_scripted_succeeds_noop_fails(scripted_run, tmp_path, capfd):
     root, summary = scripted_run
+    capfd.readouterr()
     (rec,) = _lines(root / "out" / "results.jsonl")
     assert rec["success"] is True and 10 < rec["steps"] <= 220 and rec["error"] is None
     noop = main(
@@ -65,6 +66,7 @@ def test_scripted_succeeds_noop_fails(scripted_run, tmp_path):
     (nrec,) = _lines(tmp_path / "noop" / "results.jsonl")
     assert nrec["success"] is False and nrec["steps"] == 220  # ran the full protocol length without success
     assert noop["successes"] == 0 and summary["successes"] == 1
+    assert "using task orders" not in "".join(capfd.readouterr())  # LIBERO's repeated print is silenced
 
 
 def test_record_reopens_and_replays(scripted_run):
