@@ -120,3 +120,20 @@ def test_dry_run_projection(tmp_path, run_cli, capsys):
     assert f"{per_frame * 7.5 / 1024:.1f} KiB" in report
     assert run_cli("ingest", "droid", src, "--out", tmp_path / "o", "--dry-run") == 0
     assert "VGGT cache (wrist_left" in capsys.readouterr().out and not (tmp_path / "o").exists()
+
+
+def test_wrong_format_messages_say_what_was_expected(tmp_path, run_cli, capsys):
+    from _droid_fixtures import jpeg, pattern_frame
+
+    bridge = {"steps/observation/image_0": ([jpeg(pattern_frame(1))] * 3, "byte"),
+              "steps/observation/state": (np.zeros(21), "float"), "steps/action": (np.zeros(21), "float"),
+              "steps/language_instruction": ([b"put the spoon in the pot"] * 3, "byte")}
+    shard = write_rlds(tmp_path / "bridge" / "bridge_dataset-train.tfrecord-00000-of-00001", [{"feats": bridge}])
+    assert run_cli("ingest", "droid", shard.parent, "--out", tmp_path / "o1", "--no-progress") == 2
+    err = capsys.readouterr().err
+    assert "not DROID: these DROID keys are missing" in err and "steps/observation/exterior_image_1_left" in err
+    assert str(shard) in err and "record 0" in err
+    (tmp_path / "empty").mkdir()
+    assert run_cli("ingest", "droid", tmp_path / "empty", "--out", tmp_path / "o2", "--no-progress") == 2
+    err = capsys.readouterr().err
+    assert "found no DROID input" in err and "trajectory.h5" in err and "pass --format" not in err

@@ -51,10 +51,13 @@ def detect_format(srcs: list[str]) -> str:
             found.add("rlds")
         elif droid_raw.find_episode_dirs([s]):
             found.add("raw")
-    if len(found) != 1:
-        what = "no DROID input (tfrecord shards, trajectory.h5 folders or a LeRobot root)" if not found \
-            else f"several layouts {sorted(found)}"
-        raise BadEpisode(", ".join(srcs), "-", "--format", f"found {what}; pass --format")
+    if not found:
+        raise BadEpisode(", ".join(srcs), "-", "-", "found no DROID input: expected RLDS shards (*.tfrecord*), "
+                         "raw episode folders (<lab>/<success|failure>/<date>/<timestamp>/trajectory.h5) or a "
+                         "LeRobot dataset root (meta/info.json)")
+    if len(found) > 1:
+        raise BadEpisode(", ".join(srcs), "-", "--format", f"found several layouts {sorted(found)}; pass --format "
+                         "rlds|raw|lerobot to choose one")
     return found.pop()
 
 

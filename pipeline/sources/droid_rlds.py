@@ -192,19 +192,31 @@ def jpeg_size(data: bytes) -> tuple[int, int]:
 
 def first_image_sizes(path: str) -> dict[str, tuple[int, int]]:
     """View sizes from the first decodable episode of a shard (used when no features.json is present)."""
-    first_error = None
-    for item in read_records(path):
+    first_error, missing = None, None
+    for index, item in enumerate(read_records(path)):
         if isinstance(item, BadEpisode):
             first_error = first_error or item
             continue
         try:
             feats = parse_example(item[1])
+        except DecodeError:
+            continue
+        wanted = [f"steps/observation/{key}" for _, key, _ in VIEWS.values()]
+        absent = [k for k in wanted if k not in feats]
+        if absent:  # a readable record without DROID's image keys: another dataset's RLDS
+            missing = missing or (index, absent, sorted(feats)[:12])
+            continue
+        try:
             return {name: jpeg_size(bytes_list(feats[f"steps/observation/{key}"])[0])
                     for name, (_, key, _) in VIEWS.items()}
-        except (DecodeError, KeyError, IndexError, OSError):
+        except (KeyError, IndexError, OSError):
             continue
     if first_error is not None:  # the file is unreadable as a whole
         raise first_error
+    if missing is not None:
+        index, absent, found = missing
+        raise BadEpisode(path, f"record {index}", absent[0],
+                         f"not DROID: these DROID keys are missing: {absent} (the record has {found} ...)")
     raise BadEpisode(path, "-", "steps/observation", "no readable episode to take the image sizes from")
 
 
