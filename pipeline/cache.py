@@ -42,6 +42,7 @@ from pipeline.cache_format import (
 from pipeline.dataset import ShardedDataset
 from pipeline.fsutil import SHARD_NAME, TMP_SUFFIX, TOKEN_FILE_NAME, atomic_write_bytes, join, member
 from pipeline.ingest import distributed_rank
+from pipeline.options import bounded, positive
 from pipeline.schema import CACHE_DIR, FormatError, dumps, load_json
 from pipeline.shards import sha256_file
 
@@ -75,11 +76,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="config.json of a reduced model (fixture layout); default: the 1B-512 architecture")
     p.add_argument("--target-view", default="wrist", help="view name, or a role (wrist / third_person)")
     p.add_argument("--layer", type=int, default=None, help="aggregator layer index (default: the last)")
-    p.add_argument("--resolution", type=int, default=512, help="token budget side: (R/16)^2 patches (default 512)")
-    p.add_argument("--frame-stride", type=int, default=1, help="cache every k-th frame (default 1)")
-    p.add_argument("--pool", type=int, default=1, help="k x k average pooling of patch tokens (default 1)")
+    p.add_argument("--resolution", type=bounded(int, 16), default=512, help="token budget side: (R/16)^2 patches (default 512)")
+    p.add_argument("--frame-stride", type=positive(int), default=1, help="cache every k-th frame (default 1)")
+    p.add_argument("--pool", type=positive(int), default=1, help="k x k average pooling of patch tokens (default 1)")
     p.add_argument("--dtype", choices=["int8", "bf16", "fp16"], default="bf16")
-    p.add_argument("--batch-timesteps", type=int, default=16, help="timesteps per encoder batch")
+    p.add_argument("--batch-timesteps", type=positive(int), default=16, help="timesteps per encoder batch")
     p.add_argument("--device", default="auto", help="cuda / cpu / auto (default)")
     p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
                    help="encoder autocast: bf16 on GPU, fp32 on CPU when auto")

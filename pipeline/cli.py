@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from pipeline.ingest import IngestError
+from pipeline.options import JPEG_QUALITY, bounded, positive
 from pipeline.schema import FormatError
 from pipeline.sources import SOURCES, get_source_class
 from pipeline.sources.base import BadEpisode
@@ -16,12 +17,13 @@ from pipeline.sources.base import BadEpisode
 def add_ingest_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("srcs", nargs="+", metavar="SRC", help="input files or directories")
     p.add_argument("--out", required=True, help="output dataset directory")
-    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--workers", type=positive(int), default=1, help="worker processes (default 1)")
     p.add_argument("--skip-bad", action="store_true",
                    help="skip bad episodes/files and list them in ingest_report.json instead of stopping")
     p.add_argument("--image-encoding", choices=["jpeg", "raw"], default="jpeg")
-    p.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1-100 (default 95)")
-    p.add_argument("--max-shard-mb", type=float, default=256.0, help="shard size bound in MiB (default 256)")
+    p.add_argument("--jpeg-quality", type=bounded(int, 1, 100), default=JPEG_QUALITY,
+                   help=f"JPEG quality 1-100 (default {JPEG_QUALITY})")
+    p.add_argument("--max-shard-mb", type=positive(float), default=256.0, help="shard size bound in MiB (default 256)")
     p.add_argument("--overwrite", action="store_true", help="replace an output written with other options")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
     p.add_argument("--dry-run", action="store_true", help="print the projected sizes and exit (if supported)")
@@ -46,7 +48,7 @@ def build_parser(ingest_source: str | None = None) -> argparse.ArgumentParser:
     i.add_argument("--json", action="store_true", help="print JSON instead of a table")
     v = sub.add_parser("verify", help="check checksums, index consistency and readable windows")
     v.add_argument("dir")
-    v.add_argument("--windows", type=int, default=64, help="random windows to decode (default 64)")
+    v.add_argument("--windows", type=bounded(int, 0), default=64, help="random windows to decode (default 64)")
     v.add_argument("--no-progress", dest="progress", action="store_false")
     c = sub.add_parser("cache-vggt", help="cache frozen VGGT-Omega tokens of the target view for every frame")
     from pipeline.cache import add_arguments as add_cache_arguments

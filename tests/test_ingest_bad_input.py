@@ -172,3 +172,27 @@ def test_a_failed_ingest_that_completed_nothing_leaves_nothing_behind(tmp_path, 
     assert "all 2 were skipped" in err and str(skip / "ingest_report.json") in err
     report = json.loads((skip / "ingest_report.json").read_text())["skipped"]
     assert sorted(r["episode"].split("/")[-1] for r in report) == ["demo_0", "demo_1"]
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("--jpeg-quality", "500", "must be in [1, 100]"), ("--jpeg-quality", "0", "must be in [1, 100]"),
+    ("--workers", "0", "must be >= 1"), ("--max-shard-mb", "-1", "must be > 0"), ("--max-shard-mb", "nan", "finite"),
+    ("--workers", "two", "not an integer"),
+])
+def test_option_values_are_checked_at_parse_time(tmp_path, capsys, option, value, message):
+    src = tmp_path / "src"
+    write_libero_file(src / GOOD, num_demos=1, seed=0)
+    with pytest.raises(SystemExit) as e:
+        main(["ingest", "libero", str(src), "--out", str(tmp_path / "out"), option, value])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert option in err and message in err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("option, value", [("--pool", "0"), ("--frame-stride", "-2"), ("--resolution", "8"),
+                                           ("--batch-timesteps", "0")])
+def test_cache_option_values_are_checked_at_parse_time(tmp_path, capsys, option, value):
+    with pytest.raises(SystemExit) as e:
+        main(["cache-vggt", str(tmp_path), "--encoder", "embedded", option, value])
+    assert e.value.code == 2 and option in capsys.readouterr().err

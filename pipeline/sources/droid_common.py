@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.options import bounded, positive
 from pipeline.schema import DatasetSpec, ViewSpec
 from pipeline.sources.base import BadEpisode, Episode
 
@@ -114,12 +115,12 @@ def add_droid_arguments(parser: argparse.ArgumentParser) -> None:
                    help="JSON of non-idle [start, end) step ranges per episode (droid_sample_ranges_v1_0_1.json); "
                         "each range becomes its own episode; episodes absent from the file are dropped")
     g.add_argument("--drop-unlabelled", action="store_true", help="drop episodes without any instruction")
-    g.add_argument("--limit-episodes", type=int, default=0, help="only the first N input episodes (trials)")
+    g.add_argument("--limit-episodes", type=bounded(int, 0), default=0, help="only the first N input episodes (trials)")
     g.add_argument("--image-size", default=None,
                    help="HxW or 'native' (default: native for rlds/lerobot, 180x320 for raw, as in the RLDS release)")
     g.add_argument("--decode-jpeg", action="store_true",
                    help="rlds: decode the JPEGs (re-encoded by the writer) instead of passing them through")
-    g.add_argument("--raw-group-size", type=int, default=32, help="raw: episode folders per task (max)")
+    g.add_argument("--raw-group-size", type=positive(int), default=32, help="raw: episode folders per task (max)")
     g.add_argument("--lerobot-state-key", default=None, help="lerobot: column used as the state (override)")
     g.add_argument("--lerobot-action-key", default=None, help="lerobot: column used as the action (override)")
     g.add_argument("--lerobot-convert-dir", default=None,

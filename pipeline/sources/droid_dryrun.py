@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 
+from pipeline.options import JPEG_QUALITY, positive
 from pipeline.sources.base import BadEpisode, Episode, Source, Task
 
 PATCH = 16
@@ -34,11 +35,11 @@ DRY_RUN_ARGS = (
 def add_dry_run_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("dry run projection")
     g.add_argument("--cache-resolution", default="512", help="VGGT input: token-budget side (e.g. 512) or 'native'")
-    g.add_argument("--cache-frame-stride", type=int, default=1, help="cache every k-th frame")
-    g.add_argument("--cache-pooling", type=int, default=1, help="k x k average pooling of patch tokens")
+    g.add_argument("--cache-frame-stride", type=positive(int), default=1, help="cache every k-th frame")
+    g.add_argument("--cache-pooling", type=positive(int), default=1, help="k x k average pooling of patch tokens")
     g.add_argument("--cache-dtype", choices=sorted(DTYPE_BYTES), default="fp16", help="cached value type")
     g.add_argument("--cache-view", default="wrist_left", help="target view of the cache")
-    g.add_argument("--dry-run-sample", type=int, default=8, help="episodes converted to measure frame sizes")
+    g.add_argument("--dry-run-sample", type=positive(int), default=8, help="episodes converted to measure frame sizes")
 
 
 def balanced_patches(height: int, width: int, budget_side: int) -> tuple[int, int]:
@@ -120,7 +121,7 @@ def dry_run_report(source: Source, srcs: list[str], args: argparse.Namespace) ->
     n_in = sum(counts)
     sample_n = max(1, int(getattr(args, "dry_run_sample", 8)))
     encoding = getattr(args, "image_encoding", "jpeg")
-    quality = int(getattr(args, "jpeg_quality", 90))
+    quality = int(getattr(args, "jpeg_quality", JPEG_QUALITY))
     stride = max(1, int(getattr(args, "cache_frame_stride", 1)))
     pooling = max(1, int(getattr(args, "cache_pooling", 1)))
     resolution = str(getattr(args, "cache_resolution", "512"))
