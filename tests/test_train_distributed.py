@@ -35,6 +35,8 @@ def launched(tmp_path_factory):
         {"out": "fsdp_part", "overrides": ["--parallel.mode=fsdp", keep], "cache": True},
     ]
     real = ["--steps=4", "--checkpoint.interval=2"]  # the real tiny GWM-VLA, not the stand-in
+    runs.append({"out": "real_ddp_lambda0", "overrides": ["--parallel.mode=ddp", *real, "--model.wm_loss_weight=0"],
+                 "cache": True, "real": True})  # lambda = 0 with a cache attached: the world model gets no grad
     for mode in ("ddp", "fsdp"):
         runs += [
             {"out": f"real_{mode}_full", "overrides": [f"--parallel.mode={mode}", *real], "cache": True, "real": True},
@@ -81,6 +83,9 @@ def test_the_real_tiny_model_resumes_exactly_under_ddp_and_fsdp2(launched):
     ddp, fsdp = losses(root / "real_ddp_full"), losses(root / "real_fsdp_full")
     for (_, a), (_, b) in zip(ddp, fsdp, strict=True):
         assert abs(a - b) <= 1e-4 * abs(a)
+    zero = [m for m in read_metrics(root / "real_ddp_lambda0") if "loss" in m]  # lambda = 0 under DDP
+    assert [m["step"] for m in zero] == [1, 2, 3, 4]
+    assert all(m["loss"] == m["loss_action"] and m["loss_wm"] > 0 for m in zero)  # reported, not trained
 
 
 def test_two_rank_checkpoint_resumes_on_one_rank_and_covers_the_epoch(launched, tmp_path):

@@ -165,8 +165,12 @@ def _run(cfg: TrainConfig, info: DistInfo, model_factory: ModelFactory | None, c
 
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     module = factory(model_cfg, data.stats)
-    if not data.has_cache and hasattr(module, "world_model"):
+    if (not data.has_cache or model_cfg.wm_loss_weight == 0) and hasattr(module, "world_model"):
+        # lambda = 0 (or no cache): L_wm never reaches the world model, so it is frozen (DDP would otherwise
+        # wait for gradients of parameters that get none); with a cache, L_wm is still reported
         module.world_model.requires_grad_(False)
+        if data.has_cache:
+            notes.append("model.wm_loss_weight=0: world model frozen, L_wm reported only (no gradient)")
     if cfg.checkpoint.init_from and resume_path is None:
         notes.extend(transfer_model_weights(Path(cfg.checkpoint.init_from), module))
     model = parallelize(module, cfg.parallel, info)
