@@ -11,10 +11,12 @@ interrupted save never becomes `latest`. keep-last-k deletes older complete chec
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import random
 import shutil
+import socket
 from pathlib import Path
 from typing import Any
 
@@ -52,9 +54,6 @@ class RunLock:
     lock file left behind never blocks a rerun."""
 
     def __init__(self, out_dir: Path) -> None:
-        import fcntl
-        import socket
-
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         self.path = out_dir / LOCK_FILE
