@@ -40,7 +40,15 @@ from pipeline.cache_format import (
     pool_patches,
 )
 from pipeline.dataset import ShardedDataset
-from pipeline.fsutil import SHARD_NAME, TMP_SUFFIX, TOKEN_FILE_NAME, atomic_write_bytes, join, member
+from pipeline.fsutil import (
+    SHARD_NAME,
+    TMP_SUFFIX,
+    TOKEN_FILE_NAME,
+    OutputLock,
+    atomic_write_bytes,
+    join,
+    member,
+)
 from pipeline.ingest import distributed_rank
 from pipeline.options import bounded, positive
 from pipeline.schema import CACHE_DIR, FormatError, dumps, load_json
@@ -255,10 +263,15 @@ def run_cache_vggt(args: argparse.Namespace, encoder: Encoder | None = None) -> 
     cache_dir = Path(ds.path) / CACHE_DIR / cache_id(opts)
     rank, world = distributed_rank()
     group = process_group(world)
+    new_parent = not cache_dir.parent.exists()  # caches/ itself: the lock file lives there while the run does
     try:
-        if not write_rank_shards(encoder, ds, views, opts, cache_dir, rank, world, device, args.progress, group):
-            return {"complete": False, "cache_dir": str(cache_dir), "rank": rank}
+        with OutputLock.beside(cache_dir, f"cache {cache_dir}", "choose other cache options", rank, world):
+            if not write_rank_shards(encoder, ds, views, opts, cache_dir, rank, world, device, args.progress,
+                                     group):
+                return {"complete": False, "cache_dir": str(cache_dir), "rank": rank}
     finally:
+        if new_parent and cache_dir.parent.is_dir() and not any(cache_dir.parent.iterdir()):
+            cache_dir.parent.rmdir()  # a failed first cache leaves no empty caches/ behind
         if group == "created":
             dist.destroy_process_group()
     descriptor = load_json(cache_dir / CACHE_DESCRIPTOR)

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from pipeline.exitcodes import BAD_INPUT, BUSY, FAILED, OK
+from pipeline.fsutil import OutputLockError
 from pipeline.ingest import IngestError
 from pipeline.options import JPEG_QUALITY, bounded, positive
 from pipeline.schema import FormatError
@@ -49,6 +51,9 @@ def build_parser(ingest_source: str | None = None) -> argparse.ArgumentParser:
     v = sub.add_parser("verify", help="check checksums, index consistency and readable windows")
     v.add_argument("dir")
     v.add_argument("--windows", type=bounded(int, 0), default=64, help="random windows to decode (default 64)")
+    v.add_argument("--all-frames", action="store_true",
+                   help="decode every frame of every view (strict: a corrupt JPEG is reported with its shard, "
+                        "episode, view and frame); about 1 ms per 180x320 frame per core")
     v.add_argument("--no-progress", dest="progress", action="store_false")
     c = sub.add_parser("cache-vggt", help="cache frozen VGGT-Omega tokens of the target view for every frame")
     from pipeline.cache import add_arguments as add_cache_arguments
@@ -65,7 +70,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
         if not hasattr(source, "dry_run_report"):
             raise SystemExit(f"error: --dry-run is not supported for {args.source}")
         print(source.dry_run_report(args.srcs))
-        return 0
+        return OK
     res = run_ingest(args.source, args.srcs, args)
     if res.get("merged"):
         print(f"wrote {args.out}: {res['episodes']} episodes, {res['frames']} frames, {res['shards']} shards, "
@@ -73,7 +78,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     else:
         print(f"rank {res['rank']}/{res['world_size']}: {res['tasks_done']} tasks complete; other ranks pending "
               f"(the last rank to finish merges, or run `pipeline merge {args.out}`)")
-    return 0
+    return OK
 
 
 def cmd_merge(args: argparse.Namespace) -> int:
@@ -81,7 +86,7 @@ def cmd_merge(args: argparse.Namespace) -> int:
 
     res = merge_dataset(Path(args.dir))
     print(f"merged {args.dir}: {res['episodes']} episodes, {res['frames']} frames, {res['shards']} shards")
-    return 0
+    return OK
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
@@ -90,7 +95,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
     s = summary(ShardedDataset(args.dir))
     print(json.dumps(s, indent=1) if args.json else format_summary(s))
-    return 0
+    return OK
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
@@ -98,14 +103,15 @@ def cmd_verify(args: argparse.Namespace) -> int:
     from pipeline.inspect import verify
 
     ds = ShardedDataset(args.dir)
-    problems = verify(ds, windows=args.windows, progress=args.progress)
+    problems = verify(ds, windows=args.windows, progress=args.progress, all_frames=args.all_frames)
     if problems:
         for p in problems:
             print(f"FAIL {p}", file=sys.stderr)
-        return 1
+        return FAILED
+    decoded = "every frame" if args.all_frames else f"{min(args.windows, ds.num_frames)} random windows"
     print(f"OK {args.dir}: {len(ds.manifest['shards'])} shards verified, {len(ds.episodes)} episodes consistent, "
-          f"{min(args.windows, ds.num_frames)} random windows decoded")
-    return 0
+          f"{decoded} decoded")
+    return OK
 
 
 def cmd_cache_vggt(args: argparse.Namespace) -> int:
@@ -117,7 +123,7 @@ def cmd_cache_vggt(args: argparse.Namespace) -> int:
         print(f"projected cache: {p['frames']} frames x {p['tokens_per_frame']} tokens "
               f"({p['patch_tokens']} patches at {p['input_shape'][0]}x{p['input_shape'][1]} + 17) x {p['token_dim']} "
               f"{args.dtype} = {p['bytes_per_frame'] / 2**20:.2f} MiB/frame, {p['total_bytes'] / 2**30:.2f} GiB")
-        return 0
+        return OK
     res = run_cache_vggt(args)
     if res["complete"]:
         f = res["fidelity"]
@@ -126,7 +132,7 @@ def cmd_cache_vggt(args: argparse.Namespace) -> int:
               f"cosine {f['mean_cosine']:.6f})")
     else:
         print(f"rank {res['rank']}: shards done; other ranks pending ({res['cache_dir']})")
-    return 0
+    return OK
 
 
 COMMANDS = {"ingest": cmd_ingest, "merge": cmd_merge, "inspect": cmd_inspect, "verify": cmd_verify,
@@ -141,7 +147,10 @@ def main(argv: list[str] | None = None) -> int:
         return COMMANDS[args.command](args)
     except (BadEpisode, FormatError, IngestError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return BAD_INPUT
+    except OutputLockError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return BUSY
 
 
 if __name__ == "__main__":

@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
 import re
+import socket
 from pathlib import Path
+from typing import Self
 
 import fsspec
 
 from pipeline.schema import FormatError
 
 TMP_SUFFIX = ".tmp"
+LOCK_FILE = ".lock"  # a run directory's own lock (training, evaluation, collection); see OutputLock
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -35,6 +39,67 @@ def open_fs(root: str | os.PathLike) -> tuple[fsspec.AbstractFileSystem | None, 
 
 def join(root: str, *parts: str) -> str:
     return "/".join([root.rstrip("/"), *parts])
+
+
+class OutputLockError(RuntimeError):
+    """Another process is writing the same output directory."""
+
+
+class OutputLock:
+    """An exclusive `flock` held for the life of a run: one writer per output directory. The lock file names
+    the holder (pid, host); the kernel releases the lock when the holder exits, also after kill -9, so a lock
+    file left behind never blocks a rerun.
+
+    `path` is the lock file. With `remove=True` it is deleted on release (a sibling `.<dir>.lock` beside an
+    ingest or cache output leaves nothing behind); acquiring re-checks that the file it locked is still the
+    one at `path`, so a holder that unlinks as it releases cannot let two later writers in."""
+
+    def __init__(self, path: Path, what: str, hint: str, remove: bool = False) -> None:
+        self.path, self.remove = Path(path), remove
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 512, 0).decode(errors="replace").strip() or "an unknown process"
+                os.close(fd)
+                raise OutputLockError(f"{what} is being written by {holder} (lock {self.path}); wait for that "
+                                      f"run to finish or stop it, or {hint}") from None
+            try:
+                current = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                current = False
+            if current:
+                break
+            os.close(fd)  # locked a file its holder unlinked while releasing: take the new one
+        self._fd: int | None = fd
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()} on host {socket.gethostname()}\n".encode(), 0)
+
+    @classmethod
+    def beside(cls, out: Path, what: str, hint: str, rank: int = 0, world: int = 1) -> OutputLock:
+        """The lock of output directory `out`: `.<name>.lock` in its parent (ranks of one distributed run
+        share `out`, so each takes `.<name>.rank<R>-of-<W>.lock`: two runs of the same rank cannot overlap)."""
+        out = Path(out)
+        tag = "" if world == 1 else f".rank{rank}-of-{world}"
+        return cls(out.parent / f".{out.name}{tag}.lock", what, hint, remove=True)
+
+    def release(self) -> None:
+        if self._fd is not None:
+            if self.remove:
+                try:
+                    os.unlink(self.path)
+                except FileNotFoundError:
+                    pass
+            os.close(self._fd)  # closing the descriptor drops the flock
+            self._fd = None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
 
 
 # The names this project's writers put into dataset and cache files (pipeline.ingest, pipeline.cache).

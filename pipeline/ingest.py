@@ -25,7 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline import SCHEMA_VERSION, stats
-from pipeline.fsutil import SHARD_NAME, TMP_SUFFIX, atomic_write_bytes, member
+from pipeline.fsutil import SHARD_NAME, TMP_SUFFIX, OutputLock, atomic_write_bytes, member
 from pipeline.schema import (
     DESCRIPTOR_FILE,
     EPISODES_FILE,
@@ -264,17 +264,18 @@ def run_ingest(source_name: str, srcs: list[str], args: argparse.Namespace) -> d
         "tasks": [{"task_id": t.task_id, "paths": list(t.paths)} for t in tasks],
     }
     rank, world = distributed_rank()
-    fresh = not out.exists() or not any(out.iterdir())  # this call creates the output directory
-    if rank == 0 or not (out / PLAN_FILE).exists():
-        _prepare_out(out, plan, args.overwrite)
-    elif load_json(out / PLAN_FILE) != plan:
-        raise IngestError(f"{out}/{PLAN_FILE}: rank {rank} planned different tasks than rank 0")
-    try:
-        return _convert_and_merge(source_name, args, tasks, out, rank, world)
-    except BaseException:
-        if world == 1 and not any(sidecar_path(out, t.task_id).exists() for t in tasks):
-            _remove_unfinished_output(out, tasks, fresh)  # nothing was completed: leave nothing that blocks a rerun
-        raise
+    with OutputLock.beside(out, f"ingest output {out}", "choose another --out", rank, world):
+        fresh = not out.exists() or not any(out.iterdir())  # this call creates the output directory
+        if rank == 0 or not (out / PLAN_FILE).exists():
+            _prepare_out(out, plan, args.overwrite)
+        elif load_json(out / PLAN_FILE) != plan:
+            raise IngestError(f"{out}/{PLAN_FILE}: rank {rank} planned different tasks than rank 0")
+        try:
+            return _convert_and_merge(source_name, args, tasks, out, rank, world)
+        except BaseException:
+            if world == 1 and not any(sidecar_path(out, t.task_id).exists() for t in tasks):
+                _remove_unfinished_output(out, tasks, fresh)  # nothing completed: leave nothing that blocks a rerun
+            raise
 
 
 def _remove_unfinished_output(out: Path, tasks: list[Task], fresh: bool) -> None:

@@ -61,8 +61,10 @@ def format_summary(s: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def verify(ds: ShardedDataset, windows: int = 64, seed: int = 0, progress: bool = True) -> list[str]:
-    """Return a list of problems (empty when the dataset is sound)."""
+def verify(ds: ShardedDataset, windows: int = 64, seed: int = 0, progress: bool = True,
+           all_frames: bool = False) -> list[str]:
+    """Return a list of problems (empty when the dataset is sound). Frames are decoded strictly (a libjpeg
+    warning is a problem): `windows` random steps, or every step of every view with `all_frames`."""
     problems: list[str] = []
     rows = ds.manifest["shards"]
     listed = {r["file"] for r in rows}
@@ -101,10 +103,14 @@ def verify(ds: ShardedDataset, windows: int = 64, seed: int = 0, progress: bool 
         state, action = ds.arrays(e["episode_index"])
         if not (np.isfinite(state).all() and np.isfinite(action).all()):
             problems.append(f"episode {e['episode_index']}: non-finite state/action")
-    rng = np.random.default_rng(seed)
-    picks = rng.integers(0, ds.num_frames, size=min(windows, ds.num_frames))
+    if all_frames:
+        picks = np.arange(ds.num_frames)
+    else:
+        rng = np.random.default_rng(seed)
+        picks = rng.integers(0, ds.num_frames, size=min(windows, ds.num_frames))
     starts = np.concatenate([[0], np.cumsum(ds.lengths)])
-    for g in tqdm(picks, desc="verify windows", unit="window", disable=not progress):
+    what = "verify frames" if all_frames else "verify windows"
+    for g in tqdm(picks, desc=what, unit="step", disable=not progress):
         ep = int(np.searchsorted(starts, g, side="right") - 1)
         t = int(g - starts[ep])
         for v in ds.view_names:

@@ -13,9 +13,11 @@ it; it lives here and sim_eval imports it, a deliberate exception to the one-way
 from __future__ import annotations
 
 import importlib.util
+import logging
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -72,8 +74,29 @@ def choose_gl_backend() -> str:
     raise RuntimeError("neither MUJOCO_GL=egl nor MUJOCO_GL=osmesa can create a GL context on this machine")
 
 
+# robosuite's import-time notes that ask nothing of this project's users: the private-macro-file hint (its
+# defaults are what we run) and the SyntaxWarning that its ASCII logo raises on every uncached import.
+ROBOSUITE_IMPORT_NOTES = ("No private macro file found", "It is recommended to use a private macro file",
+                          "To setup, run: python")
+
+
+class _DropRobosuiteImportNotes(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith(ROBOSUITE_IMPORT_NOTES)
+
+
+def quiet_robosuite() -> None:
+    """Call before robosuite is imported (idempotent): its other warnings still show."""
+    warnings.filterwarnings("ignore", message=r"invalid escape sequence", category=SyntaxWarning,
+                            module=r".*robosuite")
+    logger = logging.getLogger("robosuite_logs")  # robosuite's DefaultLogger name
+    if not any(isinstance(f, _DropRobosuiteImportNotes) for f in logger.filters):
+        logger.addFilter(_DropRobosuiteImportNotes())
+
+
 def setup_libero(config_dir: Path | None = None, render: bool = True) -> dict[str, str]:
     """Write LIBERO's config, set the env vars and the assets cache; returns the settings used."""
+    quiet_robosuite()
     if "libero.libero" in sys.modules and os.environ.get("LIBERO_CONFIG_PATH") is None:
         raise RuntimeError(
             "libero.libero was imported before setup_libero(); LIBERO_CONFIG_PATH was not set in time"

@@ -25,6 +25,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import simplejpeg
 
 from pipeline import SCHEMA_VERSION
 from pipeline.fsutil import RangedFile
@@ -44,19 +45,27 @@ def encode_image(img: np.ndarray, encoding: str, quality: int) -> bytes:
     return buf.tobytes()
 
 
+def decode_jpeg(data: bytes) -> np.ndarray:
+    """JPEG bytes -> uint8 RGB [H, W, 3], strictly: libjpeg's warnings ("Corrupt JPEG data: ...", premature
+    end of data), which OpenCV and Pillow only print and decode through, raise ValueError here. libjpeg-turbo
+    via simplejpeg; the pixels equal OpenCV's (same library, same IDCT)."""
+    try:
+        return simplejpeg.decode_jpeg(data, colorspace="rgb", strict=True)
+    except ValueError as e:
+        raise ValueError(f"corrupt JPEG ({e})") from None
+
+
 def decode_image(data: bytes, encoding: str, height: int, width: int) -> np.ndarray:
-    """bytes -> uint8 RGB [H, W, 3]; raises ValueError on corrupt data."""
+    """bytes -> uint8 RGB [H, W, 3]; raises ValueError on corrupt data (a libjpeg warning counts)."""
     if encoding == "raw":
         arr = np.frombuffer(data, dtype=np.uint8)
         if arr.size != height * width * 3:
             raise ValueError(f"raw frame has {arr.size} bytes, expected {height * width * 3}")
         return arr.reshape(height, width, 3)
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ValueError("not a decodable JPEG")
+    img = decode_jpeg(data)
     if img.shape[:2] != (height, width):
         raise ValueError(f"JPEG is {img.shape[1]}x{img.shape[0]}, expected {width}x{height}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=img)  # in place: no strided copy
+    return img
 
 
 class ShardWriter:

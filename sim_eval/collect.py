@@ -35,16 +35,18 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import asdict
 import os
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 if __package__ in (None, ""):  # run as a script from anywhere: make the repo root importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pipeline.exitcodes import BadInput, run_entry
+from pipeline.fsutil import LOCK_FILE, OutputLock
 from sim_eval.libero_env import RENDER_QUALITIES, SEED, SETTLE_STEPS, SUITES, setup_libero
 
 SETTINGS_FILE = "collect_settings.json"
@@ -55,7 +57,7 @@ CONTENT_KEYS = ("suite", "policy", "expert", "seed", "resolution", "render_quali
 
 
 class CollectError(RuntimeError):
-    """Collection cannot produce what was asked (bad task, no successful episode, ...)."""
+    """Collection ran and could not produce what was asked (no successful episode for a task)."""
 
 
 def collect_seed(seed: int, task_id: int, attempt: int) -> int:
@@ -105,7 +107,7 @@ def check_settings(out: Path, settings: dict[str, Any]) -> None:
         old = json.loads(path.read_text())
         diff = {k: (old.get(k), settings.get(k)) for k in CONTENT_KEYS if old.get(k) != settings.get(k)}
         if diff:
-            raise CollectError(f"{path}: earlier attempts used other settings {diff} (old, new); use another --out")
+            raise BadInput(f"{path}: earlier attempts used other settings {diff} (old, new); use another --out")
     path.write_text(json.dumps(settings, indent=1, sort_keys=True) + "\n")
 
 
@@ -116,7 +118,7 @@ def read_attempts(path: Path) -> dict[tuple[int, int], dict[str, Any]]:
     try:
         records = read_jsonl(path)
     except ValueError as e:
-        raise CollectError(str(e)) from None
+        raise BadInput(str(e)) from None
     return {(int(rec["task_id"]), int(rec["attempt"])): rec for _, rec in records}
 
 
@@ -128,7 +130,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     try:
         return collect(args)
-    except CollectError as e:
+    except CollectError as e:  # ran and kept nothing for a task: FAILED (exit 1)
         raise SystemExit(f"collect: {e}") from None
 
 
@@ -148,75 +150,76 @@ def collect(args: argparse.Namespace) -> dict[str, Any]:
     task_ids = parse_tasks(args.tasks, len(tasks_info), args.suite)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    expert = ScriptedConfig() if args.expert_gain is None else ScriptedConfig(gain=args.expert_gain)
-    settings = {
-        "suite": args.suite, "tasks": task_ids, "episodes": args.episodes, "max_attempts": args.max_attempts,
-        "policy": "scripted", "expert": asdict(expert), "seed": args.seed, "resolution": args.resolution,
-        "render_quality": args.render_quality, "robot_init_noise": args.robot_init_noise,
-        "settle_steps": args.settle_steps, "action_noise": args.action_noise,
-        "max_steps": args.max_steps or MAX_STEPS[args.suite], "eval_seed": SEED, "workers": args.workers,
-    }
-    check_settings(out, settings)
-    print("collect settings: " + json.dumps(settings, sort_keys=True), flush=True)
-    records = read_attempts(out / ATTEMPTS_FILE)
-    policy = PolicySpec("scripted", lambda slot: ScriptedPickPlace(expert))
-    worker_settings = WorkerSettings(args.resolution, True, SEED, args.settle_steps, args.max_steps, 1,
-                                     render_quality=args.render_quality, robot_init_noise=args.robot_init_noise)
-    start = time.perf_counter()
-    none = Condition(())
-    pool = None
-    bar = tqdm(total=args.episodes * len(task_ids), desc=f"collect {args.suite}", unit="demo",
-               disable=not args.progress, dynamic_ncols=True,
-               initial=sum(min(args.episodes, kept_count(records, t, out)) for t in task_ids))
-    try:
-        with open(out / ATTEMPTS_FILE, "a") as log:
-            while True:
-                jobs = []
-                for t in task_ids:
-                    missing = args.episodes - kept_count(records, t, out)
-                    untried = [k for k in range(args.max_attempts) if (t, k) not in records]
-                    for k in untried[: max(0, missing)]:
-                        jobs.append(EpisodeJob(args.suite, t, k, none, sampled_seed=collect_seed(args.seed, t, k),
-                                               collect=True, action_noise=args.action_noise))
-                if not jobs:
-                    break
-                if pool is None:
-                    pool = WorkerPool(args.workers, worker_settings, policy.factory)
+    with OutputLock(out / LOCK_FILE, f"collection output {out}", "choose another --out"):
+        expert = ScriptedConfig() if args.expert_gain is None else ScriptedConfig(gain=args.expert_gain)
+        settings = {
+            "suite": args.suite, "tasks": task_ids, "episodes": args.episodes, "max_attempts": args.max_attempts,
+            "policy": "scripted", "expert": asdict(expert), "seed": args.seed, "resolution": args.resolution,
+            "render_quality": args.render_quality, "robot_init_noise": args.robot_init_noise,
+            "settle_steps": args.settle_steps, "action_noise": args.action_noise,
+            "max_steps": args.max_steps or MAX_STEPS[args.suite], "eval_seed": SEED, "workers": args.workers,
+        }
+        check_settings(out, settings)
+        print("collect settings: " + json.dumps(settings, sort_keys=True), flush=True)
+        records = read_attempts(out / ATTEMPTS_FILE)
+        policy = PolicySpec("scripted", lambda slot: ScriptedPickPlace(expert))
+        worker_settings = WorkerSettings(args.resolution, True, SEED, args.settle_steps, args.max_steps, 1,
+                                         render_quality=args.render_quality, robot_init_noise=args.robot_init_noise)
+        start = time.perf_counter()
+        none = Condition(())
+        pool = None
+        bar = tqdm(total=args.episodes * len(task_ids), desc=f"collect {args.suite}", unit="demo",
+                   disable=not args.progress, dynamic_ncols=True,
+                   initial=sum(min(args.episodes, kept_count(records, t, out)) for t in task_ids))
+        try:
+            with open(out / ATTEMPTS_FILE, "a") as log:
+                while True:
+                    jobs = []
+                    for t in task_ids:
+                        missing = args.episodes - kept_count(records, t, out)
+                        untried = [k for k in range(args.max_attempts) if (t, k) not in records]
+                        for k in untried[: max(0, missing)]:
+                            jobs.append(EpisodeJob(args.suite, t, k, none, sampled_seed=collect_seed(args.seed, t, k),
+                                                   collect=True, action_noise=args.action_noise))
+                    if not jobs:
+                        break
+                    if pool is None:
+                        pool = WorkerPool(args.workers, worker_settings, policy.factory)
 
-                def on_result(result: dict[str, Any], trace) -> None:
-                    t, k = int(result["task_id"]), int(result["trial"])
-                    rec = {"task_id": t, "attempt": k, "seed": collect_seed(args.seed, t, k),
-                           "success": bool(result["success"]), "steps": int(result["steps"]),
-                           "error": result.get("error"), "episode_seconds": result.get("episode_seconds"),
-                           "official_init_min_distance": result.get("official_init_min_distance"), "file": None}
-                    if result["success"] and trace is not None and trace.policy_actions:
-                        info = tasks_info[t]
-                        rel = Path(args.suite) / info.name / f"seed{rec['seed']}_demo.hdf5"
-                        write_demo(out / rel, info, trace, rec, settings)
-                        rec["file"] = str(rel)
-                        bar.update(1)
-                    log.write(json.dumps(rec, sort_keys=True) + "\n")
-                    log.flush()
-                    records[(t, k)] = rec
-                    n = len(records)
-                    bar.set_postfix(attempts=n, kept=sum(1 for r in records.values() if r["file"]))
+                    def on_result(result: dict[str, Any], trace) -> None:
+                        t, k = int(result["task_id"]), int(result["trial"])
+                        rec = {"task_id": t, "attempt": k, "seed": collect_seed(args.seed, t, k),
+                               "success": bool(result["success"]), "steps": int(result["steps"]),
+                               "error": result.get("error"), "episode_seconds": result.get("episode_seconds"),
+                               "official_init_min_distance": result.get("official_init_min_distance"), "file": None}
+                        if result["success"] and trace is not None and trace.policy_actions:
+                            info = tasks_info[t]
+                            rel = Path(args.suite) / info.name / f"seed{rec['seed']}_demo.hdf5"
+                            write_demo(out / rel, info, trace, rec, settings)
+                            rec["file"] = str(rel)
+                            bar.update(1)
+                        log.write(json.dumps(rec, sort_keys=True) + "\n")
+                        log.flush()
+                        records[(t, k)] = rec
+                        n = len(records)
+                        bar.set_postfix(attempts=n, kept=sum(1 for r in records.values() if r["file"]))
 
-                pool.run(jobs, on_result)
-    finally:
-        if pool is not None:
-            pool.close()
-        bar.close()
-    report = write_report(out, records, task_ids, tasks_info, args, time.perf_counter() - start)
-    empty = [t for t in task_ids if report["tasks"][str(t)]["kept"] == 0]
-    if empty:
-        raise CollectError(f"no successful episode for task(s) {empty} of {args.suite} after "
-                           f"{args.max_attempts} attempts each (report: {out / 'report.md'})")
-    short = [t for t in task_ids if report["tasks"][str(t)]["kept"] < args.episodes]
-    if short:
-        print(f"warning: tasks {short} kept fewer than {args.episodes} episodes (--max-attempts "
-              f"{args.max_attempts}); see {out / 'report.md'}", file=sys.stderr, flush=True)
-    print(f"done: {report['kept']} episodes kept of {report['attempts']} attempts -> {out}", flush=True)
-    return report
+                    pool.run(jobs, on_result)
+        finally:
+            if pool is not None:
+                pool.close()
+            bar.close()
+        report = write_report(out, records, task_ids, tasks_info, args, time.perf_counter() - start)
+        empty = [t for t in task_ids if report["tasks"][str(t)]["kept"] == 0]
+        if empty:
+            raise CollectError(f"no successful episode for task(s) {empty} of {args.suite} after "
+                               f"{args.max_attempts} attempts each (report: {out / 'report.md'})")
+        short = [t for t in task_ids if report["tasks"][str(t)]["kept"] < args.episodes]
+        if short:
+            print(f"warning: tasks {short} kept fewer than {args.episodes} episodes (--max-attempts "
+                  f"{args.max_attempts}); see {out / 'report.md'}", file=sys.stderr, flush=True)
+        print(f"done: {report['kept']} episodes kept of {report['attempts']} attempts -> {out}", flush=True)
+        return report
 
 
 def write_report(out: Path, records: dict, task_ids: list[int], tasks_info, args, wall: float) -> dict[str, Any]:
@@ -251,4 +254,4 @@ def write_report(out: Path, records: dict, task_ids: list[int], tasks_info, args
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_entry(main))

@@ -22,6 +22,8 @@ from typing import Any
 if __package__ in (None, ""):  # run as a script from anywhere: make the repo root importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pipeline.exitcodes import BadInput, run_entry
+from pipeline.fsutil import LOCK_FILE, OutputLock
 from sim_eval.libero_env import (
     MAX_STEPS,
     RENDER_QUALITIES,
@@ -166,7 +168,7 @@ def resolve_render(args: argparse.Namespace, observation: dict[str, Any]) -> tup
     if trained and not args.allow_render_mismatch and not args.no_render:
         want = (int(trained.get("resolution", resolution)), str(trained.get("quality", quality)))
         if (resolution, quality) != want:
-            raise SystemExit(
+            raise BadInput(
                 f"--policy {args.policy}: trained on renders at {want[0]} px, quality {want[1]!r}; this run "
                 f"renders at {resolution} px, quality {quality!r} (pass --allow-render-mismatch to evaluate anyway)"
             )
@@ -179,10 +181,10 @@ def parse_tasks(text: str, n_tasks: int, suite: str) -> list[int]:
     try:
         ids = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise SystemExit(f"--tasks {text!r}: expected comma-separated integers or 'all'") from None
+        raise BadInput(f"--tasks {text!r}: expected comma-separated integers or 'all'") from None
     bad = [i for i in ids if not 0 <= i < n_tasks]
     if bad or not ids:
-        raise SystemExit(f"--tasks {text!r}: suite {suite} has tasks 0..{n_tasks - 1}; bad ids {bad or text}")
+        raise BadInput(f"--tasks {text!r}: suite {suite} has tasks 0..{n_tasks - 1}; bad ids {bad or text}")
     return ids
 
 
@@ -193,7 +195,7 @@ def check_settings(out: Path, settings: dict[str, Any]) -> None:
         old = json.loads(path.read_text())
         diff = {k: (old.get(k), settings.get(k)) for k in PROTOCOL_KEYS if old.get(k) != settings.get(k)}
         if diff:
-            raise SystemExit(
+            raise BadInput(
                 f"{path}: earlier results used other settings {diff} (old, new); use another --out"
             )
     path.write_text(json.dumps(settings, indent=1, sort_keys=True) + "\n")
@@ -216,136 +218,137 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     try:
         conditions = expand_conditions(args.perturb, args.paraphrases)
     except ValueError as e:
-        raise SystemExit(str(e)) from None
+        raise BadInput(str(e)) from None
     try:
         policy = make_policy_factory(args.policy, seed=args.seed)
     except PolicyLoadError as e:
-        raise SystemExit(str(e)) from None
+        raise BadInput(str(e)) from None
     observation = policy.observation or {}
     if args.no_render and observation.get("layout") == "dataset":
-        raise SystemExit(
+        raise BadInput(
             f"--policy {args.policy}: its training views {sorted(observation['images'])} need "
             "rendered cameras; drop --no-render"
         )
     resolution, render_quality = resolve_render(args, observation)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    settings = {
-        "policy": args.policy,
-        "checkpoint_sha256": policy.checkpoint_sha256,
-        "suite": args.suite,
-        "tasks": task_ids,
-        "trials": args.trial_ids,
-        "workers": args.workers,
-        "replan_steps": args.replan_steps,
-        "conditions": [c.label for c in conditions],
-        "paraphrases": args.paraphrases,
-        "seed": args.seed,
-        "settle_steps": args.settle_steps,
-        "max_steps": args.max_steps or MAX_STEPS[args.suite],
-        "resolution": resolution,
-        "render": not args.no_render,
-        "render_quality": render_quality,
-        "reset_seeding": RESET_SEEDING,
-        "rotate_180": observation.get("orientation") == "rotate180",  # what the policy's images are
-        "observation": observation,
-        "mujoco_gl": libero_settings["mujoco_gl"],
-        "libero_config": libero_settings["config_file"],
-        "record": args.record,
-        "video": args.video,
-    }
-    check_settings(out, settings)
-    print("sim_eval settings: " + json.dumps(settings, sort_keys=True), flush=True)
-    print(
-        f"policy observation ({observation.get('layout')}): orientation {observation.get('orientation')}, "
-        f"images {observation.get('images')}, state {observation.get('state')}",
-        flush=True,
-    )
-
-    done = {episode_key(r) for r in read_results(out / RESULTS_FILE)}
-    all_jobs = [
-        EpisodeJob(args.suite, t, trial, cond)
-        for cond in conditions
-        for t in task_ids
-        for trial in args.trial_ids
-    ]
-    video_keys = {j.key for j in all_jobs[: args.video]} if not args.no_render else set()
-    jobs = [
-        EpisodeJob(
-            j.suite,
-            j.task_id,
-            j.trial,
-            j.condition,
-            keep_frames=j.key in video_keys,
-            record=args.record is not None,
+    with OutputLock(out / LOCK_FILE, f"evaluation output {out}", "choose another --out"):
+        settings = {
+            "policy": args.policy,
+            "checkpoint_sha256": policy.checkpoint_sha256,
+            "suite": args.suite,
+            "tasks": task_ids,
+            "trials": args.trial_ids,
+            "workers": args.workers,
+            "replan_steps": args.replan_steps,
+            "conditions": [c.label for c in conditions],
+            "paraphrases": args.paraphrases,
+            "seed": args.seed,
+            "settle_steps": args.settle_steps,
+            "max_steps": args.max_steps or MAX_STEPS[args.suite],
+            "resolution": resolution,
+            "render": not args.no_render,
+            "render_quality": render_quality,
+            "reset_seeding": RESET_SEEDING,
+            "rotate_180": observation.get("orientation") == "rotate180",  # what the policy's images are
+            "observation": observation,
+            "mujoco_gl": libero_settings["mujoco_gl"],
+            "libero_config": libero_settings["config_file"],
+            "record": args.record,
+            "video": args.video,
+        }
+        check_settings(out, settings)
+        print("sim_eval settings: " + json.dumps(settings, sort_keys=True), flush=True)
+        print(
+            f"policy observation ({observation.get('layout')}): orientation {observation.get('orientation')}, "
+            f"images {observation.get('images')}, state {observation.get('state')}",
+            flush=True,
         )
-        for j in all_jobs
-        if j.key not in done
-    ]
-    print(
-        f"{len(all_jobs)} episodes, {len(all_jobs) - len(jobs)} already in {out / RESULTS_FILE}, {len(jobs)} to run",
-        flush=True,
-    )
-    recorder = DemoRecorder(Path(args.record), success_only=not args.record_failures) if args.record else None
-    worker_settings = WorkerSettings(
-        resolution,
-        not args.no_render,
-        args.seed,
-        args.settle_steps,
-        args.max_steps,
-        args.replan_steps,
-        render_quality=render_quality,
-    )
-    start = time.perf_counter()
-    counts = {"steps": 0, "successes": 0, "episodes": 0}
-    bar = tqdm(total=len(jobs), desc=f"{args.suite} {args.policy}", unit="ep", dynamic_ncols=True)
-    with open(out / RESULTS_FILE, "a") as results_file:
 
-        def on_result(result: dict[str, Any], trace) -> None:
-            results_file.write(json.dumps(result, sort_keys=True) + "\n")
-            results_file.flush()
-            counts["steps"] += int(result["steps"])
-            counts["successes"] += int(result["success"])
-            counts["episodes"] += 1
-            if trace is not None and recorder is not None and trace.states:
-                recorder.add(result, trace.states, trace.actions, trace.model_xml)
-            if trace is not None and trace.frames:
-                name = f"{result['suite']}_task{result['task_id']}_trial{result['trial']}_{result['condition']}.mp4"
-                write_video(trace.frames, out / "videos" / name.replace("=", "-").replace("+", "_"))
-            elapsed = time.perf_counter() - start
-            bar.set_postfix(
-                success=f"{counts['successes']}/{counts['episodes']}",
-                steps_s=f"{counts['steps'] / max(elapsed, 1e-9):.1f}",
+        done = {episode_key(r) for r in read_results(out / RESULTS_FILE)}
+        all_jobs = [
+            EpisodeJob(args.suite, t, trial, cond)
+            for cond in conditions
+            for t in task_ids
+            for trial in args.trial_ids
+        ]
+        video_keys = {j.key for j in all_jobs[: args.video]} if not args.no_render else set()
+        jobs = [
+            EpisodeJob(
+                j.suite,
+                j.task_id,
+                j.trial,
+                j.condition,
+                keep_frames=j.key in video_keys,
+                record=args.record is not None,
             )
-            bar.update(1)
+            for j in all_jobs
+            if j.key not in done
+        ]
+        print(
+            f"{len(all_jobs)} episodes, {len(all_jobs) - len(jobs)} already in {out / RESULTS_FILE}, {len(jobs)} to run",
+            flush=True,
+        )
+        recorder = DemoRecorder(Path(args.record), success_only=not args.record_failures) if args.record else None
+        worker_settings = WorkerSettings(
+            resolution,
+            not args.no_render,
+            args.seed,
+            args.settle_steps,
+            args.max_steps,
+            args.replan_steps,
+            render_quality=render_quality,
+        )
+        start = time.perf_counter()
+        counts = {"steps": 0, "successes": 0, "episodes": 0}
+        bar = tqdm(total=len(jobs), desc=f"{args.suite} {args.policy}", unit="ep", dynamic_ncols=True)
+        with open(out / RESULTS_FILE, "a") as results_file:
 
-        pool = WorkerPool(args.workers, worker_settings, policy.factory) if jobs else None
-        try:
-            if pool is not None:
-                pool.run(jobs, on_result)
-        finally:
-            if pool is not None:
-                pool.close()
-            bar.close()
-    wall = time.perf_counter() - start
-    run_log = {
-        "workers": args.workers,
-        "episodes": counts["episodes"],
-        "policy_steps": counts["steps"],
-        "wall_seconds": round(wall, 3),
-        "steps_per_second": round(counts["steps"] / wall, 3) if wall else None,
-        "policy_seconds": round(pool.policy_seconds, 3) if pool else 0.0,
-        "worker_restarts": pool.restarts if pool else 0,
-    }
-    with open(out / "run_log.jsonl", "a") as f:
-        f.write(json.dumps(run_log, sort_keys=True) + "\n")
-    summary = write_reports(out, settings)
-    summary["last_run"] = run_log
-    (out / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
-    print(f"done: {summary['successes']}/{summary['episodes']} successes; {run_log}", flush=True)
-    print(f"reports: {out / 'summary.md'}", flush=True)
-    return summary
+            def on_result(result: dict[str, Any], trace) -> None:
+                results_file.write(json.dumps(result, sort_keys=True) + "\n")
+                results_file.flush()
+                counts["steps"] += int(result["steps"])
+                counts["successes"] += int(result["success"])
+                counts["episodes"] += 1
+                if trace is not None and recorder is not None and trace.states:
+                    recorder.add(result, trace.states, trace.actions, trace.model_xml)
+                if trace is not None and trace.frames:
+                    name = f"{result['suite']}_task{result['task_id']}_trial{result['trial']}_{result['condition']}.mp4"
+                    write_video(trace.frames, out / "videos" / name.replace("=", "-").replace("+", "_"))
+                elapsed = time.perf_counter() - start
+                bar.set_postfix(
+                    success=f"{counts['successes']}/{counts['episodes']}",
+                    steps_s=f"{counts['steps'] / max(elapsed, 1e-9):.1f}",
+                )
+                bar.update(1)
+
+            pool = WorkerPool(args.workers, worker_settings, policy.factory) if jobs else None
+            try:
+                if pool is not None:
+                    pool.run(jobs, on_result)
+            finally:
+                if pool is not None:
+                    pool.close()
+                bar.close()
+        wall = time.perf_counter() - start
+        run_log = {
+            "workers": args.workers,
+            "episodes": counts["episodes"],
+            "policy_steps": counts["steps"],
+            "wall_seconds": round(wall, 3),
+            "steps_per_second": round(counts["steps"] / wall, 3) if wall else None,
+            "policy_seconds": round(pool.policy_seconds, 3) if pool else 0.0,
+            "worker_restarts": pool.restarts if pool else 0,
+        }
+        with open(out / "run_log.jsonl", "a") as f:
+            f.write(json.dumps(run_log, sort_keys=True) + "\n")
+        summary = write_reports(out, settings)
+        summary["last_run"] = run_log
+        (out / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True) + "\n")
+        print(f"done: {summary['successes']}/{summary['episodes']} successes; {run_log}", flush=True)
+        print(f"reports: {out / 'summary.md'}", flush=True)
+        return summary
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_entry(main))

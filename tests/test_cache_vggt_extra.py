@@ -207,7 +207,7 @@ def copy_dataset(src: Path, dst: Path) -> Path:
 
 
 def only_cache(ds: Path) -> Path:
-    caches = list((ds / "caches").iterdir())
+    caches = [p for p in (ds / "caches").iterdir() if not p.name.endswith(".lock")]
     assert len(caches) == 1, caches
     return caches[0]
 
@@ -249,8 +249,11 @@ def test_resume_after_sigkill_gives_identical_bytes(sharded, tmp_path):
             assert len(TokenFileReader(str(cdir / n)).footer["episodes"]) == 1
         else:
             assert n.startswith(".") and n.endswith(".tmp"), n  # temporaries only
-    cache_in_process(ds, argv)  # the rerun skips the recorded shards and rebuilds the rest
+    lock = cdir.parent / f".{cdir.name}.lock"
+    assert lock.read_text().startswith(f"pid {proc.pid} on host ")  # the killed writer's, no longer held
+    cache_in_process(ds, argv)  # the rerun takes the lock, skips the recorded shards and rebuilds the rest
     assert cache_files(cdir) == cache_files(reference)
+    assert not lock.exists()  # released: nothing left beside the cache
 
 
 def test_torchrun_two_ranks_partition_shards(sharded, tmp_path):

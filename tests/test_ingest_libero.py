@@ -167,5 +167,5 @@ def test_shard_bound_splits_whole_episodes(libero_dir, tmp_path):
 
 
 def test_decode_image_rejects_corrupt_jpeg():
-    with pytest.raises(ValueError, match="not a decodable JPEG"):
+    with pytest.raises(ValueError, match="corrupt JPEG"):
         decode_image(b"\xff\xd8garbage\xff\xd9", "jpeg", 8, 8)

@@ -78,5 +78,5 @@ def test_pretrain_entry_without_cache_turns_wm_loss_off(ds, tmp_path, capsys):
     recs = [m for m in read_metrics(tmp_path / "cli") if "loss" in m]
     assert [r["step"] for r in recs] == [1, 2] and all("loss_wm" not in r for r in recs)
     assert (tmp_path / "cli" / "checkpoints" / "latest").read_text().strip() == "step_00000002"
-    assert main([*argv[:2], f"--data.roots={tmp_path / 'nope'}", f"--out_dir={tmp_path / 'x'}"], "debug") == 1
+    assert main([*argv[:2], f"--data.roots={tmp_path / 'nope'}", f"--out_dir={tmp_path / 'x'}"], "debug") == 2
     assert f"dataset directory {tmp_path / 'nope'} does not exist" in capsys.readouterr().err

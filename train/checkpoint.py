@@ -11,12 +11,10 @@ interrupted save never becomes `latest`. keep-last-k deletes older complete chec
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import random
 import shutil
-import socket
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +31,8 @@ from torch.distributed.checkpoint.state_dict import (
     set_optimizer_state_dict,
 )
 
+from pipeline.fsutil import LOCK_FILE, OutputLock, OutputLockError
+
 LATEST = "latest"
 META = "meta.json"
 
@@ -41,37 +41,14 @@ class CheckpointError(RuntimeError):
     """A checkpoint is missing, incomplete or from another config."""
 
 
-class RunLockError(RuntimeError):
-    """Another process is writing the same run directory."""
+RunLockError = OutputLockError  # another process is writing the same run directory
 
 
-LOCK_FILE = ".lock"
-
-
-class RunLock:
-    """An exclusive `flock` on <out_dir>/.lock for the life of a run: one writer per run directory. The lock file
-    names the holder (pid, host); the kernel releases the lock when the holder exits, also after kill -9, so a
-    lock file left behind never blocks a rerun."""
+class RunLock(OutputLock):
+    """The training run's exclusive lock on <out_dir>/.lock (the file stays in out_dir)."""
 
     def __init__(self, out_dir: Path) -> None:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        self.path = out_dir / LOCK_FILE
-        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(self._fd, 512, 0).decode(errors="replace").strip() or "an unknown process"
-            os.close(self._fd)
-            raise RunLockError(f"{out_dir} is being written by {holder} (lock {self.path}); wait for that run to "
-                               "finish or stop it, or choose another --out_dir") from None
-        os.ftruncate(self._fd, 0)
-        os.pwrite(self._fd, f"pid {os.getpid()} on host {socket.gethostname()}\n".encode(), 0)
-
-    def release(self) -> None:
-        if self._fd is not None:
-            os.close(self._fd)  # closing the descriptor drops the flock
-            self._fd = None
+        super().__init__(Path(out_dir) / LOCK_FILE, str(out_dir), "choose another --out_dir")
 
 
 def step_name(step: int) -> str:

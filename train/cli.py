@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import sys
 
+from pipeline.exitcodes import BAD_INPUT, BUSY, FAILED, OK
 from train.overrides import ConfigError, apply_overrides, to_dict
 from train.recipes import RECIPES, TrainConfig, get_recipe
 
@@ -69,24 +70,30 @@ def main(argv: list[str] | None, default_recipe: str, require_init: bool = False
     argv = sys.argv[1:] if argv is None else argv
     if "-h" in argv or "--help" in argv:
         print(usage(list(argv), default_recipe))
-        return 0
+        return OK
     try:
         cfg, print_only = parse_config(argv, default_recipe)
         if require_init and cfg.checkpoint.init_from is None and cfg.checkpoint.resume in ("none", "auto"):
             raise ConfigError("fine-tuning needs --checkpoint.init_from=<pretrain checkpoint dir>")
     except (ConfigError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return BAD_INPUT
     if print_only:
         print(json.dumps(to_dict(cfg), indent=1))
-        return 0
+        return OK
     from train.checkpoint import CheckpointError, RunLockError
     from train.data import DataError
     from train.trainer import NonFiniteLossError, run
 
     try:
         result = run(cfg)
-    except (DataError, CheckpointError, NonFiniteLossError, RunLockError) as e:
+    except (DataError, CheckpointError) as e:  # the data or checkpoint given is wrong
         print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
-        return 1
-    return 0 if result["stopped"] in ("done", "max_steps_per_run", "signal", "launcher_gone") else 1
+        return BAD_INPUT
+    except RunLockError as e:  # another run writes this out_dir
+        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
+        return BUSY
+    except NonFiniteLossError as e:  # ran and diverged
+        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
+        return FAILED
+    return OK if result["stopped"] in ("done", "max_steps_per_run", "signal", "launcher_gone") else FAILED

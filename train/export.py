@@ -23,6 +23,7 @@ from safetensors.torch import load_model, save_model
 from torch import nn
 
 from model.configs import GWMVLAConfig
+from pipeline.exitcodes import BAD_INPUT, OK
 from train.checkpoint import Checkpointer, CheckpointError, load_model_weights, read_meta
 from train.overrides import from_dict
 from train.trainer import ModelFactory, gwm_vla_factory
@@ -84,9 +85,9 @@ def main(argv: list[str] | None = None) -> int:
         out = export_policy(args.checkpoint, args.out)
     except (CheckpointError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 1
+        return BAD_INPUT
     print(f"wrote {out}/{WEIGHTS}, {CONFIG}, {STATS}")
-    return 0
+    return OK
 
 
 if __name__ == "__main__":

@@ -88,6 +88,7 @@ class DroidOptions:
     limit_episodes: int = 0  # 0 = all; else only the first N input episodes in task order
     image_size: tuple[int, int] | None = None  # resize frames to (H, W); None keeps the native size
     decode_jpeg: bool = False  # RLDS: decode JPEGs (so the writer re-encodes) instead of passing them through
+    check_jpeg: bool = True  # RLDS passthrough: strict-decode every JPEG once at ingest (corrupt data = bad episode)
     lerobot_convert_dir: str | None = None  # lerobot: where v2.1 roots get their v3.0 copy (droid_lerobot.py)
 
     def __post_init__(self) -> None:
@@ -120,6 +121,9 @@ def add_droid_arguments(parser: argparse.ArgumentParser) -> None:
                    help="HxW or 'native' (default: native for rlds/lerobot, 180x320 for raw, as in the RLDS release)")
     g.add_argument("--decode-jpeg", action="store_true",
                    help="rlds: decode the JPEGs (re-encoded by the writer) instead of passing them through")
+    g.add_argument("--no-check-jpeg", dest="check_jpeg", action="store_false",
+                   help="rlds passthrough: skip the strict decode of every JPEG at ingest (corrupt entropy data "
+                        "then reaches the shards unnoticed until `pipeline verify` or training decodes it)")
     g.add_argument("--raw-group-size", type=positive(int), default=32, help="raw: episode folders per task (max)")
     g.add_argument("--lerobot-state-key", default=None, help="lerobot: column used as the state (override)")
     g.add_argument("--lerobot-action-key", default=None, help="lerobot: column used as the action (override)")
@@ -180,6 +184,7 @@ def options_from_args(args: argparse.Namespace, fmt: str) -> DroidOptions:
         limit_episodes=int(getattr(args, "limit_episodes", 0) or 0),
         image_size=parse_image_size(size_text),
         decode_jpeg=bool(getattr(args, "decode_jpeg", False)),
+        check_jpeg=bool(getattr(args, "check_jpeg", True)),
         lerobot_convert_dir=getattr(args, "lerobot_convert_dir", None),
     )
 

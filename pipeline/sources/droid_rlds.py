@@ -25,6 +25,7 @@ import numpy as np
 from google.protobuf.message import DecodeError
 from tfrecord import example_pb2
 
+from pipeline.shards import decode_jpeg
 from pipeline.sources.base import BadEpisode, Episode
 from pipeline.sources.droid_common import (
     LANGUAGE_KEYS,
@@ -250,7 +251,8 @@ def _steps(file: str, ep: str, feats: dict[str, Any], key: str, T: int, dim: int
 
 
 def _images(file: str, ep: str, feats: dict[str, Any], key: str, T: int,
-            size: tuple[int, int], decode: bool) -> list[bytes] | np.ndarray:
+            size: tuple[int, int], decode: bool, check: bool = True) -> list[bytes] | np.ndarray:
+    """One view's JPEGs: decoded (`decode`), or passed through after a strict decode of each (`check`)."""
     full = f"steps/observation/{key}"
     if full not in feats:
         raise BadEpisode(file, ep, full, "key missing (view absent)")
@@ -266,17 +268,17 @@ def _images(file: str, ep: str, feats: dict[str, Any], key: str, T: int,
             raise BadEpisode(file, ep, full, f"step {t}: unreadable JPEG ({e})")
         if got != size:
             raise BadEpisode(file, ep, full, f"step {t}: image {got[0]}x{got[1]}, expected {size[0]}x{size[1]}")
-    if not decode:
+    if not (decode or check):
         return frames
-    import cv2
-
     decoded = []
-    for t, data in enumerate(frames):
-        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise BadEpisode(file, ep, full, f"step {t}: JPEG does not decode")
-        decoded.append(bgr[:, :, ::-1])  # BGR -> RGB
-    return np.stack(decoded)  # [T, H, W, 3]
+    for t, data in enumerate(frames):  # a full strict decode: libjpeg warnings (corrupt entropy data) are errors
+        try:
+            rgb = decode_jpeg(data)
+        except ValueError as e:
+            raise BadEpisode(file, ep, full, f"step {t}: {e}") from None
+        if decode:
+            decoded.append(rgb)
+    return np.stack(decoded) if decode else frames  # [T, H, W, 3] | the checked JPEG bytes
 
 
 def convert_example(opts: DroidOptions, file: str, index: int, feats: dict[str, Any],
@@ -300,7 +302,7 @@ def convert_example(opts: DroidOptions, file: str, index: int, feats: dict[str, 
     decode = opts.decode_jpeg or opts.image_size is not None
     images: dict[str, Any] = {}
     for name, (_, key, _) in VIEWS.items():
-        frames = _images(file, ep, feats, key, T, sizes[name], decode)
+        frames = _images(file, ep, feats, key, T, sizes[name], decode, opts.check_jpeg)
         images[name] = resize_frames(frames, opts.image_size) if decode else frames
     texts: list[bytes] = []
     for k in LANGUAGE_KEYS:

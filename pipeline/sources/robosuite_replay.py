@@ -27,6 +27,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from pipeline.libero_offline import quiet_robosuite
+
+quiet_robosuite()  # before robosuite loads
+
 import robosuite
 import robosuite.utils.transform_utils as T
 from robosuite.environments.base import REGISTERED_ENVS
