@@ -164,6 +164,7 @@ def process_task(source_name: str, args: argparse.Namespace, task: Task, out: Pa
         )
         writer = None
 
+    items = None
     try:
         try:
             spec = source.spec(task)
@@ -210,6 +211,8 @@ def process_task(source_name: str, args: argparse.Namespace, task: Task, out: Pa
     except BaseException:
         if writer is not None:
             writer.abort()
+        if hasattr(items, "close"):
+            items.close()  # a source generator stopped mid-file closes its input now (an open h5py file)
         remove_task_files(out, task.task_id)
         raise
     side = {

@@ -47,6 +47,7 @@ if __package__ in (None, ""):  # run as a script from anywhere: make the repo ro
 
 from pipeline.exitcodes import BadInput, run_entry
 from pipeline.fsutil import LOCK_FILE, OutputLock
+from pipeline.options import bounded, positive
 from sim_eval.libero_env import RENDER_QUALITIES, SEED, SETTLE_STEPS, SUITES, setup_libero
 
 SETTINGS_FILE = "collect_settings.json"
@@ -69,31 +70,28 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="sim_eval/collect.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--suite", required=True, choices=SUITES)
     p.add_argument("--tasks", default="0", help="comma-separated task ids, or 'all'")
-    p.add_argument("--episodes", type=int, default=20, help="successful episodes to keep per task")
-    p.add_argument("--max-attempts", type=int, default=None, help="attempts per task at most (default 3x)")
+    p.add_argument("--episodes", type=positive(int), default=20, help="successful episodes to keep per task")
+    p.add_argument("--max-attempts", type=positive(int), default=None, help="attempts per task at most (default 3x)")
     p.add_argument("--out", required=True, help="output folder (demo files, attempts.jsonl, report.*)")
-    p.add_argument("--resolution", type=int, default=128, help="camera size (px, square): the training resolution")
+    p.add_argument("--resolution", type=bounded(int, 16, 2048), default=128, help="camera size (px, square): the training resolution")
     p.add_argument("--render-quality", choices=RENDER_QUALITIES, default="fast",
                    help="renderer settings (libero_env.FAST_RENDER); evaluation must use the same")
-    p.add_argument("--workers", type=int, default=1, help="env worker processes")
+    p.add_argument("--workers", type=positive(int), default=1, help="env worker processes")
     p.add_argument("--seed", type=int, default=0, help="collection seed (initial placements: collect_seed())")
-    p.add_argument("--robot-init-noise", type=float, default=0.02,
+    p.add_argument("--robot-init-noise", type=bounded(float, 0.0), default=0.02,
                    help="gaussian noise (rad) on the arm joints of each new initial state; the official init "
                         "states have it (robosuite's default initialization_noise, 0.02)")
-    p.add_argument("--expert-gain", type=float, default=None,
+    p.add_argument("--expert-gain", type=positive(float), default=None,
                    help="the scripted expert's P gain (action = clip(gain * (waypoint - eef))); default "
                         "ScriptedConfig.gain")
-    p.add_argument("--action-noise", type=float, default=0.0,
+    p.add_argument("--action-noise", type=bounded(float, 0.0), default=0.0,
                    help="std of gaussian noise added to the executed xyz action (DART-style: the expert then "
                         "corrects from off-trajectory states); `actions` hold what the env received, "
                         "`expert_actions` the expert's own commands (ingest with --action-key expert_actions)")
-    p.add_argument("--settle-steps", type=int, default=SETTLE_STEPS)
-    p.add_argument("--max-steps", type=int, default=None, help="expert steps per attempt (default: suite protocol)")
+    p.add_argument("--settle-steps", type=bounded(int, 0), default=SETTLE_STEPS)
+    p.add_argument("--max-steps", type=positive(int), default=None, help="expert steps per attempt (default: suite protocol)")
     p.add_argument("--no-progress", dest="progress", action="store_false")
     args = p.parse_args(argv)
-    for name in ("episodes", "workers", "resolution"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     if args.max_attempts is None:
         args.max_attempts = 3 * args.episodes
     if args.max_attempts < args.episodes:

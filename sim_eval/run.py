@@ -24,6 +24,7 @@ if __package__ in (None, ""):  # run as a script from anywhere: make the repo ro
 
 from pipeline.exitcodes import BadInput, run_entry
 from pipeline.fsutil import LOCK_FILE, OutputLock
+from pipeline.options import bounded, positive
 from sim_eval.libero_env import (
     MAX_STEPS,
     RENDER_QUALITIES,
@@ -81,9 +82,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default="50",
         help="trials per task: N (trials 0..N-1), A-B (trials A..B) or a comma list; init state = trial %% 50",
     )
-    p.add_argument("--workers", type=int, default=1, help="env worker processes")
+    p.add_argument("--workers", type=positive(int), default=1, help="env worker processes")
     p.add_argument(
-        "--replan-steps", type=int, default=5, help="actions of each chunk executed before re-querying"
+        "--replan-steps", type=positive(int), default=5, help="actions of each chunk executed before re-querying"
     )
     p.add_argument(
         "--perturb",
@@ -98,12 +99,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--record-failures", action="store_true", help="with --record, keep failed episodes too")
     p.add_argument(
-        "--video", "--videos", dest="video", type=int, default=0, help="MP4s of the first N episodes"
+        "--video", "--videos", dest="video", type=bounded(int, 0), default=0, help="MP4s of the first N episodes"
     )
     p.add_argument("--out", required=True, help="output folder (results.jsonl, summary.*)")
     p.add_argument(
         "--resolution",
-        type=int,
+        type=bounded(int, 16, 2048),
         default=None,
         help=f"render size (px, square); default: the policy's training render if it records one, else "
         f"{RENDER_RESOLUTION} (protocol)",
@@ -122,15 +123,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--no-render", action="store_true", help="no cameras (privileged-state policies only)")
     p.add_argument("--seed", type=int, default=SEED, help="evaluation seed (per-trial reset seeds derive from it)")
-    p.add_argument("--settle-steps", type=int, default=SETTLE_STEPS,
+    p.add_argument("--settle-steps", type=bounded(int, 0), default=SETTLE_STEPS,
                    help="no-op steps after each reset before the policy acts (LIBERO protocol)")
     p.add_argument(
-        "--max-steps", type=int, default=None, help=f"policy steps per episode (default per suite: {MAX_STEPS})"
+        "--max-steps", type=positive(int), default=None, help=f"policy steps per episode (default per suite: {MAX_STEPS})"
     )
     args = p.parse_args(argv)
-    for name in ("workers", "replan_steps"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     try:
         args.trial_ids = parse_trials(args.trials)
     except ValueError as e:

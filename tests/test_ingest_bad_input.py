@@ -1,7 +1,9 @@
 """Bad input: clear errors naming file, demo and key; exit != 0; --skip-bad reports; nothing partial."""
 
 import json
+import os
 import shutil
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -53,6 +55,18 @@ CASES = {
 }
 
 
+def open_files() -> set[str]:
+    """Paths this process holds open (Linux /proc)."""
+    fds = Path("/proc/self/fd")
+    out = set()
+    for fd in fds.iterdir():
+        try:
+            out.add(os.readlink(fd))
+        except OSError:
+            pass
+    return out
+
+
 def no_partial_output(out):
     """Nothing but complete shards (readable) may be left; no dataset files without a finished ingest."""
     assert not (out / "dataset.json").exists()
@@ -73,6 +87,7 @@ def test_bad_episode_fails_then_skips(tmp_path, capsys, how):
     assert rc == 2
     assert str(src / BAD) in err and demo in err and key in err, err
     no_partial_output(out)
+    assert str(src / BAD) not in open_files()  # the failed in-process ingest closed the input it stopped in
     # the failed task left nothing of its own (and a run that completed no task leaves no directory at all)
     assert not (out / "shards").exists() or not [p for p in (out / "shards").iterdir() if "pick_up_the_bowl" in p.name]
 

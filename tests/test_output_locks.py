@@ -143,3 +143,25 @@ def test_a_lock_file_unlinked_by_its_releasing_holder_is_not_trusted(tmp_path, m
         OutputLock(path, "x", "-", remove=True)  # and that file is the one locked
     lock.release()
     assert not path.exists()
+
+
+@pytest.mark.parametrize("command,option,value,words", [
+    ("run", "--workers", "0", ">= 1"), ("run", "--replan-steps", "0", ">= 1"), ("run", "--resolution", "8", "[16, 2048]"),
+    ("run", "--max-steps", "-5", ">= 1"), ("run", "--video", "-1", ">= 0"), ("run", "--settle-steps", "x", "integer"),
+    ("collect", "--episodes", "0", ">= 1"), ("collect", "--action-noise", "-0.1", ">= 0.0"),
+    ("collect", "--expert-gain", "0", "> 0"), ("collect", "--robot-init-noise", "nan", "finite"),
+    ("collect", "--resolution", "4096", "[16, 2048]"),
+])
+def test_sim_eval_options_are_checked_at_parse_time(tmp_path, capsys, command, option, value, words):
+    if command == "run":
+        from sim_eval.run import parse_args
+        argv = ["--policy", "noop", "--suite", "libero_spatial"]
+    else:
+        from sim_eval.collect import parse_args
+        argv = ["--suite", "libero_spatial"]
+    with pytest.raises(SystemExit) as e:
+        parse_args([*argv, "--out", str(tmp_path / "o"), option, value])
+    assert e.value.code == BAD_INPUT
+    err = capsys.readouterr().err
+    assert option in err and words in err
+    assert not (tmp_path / "o").exists()
