@@ -50,7 +50,7 @@ from pipeline.fsutil import (
     member,
 )
 from pipeline.ingest import distributed_rank
-from pipeline.options import bounded, positive
+from pipeline.options import CACHE_DTYPE, CACHE_DTYPES, CACHE_RESOLUTION, bounded, positive
 from pipeline.schema import CACHE_DIR, FormatError, dumps, load_json
 from pipeline.shards import sha256_file
 
@@ -84,10 +84,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="config.json of a reduced model (fixture layout); default: the 1B-512 architecture")
     p.add_argument("--target-view", default="wrist", help="view name, or a role (wrist / third_person)")
     p.add_argument("--layer", type=int, default=None, help="aggregator layer index (default: the last)")
-    p.add_argument("--resolution", type=bounded(int, 16), default=512, help="token budget side: (R/16)^2 patches (default 512)")
+    p.add_argument("--resolution", type=bounded(int, 16), default=CACHE_RESOLUTION,
+                   help=f"token budget side: (R/16)^2 patches (default {CACHE_RESOLUTION})")
     p.add_argument("--frame-stride", type=positive(int), default=1, help="cache every k-th frame (default 1)")
     p.add_argument("--pool", type=positive(int), default=1, help="k x k average pooling of patch tokens (default 1)")
-    p.add_argument("--dtype", choices=["int8", "bf16", "fp16"], default="bf16")
+    p.add_argument("--dtype", choices=CACHE_DTYPES, default=CACHE_DTYPE)
     p.add_argument("--batch-timesteps", type=positive(int), default=16, help="timesteps per encoder batch")
     p.add_argument("--device", default="auto", help="cuda / cpu / auto (default)")
     p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
@@ -109,20 +110,33 @@ def encoder_token_dim(args: argparse.Namespace) -> int:
     return 2 * AggregatorConfig().embed_dim
 
 
-def projected_size(ds: ShardedDataset, args: argparse.Namespace, token_dim: int | None = None) -> dict[str, Any]:
-    """Cache size from the arithmetic of REFERENCE.md §2: frames x (P + 17) x D x bytes (+ int8 scales)."""
+def frame_layout(height: int, width: int, resolution: int, pool: int) -> dict[str, Any]:
+    """What cache_shards stores per frame of an HxW view: the encoder input shape (crop + balanced resize to
+    (R/16)^2 patches), the patch tokens after k x k pooling (grid cropped to multiples of k, as
+    pool_patches does) and the tokens per frame with the 17 camera/register tokens."""
     from model.vggt_omega.preprocess import preprocessed_shape
 
+    h, w = preprocessed_shape(height, width, resolution)
+    patches = (h // 16 // pool) * (w // 16 // pool)
+    return {"input_shape": [h, w], "patch_tokens": patches, "tokens_per_frame": patches + NUM_REGISTER_TOKENS}
+
+
+def bytes_per_frame(tokens: int, token_dim: int, dtype: str) -> int:
+    """Stored value bytes per cached frame: 1 B per value + a float32 scale per token (int8), else 2 B."""
+    if dtype not in CACHE_DTYPES:
+        raise ValueError(f"cache dtype {dtype!r}; expected one of {CACHE_DTYPES}")
+    return tokens * token_dim + tokens * 4 if dtype == "int8" else tokens * token_dim * 2
+
+
+def projected_size(ds: ShardedDataset, args: argparse.Namespace, token_dim: int | None = None) -> dict[str, Any]:
+    """Cache size from the arithmetic of REFERENCE.md §2: frames x (P + 17) x D x bytes (+ int8 scales)."""
     token_dim = encoder_token_dim(args) if token_dim is None else token_dim
     view = ds.spec.view(resolve_view_order(ds, args.target_view)[0])
-    h, w = preprocessed_shape(view.height, view.width, args.resolution)
-    grid_h, grid_w = h // 16 // args.pool, w // 16 // args.pool
-    tokens = grid_h * grid_w + NUM_REGISTER_TOKENS
+    layout = frame_layout(view.height, view.width, args.resolution, args.pool)
     frames = int(sum(-(-int(n) // args.frame_stride) for n in ds.lengths))
-    per_value = 1 if args.dtype == "int8" else 2
-    per_frame = tokens * token_dim * per_value + (tokens * 4 if args.dtype == "int8" else 0)
-    return {"frames": frames, "input_shape": [h, w], "patch_tokens": grid_h * grid_w, "tokens_per_frame": tokens,
-            "token_dim": token_dim, "bytes_per_frame": per_frame, "total_bytes": frames * per_frame}
+    per_frame = bytes_per_frame(layout["tokens_per_frame"], token_dim, args.dtype)
+    return {"frames": frames, **layout, "token_dim": token_dim, "bytes_per_frame": per_frame,
+            "total_bytes": frames * per_frame}
 
 
 def resolve_view_order(ds: ShardedDataset, target: str) -> list[str]:

@@ -8,6 +8,10 @@ import math
 from collections.abc import Callable
 
 JPEG_QUALITY = 95  # ingest's JPEG quality (the CLI default; the DROID dry run projects sizes with the same)
+# cache-vggt's value types and defaults (the DROID dry run projects with the same)
+CACHE_DTYPES = ("int8", "bf16", "fp16")  # int8: per-token float32 scale (pipeline.cache_format)
+CACHE_DTYPE = "bf16"
+CACHE_RESOLUTION = 512  # token budget side; the official checkpoint's training resolution
 
 
 def bounded(kind: type, low: float | None = None, high: float | None = None) -> Callable[[str], float]:

@@ -129,4 +129,26 @@ def test_dry_run_arithmetic(dataset):
     assert p["patch_tokens"] == 256 and p["bytes_per_frame"] == (256 + 17) * 2048 * 2  # ~1 MiB per frame
     args.dtype, args.frame_stride, args.pool = "int8", 3, 2
     p = projected_size(ds, args)
-    assert p["frames"] == 2 + 1 and p["bytes_per_frame"] == (64 + 17) * (2048 + 4)
+    assert p["frames"] == 2 + 1 and p["bytes_per_frame"] == (64 + 17) * (2048 + 4)  # + a float32 scale per token
+
+
+@pytest.mark.parametrize("h,w,resolution,pool", [(180, 320, 512, 1), (180, 320, 512, 2), (128, 128, 64, 1),
+                                                 (180, 320, 96, 3)])
+def test_projection_is_what_the_encoder_and_pooling_produce(h, w, resolution, pool):
+    """frame_layout (used by `cache-vggt --dry-run` and `ingest droid --dry-run`) against the real pipeline:
+    preprocess an HxW frame, run the embedded encoder, pool the patch tokens."""
+    from model.vggt_omega.preprocess import preprocess_views
+    from pipeline.cache import frame_layout, load_encoder
+    from pipeline.cache_format import pool_patches
+
+    enc = load_encoder(argparse.Namespace(encoder="embedded"), torch.device("cpu"), None)
+    img = (np.arange(h * w * 3) % 251).astype(np.uint8).reshape(h, w, 3)
+    x = preprocess_views([img], resolution)[None]  # [1, 1, 3, H', W']
+    patch, reg = enc.encode(x, enc.depth - 1)  # [1, P, D], [1, 17, D]
+    grid_h, grid_w = x.shape[-2] // 16, x.shape[-1] // 16
+    pooled, _, _ = pool_patches(patch, grid_h, grid_w, pool)
+    layout = frame_layout(h, w, resolution, pool)
+    assert layout["input_shape"] == list(x.shape[-2:])
+    assert layout["patch_tokens"] == pooled.shape[1] and layout["tokens_per_frame"] == pooled.shape[1] + reg.shape[1]
+    if (h, w, resolution, pool) == (180, 320, 512, 1):
+        assert (grid_h, grid_w) == (24, 43)  # the balanced resize of a DROID frame at the 1B model's budget

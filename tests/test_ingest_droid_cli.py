@@ -11,12 +11,8 @@ from _droid_fixtures import droid_args, droid_path, psnr, rlds_episode, write_ra
 
 from pipeline.loader import WindowDataset
 from pipeline.sources.droid import DroidSource
-from pipeline.sources.droid_dryrun import (
-    balanced_patches,
-    cache_bytes_per_frame,
-    dry_run_report,
-    tokens_per_frame,
-)
+from pipeline.cache import bytes_per_frame, frame_layout
+from pipeline.sources.droid_dryrun import dry_run_report, model_token_dim
 
 
 def _shards(tmp_path):
@@ -94,29 +90,29 @@ def test_cli_bad_input_exit_code_and_skip_bad(tmp_path, run_cli, capsys):
     assert json.loads((out2 / "dataset.json").read_text())["counts"]["episodes"] == 2
 
 
-def test_cache_arithmetic_matches_reference():
-    assert cache_bytes_per_frame(256, "fp16") == 2**20  # 256 tokens fp16 = 1 MiB per frame
-    assert abs(cache_bytes_per_frame(1369, "fp16") / 2**20 - 5.35) < 0.01  # 1369 tokens = 5.3 MiB
-    assert tokens_per_frame(180, 320, "native", 1) == (220, 237)  # 11 x 20 patches + 17 registers
-    rows, cols = balanced_patches(180, 320, 512)
-    assert rows * cols <= 1024 and rows * cols > 1000 and abs(cols / rows - 320 / 180) < 0.05
-    assert tokens_per_frame(180, 320, "native", 2) == (60, 77)  # ceil(11/2) x ceil(20/2)
-    assert cache_bytes_per_frame(100, "int8") == 100 * 2048 + 200  # + one fp16 scale per token
-    # 27.6 M DROID frames at 256 fp16 tokens: the 29 TB of REFERENCE.md
-    assert abs(27.6e6 * cache_bytes_per_frame(256, "fp16") / 1e12 - 28.9) < 0.1
+def test_dry_run_uses_the_cache_stage_projection(tmp_path):
+    """REFERENCE.md section 2's numbers, through the cache stage's own functions (which the dry run calls)."""
+    assert model_token_dim() == 2048
+    assert bytes_per_frame(256, 2048, "fp16") == 2**20  # 256 tokens fp16 = 1 MiB per frame
+    assert abs(bytes_per_frame(1369, 2048, "fp16") / 2**20 - 5.35) < 0.01  # 1369 tokens = 5.3 MiB
+    assert bytes_per_frame(100, 2048, "int8") == 100 * 2048 + 100 * 4  # + one float32 scale per token
+    assert abs(27.6e6 * bytes_per_frame(256, 2048, "fp16") / 1e12 - 28.9) < 0.1  # the 29 TB of 27.6 M frames
+    assert frame_layout(180, 320, 512, 1)["patch_tokens"] == 24 * 43  # a DROID frame at the 1B budget
 
 
 def test_dry_run_projection(tmp_path, run_cli, capsys):
     src, _ = _shards(tmp_path)
-    args = droid_args(dry_run_sample=2, cache_resolution="native", cache_frame_stride=2, cache_dtype="int8",
+    args = droid_args(dry_run_sample=2, cache_resolution=32, cache_frame_stride=2, cache_dtype="int8",
                       cache_pooling=1)
     report = dry_run_report(DroidSource(args), [str(src)], args)
     # sample = the 2 episodes of shard 0 (5 + 3 frames); 3 input episodes -> 3 * 4 = 12 frames projected
     assert "3 input episodes" in report and "12 frames" in report
-    # 24x32 native -> 1 x 2 patches + 17 = 19 tokens; ceil(5/2) + ceil(3/2) = 5 cached frames per 2 episodes
-    per_frame = cache_bytes_per_frame(19, "int8")
-    assert "2 patch + 17 register tokens" in report
-    assert "x 8 frames" in report  # 3 episodes * mean(3, 2) = 7.5 -> 8 (rounded)
+    # 24x32 at a budget of (32/16)^2 = 4 patches: the encoder's crop + balanced resize gives 32x32 = 2 x 2
+    # patches (test_cache_vggt checks frame_layout against the encoder itself), plus 17 register tokens
+    assert frame_layout(24, 32, 32, 1) == {"input_shape": [32, 32], "patch_tokens": 4, "tokens_per_frame": 21}
+    per_frame = 21 * (2048 + 4)  # int8 values + a float32 scale per token
+    assert "4 patch + 17 register tokens" in report
+    assert "x 8 frames" in report  # ceil(5/2) + ceil(3/2) = 5 cached frames per 2 episodes: 3 * 2.5 = 7.5 -> 8
     assert f"{per_frame * 7.5 / 1024:.1f} KiB" in report
     assert run_cli("ingest", "droid", src, "--out", tmp_path / "o", "--dry-run") == 0
     assert "VGGT cache (wrist_left" in capsys.readouterr().out and not (tmp_path / "o").exists()

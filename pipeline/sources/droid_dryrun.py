@@ -4,12 +4,9 @@ Counts come from the inputs (TFRecord record counts by seeking over the framing,
 LeRobot meta/info.json); frames per episode, the kept fraction (success filter, idle ranges) and bytes
 per output frame come from converting a small sample of the first episodes with the chosen options.
 
-Cache arithmetic (REFERENCE.md section 2; the cache stores the target view only, default wrist):
-  bytes per cached frame = tokens x 2048 x bytes/value (+ one fp16 scale per token for int8),
-  tokens = patch tokens / pooling^2 + 17 camera/register tokens,
-  patch tokens of the balanced resize to a budget of (R/16)^2 patches (sides multiples of 16, aspect
-  clamped to [0.5, 2]), or floor(H/16) x floor(W/16) at the native resolution,
-  cached frames = sum over episodes of ceil(T / frame stride).
+The cache projection is the cache stage's own (pipeline.cache.frame_layout / bytes_per_frame: the
+encoder's crop + balanced resize, pool_patches' grid, the token file's value and scale sizes) at the 1B
+model's token width; cached frames = sum over episodes of ceil(T / frame stride).
 """
 
 from __future__ import annotations
@@ -19,13 +16,9 @@ import math
 
 import numpy as np
 
-from pipeline.options import JPEG_QUALITY, positive
+from pipeline.options import CACHE_DTYPE, CACHE_DTYPES, CACHE_RESOLUTION, JPEG_QUALITY, bounded, positive
 from pipeline.sources.base import BadEpisode, Episode, Source, Task
 
-PATCH = 16
-REGISTER_TOKENS = 17
-TOKEN_DIM = 2048
-DTYPE_BYTES = {"fp32": 4, "fp16": 2, "bf16": 2, "int8": 1}
 # Options that only shape the projection (not the written bytes): exclude them from content fingerprints.
 DRY_RUN_ARGS = (
     "cache_resolution", "cache_frame_stride", "cache_pooling", "cache_dtype", "cache_view", "dry_run_sample",
@@ -33,39 +26,21 @@ DRY_RUN_ARGS = (
 
 
 def add_dry_run_arguments(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group("dry run projection")
-    g.add_argument("--cache-resolution", default="512", help="VGGT input: token-budget side (e.g. 512) or 'native'")
+    g = parser.add_argument_group("dry run projection (the options of `pipeline cache-vggt`)")
+    g.add_argument("--cache-resolution", type=bounded(int, 16), default=CACHE_RESOLUTION,
+                   help="VGGT token budget side: (R/16)^2 patches")
     g.add_argument("--cache-frame-stride", type=positive(int), default=1, help="cache every k-th frame")
     g.add_argument("--cache-pooling", type=positive(int), default=1, help="k x k average pooling of patch tokens")
-    g.add_argument("--cache-dtype", choices=sorted(DTYPE_BYTES), default="fp16", help="cached value type")
+    g.add_argument("--cache-dtype", choices=CACHE_DTYPES, default=CACHE_DTYPE, help="cached value type")
     g.add_argument("--cache-view", default="wrist_left", help="target view of the cache")
     g.add_argument("--dry-run-sample", type=positive(int), default=8, help="episodes converted to measure frame sizes")
 
 
-def balanced_patches(height: int, width: int, budget_side: int) -> tuple[int, int]:
-    """(rows, cols) of 16-px patches of the balanced resize of an HxW image to (budget_side/16)^2 patches."""
-    budget = (budget_side // PATCH) ** 2
-    aspect = min(max(width / height, 0.5), 2.0)
-    rows = max(1, round(math.sqrt(budget / aspect)))
-    cols = max(1, round(rows * aspect))
-    while rows * cols > budget:
-        cols -= 1
-    return rows, cols
+def model_token_dim() -> int:
+    """Token width of the official 1B VGGT-Omega (what `cache-vggt --checkpoint` would store)."""
+    from model.vggt_omega.config import AggregatorConfig
 
-
-def tokens_per_frame(height: int, width: int, resolution: str, pooling: int) -> tuple[int, int]:
-    """(patch tokens after pooling, total tokens incl. the 17 camera/register tokens)."""
-    if resolution == "native":
-        rows, cols = height // PATCH, width // PATCH
-    else:
-        rows, cols = balanced_patches(height, width, int(resolution))
-    patches = math.ceil(rows / pooling) * math.ceil(cols / pooling)
-    return patches, patches + REGISTER_TOKENS
-
-
-def cache_bytes_per_frame(tokens: int, dtype: str) -> int:
-    scale = 2 * tokens if dtype == "int8" else 0  # one fp16 scale per token
-    return tokens * TOKEN_DIM * DTYPE_BYTES[dtype] + scale
+    return 2 * AggregatorConfig().embed_dim
 
 
 def human(n: float) -> str:
@@ -124,8 +99,8 @@ def dry_run_report(source: Source, srcs: list[str], args: argparse.Namespace) ->
     quality = int(getattr(args, "jpeg_quality", JPEG_QUALITY))
     stride = max(1, int(getattr(args, "cache_frame_stride", 1)))
     pooling = max(1, int(getattr(args, "cache_pooling", 1)))
-    resolution = str(getattr(args, "cache_resolution", "512"))
-    dtype = str(getattr(args, "cache_dtype", "fp16"))
+    resolution = int(getattr(args, "cache_resolution", CACHE_RESOLUTION))
+    dtype = str(getattr(args, "cache_dtype", CACHE_DTYPE))
     target = str(getattr(args, "cache_view", None) or "wrist_left")
     lengths, per_frame, cached, inputs_seen, bad = [], [], [], 0, 0
     spec = None
@@ -148,17 +123,21 @@ def dry_run_report(source: Source, srcs: list[str], args: argparse.Namespace) ->
     out_episodes = n_in * kept_ratio
     out_frames = out_episodes * float(np.mean(lengths))
     out_bytes = out_frames * float(np.mean(per_frame))
+    from pipeline.cache import NUM_REGISTER_TOKENS, bytes_per_frame, frame_layout
+
     view = spec.view(target)
-    patches, tokens = tokens_per_frame(view.height, view.width, resolution, pooling)
+    layout = frame_layout(view.height, view.width, resolution, pooling)
+    patches = layout["patch_tokens"]
+    per_cached = bytes_per_frame(layout["tokens_per_frame"], model_token_dim(), dtype)
     cached_frames = out_episodes * float(np.mean(cached))
-    cache_bytes = cached_frames * cache_bytes_per_frame(tokens, dtype)
+    cache_bytes = cached_frames * per_cached
     lines = [
         f"droid dry run: format {source.fmt}, {len(tasks)} tasks, {n_in} input episodes",
         (f"  sample: {inputs_seen} input episodes -> {len(lengths)} output episodes ({bad} bad), "
          f"mean {np.mean(lengths):.1f} frames, {human(float(np.mean(per_frame)))}/frame ({encoding})"),
         f"  projected dataset: {out_episodes:.0f} episodes, {out_frames:.0f} frames, {human(out_bytes)}",
         (f"  VGGT cache ({target}, {view.height}x{view.width} -> resolution {resolution}, pooling {pooling}, "
-         f"stride {stride}, {dtype}): {patches} patch + {REGISTER_TOKENS} register tokens = "
-         f"{human(cache_bytes_per_frame(tokens, dtype))}/frame x {cached_frames:.0f} frames = {human(cache_bytes)}"),
+         f"stride {stride}, {dtype}): {patches} patch + {NUM_REGISTER_TOKENS} register tokens = "
+         f"{human(per_cached)}/frame x {cached_frames:.0f} frames = {human(cache_bytes)}"),
     ]
     return "\n".join(lines)
