@@ -16,8 +16,7 @@ Deployment (`predict_action_chunk`): VLM + action head only; no world model, no 
 
 from __future__ import annotations
 
-import json
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -28,12 +27,12 @@ from torch import nn
 
 from model.action_head import FlowMatchingActionHead
 from model.configs import GWMVLAConfig, config_from_dict
+from model.policy_dir import WEIGHTS, read_policy_dir
 from model.processor import IMAGE_PREFIX, GWMProcessor, Normalizer
 from model.vlm import LatentActionVLM, VLMInputBuilder, load_processing, token_ids
 from model.world_model import LatentWorldModel, valid_steps, world_model_loss
 
 WM_KEYS = ("patch_tokens", "register_tokens", "is_pad")
-POLICY_FILES = ("model.safetensors", "config.json", "stats.json")  # the exported policy dir (train.export)
 MIXED_ROLES = ("wrist", "third_person")
 
 
@@ -194,19 +193,13 @@ class GWMVLA(nn.Module):
             self._generator = torch.Generator(device=self.device).manual_seed(seed)
 
 
-def load_policy(policy_dir: str | Path, device: str | torch.device = "cpu") -> GWMVLA:
-    """An exported policy dir (model.safetensors, config.json {"model": ...}, stats.json) in eval mode.
-
-    The weights load strictly: every key and shape must match the config.
-    """
-    policy_dir = Path(policy_dir)
-    for name in POLICY_FILES:
-        if not (policy_dir / name).is_file():
-            raise FileNotFoundError(f"{policy_dir}: no {name} (not an exported policy dir)")
-    config = json.loads((policy_dir / "config.json").read_text())
-    if "model" not in config:
-        raise KeyError(f"{policy_dir / 'config.json'}: no 'model' entry (keys: {sorted(config)})")
-    cfg = config_from_dict(GWMVLAConfig, config["model"])
-    model = GWMVLA(cfg, json.loads((policy_dir / "stats.json").read_text()))
-    load_model(model, str(policy_dir / "model.safetensors"), strict=True)
+def load_policy(policy_dir: str | Path, device: str | torch.device = "cpu",
+                model_factory: Callable[[GWMVLAConfig, dict], nn.Module] | None = None) -> GWMVLA:
+    """An exported policy dir (model.policy_dir: model.safetensors, config.json {"model": ...}, stats.json) in
+    eval mode. The weights load strictly: every key and shape must match the config. `model_factory`
+    (config, stats) -> module builds another module class from the same folder (tests' stand-ins)."""
+    _, model_fields, stats = read_policy_dir(policy_dir)
+    cfg = config_from_dict(GWMVLAConfig, model_fields)
+    model = (model_factory or GWMVLA)(cfg, stats)
+    load_model(model, str(Path(policy_dir) / WEIGHTS), strict=True)
     return model.to(device).eval()

@@ -23,6 +23,7 @@ from pipeline.libero_offline import (  # noqa: F401  (re-exported: sim_eval's pu
     choose_gl_backend,
     setup_libero,
 )
+from pipeline.orientation import orient
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 MAX_STEPS = {
@@ -203,7 +204,7 @@ def quat2axisangle(quat: np.ndarray) -> np.ndarray:
 
 def policy_image(raw: np.ndarray) -> np.ndarray:
     """Protocol rotation: robosuite renders OpenGL-style (upside down); rotate 180° -> [H, W, 3] uint8."""
-    return np.ascontiguousarray(raw[::-1, ::-1])
+    return np.ascontiguousarray(orient(raw, "rotate180"))
 
 
 def to_policy_obs(raw_obs: dict[str, np.ndarray], instruction: str, goal: list[list[str]]) -> dict[str, Any]:

@@ -39,14 +39,10 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.orientation import DEFAULT_ORIENTATION, ORIENTATIONS, orient
 from sim_eval.libero_env import AGENTVIEW, IMAGE_KEYS, STATE_KEY, WRIST, quat2axisangle
 
 ROLE_CAMERA = {"third_person": AGENTVIEW, "wrist": WRIST}
-ORIENTATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
-    "upright": lambda raw: raw[::-1],  # [H, W, 3] rows flipped: OpenGL bottom-up -> top-down
-    "rotate180": lambda raw: raw[::-1, ::-1],  # [H, W, 3] rows and columns flipped (the eval protocol's)
-}
-DEFAULT_ORIENTATION = "upright"  # docs/format.md: images are stored upright unless notes.orientation says
 IMAGE_PREFIX = "observation.images."
 
 # quantity -> (raw observation key suffix, how to compute it from the raw observation of a robot prefix)
@@ -160,7 +156,7 @@ class ObsAdapter:
 
     def image(self, raw_image: np.ndarray, view: ViewPlan) -> np.ndarray:
         """A raw render [H, W, 3] (rows bottom-up) -> the training view's uint8 [height, width, 3]."""
-        oriented = ORIENTATIONS[self.orientation](np.asarray(raw_image))  # [H, W, 3]
+        oriented = orient(np.asarray(raw_image), self.orientation)  # [H, W, 3]
         return np.ascontiguousarray(resize(np.ascontiguousarray(oriented), view.height, view.width))
 
     def state_vector(self, raw: Mapping[str, Any]) -> np.ndarray:
@@ -208,8 +204,8 @@ class ObsAdapter:
         for view in self.views:
             key = IMAGE_KEYS[view.camera]
             if key in observation:
-                rotated = np.asarray(observation[key])  # [H, W, 3] = rendered[::-1, ::-1]
-                raw[f"{view.camera}_image"] = rotated[::-1, ::-1]  # [H, W, 3] as rendered
+                rotated = np.asarray(observation[key])  # [H, W, 3] = orient(rendered, "rotate180")
+                raw[f"{view.camera}_image"] = orient(rotated, "rotate180")  # [H, W, 3] as rendered (self-inverse)
         return self.from_raw(raw, observation["task"])
 
     def describe(self) -> dict[str, Any]:

@@ -31,6 +31,7 @@ from torch.distributed.checkpoint.state_dict import (
     set_optimizer_state_dict,
 )
 
+from model.policy_dir import WEIGHTS, is_policy_dir
 from pipeline.fsutil import LOCK_FILE, OutputLock, OutputLockError
 
 LATEST = "latest"
@@ -187,13 +188,13 @@ def load_training_state(path: Path, model, optimizer) -> dict[str, Any]:
 def load_model_weights(path: Path, model) -> None:
     """Model weights only (fine-tuning start) from a training checkpoint dir or an exported policy dir."""
     path = Path(path)
-    if (path / "model.safetensors").is_file():
+    if is_policy_dir(path):
         from safetensors.torch import load_model
 
-        load_model(model, str(path / "model.safetensors"), strict=True)
+        load_model(model, str(path / WEIGHTS), strict=True)
         return
     if not (path / ".metadata").is_file():
-        raise CheckpointError(f"{path}: neither a DCP checkpoint (.metadata) nor an export (model.safetensors)")
+        raise CheckpointError(f"{path}: neither a DCP checkpoint (.metadata) nor an export ({WEIGHTS})")
     state = {"model": get_model_state_dict(model)}
     dcp.load(state, checkpoint_id=str(path))
     set_model_state_dict(model, state["model"], options=StateDictOptions(strict=True))
@@ -216,10 +217,10 @@ def read_model_tensors(path: Path) -> dict[str, torch.Tensor]:
     """The model tensors of an exported policy dir (safetensors) or a DCP training checkpoint, at the shapes
     they were saved with (no model needed)."""
     path = Path(path)
-    if (path / "model.safetensors").is_file():
-        return load_file(str(path / "model.safetensors"))
+    if is_policy_dir(path):
+        return load_file(str(path / WEIGHTS))
     if not (path / ".metadata").is_file():
-        raise CheckpointError(f"{path}: neither a DCP checkpoint (.metadata) nor an export (model.safetensors)")
+        raise CheckpointError(f"{path}: neither a DCP checkpoint (.metadata) nor an export ({WEIGHTS})")
     from torch.distributed.checkpoint.metadata import TensorStorageMetadata
 
     metadata = dcp.FileSystemReader(str(path)).read_metadata()

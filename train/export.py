@@ -19,16 +19,15 @@ import json
 import sys
 from pathlib import Path
 
-from safetensors.torch import load_model, save_model
+from safetensors.torch import save_model
 from torch import nn
 
 from model.configs import GWMVLAConfig
+from model.policy_dir import CONFIG, STATS, WEIGHTS
 from pipeline.exitcodes import BAD_INPUT, OK
 from train.checkpoint import Checkpointer, CheckpointError, load_model_weights, read_meta
 from train.overrides import from_dict
 from train.trainer import ModelFactory, gwm_vla_factory
-
-WEIGHTS, CONFIG, STATS = "model.safetensors", "config.json", "stats.json"
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
@@ -65,15 +64,10 @@ def export_policy(checkpoint: str | Path, out_dir: str | Path, model_factory: Mo
 
 
 def load_policy(policy_dir: str | Path, model_factory: ModelFactory | None = None) -> nn.Module:
-    """The exported policy in eval mode (strict load: every key and shape must match the config)."""
-    policy_dir = Path(policy_dir)
-    for name in (WEIGHTS, CONFIG, STATS):
-        if not (policy_dir / name).is_file():
-            raise FileNotFoundError(f"{policy_dir}: no {name} (not an exported policy dir)")
-    cfg = from_dict(GWMVLAConfig, json.loads((policy_dir / CONFIG).read_text())["model"])
-    model = (model_factory or gwm_vla_factory)(cfg, json.loads((policy_dir / STATS).read_text()))
-    load_model(model, str(policy_dir / WEIGHTS), strict=True)
-    return model.eval()
+    """The exported policy in eval mode: model.gwm_vla.load_policy (one reader), here with a model factory."""
+    from model.gwm_vla import load_policy as read
+
+    return read(policy_dir, model_factory=model_factory or gwm_vla_factory)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.orientation import DEFAULT_ORIENTATION, ORIENTATIONS, orient
 from pipeline.schema import DatasetSpec, ViewSpec
 from pipeline.sources.base import BadEpisode, Episode, Source, Task
 from pipeline.sources.hdf5_util import demo_names, expand_inputs, json_attr, open_hdf5, read_array, task_ids
@@ -75,7 +76,7 @@ class LiberoSource(Source):
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--state-keys", default="ee_pos,ee_ori,gripper_states,joint_states",
                             help="comma-separated obs/ keys concatenated into observation.state")
-        parser.add_argument("--orientation", choices=["upright", "rotate180"], default="upright",
+        parser.add_argument("--orientation", choices=ORIENTATIONS, default=DEFAULT_ORIENTATION,
                             help="how to undo LIBERO's upside-down images")
         parser.add_argument("--pairing", choices=["recorded", "next"], default="recorded",
                             help="recorded: obs[k] with actions[k]; next: obs[k] with actions[k+1]")
@@ -178,7 +179,7 @@ class LiberoSource(Source):
                 raise BadEpisode(path, demo, f"obs/{key}", f"{img.shape[0]} frames but {n} actions")
             if img.dtype != np.uint8 or img.ndim != 4 or img.shape[-1] != 3:
                 raise BadEpisode(path, demo, f"obs/{key}", f"expected uint8 [T, H, W, 3], got {img.dtype} {list(img.shape)}")
-            img = img[:, ::-1] if self.args.orientation == "upright" else img[:, ::-1, ::-1]
+            img = orient(img, self.args.orientation)
             images[name] = np.ascontiguousarray(img)
         parts = []
         for key in self._state_keys():

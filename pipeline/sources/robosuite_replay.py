@@ -37,6 +37,7 @@ import robosuite.utils.transform_utils as T
 from robosuite.environments.base import REGISTERED_ENVS
 from robosuite.robots.single_arm import SingleArm
 
+from pipeline.orientation import orient
 from pipeline.schema import VIEW_ROLES
 
 DEFAULT_CONTROL_FREQ = 20.0  # robosuite's default control rate (Hz) when env_info does not say
@@ -205,7 +206,7 @@ def state_vector(env) -> np.ndarray:
 def render_upright(env, camera: str, height: int, width: int) -> np.ndarray:
     """uint8 [H, W, 3] upright RGB of `camera` at the current sim state."""
     raw = env.sim.render(camera_name=camera, height=height, width=width, depth=False)  # (H, W, 3) bottom-up
-    return np.ascontiguousarray(raw[::-1])  # (H, W, 3) rows top-to-bottom
+    return np.ascontiguousarray(orient(raw, "upright"))  # (H, W, 3) rows top-to-bottom
 
 
 def action_names(env_info: dict[str, Any], action_dim: int, num_robots: int) -> tuple[str, ...]:
