@@ -25,8 +25,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
-from benchmarks.common import REPO, machine_lines, md_table, write_section  # noqa: E402
 import main_job  # noqa: E402  (scripts/main_job.py)
+
+from benchmarks.common import REPO, machine_lines, md_table, write_section  # noqa: E402
 
 RESULTS_DIR = REPO / "docs" / "bench_learning"
 
@@ -64,7 +65,7 @@ def run_one(args, job, data_dir: Path, name: str, stages, eval_at: list[int]) ->
     out = Path(args.out)
     dataset, cache = main_job.prepare_data(job, data_dir, stages)
     train_dir = out / name
-    interval = eval_at[0] if len(eval_at) == 1 else min(b - a for a, b in zip([0, *eval_at], eval_at))
+    interval = eval_at[0] if len(eval_at) == 1 else min(b - a for a, b in zip([0, *eval_at[:-1]], eval_at, strict=True))
     main_job.train_policy(job, dataset, cache, train_dir, stages, name=f"train {name}",
                           extra=[f"--checkpoint.interval={interval}", "--checkpoint.keep_last=0"])
     points = []

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from pipeline.exitcodes import BAD_INPUT, BUSY, FAILED, OK
+from pipeline.exitcodes import BAD_INPUT, BUSY, FAILED, OK, BadInput
 from pipeline.fsutil import OutputLockError
 from pipeline.ingest import IngestError
 from pipeline.options import JPEG_QUALITY, bounded, positive
@@ -68,7 +68,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     if args.dry_run:
         source = get_source_class(args.source)(args)
         if not hasattr(source, "dry_run_report"):
-            raise SystemExit(f"error: --dry-run is not supported for {args.source}")
+            raise BadInput(f"--dry-run is not supported for {args.source}")
         print(source.dry_run_report(args.srcs))
         return OK
     res = run_ingest(args.source, args.srcs, args)
@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser(chosen).parse_args(argv)
     try:
         return COMMANDS[args.command](args)
-    except (BadEpisode, FormatError, IngestError, FileNotFoundError, ValueError) as e:
+    except (BadEpisode, BadInput, FormatError, IngestError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return BAD_INPUT
     except OutputLockError as e:

@@ -51,7 +51,7 @@ class ShardedDataset:
             with opener(path, "rb") as f:
                 lines = f.read().decode().splitlines()
         except FileNotFoundError:
-            raise FormatError(f"{path}: missing")
+            raise FormatError(f"{path}: missing") from None
         episodes = []
         for i, line in enumerate(lines):
             try:

@@ -56,8 +56,7 @@ def _rlds_with_corrupt_frame(tmp_path, view: str = "wrist_image_left", step: int
     frames = list(frames)
     frames[step] = corrupt_entropy(frames[step])
     eps[0]["feats"][f"steps/observation/{view}"] = (frames, kind)
-    path = write_rlds(tmp_path / "droid" / "1.0.1" / "droid-train.tfrecord-00000-of-00001", eps)  # CRCs valid
-    return path
+    return write_rlds(tmp_path / "droid" / "1.0.1" / "droid-train.tfrecord-00000-of-00001", eps)  # CRCs valid
 
 
 @pytest.mark.parametrize("mode", [[], ["--decode-jpeg"]])

@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 from _droid_fixtures import droid_args, droid_path, psnr, rlds_episode, write_raw_episode, write_rlds
 
+from pipeline.cache import bytes_per_frame, frame_layout
 from pipeline.loader import WindowDataset
 from pipeline.sources.droid import DroidSource
-from pipeline.cache import bytes_per_frame, frame_layout
 from pipeline.sources.droid_dryrun import dry_run_report, model_token_dim
 
 

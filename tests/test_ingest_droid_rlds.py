@@ -128,7 +128,7 @@ def test_features_json_gives_view_sizes(shard):
     path, _ = shard
     image = {"pythonClassName": "tensorflow_datasets.core.features.image_feature.Image",
              "image": {"shape": {"dimensions": ["24", "32", "3"]}, "dtype": "uint8", "encodingFormat": "jpeg"}}
-    obs = {v: image for v in RLDS_VIEWS}
+    obs = dict.fromkeys(RLDS_VIEWS, image)
     doc = {"featuresDict": {"features": {"steps": {"sequence": {"feature": {"featuresDict": {"features": {
         "observation": {"featuresDict": {"features": obs}}}}}}}}}}
     (path.parent / "features.json").write_text(json.dumps(doc))

@@ -293,7 +293,7 @@ def test_bad_demos_are_yielded_in_order(replay, tmp_path, lift):
         ("demo_10", "actions", "dataset missing"),
     ]
     assert len(items) == len(expected)
-    for item, (demo, key, text) in zip(items, expected):
+    for item, (demo, key, text) in zip(items, expected, strict=True):
         if key is None:
             assert isinstance(item, Episode) and item.key == f"bad/demos.hdf5:{demo}" and item.length == STEPS
             continue

@@ -8,11 +8,11 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from test_model_gwm_vla import STATS, make_batch
 
 from model.action_head import interpolate, velocity_target
 from model.configs import ActionHeadConfig, tiny_config
 from model.gwm_vla import GWMVLA
-from test_model_gwm_vla import STATS, make_batch
 
 
 def model_with(seed: int = 0, head: dict | None = None, **overrides) -> GWMVLA:

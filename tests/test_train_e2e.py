@@ -35,8 +35,9 @@ def test_debug_recipe_resumes_exactly_and_exports_the_same_policy(ds, tmp_path):
     run(cfg, caches=cache)
     run(config(ds, tmp_path / "part", "--max_steps_per_run=2"), caches=cache)
     part = run(config(ds, tmp_path / "part"), caches=cache)
-    seq = lambda out: [(m["step"], m["loss"], m["loss_action"], m["loss_wm"])
-                       for m in read_metrics(out) if "loss" in m]
+    def seq(out):
+        return [(m["step"], m["loss"], m["loss_action"], m["loss_wm"]) for m in read_metrics(out) if "loss" in m]
+
     assert len(seq(tmp_path / "full")) == 4 and seq(tmp_path / "part") == seq(tmp_path / "full")
     rec = next(m for m in read_metrics(tmp_path / "full") if "loss" in m)
     assert rec["loss"] == pytest.approx(rec["loss_action"] + cfg.model.wm_loss_weight * rec["loss_wm"], rel=1e-5)

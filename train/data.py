@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch.utils.data import ConcatDataset, DataLoader
 
-from pipeline.loader import collate_windows, WindowCache, WindowDataset, WindowSampler
+from pipeline.loader import WindowCache, WindowDataset, WindowSampler, collate_windows
 from pipeline.schema import FormatError
 from train.recipes import DataConfig
 

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import importlib
 
+from pipeline.exitcodes import BadInput
+
 SOURCES: dict[str, str] = {
     "libero": "pipeline.sources.libero:LiberoSource",
     "robosuite": "pipeline.sources.robosuite:RobosuiteSource",
@@ -19,6 +21,6 @@ def get_source_class(name: str):
     try:
         target = SOURCES[name]
     except KeyError:
-        raise SystemExit(f"unknown source {name!r}; choose one of {sorted(SOURCES)}")
+        raise BadInput(f"unknown source {name!r}; choose one of {sorted(SOURCES)}") from None
     module, cls = target.split(":")
     return getattr(importlib.import_module(module), cls)

@@ -76,7 +76,8 @@ class Source(ABC):
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        """Add format-specific options to `pipeline ingest <name>`."""
+        """Add format-specific options to `pipeline ingest <name>` (default: none)."""
+        return
 
     def __init__(self, args: argparse.Namespace):
         self.args = args
@@ -119,9 +120,9 @@ def check_episode(ep: Episode, spec: DatasetSpec) -> None:
         n = len(frames)
         if n != T:
             raise BadEpisode(f, e, f"images.{view.name}", f"{n} frames != action length {T}")
-        if isinstance(frames, np.ndarray):
-            if frames.dtype != np.uint8 or frames.shape[1:] != (view.height, view.width, 3):
-                raise BadEpisode(
-                    f, e, f"images.{view.name}",
-                    f"expected uint8 [T, {view.height}, {view.width}, 3], got {frames.dtype} {list(frames.shape)}",
-                )
+        if isinstance(frames, np.ndarray) and (frames.dtype != np.uint8
+                                               or frames.shape[1:] != (view.height, view.width, 3)):
+            raise BadEpisode(
+                f, e, f"images.{view.name}",
+                f"expected uint8 [T, {view.height}, {view.width}, 3], got {frames.dtype} {list(frames.shape)}",
+            )

@@ -156,7 +156,7 @@ class DroidSource(Source):
 
     def _sizes(self, task: Task) -> dict[str, tuple[int, int]]:
         if self.opts.image_size is not None and self.fmt != "rlds":
-            return {name: self.opts.image_size for name in VIEWS}
+            return dict.fromkeys(VIEWS, self.opts.image_size)
         if self.fmt == "lerobot":
             return droid_lerobot.view_sizes(Path(task.paths[0]), self.opts)
         if self.fmt == "raw":
@@ -172,7 +172,7 @@ class DroidSource(Source):
 
     def _output_sizes(self, task: Task) -> dict[str, tuple[int, int]]:
         if self.opts.image_size is not None:
-            return {name: self.opts.image_size for name in VIEWS}
+            return dict.fromkeys(VIEWS, self.opts.image_size)
         return self._sizes(task)
 
     def episodes(self, task: Task) -> Iterator[Episode | BadEpisode]:

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.exitcodes import BadInput
 from pipeline.options import bounded, positive
 from pipeline.schema import DatasetSpec, ViewSpec
 from pipeline.sources.base import BadEpisode, Episode
@@ -71,7 +72,7 @@ def parse_image_size(text: str) -> tuple[int, int] | None:
         return None
     m = _SIZE.match(text)
     if not m or int(m.group(1)) <= 0 or int(m.group(2)) <= 0:
-        raise SystemExit(f"--image-size: expected HxW (e.g. 180x320) or 'native', got {text!r}")
+        raise BadInput(f"--image-size: expected HxW (e.g. 180x320) or 'native', got {text!r}")
     return int(m.group(1)), int(m.group(2))
 
 
@@ -137,9 +138,9 @@ def load_annotations(path: str) -> dict[str, list[str]]:
     try:
         raw = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as e:
-        raise SystemExit(f"--annotations {path}: cannot read JSON ({e})")
+        raise BadInput(f"--annotations {path}: cannot read JSON ({e})") from None
     if not isinstance(raw, dict):
-        raise SystemExit(f"--annotations {path}: expected an object keyed by episode id, got {type(raw).__name__}")
+        raise BadInput(f"--annotations {path}: expected an object keyed by episode id, got {type(raw).__name__}")
     out: dict[str, list[str]] = {}
     for ep_id, entry in raw.items():
         if isinstance(entry, str):
@@ -147,7 +148,7 @@ def load_annotations(path: str) -> dict[str, list[str]]:
         elif isinstance(entry, dict):
             texts = [entry[k] for k in sorted(entry) if k.startswith("language_instruction")]
         else:
-            raise SystemExit(f"--annotations {path}: episode {ep_id!r}: expected an object, got {entry!r}")
+            raise BadInput(f"--annotations {path}: episode {ep_id!r}: expected an object, got {entry!r}")
         out[str(ep_id)] = unique_texts(texts)
     return out
 
@@ -158,13 +159,13 @@ def load_idle_ranges(path: str) -> dict[str, list[tuple[int, int]]]:
     try:
         raw = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as e:
-        raise SystemExit(f"--idle-ranges {path}: cannot read JSON ({e})")
+        raise BadInput(f"--idle-ranges {path}: cannot read JSON ({e})") from None
     out: dict[str, list[tuple[int, int]]] = {}
     for key, ranges in raw.items():
         parsed = []
         for r in ranges:
             if not (isinstance(r, list | tuple) and len(r) == 2 and 0 <= int(r[0]) < int(r[1])):
-                raise SystemExit(f"--idle-ranges {path}: episode {key!r}: bad range {r!r} (need [start, end))")
+                raise BadInput(f"--idle-ranges {path}: episode {key!r}: bad range {r!r} (need [start, end))")
             parsed.append((int(r[0]), int(r[1])))
         file_path = key.split("--")[-1]
         out[episode_path_key(file_path) or key] = sorted(parsed)

@@ -71,7 +71,7 @@ def read_info(root: Path) -> dict[str, Any]:
     try:
         info = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
-        raise BadEpisode(str(path), "-", "meta/info.json", f"cannot read ({e})")
+        raise BadEpisode(str(path), "-", "meta/info.json", f"cannot read ({e})") from None
     version = str(info.get("codebase_version", ""))
     if not (version.startswith("v3") or version == V21):
         raise BadEpisode(str(path), "-", "codebase_version",
@@ -113,7 +113,7 @@ def convert_v21(root: Path, convert_dir: Path) -> Path:
         except (OSError, json.JSONDecodeError):
             raise BadEpisode(str(target), "-", "--lerobot-convert-dir",
                              f"exists but has no readable {CONVERTED_MARKER} (not written by this converter); "
-                             "remove it or choose another --lerobot-convert-dir")
+                             "remove it or choose another --lerobot-convert-dir") from None
         if have == want:
             return target
         shutil.rmtree(target)  # ours, but of another source state or lerobot version
@@ -159,7 +159,7 @@ def view_sizes(root: Path, opts: DroidOptions) -> dict[str, tuple[int, int]]:
     features = read_info(root)["features"]
     cols = view_columns(root, features)
     if opts.image_size is not None:
-        return {name: opts.image_size for name in cols}
+        return dict.fromkeys(cols, opts.image_size)
     return {name: (int(features[c]["shape"][0]), int(features[c]["shape"][1])) for name, c in cols.items()}
 
 

@@ -59,7 +59,7 @@ def read_metadata(folder: Path) -> tuple[str, dict[str, Any]]:
     try:
         meta = json.loads(files[0].read_text())
     except json.JSONDecodeError as e:
-        raise BadEpisode(str(files[0]), folder.name, files[0].name, f"not valid JSON ({e})")
+        raise BadEpisode(str(files[0]), folder.name, files[0].name, f"not valid JSON ({e})") from None
     uuid = files[0].name[len("metadata_"):-len(".json")]
     return str(meta.get("uuid", uuid)), meta
 
@@ -157,7 +157,7 @@ def folder_episodes(opts: DroidOptions, folder: Path) -> Iterator[Episode | BadE
     try:
         h5 = h5py.File(traj, "r")
     except OSError as e:
-        raise BadEpisode(file, ep, "-", f"not a readable HDF5 file ({e})")
+        raise BadEpisode(file, ep, "-", f"not a readable HDF5 file ({e})") from None
     with h5:
         obs = "observation/robot_state/"
         first_key, first_dim = ("joint_position", 7) if opts.state_space == "joint" else ("cartesian_position", 6)
@@ -185,7 +185,7 @@ def folder_episodes(opts: DroidOptions, folder: Path) -> Iterator[Episode | BadE
             try:
                 frames, times = decode_video(mp4)
             except av.FFmpegError as e:  # not a decodable video
-                raise BadEpisode(file, ep, mp4_key, f"cannot decode ({e})")
+                raise BadEpisode(file, ep, mp4_key, f"cannot decode ({e})") from None
             idx = align_frames(file, ep, mp4_key, times, step_ms)
             images[name] = resize_frames(np.ascontiguousarray(frames[idx]), opts.image_size)  # [T, H, W, 3]
             ext_key = f"observation/camera_extrinsics/{serial}_left"

@@ -152,7 +152,7 @@ def read_features_json(shard: Path) -> dict[str, dict[str, Any]]:
     try:
         root = json.loads(path.read_text())
     except json.JSONDecodeError as e:
-        raise BadEpisode(str(path), "-", "features.json", f"not valid JSON ({e})")
+        raise BadEpisode(str(path), "-", "features.json", f"not valid JSON ({e})") from None
     out: dict[str, dict[str, Any]] = {}
 
     def walk(node: dict[str, Any], prefix: str) -> None:
@@ -180,7 +180,7 @@ def read_dataset_info(shard: Path) -> dict[str, Any]:
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as e:
-        raise BadEpisode(str(path), "-", "dataset_info.json", f"not valid JSON ({e})")
+        raise BadEpisode(str(path), "-", "dataset_info.json", f"not valid JSON ({e})") from None
 
 
 def jpeg_size(data: bytes) -> tuple[int, int]:
@@ -265,7 +265,7 @@ def _images(file: str, ep: str, feats: dict[str, Any], key: str, T: int,
         try:
             got = jpeg_size(data)
         except OSError as e:
-            raise BadEpisode(file, ep, full, f"step {t}: unreadable JPEG ({e})")
+            raise BadEpisode(file, ep, full, f"step {t}: unreadable JPEG ({e})") from None
         if got != size:
             raise BadEpisode(file, ep, full, f"step {t}: image {got[0]}x{got[1]}, expected {size[0]}x{size[1]}")
     if not (decode or check):

@@ -47,7 +47,7 @@ def open_hdf5(path: str) -> h5py.File:
 def demo_names(f: h5py.File, path: str) -> list[str]:
     if "data" not in f:
         raise BadEpisode(path, "-", "data", "group missing")
-    names = [k for k in f["data"].keys() if k.startswith("demo_")]
+    names = [k for k in f["data"] if k.startswith("demo_")]
 
     def order(name: str):
         tail = name[len("demo_"):]

@@ -126,7 +126,7 @@ class LiberoSource(Source):
 
     def _declared(self, f, path: str) -> dict:
         """What a collected file declares about itself (obs alignment, render), checked against --pairing."""
-        data = f["data"] if "data" in f else None
+        data = f.get("data")
         if data is None:
             return {}
         out = {}

@@ -298,7 +298,7 @@ class RobosuiteSource(Source):
         # One task per demo: replay is render-bound, so demos of one file run in parallel workers. A file
         # whose header cannot be read stays one task, so that its error surfaces (or is skipped) there.
         tasks = []
-        for p, label in zip(files, unique_labels(resolved)):
+        for p, label in zip(files, unique_labels(resolved), strict=True):
             safe = re.sub(r"[^A-Za-z0-9_.-]", "_", label)
             digest = hashlib.sha1(label.encode()).hexdigest()[:8]
             base = {**options, "label": label}
