@@ -108,15 +108,20 @@ def episode_features(rng: np.random.Generator, steps: int, file_path: str, quali
     first, last = np.zeros(steps, np.int64), np.zeros(steps, np.int64)
     first[0], last[-1] = 1, 1
     text = b"put the marker in the bowl"
-    feats.update({
-        "steps/is_first": (first, "int"), "steps/is_last": (last, "int"), "steps/is_terminal": (last, "int"),
-        "steps/discount": (np.ones(steps), "float"), "steps/reward": (last.astype(float), "float"),
-        "steps/language_instruction": ([text] * steps, "byte"),
-        "steps/language_instruction_2": ([b""] * steps, "byte"),
-        "steps/language_instruction_3": ([b""] * steps, "byte"),
-        "episode_metadata/file_path": ([file_path.encode()], "byte"),
-        "episode_metadata/recording_folderpath": ([file_path.rsplit("/", 1)[0].encode()], "byte"),
-    })
+    feats.update(
+        {
+            "steps/is_first": (first, "int"),
+            "steps/is_last": (last, "int"),
+            "steps/is_terminal": (last, "int"),
+            "steps/discount": (np.ones(steps), "float"),
+            "steps/reward": (last.astype(float), "float"),
+            "steps/language_instruction": ([text] * steps, "byte"),
+            "steps/language_instruction_2": ([b""] * steps, "byte"),
+            "steps/language_instruction_3": ([b""] * steps, "byte"),
+            "episode_metadata/file_path": ([file_path.encode()], "byte"),
+            "episode_metadata/recording_folderpath": ([file_path.rsplit("/", 1)[0].encode()], "byte"),
+        }
+    )
     return feats, nbytes
 
 
@@ -134,13 +139,26 @@ def write_shards(args: argparse.Namespace, src: Path) -> dict[str, float]:
             episodes.append({"feats": feats})
         write_rlds(src / f"droid-train.tfrecord-{i:05d}-of-{args.shards:05d}", episodes)
     images = args.shards * args.episodes * args.steps * len(VIEW_KEYS)
-    return {"mean_jpeg_kib": jpeg_bytes / images / 1024,
-            "src_mib": sum(f.stat().st_size for f in src.iterdir()) / 2**20}
+    return {
+        "mean_jpeg_kib": jpeg_bytes / images / 1024,
+        "src_mib": sum(f.stat().st_size for f in src.iterdir()) / 2**20,
+    }
 
 
 def cli_args(src: Path, out: Path, mode: str, workers: int) -> list[str]:
-    return ["ingest", "droid", str(src), "--out", str(out), "--format", "rlds", "--workers", str(workers),
-            "--no-progress", *MODES[mode]]
+    return [
+        "ingest",
+        "droid",
+        str(src),
+        "--out",
+        str(out),
+        "--format",
+        "rlds",
+        "--workers",
+        str(workers),
+        "--no-progress",
+        *MODES[mode],
+    ]
 
 
 def end_to_end(src: Path, out: Path, mode: str, workers: int, frames: int) -> float:
@@ -168,8 +186,9 @@ def steady(pool: ProcessPoolExecutor, src: Path, out: Path, mode: str, workers: 
     args = build_parser("droid").parse_args(cli_args(src, out, mode, workers))
     tasks = DroidSource(args).tasks([str(src)])
     start = time.perf_counter()
-    results = list(pool.map(process_task, ["droid"] * len(tasks), [args] * len(tasks), tasks,
-                            [out] * len(tasks)))
+    results = list(
+        pool.map(process_task, ["droid"] * len(tasks), [args] * len(tasks), tasks, [out] * len(tasks))
+    )
     elapsed = time.perf_counter() - start
     done = sum(r["frames"] for r in results)
     if done != frames:
@@ -186,8 +205,10 @@ def main() -> None:
         src = work / "src"
         shutil.rmtree(src, ignore_errors=True)
         src.mkdir(parents=True)
-        print(f"writing {args.shards} RLDS shards x {args.episodes} episodes x {args.steps} steps, "
-              f"3 views {HEIGHT}x{WIDTH}")
+        print(
+            f"writing {args.shards} RLDS shards x {args.episodes} episodes x {args.steps} steps, "
+            f"3 views {HEIGHT}x{WIDTH}"
+        )
         data = write_shards(args, src)
         for n in (1, 2):
             pools[n] = ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn"))
@@ -196,9 +217,10 @@ def main() -> None:
         cases = {}
         for mode in MODES:
             for n in (1, 2):
-                cases[f"e2e-{mode}-w{n}"] = (lambda m=mode, n=n: end_to_end(src, work / "out", m, n, frames))
-                cases[f"steady-{mode}-w{n}"] = (lambda m=mode, n=n: steady(pools[n], src, work / "out", m, n,
-                                                                           frames))
+                cases[f"e2e-{mode}-w{n}"] = lambda m=mode, n=n: end_to_end(src, work / "out", m, n, frames)
+                cases[f"steady-{mode}-w{n}"] = lambda m=mode, n=n: steady(
+                    pools[n], src, work / "out", m, n, frames
+                )
         print(f"timing frames/s ({args.trials} trials, {frames} frames of 3 views per trial):")
         trials = interleaved_trials(cases, args.trials)
         out_mib = {}
@@ -220,19 +242,42 @@ def hours(frames_per_s: float) -> str:
     return f"{h:,.1f} h" if h < 48 else f"{h / 24:,.1f} d"
 
 
-def report(args, trials: dict[str, list[float]], out_mib: dict[str, float], data: dict[str, float],
-           frames: int) -> None:
+def report(
+    args, trials: dict[str, list[float]], out_mib: dict[str, float], data: dict[str, float], frames: int
+) -> None:
     rates = {k: median(v) for k, v in trials.items()}
-    labels = {"passthrough": "JPEG passthrough (default)", "decode": "decode + re-encode (`--decode-jpeg`, q95)"}
+    labels = {
+        "passthrough": "JPEG passthrough (default)",
+        "decode": "decode + re-encode (`--decode-jpeg`, q95)",
+    }
     rows = []
     for mode in MODES:
         for n in (1, 2):
             s, e = rates[f"steady-{mode}-w{n}"], rates[f"e2e-{mode}-w{n}"]
             spread = trials[f"steady-{mode}-w{n}"]
-            rows.append([labels[mode], str(n), fmt(s, 0), fmt(s / n, 0), f"{min(spread):,.0f}-{max(spread):,.0f}",
-                         fmt(e, 0), f"{out_mib[mode]:.1f}"])
-    table = md_table(["mode", "workers", "steady frames/s", "per worker", "steady min-max", "end-to-end frames/s",
-                      "shards MiB"], rows)
+            rows.append(
+                [
+                    labels[mode],
+                    str(n),
+                    fmt(s, 0),
+                    fmt(s / n, 0),
+                    f"{min(spread):,.0f}-{max(spread):,.0f}",
+                    fmt(e, 0),
+                    f"{out_mib[mode]:.1f}",
+                ]
+            )
+    table = md_table(
+        [
+            "mode",
+            "workers",
+            "steady frames/s",
+            "per worker",
+            "steady min-max",
+            "end-to-end frames/s",
+            "shards MiB",
+        ],
+        rows,
+    )
     cores = [int(c) for c in args.cores.split(",")]
     proj_rows = []
     for mode in MODES:
@@ -241,35 +286,54 @@ def report(args, trials: dict[str, list[float]], out_mib: dict[str, float], data
     proj = md_table(["mode", "frames/s per worker (2 workers)"] + [f"{n} cores" for n in cores], proj_rows)
     scale = {m: rates[f"steady-{m}-w2"] / rates[f"steady-{m}-w1"] for m in MODES}
     speed = {n: rates[f"steady-passthrough-w{n}"] / rates[f"steady-decode-w{n}"] for n in (1, 2)}
-    body = "\n".join([
-        (f"Script: `uv run python benchmarks/bench_droid_ingest.py --shards {args.shards} --episodes "
-        f"{args.episodes} --steps {args.steps} --trials {args.trials}`"), "",
-        *machine_lines({"tfrecord": version("tfrecord"), "protobuf": version("protobuf")}),
-        (f"- data: {args.shards} synthetic DROID-layout RLDS shards x {args.episodes} episodes x {args.steps} "
-        f"steps = {frames} frames, 3 views {HEIGHT}x{WIDTH} JPEG (q{args.source_quality}, mean "
-        f"{data['mean_jpeg_kib']:.1f} KiB per image; {data['src_mib']:.1f} MiB of TFRecords); smooth moving "
-        "content (textured table under a drifting camera, sliding objects, gripper bar)"),
-        ("- steady: `pipeline.ingest.process_task` (the driver's per-task function, one task per shard) in N "
-        "already-started spawn workers; end-to-end: `pipeline ingest droid SRC --format rlds --workers N` "
-        "in-process through `pipeline.cli.main` (planning, worker start-up, merge included)"),
-        f"- {args.trials} interleaved trials, medians; a frame = one timestep (3 images + state + action)", "",
-        table, "",
-        (f"Passthrough / decode + re-encode (steady): {speed[1]:.1f}x at 1 worker, {speed[2]:.1f}x at 2 workers. "
-        f"Scaling 1 -> 2 workers (steady): passthrough {scale['passthrough']:.2f}x, decode + re-encode "
-        f"{scale['decode']:.2f}x, on 2 logical cores shared with other jobs (when the load average is above 2, "
-        "the second worker competes for a busy core, so this understates what free cores give and the "
-        "per-worker rate at 2 workers used below is a pessimistic CPU share). The end-to-end column is far "
-        "lower at 2 workers because each spawned worker imports torch (`from tfrecord import example_pb2` "
-        "runs `tfrecord/__init__`, which imports `tfrecord.torch`), seconds per worker on this loaded machine; "
-        "over DROID's 2048 shards that start-up is amortised."), "",
-        (f"Projected wall time for all of DROID ({DROID_FRAMES / 1e6:.1f} M frames, 3 views), **assuming linear "
-        "scaling**: N cores deliver N x the steady per-worker rate measured with 2 workers here (one worker per "
-        "core, input reads not the limit; reading TFRecords from network storage can be):"), "",
-        proj,
-    ])
+    body = "\n".join(
+        [
+            (
+                f"Script: `uv run python benchmarks/bench_droid_ingest.py --shards {args.shards} --episodes "
+                f"{args.episodes} --steps {args.steps} --trials {args.trials}`"
+            ),
+            "",
+            *machine_lines({"tfrecord": version("tfrecord"), "protobuf": version("protobuf")}),
+            (
+                f"- data: {args.shards} synthetic DROID-layout RLDS shards x {args.episodes} episodes x {args.steps} "
+                f"steps = {frames} frames, 3 views {HEIGHT}x{WIDTH} JPEG (q{args.source_quality}, mean "
+                f"{data['mean_jpeg_kib']:.1f} KiB per image; {data['src_mib']:.1f} MiB of TFRecords); smooth moving "
+                "content (textured table under a drifting camera, sliding objects, gripper bar)"
+            ),
+            (
+                "- steady: `pipeline.ingest.process_task` (the driver's per-task function, one task per shard) in N "
+                "already-started spawn workers; end-to-end: `pipeline ingest droid SRC --format rlds --workers N` "
+                "in-process through `pipeline.cli.main` (planning, worker start-up, merge included)"
+            ),
+            f"- {args.trials} interleaved trials, medians; a frame = one timestep (3 images + state + action)",
+            "",
+            table,
+            "",
+            (
+                f"Passthrough / decode + re-encode (steady): {speed[1]:.1f}x at 1 worker, {speed[2]:.1f}x at 2 workers. "
+                f"Scaling 1 -> 2 workers (steady): passthrough {scale['passthrough']:.2f}x, decode + re-encode "
+                f"{scale['decode']:.2f}x, on 2 logical cores shared with other jobs (when the load average is above 2, "
+                "the second worker competes for a busy core, so this understates what free cores give and the "
+                "per-worker rate at 2 workers used below is a pessimistic CPU share). The end-to-end column is far "
+                "lower at 2 workers because each spawned worker imports torch (`from tfrecord import example_pb2` "
+                "runs `tfrecord/__init__`, which imports `tfrecord.torch`), seconds per worker on this loaded machine; "
+                "over DROID's 2048 shards that start-up is amortised."
+            ),
+            "",
+            (
+                f"Projected wall time for all of DROID ({DROID_FRAMES / 1e6:.1f} M frames, 3 views), **assuming linear "
+                "scaling**: N cores deliver N x the steady per-worker rate measured with 2 workers here (one worker per "
+                "core, input reads not the limit; reading TFRecords from network storage can be):"
+            ),
+            "",
+            proj,
+        ]
+    )
     print("\n" + body)
     if not args.no_doc:
-        write_section("droid_ingest", "DROID RLDS ingest: frames/s per worker, passthrough vs re-encode", body)
+        write_section(
+            "droid_ingest", "DROID RLDS ingest: frames/s per worker, passthrough vs re-encode", body
+        )
         print("\nwrote docs/benchmarks.md (section droid_ingest)")
 
 

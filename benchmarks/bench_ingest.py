@@ -50,14 +50,26 @@ def main() -> None:
     try:
         print(f"generating {args.episodes} episodes x {args.frames} frames, {args.size} px, 2 views")
         shutil.rmtree(work / "src", ignore_errors=True)
-        files = write_libero_files(make_episodes(args.episodes, args.frames, args.size), work / "src", args.files)
+        files = write_libero_files(
+            make_episodes(args.episodes, args.frames, args.size), work / "src", args.files
+        )
 
         def ours(workers: int) -> float:
             out = work / f"ours{workers}"
             shutil.rmtree(out, ignore_errors=True)
             start = time.perf_counter()
-            rc = pipeline_main(["ingest", "libero", str(work / "src"), "--out", str(out), "--workers",
-                                str(workers), "--no-progress"])
+            rc = pipeline_main(
+                [
+                    "ingest",
+                    "libero",
+                    str(work / "src"),
+                    "--out",
+                    str(out),
+                    "--workers",
+                    str(workers),
+                    "--no-progress",
+                ]
+            )
             elapsed = time.perf_counter() - start
             if rc != 0:
                 raise SystemExit(f"pipeline ingest failed with exit code {rc}")
@@ -73,8 +85,12 @@ def main() -> None:
             sizes["lerobot-streaming" if streaming else "lerobot-default"] = dir_mib(out)
             return frames / elapsed
 
-        cases = {"ours-w1": lambda: ours(1), "ours-w2": lambda: ours(2),
-                 "lerobot-default": lambda: lerobot(False), "lerobot-streaming": lambda: lerobot(True)}
+        cases = {
+            "ours-w1": lambda: ours(1),
+            "ours-w2": lambda: ours(2),
+            "lerobot-default": lambda: lerobot(False),
+            "lerobot-streaming": lambda: lerobot(True),
+        }
         print(f"timing frames/s ({args.trials} trials, {frames} frames of 2 views each per trial):")
         rates = {k: median(v) for k, v in interleaved_trials(cases, args.trials).items()}
         report(args, rates, sizes, frames)
@@ -86,31 +102,49 @@ def main() -> None:
 def report(args, rates: dict[str, float], sizes: dict[str, float], frames: int) -> None:
     best = max(("lerobot-default", "lerobot-streaming"), key=rates.get)
     ref = rates[best]
-    labels = {"ours-w1": "ours: `pipeline ingest libero --workers 1` (JPEG q95)",
-              "ours-w2": "ours: `pipeline ingest libero --workers 2` (JPEG q95)",
-              "lerobot-default": "LeRobot writer, default (PNG frames, then libsvtav1, cameras in parallel)",
-              "lerobot-streaming": "LeRobot writer, `streaming_encoding=True` (libsvtav1)"}
+    labels = {
+        "ours-w1": "ours: `pipeline ingest libero --workers 1` (JPEG q95)",
+        "ours-w2": "ours: `pipeline ingest libero --workers 2` (JPEG q95)",
+        "lerobot-default": "LeRobot writer, default (PNG frames, then libsvtav1, cameras in parallel)",
+        "lerobot-streaming": "LeRobot writer, `streaming_encoding=True` (libsvtav1)",
+    }
     rows = [[labels[k], fmt(rates[k], 1), f"{rates[k] / ref:.2f}x", f"{sizes[k]:.1f}"] for k in labels]
     table = md_table(["writer", "frames/s (median)", f"vs {best}", "output MiB"], rows)
-    body = "\n".join([
-        (f"Script: `uv run python benchmarks/bench_ingest.py --episodes {args.episodes} --frames {args.frames} "
-        f"--trials {args.trials}`"), "",
-        *machine_lines({"av": version("av"), "h5py": version("h5py")}),
-        (f"- data: {args.episodes} synthetic episodes x {args.frames} frames, 2 views {args.size} px, in "
-        f"{args.files} LIBERO-layout HDF5 files; a frame = one timestep (both views + state + action)"),
-        ("- both sides read the same HDF5 files and finish with a complete dataset (stats and metadata); ours "
-        "in-process through `pipeline.cli.main`, interpreter and imports already loaded on both sides"),
-        f"- {args.trials} interleaved trials; medians", "",
-        table, "",
-        (f"**Result: ours (--workers 1) / LeRobot ({best}) = {rates['ours-w1'] / ref:.1f}x; "
-        f"ours (--workers 2) / LeRobot = {rates['ours-w2'] / ref:.1f}x** (goal >= 3x). LeRobot's writer "
-        "already uses several processes/threads (one encoder per camera, SVT-AV1 threads). "
-        + ("Here --workers 2 is slower than --workers 1: each spawned worker pays a fresh interpreter and "
-           "imports (no bytecode cache when PYTHONDONTWRITEBYTECODE is set; shared, loaded cores), a fixed "
-           "cost of seconds that this small run does not amortise; it pays off on real suites. "
-           if rates["ours-w2"] < rates["ours-w1"] else "")
-        + "LeRobot's files are smaller (AV1 at crf 30 vs JPEG q95; PSNR of each in the loader section)."),
-    ])
+    body = "\n".join(
+        [
+            (
+                f"Script: `uv run python benchmarks/bench_ingest.py --episodes {args.episodes} --frames {args.frames} "
+                f"--trials {args.trials}`"
+            ),
+            "",
+            *machine_lines({"av": version("av"), "h5py": version("h5py")}),
+            (
+                f"- data: {args.episodes} synthetic episodes x {args.frames} frames, 2 views {args.size} px, in "
+                f"{args.files} LIBERO-layout HDF5 files; a frame = one timestep (both views + state + action)"
+            ),
+            (
+                "- both sides read the same HDF5 files and finish with a complete dataset (stats and metadata); ours "
+                "in-process through `pipeline.cli.main`, interpreter and imports already loaded on both sides"
+            ),
+            f"- {args.trials} interleaved trials; medians",
+            "",
+            table,
+            "",
+            (
+                f"**Result: ours (--workers 1) / LeRobot ({best}) = {rates['ours-w1'] / ref:.1f}x; "
+                f"ours (--workers 2) / LeRobot = {rates['ours-w2'] / ref:.1f}x** (goal >= 3x). LeRobot's writer "
+                "already uses several processes/threads (one encoder per camera, SVT-AV1 threads). "
+                + (
+                    "Here --workers 2 is slower than --workers 1: each spawned worker pays a fresh interpreter and "
+                    "imports (no bytecode cache when PYTHONDONTWRITEBYTECODE is set; shared, loaded cores), a fixed "
+                    "cost of seconds that this small run does not amortise; it pays off on real suites. "
+                    if rates["ours-w2"] < rates["ours-w1"]
+                    else ""
+                )
+                + "LeRobot's files are smaller (AV1 at crf 30 vs JPEG q95; PSNR of each in the loader section)."
+            ),
+        ]
+    )
     print("\n" + body)
     if not args.no_doc:
         write_section("ingest", "Ingest: frames/s vs LeRobot's dataset writer", body)

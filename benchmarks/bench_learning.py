@@ -40,7 +40,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--eval-at", default="1000,2000,3000", help="checkpoint steps evaluated (the curve)")
     p.add_argument("--seeds", default="0,1")
     p.add_argument("--lambdas", default="0.1,0")
-    p.add_argument("--multitask", default="0,1,2", help="tasks trained together ('' = skip the multi-task run)")
+    p.add_argument(
+        "--multitask", default="0,1,2", help="tasks trained together ('' = skip the multi-task run)"
+    )
     p.add_argument("--multitask-steps", type=int, default=None, help="default: --steps")
     p.add_argument("--episodes", type=int, default=40, help="demos per task")
     p.add_argument("--trials", default="50", help="official init states per task and checkpoint")
@@ -54,10 +56,29 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def job_args(args: argparse.Namespace, tasks: str, steps: int, lam: float = 0.1, seed: int = 0) -> argparse.Namespace:
-    return main_job.parse_args(["--tasks", tasks, "--episodes", str(args.episodes), "--steps", str(steps),
-                                "--trials", args.trials, "--workers", str(args.workers), "--nproc", str(args.nproc),
-                                "--wm-loss-weight", str(lam), "--seed", str(seed)])
+def job_args(
+    args: argparse.Namespace, tasks: str, steps: int, lam: float = 0.1, seed: int = 0
+) -> argparse.Namespace:
+    return main_job.parse_args(
+        [
+            "--tasks",
+            tasks,
+            "--episodes",
+            str(args.episodes),
+            "--steps",
+            str(steps),
+            "--trials",
+            args.trials,
+            "--workers",
+            str(args.workers),
+            "--nproc",
+            str(args.nproc),
+            "--wm-loss-weight",
+            str(lam),
+            "--seed",
+            str(seed),
+        ]
+    )
 
 
 def run_one(args, job, data_dir: Path, name: str, stages, eval_at: list[int]) -> dict:
@@ -65,24 +86,56 @@ def run_one(args, job, data_dir: Path, name: str, stages, eval_at: list[int]) ->
     out = Path(args.out)
     dataset, cache = main_job.prepare_data(job, data_dir, stages)
     train_dir = out / name
-    interval = eval_at[0] if len(eval_at) == 1 else min(b - a for a, b in zip([0, *eval_at[:-1]], eval_at, strict=True))
-    main_job.train_policy(job, dataset, cache, train_dir, stages, name=f"train {name}",
-                          extra=[f"--checkpoint.interval={interval}", "--checkpoint.keep_last=0"])
+    interval = (
+        eval_at[0]
+        if len(eval_at) == 1
+        else min(b - a for a, b in zip([0, *eval_at[:-1]], eval_at, strict=True))
+    )
+    main_job.train_policy(
+        job,
+        dataset,
+        cache,
+        train_dir,
+        stages,
+        name=f"train {name}",
+        extra=[f"--checkpoint.interval={interval}", "--checkpoint.keep_last=0"],
+    )
     points = []
     for step in eval_at:
         ckpt = train_dir / "checkpoints" / f"step_{step:08d}"
         policy = train_dir / f"policy_{step:08d}"
-        stages.run(f"export {name}@{step}", main_job.py("-m", "train.export", str(ckpt), "--out", str(policy)))
-        summary = main_job.evaluate(job, f"checkpoint:{policy}", job.trials, train_dir / f"eval_{step:08d}", stages,
-                                    f"eval {name}@{step}")
+        stages.run(
+            f"export {name}@{step}", main_job.py("-m", "train.export", str(ckpt), "--out", str(policy))
+        )
+        summary = main_job.evaluate(
+            job,
+            f"checkpoint:{policy}",
+            job.trials,
+            train_dir / f"eval_{step:08d}",
+            stages,
+            f"eval {name}@{step}",
+        )
         tasks = summary["conditions"]["none"]["suites"][job.suite]["tasks"]
-        points.append({"step": step, "successes": summary["successes"], "episodes": summary["episodes"],
-                       "per_task": {t: [v["successes"], v["episodes"]] for t, v in tasks.items()}})
+        points.append(
+            {
+                "step": step,
+                "successes": summary["successes"],
+                "episodes": summary["episodes"],
+                "per_task": {t: [v["successes"], v["episodes"]] for t, v in tasks.items()},
+            }
+        )
     metrics = [json.loads(x) for x in (train_dir / "metrics.jsonl").read_text().splitlines() if x.strip()]
     last = [m for m in metrics if "loss_action" in m][-1]
-    return {"name": name, "tasks": job.tasks, "lambda": job.wm_loss_weight, "seed": job.seed, "points": points,
-            "final_loss_action": last["loss_action"], "final_loss_wm": last.get("loss_wm"),
-            "train_seconds": stages.times.get(f"train {name}")}
+    return {
+        "name": name,
+        "tasks": job.tasks,
+        "lambda": job.wm_loss_weight,
+        "seed": job.seed,
+        "points": points,
+        "final_loss_action": last["loss_action"],
+        "final_loss_wm": last.get("loss_wm"),
+        "train_seconds": stages.times.get(f"train {name}"),
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -95,26 +148,59 @@ def main(argv: list[str] | None = None) -> dict:
     for lam in [float(x) for x in args.lambdas.split(",")]:
         for seed in [int(x) for x in args.seeds.split(",")]:
             job = job_args(args, str(args.task), args.steps, lam, seed)
-            runs.append(run_one(args, job, out / f"data_task{args.task}", f"task{args.task}_lambda{lam:g}_seed{seed}",
-                                stages, args.eval_at))
+            runs.append(
+                run_one(
+                    args,
+                    job,
+                    out / f"data_task{args.task}",
+                    f"task{args.task}_lambda{lam:g}_seed{seed}",
+                    stages,
+                    args.eval_at,
+                )
+            )
     if args.multitask:
         steps = args.multitask_steps or args.steps
         job = job_args(args, args.multitask, steps)
-        runs.append(run_one(args, job, out / f"data_tasks{args.multitask.replace(',', '-')}",
-                            f"tasks{args.multitask.replace(',', '-')}_lambda0.1_seed0", stages, [steps]))
-    noop = main_job.evaluate(job_args(args, ",".join(sorted({str(args.task), *args.multitask.split(",")} - {""})),
-                                      args.steps), "noop", args.trials, out / "eval_noop", stages, "eval noop",
-                             no_render=True)
-    result = {"date": datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"),
-              "machine": machine_lines(), "settings": {k: v for k, v in vars(args).items() if k != "no_doc"},
-              "runs": runs, "noop": {"successes": noop["successes"], "episodes": noop["episodes"]},
-              "stage_seconds": stages.times, "wall_seconds": round(time.perf_counter() - started, 1)}
-    print(json.dumps({r["name"]: [(p["step"], p["successes"], p["episodes"]) for p in r["points"]] for r in runs},
-                     indent=1))
+        runs.append(
+            run_one(
+                args,
+                job,
+                out / f"data_tasks{args.multitask.replace(',', '-')}",
+                f"tasks{args.multitask.replace(',', '-')}_lambda0.1_seed0",
+                stages,
+                [steps],
+            )
+        )
+    noop = main_job.evaluate(
+        job_args(args, ",".join(sorted({str(args.task), *args.multitask.split(",")} - {""})), args.steps),
+        "noop",
+        args.trials,
+        out / "eval_noop",
+        stages,
+        "eval noop",
+        no_render=True,
+    )
+    result = {
+        "date": datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"),
+        "machine": machine_lines(),
+        "settings": {k: v for k, v in vars(args).items() if k != "no_doc"},
+        "runs": runs,
+        "noop": {"successes": noop["successes"], "episodes": noop["episodes"]},
+        "stage_seconds": stages.times,
+        "wall_seconds": round(time.perf_counter() - started, 1),
+    }
+    print(
+        json.dumps(
+            {r["name"]: [(p["step"], p["successes"], p["episodes"]) for p in r["points"]] for r in runs},
+            indent=1,
+        )
+    )
     if not args.no_doc:
         RESULTS_DIR.mkdir(parents=True, exist_ok=True)
         stamp = datetime.datetime.now().strftime("%Y-%m-%dT%H%M")
-        (RESULTS_DIR / f"{stamp}-learning.json").write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
+        (RESULTS_DIR / f"{stamp}-learning.json").write_text(
+            json.dumps(result, indent=1, sort_keys=True) + "\n"
+        )
         render_docs()
     return result
 
@@ -128,23 +214,45 @@ def render_docs() -> None:
         for run in res["runs"]:
             for p in run["points"]:
                 per_task = ", ".join(f"task {t}: {s}/{n}" for t, (s, n) in sorted(p["per_task"].items()))
-                rows.append([run["name"], run["tasks"], f"{run['lambda']:g}", str(run["seed"]), str(p["step"]),
-                             f"{p['successes']}/{p['episodes']}", f"{100 * p['successes'] / max(1, p['episodes']):.0f} %",
-                             per_task])
+                rows.append(
+                    [
+                        run["name"],
+                        run["tasks"],
+                        f"{run['lambda']:g}",
+                        str(run["seed"]),
+                        str(p["step"]),
+                        f"{p['successes']}/{p['episodes']}",
+                        f"{100 * p['successes'] / max(1, p['episodes']):.0f} %",
+                        per_task,
+                    ]
+                )
         s = res["settings"]
-        parts += [f"### Run of {res['date']}", "", *res["machine"],
-                  f"- settings: {s['episodes']} demos per task (new initial states), recipe `main_job`, "
-                  f"{s['nproc']} training processes, evaluation on official init states `--trials {s['trials']}`, "
-                  f"{s['workers']} env workers; wall {res['wall_seconds'] / 3600:.1f} h",
-                  f"- noop on the same init states: {res['noop']['successes']}/{res['noop']['episodes']}", "",
-                  md_table(["run", "tasks", "lambda", "seed", "step", "success", "rate", "per task"], rows), ""]
-    body = "\n".join([
-        "`benchmarks/bench_learning.py`: the main job (scripted demos on new initial states -> shards -> embedded "
-        "VGGT-Omega cache -> 2-process training -> export -> sim_eval) evaluated on all official init states. "
-        "The embedded encoder is a random-init reduced VGGT-Omega (not pretrained), so lambda = 0.1 vs 0 measures "
-        "the world-model loss on random image features, not on VGGT-Omega's geometry. Every stored run is listed "
-        "(docs/bench_learning/*.json), oldest first; the curve is docs/bench_learning/curve.png.", "", *parts])
-    write_section("learning", "Learning: success of the main job's policy (LIBERO-Spatial, official init states)", body)
+        parts += [
+            f"### Run of {res['date']}",
+            "",
+            *res["machine"],
+            f"- settings: {s['episodes']} demos per task (new initial states), recipe `main_job`, "
+            f"{s['nproc']} training processes, evaluation on official init states `--trials {s['trials']}`, "
+            f"{s['workers']} env workers; wall {res['wall_seconds'] / 3600:.1f} h",
+            f"- noop on the same init states: {res['noop']['successes']}/{res['noop']['episodes']}",
+            "",
+            md_table(["run", "tasks", "lambda", "seed", "step", "success", "rate", "per task"], rows),
+            "",
+        ]
+    body = "\n".join(
+        [
+            "`benchmarks/bench_learning.py`: the main job (scripted demos on new initial states -> shards -> embedded "
+            "VGGT-Omega cache -> 2-process training -> export -> sim_eval) evaluated on all official init states. "
+            "The embedded encoder is a random-init reduced VGGT-Omega (not pretrained), so lambda = 0.1 vs 0 measures "
+            "the world-model loss on random image features, not on VGGT-Omega's geometry. Every stored run is listed "
+            "(docs/bench_learning/*.json), oldest first; the curve is docs/bench_learning/curve.png.",
+            "",
+            *parts,
+        ]
+    )
+    write_section(
+        "learning", "Learning: success of the main job's policy (LIBERO-Spatial, official init states)", body
+    )
     plot_curve(stored[-1] if stored else None)
 
 

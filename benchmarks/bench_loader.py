@@ -46,7 +46,9 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--workers", type=int, default=2, help="DataLoader workers (default 2)")
     p.add_argument("--trials", type=int, default=3, help="interleaved trials per case (default 3)")
-    p.add_argument("--seconds", type=float, default=4.0, help="timed seconds per trial after warm-up (default 4)")
+    p.add_argument(
+        "--seconds", type=float, default=4.0, help="timed seconds per trial after warm-up (default 4)"
+    )
     p.add_argument("--work", default=None, help="work directory (default: a temporary one, removed after)")
     p.add_argument("--no-doc", action="store_true", help="print only; do not rewrite docs/benchmarks.md")
     return p.parse_args()
@@ -85,10 +87,12 @@ def loader_rate(dataset, args: argparse.Namespace, seed: int, collate_fn=None) -
 
     Each side uses its own library's batching: ours `pipeline.loader.collate_windows` (one shared-memory
     segment per batch), LeRobot torch's default collate (what its training script uses)."""
-    sampler = RandomSampler(dataset, replacement=True, num_samples=10**7,
-                            generator=torch.Generator().manual_seed(seed))
-    loader = DataLoader(dataset, batch_size=args.batch_size, sampler=sampler, num_workers=args.workers,
-                        collate_fn=collate_fn)
+    sampler = RandomSampler(
+        dataset, replacement=True, num_samples=10**7, generator=torch.Generator().manual_seed(seed)
+    )
+    loader = DataLoader(
+        dataset, batch_size=args.batch_size, sampler=sampler, num_workers=args.workers, collate_fn=collate_fn
+    )
     it = iter(loader)
     for _ in range(2 * max(args.workers, 1)):
         next(it)
@@ -145,8 +149,10 @@ def check_same_windows(ours, theirs, episodes, args) -> dict[str, float]:
         a, b = ours[int(index)], theirs[int(index)]
         ep, t = a["episode_index"], a["frame_index"]
         if (int(b["episode_index"]), int(b["frame_index"])) != (ep, t):
-            raise RuntimeError(f"window {index}: ours is ({ep}, {t}), LeRobot's is "
-                               f"({int(b['episode_index'])}, {int(b['frame_index'])})")
+            raise RuntimeError(
+                f"window {index}: ours is ({ep}, {t}), LeRobot's is "
+                f"({int(b['episode_index'])}, {int(b['frame_index'])})"
+            )
         if not torch.allclose(a["action"], b["action"], atol=1e-6):
             raise RuntimeError(f"window {index}: action chunks differ between ours and LeRobot's")
         for v in VIEWS:
@@ -172,7 +178,12 @@ def main() -> None:
         for sub in ("src", "ours", "lerobot"):
             shutil.rmtree(work / sub, ignore_errors=True)
         write_libero_files(episodes, work / "src", num_files=2)
-        if pipeline_main(["ingest", "libero", str(work / "src"), "--out", str(work / "ours"), "--no-progress"]) != 0:
+        if (
+            pipeline_main(
+                ["ingest", "libero", str(work / "src"), "--out", str(work / "ours"), "--no-progress"]
+            )
+            != 0
+        ):
             raise SystemExit("pipeline ingest failed")
         print("writing the LeRobot dataset with LeRobotDataset.create + add_frame + save_episode")
         write_lerobot(episodes, work / "lerobot", args.size)
@@ -180,18 +191,29 @@ def main() -> None:
         ours = WindowDataset(str(work / "ours"), horizon=args.horizon)
         delta = {"action": [k / FPS for k in range(args.horizon)]}
         backends = available_backends()
-        theirs = {b: LeRobotDataset("bench/synthetic", root=work / "lerobot", delta_timestamps=delta,
-                                    video_backend=b, return_uint8=True) for b in backends}
+        theirs = {
+            b: LeRobotDataset(
+                "bench/synthetic",
+                root=work / "lerobot",
+                delta_timestamps=delta,
+                video_backend=b,
+                return_uint8=True,
+            )
+            for b in backends
+        }
         print("probing every LeRobot window once per decoder backend")
         failed = {b: err for b in backends if (err := probe_backend(theirs[b], b)) is not None}
         working = [b for b in backends if b not in failed]
         if not working:
             raise SystemExit(f"no LeRobot decoder backend could read every window: {failed}")
         fidelity = check_same_windows(ours, theirs[working[0]], episodes, args)
-        print(f"same windows on both sides; PSNR vs truth: ours {fidelity['ours']:.1f} dB, "
-              f"LeRobot {fidelity['lerobot']:.1f} dB")
+        print(
+            f"same windows on both sides; PSNR vs truth: ours {fidelity['ours']:.1f} dB, "
+            f"LeRobot {fidelity['lerobot']:.1f} dB"
+        )
 
         cases = {"ours": lambda: loader_rate(ours, args, seed=0, collate_fn=collate_windows)}
+
         def lerobot_case(b: str) -> float:
             if b in failed:
                 return float("nan")
@@ -204,20 +226,30 @@ def main() -> None:
 
         for b in working:
             cases[f"lerobot-{b}"] = lambda b=b: lerobot_case(b)
-        print(f"timing windows/s ({args.trials} trials x {args.seconds:.0f} s per case, "
-              f"{args.workers} workers, batch {args.batch_size}):")
+        print(
+            f"timing windows/s ({args.trials} trials x {args.seconds:.0f} s per case, "
+            f"{args.workers} workers, batch {args.batch_size}):"
+        )
         rates = {k: median(v) for k, v in interleaved_trials(cases, args.trials).items()}
         working = [b for b in working if b not in failed]
         if not working:
             raise SystemExit(f"no LeRobot decoder backend survived the timing: {failed}")
 
         data = ours.data
-        jpeg_bytes = np.mean([len(data.frame_bytes(e, v, t)) for e in range(len(data.episodes))
-                              for v in VIEWS for t in range(0, int(data.lengths[e]), 5)]) * len(VIEWS)
+        jpeg_bytes = np.mean(
+            [
+                len(data.frame_bytes(e, v, t))
+                for e in range(len(data.episodes))
+                for v in VIEWS
+                for t in range(0, int(data.lengths[e]), 5)
+            ]
+        ) * len(VIEWS)
         window_bytes = jpeg_bytes + 4 * STATE_DIM + 4 * ACTION_DIM * args.horizon
         bandwidth = memcpy_gbps()
-        decode = {bare: median([jpeg_decode_rate(ours, 400, seed=s, bare=bare) for s in range(args.trials)])
-                  for bare in (True, False)}
+        decode = {
+            bare: median([jpeg_decode_rate(ours, 400, seed=s, bare=bare) for s in range(args.trials)])
+            for bare in (True, False)
+        }
         report(args, rates, working, failed, fidelity, window_bytes, bandwidth, decode, work)
     finally:
         if args.work is None:
@@ -232,44 +264,88 @@ def report(args, rates, backends, failed, fidelity, window_bytes, bandwidth, dec
     procs = min(max(args.workers, 1), cores)
     decode_bound = decode[True] * procs
     rows = [["ours (WindowDataset, JPEG shards)", fmt(rates["ours"]), f"{rates['ours'] / ref:.1f}x"]]
-    rows += [[f"LeRobotDataset, video_backend={b}", fmt(rates[f"lerobot-{b}"]),
-              f"{rates[f'lerobot-{b}'] / ref:.2f}x"] for b in backends]
-    rows += [[f"LeRobotDataset, video_backend={b}", "not timed: " + err.replace("|", "/"), "-"]
-             for b, err in failed.items()]
-    rows += [[(f"JPEG decode only via pipeline.shards.decode_image, 1 process (x{procs} = "
-              f"{fmt(decode[False] * procs)})"), fmt(decode[False]), f"{decode[False] / ref:.1f}x"],
-             [f"ceiling: bare cv2.imdecode to RGB, 1 process (x{procs} = {fmt(decode_bound)})",
-              fmt(decode[True]), f"{decode[True] / ref:.1f}x"],
-             [f"ceiling: memcpy of {window_bytes / 1024:.1f} KiB/window at {bandwidth:.1f} GB/s",
-              fmt(memcpy_ceiling), f"{memcpy_ceiling / ref:,.0f}x"]]
+    rows += [
+        [
+            f"LeRobotDataset, video_backend={b}",
+            fmt(rates[f"lerobot-{b}"]),
+            f"{rates[f'lerobot-{b}'] / ref:.2f}x",
+        ]
+        for b in backends
+    ]
+    rows += [
+        [f"LeRobotDataset, video_backend={b}", "not timed: " + err.replace("|", "/"), "-"]
+        for b, err in failed.items()
+    ]
+    rows += [
+        [
+            (
+                f"JPEG decode only via pipeline.shards.decode_image, 1 process (x{procs} = "
+                f"{fmt(decode[False] * procs)})"
+            ),
+            fmt(decode[False]),
+            f"{decode[False] / ref:.1f}x",
+        ],
+        [
+            f"ceiling: bare cv2.imdecode to RGB, 1 process (x{procs} = {fmt(decode_bound)})",
+            fmt(decode[True]),
+            f"{decode[True] / ref:.1f}x",
+        ],
+        [
+            f"ceiling: memcpy of {window_bytes / 1024:.1f} KiB/window at {bandwidth:.1f} GB/s",
+            fmt(memcpy_ceiling),
+            f"{memcpy_ceiling / ref:,.0f}x",
+        ],
+    ]
     table = md_table(["reader", "windows/s (median)", f"vs LeRobot ({best})"], rows)
-    sizes = {k: sum(f.stat().st_size for f in (work / k).rglob("*") if f.is_file()) / 2**20 for k in ("ours", "lerobot")}
-    lines = machine_lines({"decoders that loaded": ", ".join([*backends, *failed]),
-                           "torchcodec": version("torchcodec"), "av": version("av")})
-    body = "\n".join([
-        (f"Script: `uv run python benchmarks/bench_loader.py --episodes {args.episodes} --frames {args.frames} "
-        f"--trials {args.trials} --seconds {args.seconds:g}`"), "",
-        *lines,
-        (f"- data: {args.episodes} synthetic episodes x {args.frames} frames (smooth moving scenes), 2 views "
-        f"{args.size} px; ours: `pipeline ingest libero` of LIBERO-layout HDF5 (JPEG q95, {sizes['ours']:.1f} MiB); "
-        f"LeRobot: v3 written by `LeRobotDataset.create/add_frame/save_episode` from the same arrays (default "
-        f"codec libsvtav1, {sizes['lerobot']:.1f} MiB)"),
-        (f"- window: T={args.horizon} action chunk (`delta_timestamps` on LeRobot's side), state, both views at t; "
-        f"random order, torch DataLoader batch {args.batch_size}, {args.workers} workers (ours batched with "
-        "`pipeline.loader.collate_windows`, LeRobot with torch's default collate); LeRobot with "
-        f"`return_uint8=True`; fastest LeRobot decoder here: **{best}**"),
-        (f"- check: both sides return the same (episode, frame) and action chunk for 16 random indices; image "
-        f"PSNR vs the generated truth: ours {fidelity['ours']:.1f} dB, LeRobot {fidelity['lerobot']:.1f} dB"),
-        *[f"- LeRobot video_backend={b} was not timed: it {err}"
-          for b, err in failed.items()],
-        f"- {args.trials} interleaved trials of {args.seconds:g} s each after warm-up; medians", "",
-        table, "",
-        (f"**Result: ours / LeRobot ({best}) = {rates['ours'] / ref:.1f}x** (goal >= 10x). Ours reaches "
-        f"{rates['ours'] / decode_bound:.0%} of the bare JPEG-decode bound for {procs} processes on {cores} "
-        "cores; the memcpy ceiling shows that bytes are not the limit: JPEG decoding, per-item Python and the "
-        "DataLoader's worker-to-main transfer are (collate_windows sends one shared-memory segment per batch "
-        "instead of one per key)."),
-    ])
+    sizes = {
+        k: sum(f.stat().st_size for f in (work / k).rglob("*") if f.is_file()) / 2**20
+        for k in ("ours", "lerobot")
+    }
+    lines = machine_lines(
+        {
+            "decoders that loaded": ", ".join([*backends, *failed]),
+            "torchcodec": version("torchcodec"),
+            "av": version("av"),
+        }
+    )
+    body = "\n".join(
+        [
+            (
+                f"Script: `uv run python benchmarks/bench_loader.py --episodes {args.episodes} --frames {args.frames} "
+                f"--trials {args.trials} --seconds {args.seconds:g}`"
+            ),
+            "",
+            *lines,
+            (
+                f"- data: {args.episodes} synthetic episodes x {args.frames} frames (smooth moving scenes), 2 views "
+                f"{args.size} px; ours: `pipeline ingest libero` of LIBERO-layout HDF5 (JPEG q95, {sizes['ours']:.1f} MiB); "
+                f"LeRobot: v3 written by `LeRobotDataset.create/add_frame/save_episode` from the same arrays (default "
+                f"codec libsvtav1, {sizes['lerobot']:.1f} MiB)"
+            ),
+            (
+                f"- window: T={args.horizon} action chunk (`delta_timestamps` on LeRobot's side), state, both views at t; "
+                f"random order, torch DataLoader batch {args.batch_size}, {args.workers} workers (ours batched with "
+                "`pipeline.loader.collate_windows`, LeRobot with torch's default collate); LeRobot with "
+                f"`return_uint8=True`; fastest LeRobot decoder here: **{best}**"
+            ),
+            (
+                f"- check: both sides return the same (episode, frame) and action chunk for 16 random indices; image "
+                f"PSNR vs the generated truth: ours {fidelity['ours']:.1f} dB, LeRobot {fidelity['lerobot']:.1f} dB"
+            ),
+            *[f"- LeRobot video_backend={b} was not timed: it {err}" for b, err in failed.items()],
+            f"- {args.trials} interleaved trials of {args.seconds:g} s each after warm-up; medians",
+            "",
+            table,
+            "",
+            (
+                f"**Result: ours / LeRobot ({best}) = {rates['ours'] / ref:.1f}x** (goal >= 10x). Ours reaches "
+                f"{rates['ours'] / decode_bound:.0%} of the bare JPEG-decode bound for {procs} processes on {cores} "
+                "cores; the memcpy ceiling shows that bytes are not the limit: JPEG decoding, per-item Python and the "
+                "DataLoader's worker-to-main transfer are (collate_windows sends one shared-memory segment per batch "
+                "instead of one per key)."
+            ),
+        ]
+    )
     print("\n" + body)
     if not args.no_doc:
         write_section("loader", "Loader: windows/s vs LeRobotDataset", body)

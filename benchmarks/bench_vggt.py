@@ -30,8 +30,12 @@ DTYPES = ("fp32", "bf16", "fp16", "int8")  # fp32 is the reference (not a cache 
 
 def parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--trials", type=int, default=3, help="timed forwards per case after one warm-up (default 3)")
-    p.add_argument("--resolution", type=int, default=256, help="CPU token budget side: (R/16)^2 patches (default 256)")
+    p.add_argument(
+        "--trials", type=int, default=3, help="timed forwards per case after one warm-up (default 3)"
+    )
+    p.add_argument(
+        "--resolution", type=int, default=256, help="CPU token budget side: (R/16)^2 patches (default 256)"
+    )
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--gpu-batch", type=int, default=8, help="timesteps per CUDA forward (default 8)")
     p.add_argument("--no-write", dest="write", action="store_false", help="print only, leave docs/ alone")
@@ -40,10 +44,22 @@ def parse_args() -> argparse.Namespace:
 
 def configs() -> dict[str, dict]:
     """name -> AggregatorConfig keyword arguments (backbone given as a dict)."""
-    mid = {"embed_dim": 384, "depth": 8, "num_heads": 6, "register_attention_block_indices": (2, 5),
-           "cached_layer_indices": (7,), "backbone": {"embed_dim": 384, "depth": 6, "num_heads": 6}}
-    wide = {"embed_dim": 1024, "depth": 2, "num_heads": 16, "register_attention_block_indices": (1,),
-            "cached_layer_indices": (1,), "backbone": {"embed_dim": 1024, "depth": 2, "num_heads": 16}}
+    mid = {
+        "embed_dim": 384,
+        "depth": 8,
+        "num_heads": 6,
+        "register_attention_block_indices": (2, 5),
+        "cached_layer_indices": (7,),
+        "backbone": {"embed_dim": 384, "depth": 6, "num_heads": 6},
+    }
+    wide = {
+        "embed_dim": 1024,
+        "depth": 2,
+        "num_heads": 16,
+        "register_attention_block_indices": (1,),
+        "cached_layer_indices": (1,),
+        "backbone": {"embed_dim": 1024, "depth": 2, "num_heads": 16},
+    }
     out = {"mid (D 384, 8+6 blocks)": mid, "full width (D 1024, 2+2 blocks)": wide}
     if FIXTURE.exists():
         out = {"fixture A (D 64, 4+2 blocks)": {"fixture": True}, **out}
@@ -87,8 +103,13 @@ def fixture_style_init(model: nn.Module, seed: int) -> None:
             elif isinstance(m, LayerScale):
                 m.gamma.copy_(torch.rand(m.gamma.shape, generator=g) * 0.9 + 0.1)
         for name, p in model.named_parameters():
-            if name.rsplit(".", 1)[-1] in ("camera_token", "register_token", "cls_token", "storage_tokens",
-                                            "mask_token"):
+            if name.rsplit(".", 1)[-1] in (
+                "camera_token",
+                "register_token",
+                "cls_token",
+                "storage_tokens",
+                "mask_token",
+            ):
                 p.copy_(torch.randn(p.shape, generator=g))
 
 
@@ -122,8 +143,12 @@ def forward_case(kwargs: dict, views: int, resolution: int, trials: int, threads
         times.append(time.perf_counter() - start)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     params = sum(p.numel() for p in model.parameters())
-    return {"ms": median(times) * 1e3, "peak_mib": (peak - before) / 1024, "params": params,
-            "patches": images.shape[-2] * images.shape[-1] // 256}
+    return {
+        "ms": median(times) * 1e3,
+        "peak_mib": (peak - before) / 1024,
+        "params": params,
+        "patches": images.shape[-2] * images.shape[-1] // 256,
+    }
 
 
 def cpu_forward_rows(args: argparse.Namespace) -> list[list[str]]:
@@ -134,8 +159,17 @@ def cpu_forward_rows(args: argparse.Namespace) -> list[list[str]]:
             with ctx.Pool(1, maxtasksperchild=1) as pool:
                 r = pool.apply(forward_case, (kwargs, views, args.resolution, args.trials, args.threads))
             print(f"cpu {name} S={views}: {r['ms']:.1f} ms/timestep, peak +{r['peak_mib']:.0f} MiB")
-            rows.append([name, f"{r['params'] / 1e6:.1f} M", str(views), str(r["patches"]), fmt(r["ms"], 1),
-                         fmt(1e3 / r["ms"], 2), fmt(r["peak_mib"], 0)])
+            rows.append(
+                [
+                    name,
+                    f"{r['params'] / 1e6:.1f} M",
+                    str(views),
+                    str(r["patches"]),
+                    fmt(r["ms"], 1),
+                    fmt(1e3 / r["ms"], 2),
+                    fmt(r["peak_mib"], 0),
+                ]
+            )
     return rows
 
 
@@ -166,8 +200,16 @@ def gpu_forward_rows(args: argparse.Namespace) -> list[list[str]] | None:
             fps = args.gpu_batch / median(times)
             gb = torch.cuda.max_memory_allocated() / 1e9
             print(f"cuda 1B r{resolution} S={views}: {fps:.1f} timesteps/s, {gb:.1f} GB")
-            rows.append([str(resolution), str(views), str(images.shape[-2] * images.shape[-1] // 256),
-                         fmt(fps, 1), fmt(fps * views, 1), fmt(gb, 1)])
+            rows.append(
+                [
+                    str(resolution),
+                    str(views),
+                    str(images.shape[-2] * images.shape[-1] // 256),
+                    fmt(fps, 1),
+                    fmt(fps * views, 1),
+                    fmt(gb, 1),
+                ]
+            )
     return rows
 
 
@@ -199,7 +241,9 @@ def storage_rows(name: str, kwargs: dict, resolution: int, layer: int | None = N
                 writer.close()
                 reader = TokenFileReader(path)
                 arrays = reader.footer["episodes"][0]["arrays"]
-                payload = sum(int(np.prod(a["shape"])) * np.dtype(a["dtype"]).itemsize for a in arrays.values())
+                payload = sum(
+                    int(np.prod(a["shape"])) * np.dtype(a["dtype"]).itemsize for a in arrays.values()
+                )
                 got = []
                 for arr in ("registers", "patch"):
                     scale = reader.frames(0, f"{arr}_scale", 0, frames) if dtype == "int8" else None
@@ -208,9 +252,20 @@ def storage_rows(name: str, kwargs: dict, resolution: int, layer: int | None = N
             cos = torch.nn.functional.cosine_similarity(out.reshape(-1, dim), ref.reshape(-1, dim), dim=-1)
             rel_l1 = float((out - ref).abs().sum() / ref.abs().sum())
             per_frame = payload / frames
-            rows.append([name, str(pool), dtype, fmt(per_frame / 1024, 1), f"{per_frame / fp32_bytes:.3f}",
-                         f"{float(cos.mean()):.6f} (min {float(cos.min()):.5f})", f"{rel_l1:.2e}"])
-            print(f"storage {name} pool {pool} {dtype}: {per_frame / 1024:.1f} KiB/frame, cos {float(cos.mean()):.6f}")
+            rows.append(
+                [
+                    name,
+                    str(pool),
+                    dtype,
+                    fmt(per_frame / 1024, 1),
+                    f"{per_frame / fp32_bytes:.3f}",
+                    f"{float(cos.mean()):.6f} (min {float(cos.min()):.5f})",
+                    f"{rel_l1:.2e}",
+                ]
+            )
+            print(
+                f"storage {name} pool {pool} {dtype}: {per_frame / 1024:.1f} KiB/frame, cos {float(cos.mean()):.6f}"
+            )
     return rows
 
 
@@ -220,8 +275,12 @@ def full_model_bytes() -> list[list[str]]:
     for resolution in (256, 512):
         for pool in (1, 2):
             tokens = (resolution // 16 // pool) ** 2 + 17
-            per = {"fp32": tokens * 2048 * 4, "bf16": tokens * 2048 * 2, "fp16": tokens * 2048 * 2,
-                   "int8": tokens * (2048 + 4)}
+            per = {
+                "fp32": tokens * 2048 * 4,
+                "bf16": tokens * 2048 * 2,
+                "fp16": tokens * 2048 * 2,
+                "int8": tokens * (2048 + 4),
+            }
             rows.append([str(resolution), str(pool), str(tokens)] + [fmt(per[d] / 2**20, 3) for d in DTYPES])
     return rows
 
@@ -237,31 +296,37 @@ def main() -> None:
         if not name.startswith("mid"):
             storage += storage_rows(name, kwargs, args.resolution)
     body = "\n".join(machine_lines()) + "\n\n"
-    body += (f"### Forward per timestep on CPU ({args.threads} thread(s), fp32, token budget {args.resolution}, "
-             f"B = 1, median of {args.trials})\n\nRandom weights in the fixture-A recipe (fixture A: its "
-             "stored weights). Peak = increase of the process's peak RSS during the forwards (fresh process per "
-             "case). One thread: on this shared 2-core machine 2 threads ran ~15x slower (OpenMP contention). "
-             "Other jobs load the machine unevenly (load average above), so single cases are noisy: compare "
-             "orders of magnitude, not the last digit.\n\n")
+    body += (
+        f"### Forward per timestep on CPU ({args.threads} thread(s), fp32, token budget {args.resolution}, "
+        f"B = 1, median of {args.trials})\n\nRandom weights in the fixture-A recipe (fixture A: its "
+        "stored weights). Peak = increase of the process's peak RSS during the forwards (fresh process per "
+        "case). One thread: on this shared 2-core machine 2 threads ran ~15x slower (OpenMP contention). "
+        "Other jobs load the machine unevenly (load average above), so single cases are noisy: compare "
+        "orders of magnitude, not the last digit.\n\n"
+    )
     body += md_table(["config", "params", "S", "patches/view", "ms/timestep", "timesteps/s", "peak MiB"], cpu)
     body += "\n\n### Full 1B model on CUDA (bf16 autocast, fp32 weights)\n\n"
     if gpu is None:
         body += "Not measured: no CUDA device on this machine (the script skips it and says so).\n"
     else:
         body += md_table(["budget", "S", "patches/view", "timesteps/s", "images/s", "peak GB"], gpu) + "\n"
-    body += ("\n### Storage per frame and dequantisation error\n\nTarget-view tokens (17 camera/register + P "
-             "patch) of 4 timesteps x 2 views of rendered scenes at the last layer, written with "
-             "`TokenFileWriter` and read back with `TokenFileReader` + `dequantize`; compared with the float32 "
-             "outputs. fixture A = the reduced official model (2D = 128); full width = random-init 2D = 2048 "
-             "aggregator (fixture-A init recipe, depth 2): real trained VGGT-Omega activations may have "
-             "heavier-tailed channels, which per-token int8 scales handle worse. Cosine is per token; rel L1 = "
-             "sum|y - x| / sum|x|. Payload bytes only (the JSON footer is per file, not per frame).\n\n")
+    body += (
+        "\n### Storage per frame and dequantisation error\n\nTarget-view tokens (17 camera/register + P "
+        "patch) of 4 timesteps x 2 views of rendered scenes at the last layer, written with "
+        "`TokenFileWriter` and read back with `TokenFileReader` + `dequantize`; compared with the float32 "
+        "outputs. fixture A = the reduced official model (2D = 128); full width = random-init 2D = 2048 "
+        "aggregator (fixture-A init recipe, depth 2): real trained VGGT-Omega activations may have "
+        "heavier-tailed channels, which per-token int8 scales handle worse. Cosine is per token; rel L1 = "
+        "sum|y - x| / sum|x|. Payload bytes only (the JSON footer is per file, not per frame).\n\n"
+    )
     body += md_table(["outputs", "pool", "dtype", "KiB/frame", "x fp32", "cosine", "rel L1"], storage)
     int8 = [r for r in storage if r[2] == "int8"]
     worst = min(float(r[5].split()[0]) for r in int8)
-    body += (f"\n\nGoal int8 = 1/4 of fp32 bytes at cosine >= 0.999: int8 is {max(float(r[4]) for r in int8):.3f} "
-             f"x fp32 at worst (the float32 per-token scale adds 1 / (2D)) with mean cosine >= {worst:.6f}: "
-             f"{'met' if worst >= 0.999 else 'NOT met'} on these outputs.")
+    body += (
+        f"\n\nGoal int8 = 1/4 of fp32 bytes at cosine >= 0.999: int8 is {max(float(r[4]) for r in int8):.3f} "
+        f"x fp32 at worst (the float32 per-token scale adds 1 / (2D)) with mean cosine >= {worst:.6f}: "
+        f"{'met' if worst >= 0.999 else 'NOT met'} on these outputs."
+    )
     body += "\n\nFor the 1B model (2D = 2048), MiB per frame by arithmetic (same formula as `--dry-run`):\n\n"
     body += md_table(["budget", "pool", "tokens"] + [f"{d} MiB" for d in DTYPES], full_model_bytes())
     print(body)

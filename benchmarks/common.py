@@ -68,13 +68,20 @@ def load_average() -> str:
 
 def machine_lines(extra_versions: dict[str, str] | None = None) -> list[str]:
     """Markdown bullet lines naming the machine, date and library versions."""
-    versions = {"python": platform.python_version(), "torch": version("torch"), "lerobot": version("lerobot"),
-                "numpy": version("numpy"), "opencv": version("opencv-python-headless")}
+    versions = {
+        "python": platform.python_version(),
+        "torch": version("torch"),
+        "lerobot": version("lerobot"),
+        "numpy": version("numpy"),
+        "opencv": version("opencv-python-headless"),
+    }
     versions.update(extra_versions or {})
     return [
         f"- date: {datetime.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M %Z')}",
-        (f"- machine: {cpu_model()}, {os.cpu_count()} logical cores, {ram_gib():.0f} GiB RAM, "
-        f"load average at start {load_average()} (shared machine)"),
+        (
+            f"- machine: {cpu_model()}, {os.cpu_count()} logical cores, {ram_gib():.0f} GiB RAM, "
+            f"load average at start {load_average()} (shared machine)"
+        ),
         "- versions: " + ", ".join(f"{k} {v}" for k, v in versions.items()),
     ]
 
@@ -89,14 +96,15 @@ def time_call(fn: Callable[[], object]) -> float:
     return time.perf_counter() - start
 
 
-def interleaved_trials(cases: dict[str, Callable[[], float]], trials: int, log: Callable[[str], None] = print
-                       ) -> dict[str, list[float]]:
+def interleaved_trials(
+    cases: dict[str, Callable[[], float]], trials: int, log: Callable[[str], None] = print
+) -> dict[str, list[float]]:
     """Run every case once per trial, rotating the order each trial so drifting machine load spreads over all
     cases. Each callable returns one measurement (a rate); returns case -> list of measurements."""
     names = list(cases)
     results: dict[str, list[float]] = {n: [] for n in names}
     for trial in range(trials):
-        order = names[trial % len(names):] + names[: trial % len(names)]
+        order = names[trial % len(names) :] + names[: trial % len(names)]
         for name in order:
             value = cases[name]()
             results[name].append(value)
@@ -117,7 +125,9 @@ def write_section(key: str, title: str, body: str, doc: Path = BENCH_DOC) -> Non
     doc.parent.mkdir(parents=True, exist_ok=True)
     text = doc.read_text() if doc.exists() else DOC_HEADER
     pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.DOTALL)
-    text = pattern.sub(lambda _: block, text) if pattern.search(text) else text.rstrip() + "\n\n" + block + "\n"
+    text = (
+        pattern.sub(lambda _: block, text) if pattern.search(text) else text.rstrip() + "\n\n" + block + "\n"
+    )
     doc.write_text(text)
 
 

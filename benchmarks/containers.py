@@ -40,6 +40,7 @@ def chunk_indices(length: int, t: int, horizon: int) -> np.ndarray:
 
 # --- (a) our flat file + footer (pipeline.shards) ---------------------------------------------------------
 
+
 def write_flat(path: Path, episodes: list[EncodedEpisode], views: list[str]) -> None:
     from pipeline.shards import ShardWriter
 
@@ -82,27 +83,36 @@ class FlatMmapReader:
         images = []
         for v in self.views:
             offsets = arrays.frame_offsets[v]
-            images.append(bytes(self.map[int(offsets[t]):int(offsets[t + 1])]))
+            images.append(bytes(self.map[int(offsets[t]) : int(offsets[t + 1])]))
         return images, arrays.state[t].copy(), arrays.action[idx]
 
 
 # --- (b) Arrow IPC file, one row per frame, one record batch per episode, memory-mapped -------------------
 
+
 def write_arrow(path: Path, episodes: list[EncodedEpisode], views: list[str]) -> None:
     import pyarrow as pa
 
     state_dim, action_dim = episodes[0].state.shape[1], episodes[0].action.shape[1]
-    schema = pa.schema([("episode_index", pa.int32()), ("frame_index", pa.int32()),
-                        ("observation.state", pa.list_(pa.float32(), state_dim)),
-                        ("action", pa.list_(pa.float32(), action_dim)),
-                        *[(f"observation.images.{v}", pa.binary()) for v in views]])
+    schema = pa.schema(
+        [
+            ("episode_index", pa.int32()),
+            ("frame_index", pa.int32()),
+            ("observation.state", pa.list_(pa.float32(), state_dim)),
+            ("action", pa.list_(pa.float32(), action_dim)),
+            *[(f"observation.images.{v}", pa.binary()) for v in views],
+        ]
+    )
     with pa.OSFile(str(path), "wb") as sink, pa.ipc.new_file(sink, schema) as writer:
         for i, ep in enumerate(episodes):
             n = len(ep.action)
-            cols = [pa.array(np.full(n, i, np.int32)), pa.array(np.arange(n, dtype=np.int32)),
-                    pa.FixedSizeListArray.from_arrays(pa.array(ep.state.reshape(-1)), state_dim),
-                    pa.FixedSizeListArray.from_arrays(pa.array(ep.action.reshape(-1)), action_dim),
-                    *[pa.array(ep.jpegs[v], pa.binary()) for v in views]]
+            cols = [
+                pa.array(np.full(n, i, np.int32)),
+                pa.array(np.arange(n, dtype=np.int32)),
+                pa.FixedSizeListArray.from_arrays(pa.array(ep.state.reshape(-1)), state_dim),
+                pa.FixedSizeListArray.from_arrays(pa.array(ep.action.reshape(-1)), action_dim),
+                *[pa.array(ep.jpegs[v], pa.binary()) for v in views],
+            ]
             writer.write_batch(pa.record_batch(cols, schema=schema))
     fsync_tree(path)
 
@@ -124,11 +134,14 @@ class ArrowReader:
             for v in views:
                 col = rb.column(f"observation.images.{v}")
                 _, offsets, data = col.buffers()
-                images[v] = (np.frombuffer(offsets, np.int32)[col.offset:], memoryview(data))
-            self.batches.append((
-                state.values.to_numpy(zero_copy_only=True).reshape(len(rb), state.type.list_size),
-                action.values.to_numpy(zero_copy_only=True).reshape(len(rb), action.type.list_size),
-                images))
+                images[v] = (np.frombuffer(offsets, np.int32)[col.offset :], memoryview(data))
+            self.batches.append(
+                (
+                    state.values.to_numpy(zero_copy_only=True).reshape(len(rb), state.type.list_size),
+                    action.values.to_numpy(zero_copy_only=True).reshape(len(rb), action.type.list_size),
+                    images,
+                )
+            )
 
     def read_window(self, episode: int, t: int, horizon: int):
         state, action, images = self.batches[episode]
@@ -136,11 +149,12 @@ class ArrowReader:
         frames = []
         for v in self.views:
             offsets, data = images[v]
-            frames.append(bytes(data[offsets[t]:offsets[t + 1]]))
+            frames.append(bytes(data[offsets[t] : offsets[t + 1]]))
         return frames, state[t].copy(), action[idx]
 
 
 # --- (c) Zarr v3: one array per feature, one chunk per image frame (optionally sharded per episode) --------
+
 
 def write_zarr(path: Path, episodes: list[EncodedEpisode], views: list[str], sharded: bool) -> None:
     import zarr
@@ -155,8 +169,14 @@ def write_zarr(path: Path, episodes: list[EncodedEpisode], views: list[str], sha
         group = zarr.open_group(LocalStore(str(path)), mode="w")
         group.attrs["episode_starts"] = starts.tolist()
         for v in views:
-            arr = group.create_array(f"images/{v}", shape=(total,), chunks=(1,), shards=shard,
-                                     dtype=zarr.dtype.VariableLengthBytes(), compressors=None)
+            arr = group.create_array(
+                f"images/{v}",
+                shape=(total,),
+                chunks=(1,),
+                shards=shard,
+                dtype=zarr.dtype.VariableLengthBytes(),
+                compressors=None,
+            )
             arr[:] = np.array([b for ep in episodes for b in ep.jpegs[v]], dtype=object)
         for name, dim in (("state", episodes[0].state.shape[1]), ("action", episodes[0].action.shape[1])):
             arr = group.create_array(name, shape=(total, dim), chunks=(max(lengths), dim), dtype="float32")
@@ -180,7 +200,9 @@ class ZarrReader:
     def read_window(self, episode: int, t: int, horizon: int):
         start, end = int(self.starts[episode]), int(self.starts[episode + 1])
         row = start + t
-        frames = [self.images[v][row:row + 1][0] for v in self.views]  # bytes (a scalar index gives a 0-d array)
+        frames = [
+            self.images[v][row : row + 1][0] for v in self.views
+        ]  # bytes (a scalar index gives a 0-d array)
         last = min(row + horizon, end)
         action = self.action[row:last]  # [<=T, Da], one chunk read
         if len(action) < horizon:
@@ -192,7 +214,16 @@ CONTAINERS = {
     "flat": ("flat file + JSON footer (ours)", write_flat, FlatReader, ".gwms"),
     "flat-mmap": ("flat file + JSON footer, read via mmap", write_flat, FlatMmapReader, ".gwms"),
     "arrow": ("Arrow IPC, memory-mapped", write_arrow, ArrowReader, ".arrow"),
-    "zarr": ("Zarr v3, chunk per frame", lambda p, e, v: write_zarr(p, e, v, sharded=False), ZarrReader, ".zarr"),
-    "zarr-sharded": ("Zarr v3, chunk per frame, sharded per episode",
-                     lambda p, e, v: write_zarr(p, e, v, sharded=True), ZarrReader, ".zarr"),
+    "zarr": (
+        "Zarr v3, chunk per frame",
+        lambda p, e, v: write_zarr(p, e, v, sharded=False),
+        ZarrReader,
+        ".zarr",
+    ),
+    "zarr-sharded": (
+        "Zarr v3, chunk per frame, sharded per episode",
+        lambda p, e, v: write_zarr(p, e, v, sharded=True),
+        ZarrReader,
+        ".zarr",
+    ),
 }

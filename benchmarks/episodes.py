@@ -78,13 +78,17 @@ def write_libero_files(episodes: list[Episode], out_dir: Path, num_files: int = 
     """LIBERO processed-demo layout (REFERENCE.md §4), episodes split into `num_files` contiguous blocks, so
     the ingested dataset keeps the episodes in their original order (file names sort in plan order)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = [out_dir / f"KITCHEN_SCENE{i:03d}_put_the_black_bowl_on_the_plate_demo.hdf5" for i in range(num_files)]
+    paths = [
+        out_dir / f"KITCHEN_SCENE{i:03d}_put_the_black_bowl_on_the_plate_demo.hdf5" for i in range(num_files)
+    ]
     bounds = np.linspace(0, len(episodes), num_files + 1).round().astype(int)
     for i, path in enumerate(paths):
-        mine = episodes[bounds[i]:bounds[i + 1]]
+        mine = episodes[bounds[i] : bounds[i + 1]]
         with h5py.File(path, "w") as f:
             data = f.create_group("data")
-            data.attrs["problem_info"] = json.dumps({"problem_name": "bench", "language_instruction": INSTRUCTION})
+            data.attrs["problem_info"] = json.dumps(
+                {"problem_name": "bench", "language_instruction": INSTRUCTION}
+            )
             data.attrs["macros_image_convention"] = "opengl"
             data.attrs["num_demos"] = len(mine)
             for j, ep in enumerate(mine):
@@ -107,29 +111,48 @@ def read_libero_file(path: Path) -> list[Episode]:
         for name in sorted(f["data"], key=lambda n: int(n.split("_")[1])):
             g = f["data"][name]
             obs = g["obs"]
-            state = np.concatenate([obs[k][()] for k in ("ee_pos", "ee_ori", "gripper_states", "joint_states")], 1)
+            state = np.concatenate(
+                [obs[k][()] for k in ("ee_pos", "ee_ori", "gripper_states", "joint_states")], 1
+            )
             images = {view: np.ascontiguousarray(obs[key][()][:, ::-1]) for view, key in HDF5_CAMERAS.items()}
-            episodes.append(Episode(images=images, state=state.astype(np.float32),
-                                    action=g["actions"][()].astype(np.float32)))
+            episodes.append(
+                Episode(
+                    images=images, state=state.astype(np.float32), action=g["actions"][()].astype(np.float32)
+                )
+            )
     return episodes
 
 
 def lerobot_features(size: int) -> dict:
-    features = {f"observation.images.{v}": {"dtype": "video", "shape": (size, size, 3),
-                                            "names": ["height", "width", "channels"]} for v in VIEWS}
+    features = {
+        f"observation.images.{v}": {
+            "dtype": "video",
+            "shape": (size, size, 3),
+            "names": ["height", "width", "channels"],
+        }
+        for v in VIEWS
+    }
     features["observation.state"] = {"dtype": "float32", "shape": (STATE_DIM,), "names": None}
     features["action"] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": None}
     return features
 
 
-def write_lerobot(episodes_or_files: list[Episode] | list[Path], root: Path, size: int,
-                  streaming_encoding: bool = False) -> Path:
+def write_lerobot(
+    episodes_or_files: list[Episode] | list[Path], root: Path, size: int, streaming_encoding: bool = False
+) -> Path:
     """Write a LeRobot v3 dataset (mp4 video, LeRobot's default codec) with its own writer. Given HDF5 paths,
     reads each file first, as a port script would."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    ds = LeRobotDataset.create("bench/synthetic", fps=FPS, features=lerobot_features(size), root=root,
-                               robot_type="panda", use_videos=True, streaming_encoding=streaming_encoding)
+    ds = LeRobotDataset.create(
+        "bench/synthetic",
+        fps=FPS,
+        features=lerobot_features(size),
+        root=root,
+        robot_type="panda",
+        use_videos=True,
+        streaming_encoding=streaming_encoding,
+    )
     for item in episodes_or_files:
         for ep in read_libero_file(item) if isinstance(item, Path) else [item]:
             for t in range(len(ep.action)):

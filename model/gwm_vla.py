@@ -133,9 +133,13 @@ class GWMVLA(nn.Module):
             images = torch.as_tensor(batch[key])  # uint8 [B, H, W, 3]
             batch_size, height, width, _ = images.shape
             offsets = torch.randint(-shift, shift + 1, (batch_size, 2))  # [B, 2] (dy, dx)
-            rows = (offsets[:, :1] + torch.arange(height)[None]).clamp(0, height - 1)  # [B, H], edge-replicated
+            rows = (offsets[:, :1] + torch.arange(height)[None]).clamp(
+                0, height - 1
+            )  # [B, H], edge-replicated
             cols = (offsets[:, 1:] + torch.arange(width)[None]).clamp(0, width - 1)  # [B, W]
-            out[key] = images[torch.arange(batch_size)[:, None, None], rows[:, :, None], cols[:, None, :]]  # [B, H, W, 3]
+            out[key] = images[
+                torch.arange(batch_size)[:, None, None], rows[:, :, None], cols[:, None, :]
+            ]  # [B, H, W, 3]
         return out
 
     def forward(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -193,8 +197,11 @@ class GWMVLA(nn.Module):
             self._generator = torch.Generator(device=self.device).manual_seed(seed)
 
 
-def load_policy(policy_dir: str | Path, device: str | torch.device = "cpu",
-                model_factory: Callable[[GWMVLAConfig, dict], nn.Module] | None = None) -> GWMVLA:
+def load_policy(
+    policy_dir: str | Path,
+    device: str | torch.device = "cpu",
+    model_factory: Callable[[GWMVLAConfig, dict], nn.Module] | None = None,
+) -> GWMVLA:
     """An exported policy dir (model.policy_dir: model.safetensors, config.json {"model": ...}, stats.json) in
     eval mode. The weights load strictly: every key and shape must match the config. `model_factory`
     (config, stats) -> module builds another module class from the same folder (tests' stand-ins)."""

@@ -75,24 +75,44 @@ class Encoder:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", help="dataset directory written by `pipeline ingest`")
-    p.add_argument("--encoder", choices=ENCODERS, default="vggt-omega",
-                   help="vggt-omega: the model of --checkpoint; embedded: the reduced VGGT-Omega aggregator with "
-                        "a fixed-seed RANDOM init (model/vggt_omega/embedded.py; no download, not pretrained)")
-    p.add_argument("--checkpoint", default=None,
-                   help="VGGT-Omega checkpoint (.pt state dict or .safetensors); required with --encoder vggt-omega")
-    p.add_argument("--config", default=None,
-                   help="config.json of a reduced model (fixture layout); default: the 1B-512 architecture")
+    p.add_argument(
+        "--encoder",
+        choices=ENCODERS,
+        default="vggt-omega",
+        help="vggt-omega: the model of --checkpoint; embedded: the reduced VGGT-Omega aggregator with "
+        "a fixed-seed RANDOM init (model/vggt_omega/embedded.py; no download, not pretrained)",
+    )
+    p.add_argument(
+        "--checkpoint",
+        default=None,
+        help="VGGT-Omega checkpoint (.pt state dict or .safetensors); required with --encoder vggt-omega",
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        help="config.json of a reduced model (fixture layout); default: the 1B-512 architecture",
+    )
     p.add_argument("--target-view", default="wrist", help="view name, or a role (wrist / third_person)")
     p.add_argument("--layer", type=int, default=None, help="aggregator layer index (default: the last)")
-    p.add_argument("--resolution", type=bounded(int, 16), default=CACHE_RESOLUTION,
-                   help=f"token budget side: (R/16)^2 patches (default {CACHE_RESOLUTION})")
+    p.add_argument(
+        "--resolution",
+        type=bounded(int, 16),
+        default=CACHE_RESOLUTION,
+        help=f"token budget side: (R/16)^2 patches (default {CACHE_RESOLUTION})",
+    )
     p.add_argument("--frame-stride", type=positive(int), default=1, help="cache every k-th frame (default 1)")
-    p.add_argument("--pool", type=positive(int), default=1, help="k x k average pooling of patch tokens (default 1)")
+    p.add_argument(
+        "--pool", type=positive(int), default=1, help="k x k average pooling of patch tokens (default 1)"
+    )
     p.add_argument("--dtype", choices=CACHE_DTYPES, default=CACHE_DTYPE)
     p.add_argument("--batch-timesteps", type=positive(int), default=16, help="timesteps per encoder batch")
     p.add_argument("--device", default="auto", help="cuda / cpu / auto (default)")
-    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
-                   help="encoder autocast: bf16 on GPU, fp32 on CPU when auto")
+    p.add_argument(
+        "--precision",
+        choices=["auto", "bf16", "fp32"],
+        default="auto",
+        help="encoder autocast: bf16 on GPU, fp32 on CPU when auto",
+    )
     p.add_argument("--no-progress", dest="progress", action="store_false")
     p.add_argument("--dry-run", action="store_true", help="print the projected cache size and exit")
 
@@ -128,15 +148,22 @@ def bytes_per_frame(tokens: int, token_dim: int, dtype: str) -> int:
     return tokens * token_dim + tokens * 4 if dtype == "int8" else tokens * token_dim * 2
 
 
-def projected_size(ds: ShardedDataset, args: argparse.Namespace, token_dim: int | None = None) -> dict[str, Any]:
+def projected_size(
+    ds: ShardedDataset, args: argparse.Namespace, token_dim: int | None = None
+) -> dict[str, Any]:
     """Cache size from the arithmetic of REFERENCE.md §2: frames x (P + 17) x D x bytes (+ int8 scales)."""
     token_dim = encoder_token_dim(args) if token_dim is None else token_dim
     view = ds.spec.view(resolve_view_order(ds, args.target_view)[0])
     layout = frame_layout(view.height, view.width, args.resolution, args.pool)
     frames = int(sum(-(-int(n) // args.frame_stride) for n in ds.lengths))
     per_frame = bytes_per_frame(layout["tokens_per_frame"], token_dim, args.dtype)
-    return {"frames": frames, **layout, "token_dim": token_dim, "bytes_per_frame": per_frame,
-            "total_bytes": frames * per_frame}
+    return {
+        "frames": frames,
+        **layout,
+        "token_dim": token_dim,
+        "bytes_per_frame": per_frame,
+        "total_bytes": frames * per_frame,
+    }
 
 
 def resolve_view_order(ds: ShardedDataset, target: str) -> list[str]:
@@ -146,15 +173,19 @@ def resolve_view_order(ds: ShardedDataset, target: str) -> list[str]:
     else:
         by_role = [v.name for v in ds.spec.views if v.role == target]
         if not by_role:
-            raise FormatError(f"{ds.root}: no view named or with role {target!r}; views: "
-                              f"{[(v.name, v.role) for v in ds.spec.views]}")
+            raise FormatError(
+                f"{ds.root}: no view named or with role {target!r}; views: "
+                f"{[(v.name, v.role) for v in ds.spec.views]}"
+            )
         chosen = by_role[0]
     return [chosen] + [n for n in names if n != chosen]
 
 
 def cache_id(opts: dict[str, Any]) -> str:
-    return (f"{opts['encoder']}-{opts['checkpoint_sha256'][:12]}-L{opts['layer']}-r{opts['resolution']}-"
-            f"{opts['target_view']}-pool{opts['pool']}-s{opts['frame_stride']}-{opts['dtype']}")
+    return (
+        f"{opts['encoder']}-{opts['checkpoint_sha256'][:12]}-L{opts['layer']}-r{opts['resolution']}-"
+        f"{opts['target_view']}-pool{opts['pool']}-s{opts['frame_stride']}-{opts['dtype']}"
+    )
 
 
 def dataset_fingerprint(ds: ShardedDataset) -> str:
@@ -179,9 +210,14 @@ def load_encoder(args: argparse.Namespace, device: torch.device, autocast: torch
         def encode_embedded(images: Tensor, layer: int) -> tuple[Tensor, Tensor]:
             return encode_timesteps(embedded, images, layer, 0, autocast)  # [B, P, D], [B, 17, D]
 
-        return Encoder(encode_embedded, embedded.config.depth, embedded.config.patch_size,
-                       name="vggt-omega-embedded", weights_sha256=weights_sha256(embedded),
-                       note=EMBEDDED_NOTE.format(seed=EMBEDDED_SEED))
+        return Encoder(
+            encode_embedded,
+            embedded.config.depth,
+            embedded.config.patch_size,
+            name="vggt-omega-embedded",
+            weights_sha256=weights_sha256(embedded),
+            note=EMBEDDED_NOTE.format(seed=EMBEDDED_SEED),
+        )
     config = None
     if args.config:
         config = AggregatorConfig.from_fixture_config(load_json(args.config))
@@ -193,8 +229,15 @@ def load_encoder(args: argparse.Namespace, device: torch.device, autocast: torch
     return Encoder(encode, model.config.depth, model.config.patch_size)
 
 
-def encode_episode(encoder: Encoder, ds: ShardedDataset, episode_index: int, views: list[str],
-                   opts: dict[str, Any], device: torch.device, bar) -> tuple[torch.Tensor, torch.Tensor]:
+def encode_episode(
+    encoder: Encoder,
+    ds: ShardedDataset,
+    episode_index: int,
+    views: list[str],
+    opts: dict[str, Any],
+    device: torch.device,
+    bar,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """-> patch [F, P', D], registers [F, 17, D] (float32, CPU) for frames 0, s, 2s, ..."""
     from model.vggt_omega.preprocess import preprocess_views
 
@@ -203,10 +246,14 @@ def encode_episode(encoder: Encoder, ds: ShardedDataset, episode_index: int, vie
     patches, registers = [], []
     for start in range(0, len(frames), opts["batch_timesteps"]):
         batch = frames[start : start + opts["batch_timesteps"]]
-        images = torch.stack([
-            preprocess_views([ds.frame(episode_index, v, t) for v in views], opts["resolution"], encoder.patch_size)
-            for t in batch
-        ]).to(device)  # [B, S, 3, H, W]
+        images = torch.stack(
+            [
+                preprocess_views(
+                    [ds.frame(episode_index, v, t) for v in views], opts["resolution"], encoder.patch_size
+                )
+                for t in batch
+            ]
+        ).to(device)  # [B, S, 3, H, W]
         patch, reg = encoder.encode(images, opts["layer"])  # [B, P, D], [B, 17, D]
         grid_h, grid_w = images.shape[-2] // encoder.patch_size, images.shape[-1] // encoder.patch_size
         patch, _, _ = pool_patches(patch.float(), grid_h, grid_w, opts["pool"])
@@ -240,8 +287,11 @@ def run_cache_vggt(args: argparse.Namespace, encoder: Encoder | None = None) -> 
         raise FormatError("cache-vggt writes beside the dataset: give a local dataset path")
     if args.frame_stride < 1 or args.pool < 1 or args.batch_timesteps < 1:
         raise ValueError("--frame-stride, --pool and --batch-timesteps must be >= 1")
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                          ("cpu" if args.device == "auto" else args.device))
+    device = torch.device(
+        "cuda"
+        if args.device == "auto" and torch.cuda.is_available()
+        else ("cpu" if args.device == "auto" else args.device)
+    )
     if device.type == "cuda" and device.index is None and "LOCAL_RANK" in os.environ:
         device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))  # one GPU per torchrun rank
     precision = args.precision if args.precision != "auto" else ("bf16" if device.type == "cuda" else "fp32")
@@ -249,9 +299,13 @@ def run_cache_vggt(args: argparse.Namespace, encoder: Encoder | None = None) -> 
     views = resolve_view_order(ds, args.target_view)
     embedded = getattr(args, "encoder", ENCODER_NAME) == "embedded"
     if not embedded and not args.checkpoint:
-        raise ValueError("cache-vggt: --checkpoint is required with --encoder vggt-omega (or use --encoder embedded)")
+        raise ValueError(
+            "cache-vggt: --checkpoint is required with --encoder vggt-omega (or use --encoder embedded)"
+        )
     if embedded and args.checkpoint:
-        raise ValueError("cache-vggt: --encoder embedded takes no --checkpoint (its weights are built from a seed)")
+        raise ValueError(
+            "cache-vggt: --encoder embedded takes no --checkpoint (its weights are built from a seed)"
+        )
     if encoder is None:
         encoder = load_encoder(args, device, autocast)
     if encoder.note:
@@ -280,8 +334,9 @@ def run_cache_vggt(args: argparse.Namespace, encoder: Encoder | None = None) -> 
     new_parent = not cache_dir.parent.exists()  # caches/ itself: the lock file lives there while the run does
     try:
         with OutputLock.beside(cache_dir, f"cache {cache_dir}", "choose other cache options", rank, world):
-            if not write_rank_shards(encoder, ds, views, opts, cache_dir, rank, world, device, args.progress,
-                                     group):
+            if not write_rank_shards(
+                encoder, ds, views, opts, cache_dir, rank, world, device, args.progress, group
+            ):
                 return {"complete": False, "cache_dir": str(cache_dir), "rank": rank}
     finally:
         if new_parent and cache_dir.parent.is_dir() and not any(cache_dir.parent.iterdir()):
@@ -292,9 +347,18 @@ def run_cache_vggt(args: argparse.Namespace, encoder: Encoder | None = None) -> 
     return {"complete": True, "cache_dir": str(cache_dir), "rank": rank, **descriptor}
 
 
-def write_rank_shards(encoder: Encoder, ds: ShardedDataset, views: list[str], opts: dict[str, Any],
-                      cache_dir: Path, rank: int, world: int, device: torch.device, progress: bool,
-                      group: str | None) -> bool:
+def write_rank_shards(
+    encoder: Encoder,
+    ds: ShardedDataset,
+    views: list[str],
+    opts: dict[str, Any],
+    cache_dir: Path,
+    rank: int,
+    world: int,
+    device: torch.device,
+    progress: bool,
+    group: str | None,
+) -> bool:
     """This rank's shards, then `cache.json`: True when it exists. On a failure before any shard is
     complete, the directories this call created are removed again."""
     created = [d for d in (cache_dir.parent, cache_dir) if not d.exists()]
@@ -320,7 +384,7 @@ def write_rank_shards(encoder: Encoder, ds: ShardedDataset, views: list[str], op
 
 
 def process_group(world: int) -> str | None:
-    """"existing" / "created" when a torch.distributed group coordinates the ranks, None for the file
+    """ "existing" / "created" when a torch.distributed group coordinates the ranks, None for the file
     fallback (one process, or no torchrun rendezvous variables MASTER_ADDR / MASTER_PORT)."""
     if world == 1 or not dist.is_available():
         return None
@@ -332,8 +396,17 @@ def process_group(world: int) -> str | None:
     return None
 
 
-def cache_shards(encoder: Encoder, ds: ShardedDataset, views: list[str], opts: dict[str, Any], cache_dir: Path,
-                 rank: int, world: int, device: torch.device, progress: bool) -> None:
+def cache_shards(
+    encoder: Encoder,
+    ds: ShardedDataset,
+    views: list[str],
+    opts: dict[str, Any],
+    cache_dir: Path,
+    rank: int,
+    world: int,
+    device: torch.device,
+    progress: bool,
+) -> None:
     """Encode the shards i % world == rank that are not complete yet; each ends with its sidecar."""
     mine = [r for i, r in enumerate(ds.manifest["shards"]) if i % world == rank]
     todo = []
@@ -363,9 +436,16 @@ def cache_shards(encoder: Encoder, ds: ShardedDataset, views: list[str], opts: d
             writer.abort()
             raise
         os.replace(writer.path, cache_dir / name)
-        meta = {"file": name, "shard": r["file"], "sha256": sha256_file(cache_dir / name),
-                "bytes": (cache_dir / name).stat().st_size, "fidelity": errors[0] if errors else None,
-                "patch_shape": list(patch.shape[1:]) if errors else None, "rank": rank, "world_size": world}
+        meta = {
+            "file": name,
+            "shard": r["file"],
+            "sha256": sha256_file(cache_dir / name),
+            "bytes": (cache_dir / name).stat().st_size,
+            "fidelity": errors[0] if errors else None,
+            "patch_shape": list(patch.shape[1:]) if errors else None,
+            "rank": rank,
+            "world_size": world,
+        }
         atomic_write_bytes(shard_sidecar(cache_dir, r["file"]), dumps(meta))
     bar.close()
 
@@ -387,7 +467,10 @@ def write_descriptor(ds: ShardedDataset, opts: dict[str, Any], cache_dir: Path) 
         "token_dim": patch_shape[1],
         "episodes": len(ds.episodes),
         "frames": ds.num_frames,
-        "files": [{"shard": m["shard"], "file": m["file"], "sha256": m["sha256"], "bytes": m["bytes"]} for m in metas],
+        "files": [
+            {"shard": m["shard"], "file": m["file"], "sha256": m["sha256"], "bytes": m["bytes"]}
+            for m in metas
+        ],
         "fidelity": {
             "sample": "first 4 cached frames of each shard (17 + P tokens each)",
             "max_abs_error": max(f["max_abs_error"] for f in fid),
@@ -416,8 +499,10 @@ class TokenCache:
         if d["dataset_fingerprint"] != dataset_fingerprint(dataset):
             raise FormatError(f"{path}: cache was built from another dataset (shard checksums differ)")
         if d["episodes"] != len(dataset.episodes) or d["frames"] != dataset.num_frames:
-            raise FormatError(f"{path}: cache has {d['episodes']} episodes / {d['frames']} frames, dataset has "
-                              f"{len(dataset.episodes)} / {dataset.num_frames}")
+            raise FormatError(
+                f"{path}: cache has {d['episodes']} episodes / {d['frames']} frames, dataset has "
+                f"{len(dataset.episodes)} / {dataset.num_frames}"
+            )
         self.dtype, self.stride = d["dtype"], d["frame_stride"]
         self.layer = d["layer"]  # the trainer checks it against model.vggt_layer
         self.episode_lengths = dataset.lengths.copy()  # of the dataset this cache was verified against
@@ -425,8 +510,9 @@ class TokenCache:
         self._files = {}
         for i, f in enumerate(d["files"]):
             member(dataset.path, f.get("shard"), SHARD_NAME, f"{where} files[{i}].shard", dataset.fs)
-            self._files[f["shard"]] = member(path, f.get("file"), TOKEN_FILE_NAME, f"{where} files[{i}].file",
-                                             dataset.fs)
+            self._files[f["shard"]] = member(
+                path, f.get("file"), TOKEN_FILE_NAME, f"{where} files[{i}].file", dataset.fs
+            )
         self._readers: dict[str, TokenFileReader] = {}
 
     def _reader(self, shard: str) -> TokenFileReader:
@@ -444,7 +530,9 @@ class TokenCache:
         reader = self._reader(ep["shard"])
         meta = reader.footer["episodes"][ep["position"]]
         if meta["key"] != ep["key"]:
-            raise FormatError(f"{reader.path}: episode {ep['position']} is {meta['key']}, index says {ep['key']}")
+            raise FormatError(
+                f"{reader.path}: episode {ep['position']} is {meta['key']}, index says {ep['key']}"
+            )
         num = meta["frames"]
         k0 = frame_index // self.stride
         wanted = np.arange(k0, k0 + horizon + 1)  # [T+1]

@@ -58,7 +58,9 @@ def fidelity(x: torch.Tensor, dtype: str) -> dict[str, float]:
     values, scale = quantize(x, dtype)
     y = dequantize(values, scale, dtype).float()
     err = y - x
-    cos = torch.nn.functional.cosine_similarity(y.reshape(-1, x.shape[-1]), x.reshape(-1, x.shape[-1]), dim=-1)
+    cos = torch.nn.functional.cosine_similarity(
+        y.reshape(-1, x.shape[-1]), x.reshape(-1, x.shape[-1]), dim=-1
+    )
     return {
         "max_abs_error": float(err.abs().max()),
         "relative_rms_error": float(err.pow(2).mean().sqrt() / x.pow(2).mean().sqrt().clamp_min(1e-12)),

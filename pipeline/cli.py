@@ -20,12 +20,21 @@ def add_ingest_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("srcs", nargs="+", metavar="SRC", help="input files or directories")
     p.add_argument("--out", required=True, help="output dataset directory")
     p.add_argument("--workers", type=positive(int), default=1, help="worker processes (default 1)")
-    p.add_argument("--skip-bad", action="store_true",
-                   help="skip bad episodes/files and list them in ingest_report.json instead of stopping")
+    p.add_argument(
+        "--skip-bad",
+        action="store_true",
+        help="skip bad episodes/files and list them in ingest_report.json instead of stopping",
+    )
     p.add_argument("--image-encoding", choices=["jpeg", "raw"], default="jpeg")
-    p.add_argument("--jpeg-quality", type=bounded(int, 1, 100), default=JPEG_QUALITY,
-                   help=f"JPEG quality 1-100 (default {JPEG_QUALITY})")
-    p.add_argument("--max-shard-mb", type=positive(float), default=256.0, help="shard size bound in MiB (default 256)")
+    p.add_argument(
+        "--jpeg-quality",
+        type=bounded(int, 1, 100),
+        default=JPEG_QUALITY,
+        help=f"JPEG quality 1-100 (default {JPEG_QUALITY})",
+    )
+    p.add_argument(
+        "--max-shard-mb", type=positive(float), default=256.0, help="shard size bound in MiB (default 256)"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an output written with other options")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
     p.add_argument("--dry-run", action="store_true", help="print the projected sizes and exit (if supported)")
@@ -50,10 +59,15 @@ def build_parser(ingest_source: str | None = None) -> argparse.ArgumentParser:
     i.add_argument("--json", action="store_true", help="print JSON instead of a table")
     v = sub.add_parser("verify", help="check checksums, index consistency and readable windows")
     v.add_argument("dir")
-    v.add_argument("--windows", type=bounded(int, 0), default=64, help="random windows to decode (default 64)")
-    v.add_argument("--all-frames", action="store_true",
-                   help="decode every frame of every view (strict: a corrupt JPEG is reported with its shard, "
-                        "episode, view and frame); about 1 ms per 180x320 frame per core")
+    v.add_argument(
+        "--windows", type=bounded(int, 0), default=64, help="random windows to decode (default 64)"
+    )
+    v.add_argument(
+        "--all-frames",
+        action="store_true",
+        help="decode every frame of every view (strict: a corrupt JPEG is reported with its shard, "
+        "episode, view and frame); about 1 ms per 180x320 frame per core",
+    )
     v.add_argument("--no-progress", dest="progress", action="store_false")
     c = sub.add_parser("cache-vggt", help="cache frozen VGGT-Omega tokens of the target view for every frame")
     from pipeline.cache import add_arguments as add_cache_arguments
@@ -73,11 +87,15 @@ def cmd_ingest(args: argparse.Namespace) -> int:
         return OK
     res = run_ingest(args.source, args.srcs, args)
     if res.get("merged"):
-        print(f"wrote {args.out}: {res['episodes']} episodes, {res['frames']} frames, {res['shards']} shards, "
-              f"{res['bytes'] / 2**20:.1f} MiB; {res['skipped']} skipped")
+        print(
+            f"wrote {args.out}: {res['episodes']} episodes, {res['frames']} frames, {res['shards']} shards, "
+            f"{res['bytes'] / 2**20:.1f} MiB; {res['skipped']} skipped"
+        )
     else:
-        print(f"rank {res['rank']}/{res['world_size']}: {res['tasks_done']} tasks complete; other ranks pending "
-              f"(the last rank to finish merges, or run `pipeline merge {args.out}`)")
+        print(
+            f"rank {res['rank']}/{res['world_size']}: {res['tasks_done']} tasks complete; other ranks pending "
+            f"(the last rank to finish merges, or run `pipeline merge {args.out}`)"
+        )
     return OK
 
 
@@ -109,8 +127,10 @@ def cmd_verify(args: argparse.Namespace) -> int:
             print(f"FAIL {p}", file=sys.stderr)
         return FAILED
     decoded = "every frame" if args.all_frames else f"{min(args.windows, ds.num_frames)} random windows"
-    print(f"OK {args.dir}: {len(ds.manifest['shards'])} shards verified, {len(ds.episodes)} episodes consistent, "
-          f"{decoded} decoded")
+    print(
+        f"OK {args.dir}: {len(ds.manifest['shards'])} shards verified, {len(ds.episodes)} episodes consistent, "
+        f"{decoded} decoded"
+    )
     return OK
 
 
@@ -120,23 +140,32 @@ def cmd_cache_vggt(args: argparse.Namespace) -> int:
 
     if args.dry_run:
         p = projected_size(ShardedDataset(args.dataset), args)
-        print(f"projected cache: {p['frames']} frames x {p['tokens_per_frame']} tokens "
-              f"({p['patch_tokens']} patches at {p['input_shape'][0]}x{p['input_shape'][1]} + 17) x {p['token_dim']} "
-              f"{args.dtype} = {p['bytes_per_frame'] / 2**20:.2f} MiB/frame, {p['total_bytes'] / 2**30:.2f} GiB")
+        print(
+            f"projected cache: {p['frames']} frames x {p['tokens_per_frame']} tokens "
+            f"({p['patch_tokens']} patches at {p['input_shape'][0]}x{p['input_shape'][1]} + 17) x {p['token_dim']} "
+            f"{args.dtype} = {p['bytes_per_frame'] / 2**20:.2f} MiB/frame, {p['total_bytes'] / 2**30:.2f} GiB"
+        )
         return OK
     res = run_cache_vggt(args)
     if res["complete"]:
         f = res["fidelity"]
-        print(f"wrote {res['cache_dir']}: {res['frames']} frames, {res['num_patch_tokens']} patch + 17 tokens x "
-              f"{res['token_dim']} ({res['dtype']}; relative RMS error {f['relative_rms_error']:.2e}, "
-              f"cosine {f['mean_cosine']:.6f})")
+        print(
+            f"wrote {res['cache_dir']}: {res['frames']} frames, {res['num_patch_tokens']} patch + 17 tokens x "
+            f"{res['token_dim']} ({res['dtype']}; relative RMS error {f['relative_rms_error']:.2e}, "
+            f"cosine {f['mean_cosine']:.6f})"
+        )
     else:
         print(f"rank {res['rank']}: shards done; other ranks pending ({res['cache_dir']})")
     return OK
 
 
-COMMANDS = {"ingest": cmd_ingest, "merge": cmd_merge, "inspect": cmd_inspect, "verify": cmd_verify,
-            "cache-vggt": cmd_cache_vggt}
+COMMANDS = {
+    "ingest": cmd_ingest,
+    "merge": cmd_merge,
+    "inspect": cmd_inspect,
+    "verify": cmd_verify,
+    "cache-vggt": cmd_cache_vggt,
+}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -65,10 +65,21 @@ class ShardedDataset:
     def _check_names(self) -> None:
         """Every shard name in manifest.json and episodes.jsonl is a name the writer makes, inside the dir."""
         for i, row in enumerate(self.manifest.get("shards", [])):
-            member(self.path, row.get("file"), SHARD_NAME, f"{join(self.path, MANIFEST_FILE)} shards[{i}].file", self.fs)
+            member(
+                self.path,
+                row.get("file"),
+                SHARD_NAME,
+                f"{join(self.path, MANIFEST_FILE)} shards[{i}].file",
+                self.fs,
+            )
         for ep in self.episodes:
-            member(self.path, ep.get("shard"), SHARD_NAME,
-                   f"{join(self.path, EPISODES_FILE)} line {ep['episode_index'] + 1} 'shard'", self.fs)
+            member(
+                self.path,
+                ep.get("shard"),
+                SHARD_NAME,
+                f"{join(self.path, EPISODES_FILE)} line {ep['episode_index'] + 1} 'shard'",
+                self.fs,
+            )
 
     def __getstate__(self):
         state = self.__dict__.copy()

@@ -64,8 +64,10 @@ class OutputLock:
             except BlockingIOError:
                 holder = os.pread(fd, 512, 0).decode(errors="replace").strip() or "an unknown process"
                 os.close(fd)
-                raise OutputLockError(f"{what} is being written by {holder} (lock {self.path}); wait for that "
-                                      f"run to finish or stop it, or {hint}") from None
+                raise OutputLockError(
+                    f"{what} is being written by {holder} (lock {self.path}); wait for that "
+                    f"run to finish or stop it, or {hint}"
+                ) from None
             try:
                 current = os.stat(self.path).st_ino == os.fstat(fd).st_ino
             except FileNotFoundError:
@@ -114,19 +116,28 @@ def member(root: str, name: object, pattern: re.Pattern, where: str, fs=None) ->
     """`root/name` for a file name read from a dataset or cache file, refused (FormatError naming `where`)
     unless it is a name the writer makes: `pattern`, no absolute path, no `..` or hidden component, no fsspec
     protocol, and (local paths) no symlink that resolves outside `root`."""
-    ok = (isinstance(name, str) and pattern.fullmatch(name) is not None and not name.startswith("/")
-          and "://" not in name and "::" not in name
-          and all(part not in ("", ".", "..") and not part.startswith(".") for part in name.split("/")))
+    ok = (
+        isinstance(name, str)
+        and pattern.fullmatch(name) is not None
+        and not name.startswith("/")
+        and "://" not in name
+        and "::" not in name
+        and all(part not in ("", ".", "..") and not part.startswith(".") for part in name.split("/"))
+    )
     if not ok:
         form = NAME_FORMS.get(pattern.pattern, pattern.pattern)
-        raise FormatError(f"{where}: file name {name!r} is not one this project writes (expected {form} inside "
-                          f"{root}); refusing a path that could leave the directory")
+        raise FormatError(
+            f"{where}: file name {name!r} is not one this project writes (expected {form} inside "
+            f"{root}); refusing a path that could leave the directory"
+        )
     path = join(root, name)
     if fs is None and os.path.lexists(path):
         real_root = os.path.realpath(root)
         if os.path.commonpath([real_root, os.path.realpath(path)]) != real_root:
-            raise FormatError(f"{where}: {name} resolves to {os.path.realpath(path)}, outside {root} "
-                              "(a symlink out of the directory); refusing it")
+            raise FormatError(
+                f"{where}: {name} resolves to {os.path.realpath(path)}, outside {root} "
+                "(a symlink out of the directory); refusing it"
+            )
     return path
 
 
@@ -149,7 +160,9 @@ class RangedFile:
 
     def _handle(self):
         if self._f is None or self._pid != os.getpid():
-            self._f = self.fs.open(self.path, "rb") if self.fs is not None else open(self.path, "rb", buffering=0)
+            self._f = (
+                self.fs.open(self.path, "rb") if self.fs is not None else open(self.path, "rb", buffering=0)
+            )
             self._pid = os.getpid()
         return self._f
 

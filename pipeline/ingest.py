@@ -112,7 +112,9 @@ def remove_task_files(out: Path, task_id: str) -> None:
 def _check_jpeg_bytes(ep: Episode, view: str, frames: list) -> None:
     for t, data in enumerate(frames):
         if not isinstance(data, bytes | bytearray):
-            raise BadEpisode(ep.source_file, ep.key, f"images.{view}", f"frame {t} is {type(data).__name__}, not bytes")
+            raise BadEpisode(
+                ep.source_file, ep.key, f"images.{view}", f"frame {t} is {type(data).__name__}, not bytes"
+            )
         if data[:2] != b"\xff\xd8" or data[-2:] != b"\xff\xd9":
             raise BadEpisode(ep.source_file, ep.key, f"images.{view}", f"frame {t} is not a complete JPEG")
 
@@ -229,8 +231,12 @@ def process_task(source_name: str, args: argparse.Namespace, task: Task, out: Pa
         },
     }
     atomic_write_bytes(sidecar_path(out, task.task_id), dumps(side, compact=True))
-    return {"task_id": task.task_id, "episodes": len(episodes), "skipped": len(skipped),
-            "frames": sum(e["length"] for e in episodes)}
+    return {
+        "task_id": task.task_id,
+        "episodes": len(episodes),
+        "skipped": len(skipped),
+        "frames": sum(e["length"] for e in episodes),
+    }
 
 
 def _prepare_out(out: Path, plan: dict[str, Any], overwrite: bool) -> None:
@@ -277,7 +283,9 @@ def run_ingest(source_name: str, srcs: list[str], args: argparse.Namespace) -> d
             return _convert_and_merge(source_name, args, tasks, out, rank, world)
         except BaseException:
             if world == 1 and not any(sidecar_path(out, t.task_id).exists() for t in tasks):
-                _remove_unfinished_output(out, tasks, fresh)  # nothing completed: leave nothing that blocks a rerun
+                _remove_unfinished_output(
+                    out, tasks, fresh
+                )  # nothing completed: leave nothing that blocks a rerun
             raise
 
 
@@ -295,8 +303,9 @@ def _remove_unfinished_output(out: Path, tasks: list[Task], fresh: bool) -> None
         shard_dir.rmdir()
 
 
-def _convert_and_merge(source_name: str, args: argparse.Namespace, tasks: list[Task], out: Path, rank: int,
-                       world: int) -> dict[str, Any]:
+def _convert_and_merge(
+    source_name: str, args: argparse.Namespace, tasks: list[Task], out: Path, rank: int, world: int
+) -> dict[str, Any]:
     """This rank's share of the tasks (resuming complete ones), then the merge when every task is complete."""
     mine = [t for i, t in enumerate(tasks) if i % world == rank]
     todo = []
@@ -308,8 +317,13 @@ def _convert_and_merge(source_name: str, args: argparse.Namespace, tasks: list[T
             continue
         remove_task_files(out, t.task_id)
         todo.append(t)
-    bar = tqdm(total=len(mine), initial=len(mine) - len(todo), desc=f"ingest {source_name}", unit="task",
-               disable=not getattr(args, "progress", True))
+    bar = tqdm(
+        total=len(mine),
+        initial=len(mine) - len(todo),
+        desc=f"ingest {source_name}",
+        unit="task",
+        disable=not getattr(args, "progress", True),
+    )
     frames = 0
     try:
         if args.workers <= 1:
@@ -351,8 +365,10 @@ def merge_dataset(out: Path) -> dict[str, Any]:
     for t in plan["tasks"]:
         path = sidecar_path(out, t["task_id"])
         if not path.exists():
-            raise IngestError(f"{out}: task {t['task_id']} is not complete ({path.name} missing); "
-                              "run the ingest for every rank before merging")
+            raise IngestError(
+                f"{out}: task {t['task_id']} is not complete ({path.name} missing); "
+                "run the ingest for every rank before merging"
+            )
         sides.append(load_json(path))
     spec_json = None
     for side in sides:
@@ -361,13 +377,17 @@ def merge_dataset(out: Path) -> dict[str, Any]:
         if spec_json is None:
             spec_json = side["spec"]
         elif side["spec"] != spec_json:
-            raise IngestError(f"task {side['task_id']}: dataset spec differs from the first task's "
-                              f"({side['spec']} vs {spec_json})")
+            raise IngestError(
+                f"task {side['task_id']}: dataset spec differs from the first task's "
+                f"({side['spec']} vs {spec_json})"
+            )
     if spec_json is None:  # every episode was skipped (--skip-bad): the report says why, per episode
         skipped = [item for side in sides for item in side["skipped"]]
         atomic_write_bytes(out / REPORT_FILE, dumps({"skipped": skipped}))
-        raise IngestError(f"{out}: no episode was converted: all {len(skipped)} were skipped as bad input "
-                          f"(see {out / REPORT_FILE})")
+        raise IngestError(
+            f"{out}: no episode was converted: all {len(skipped)} were skipped as bad input "
+            f"(see {out / REPORT_FILE})"
+        )
     spec = DatasetSpec.from_json(spec_json)
     lines, shards, skipped = [], [], []
     frame_offset = 0
@@ -378,8 +398,10 @@ def merge_dataset(out: Path) -> dict[str, Any]:
             row = {"episode_index": len(lines), "frame_offset": frame_offset, **ep}
             frame_offset += ep["length"]
             lines.append(dumps(row, compact=True).decode())
-    st = {key: stats.merge([s["stats"][key] for s in sides if s["stats"][key] is not None])
-          for key in ("observation.state", "action")}
+    st = {
+        key: stats.merge([s["stats"][key] for s in sides if s["stats"][key] is not None])
+        for key in ("observation.state", "action")
+    }
     st["observation.state"]["names"] = list(spec.state_names)
     st["action"]["names"] = list(spec.action_names)
     opts = plan["options"]

@@ -25,9 +25,14 @@ def summary(ds: ShardedDataset) -> dict[str, Any]:
         "robot_type": ds.spec.robot_type,
         "episodes": len(ds.episodes),
         "frames": ds.num_frames,
-        "episode_length": {"min": int(ds.lengths.min()), "mean": float(ds.lengths.mean()),
-                           "max": int(ds.lengths.max())},
-        "views": [{"name": v.name, "role": v.role, "resolution": f"{v.height}x{v.width}"} for v in ds.spec.views],
+        "episode_length": {
+            "min": int(ds.lengths.min()),
+            "mean": float(ds.lengths.mean()),
+            "max": int(ds.lengths.max()),
+        },
+        "views": [
+            {"name": v.name, "role": v.role, "resolution": f"{v.height}x{v.width}"} for v in ds.spec.views
+        ],
         "image_encoding": d["image_encoding"],
         "state_dim": len(ds.spec.state_names),
         "action_dim": len(ds.spec.action_names),
@@ -46,7 +51,10 @@ def format_summary(s: dict[str, Any]) -> str:
         f"episodes  {s['episodes']}  frames {s['frames']}  length min/mean/max "
         f"{s['episode_length']['min']}/{s['episode_length']['mean']:.1f}/{s['episode_length']['max']}  "
         f"fps {s['fps']:g}  robot {s['robot_type']}",
-        "views     " + ", ".join(f"{v['name']} ({v['role']}, {v['resolution']}, {s['image_encoding']})" for v in s["views"]),
+        "views     "
+        + ", ".join(
+            f"{v['name']} ({v['role']}, {v['resolution']}, {s['image_encoding']})" for v in s["views"]
+        ),
         f"shards    {s['shards']}  size {s['bytes'] / 2**20:.1f} MiB  "
         f"({s['bytes'] / max(s['frames'], 1) / 1024:.1f} KiB/frame)  skipped episodes {s['skipped_episodes']}",
         f"tasks     {s['tasks']} distinct instructions",
@@ -61,8 +69,9 @@ def format_summary(s: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def verify(ds: ShardedDataset, windows: int = 64, seed: int = 0, progress: bool = True,
-           all_frames: bool = False) -> list[str]:
+def verify(
+    ds: ShardedDataset, windows: int = 64, seed: int = 0, progress: bool = True, all_frames: bool = False
+) -> list[str]:
     """Return a list of problems (empty when the dataset is sound). Frames are decoded strictly (a libjpeg
     warning is a problem): `windows` random steps, or every step of every view with `all_frames`."""
     problems: list[str] = []
@@ -86,8 +95,10 @@ def verify(ds: ShardedDataset, windows: int = 64, seed: int = 0, progress: bool 
         frames[e["shard"]] += e["length"]
     for r in rows:
         if counts[r["file"]] != r["episodes"] or frames[r["file"]] != r["frames"]:
-            problems.append(f"{r['file']}: manifest says {r['episodes']} episodes / {r['frames']} frames, "
-                            f"index has {counts[r['file']]} / {frames[r['file']]}")
+            problems.append(
+                f"{r['file']}: manifest says {r['episodes']} episodes / {r['frames']} frames, "
+                f"index has {counts[r['file']]} / {frames[r['file']]}"
+            )
     if problems:
         return problems
     for e in ds.episodes:
@@ -98,8 +109,10 @@ def verify(ds: ShardedDataset, windows: int = 64, seed: int = 0, progress: bool 
             problems.append(f"episode {e['episode_index']}: {err}")
             continue
         if meta["key"] != e["key"] or meta["length"] != e["length"]:
-            problems.append(f"episode {e['episode_index']}: index says {e['key']}/{e['length']}, "
-                            f"shard says {meta['key']}/{meta['length']}")
+            problems.append(
+                f"episode {e['episode_index']}: index says {e['key']}/{e['length']}, "
+                f"shard says {meta['key']}/{meta['length']}"
+            )
         state, action = ds.arrays(e["episode_index"])
         if not (np.isfinite(state).all() and np.isfinite(action).all()):
             problems.append(f"episode {e['episode_index']}: non-finite state/action")

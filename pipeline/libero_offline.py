@@ -76,8 +76,11 @@ def choose_gl_backend() -> str:
 
 # robosuite's import-time notes that ask nothing of this project's users: the private-macro-file hint (its
 # defaults are what we run) and the SyntaxWarning that its ASCII logo raises on every uncached import.
-ROBOSUITE_IMPORT_NOTES = ("No private macro file found", "It is recommended to use a private macro file",
-                          "To setup, run: python")
+ROBOSUITE_IMPORT_NOTES = (
+    "No private macro file found",
+    "It is recommended to use a private macro file",
+    "To setup, run: python",
+)
 
 
 class _DropRobosuiteImportNotes(logging.Filter):
@@ -87,8 +90,9 @@ class _DropRobosuiteImportNotes(logging.Filter):
 
 def quiet_robosuite() -> None:
     """Call before robosuite is imported (idempotent): its other warnings still show."""
-    warnings.filterwarnings("ignore", message=r"invalid escape sequence", category=SyntaxWarning,
-                            module=r".*robosuite")
+    warnings.filterwarnings(
+        "ignore", message=r"invalid escape sequence", category=SyntaxWarning, module=r".*robosuite"
+    )
     logger = logging.getLogger("robosuite_logs")  # robosuite's DefaultLogger name
     if not any(isinstance(f, _DropRobosuiteImportNotes) for f in logger.filters):
         logger.addFilter(_DropRobosuiteImportNotes())

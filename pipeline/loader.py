@@ -71,7 +71,9 @@ class WindowDataset(Dataset):
         ep = self.data.episodes[ep_idx]
         item: dict[str, Any] = {}
         for v in self.views:
-            img = self.data.frame(ep_idx, v, t)  # [H, W, 3] uint8, freshly decoded (raw frames: read-only view)
+            img = self.data.frame(
+                ep_idx, v, t
+            )  # [H, W, 3] uint8, freshly decoded (raw frames: read-only view)
             item[f"observation.images.{v}"] = torch.from_numpy(img if img.flags.writeable else img.copy())
         item["observation.state"] = torch.from_numpy(state[t].copy())
         item["action"] = torch.from_numpy(chunk.copy())
@@ -83,7 +85,11 @@ class WindowDataset(Dataset):
             for key, value in cache.read_window(ep_idx, t, T).items():
                 if role:
                     key = key.replace("wm.", f"wm.{role}.", 1)
-                item[key] = value if isinstance(value, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(value))
+                item[key] = (
+                    value
+                    if isinstance(value, torch.Tensor)
+                    else torch.from_numpy(np.ascontiguousarray(value))
+                )
         return item
 
     def _open_cache(self, cache: WindowCache | str) -> WindowCache:
@@ -103,8 +109,15 @@ class WindowSampler(Sampler[int]):
     advances with `advance(n)` (DataLoader prefetching makes the iterator's own count run ahead).
     """
 
-    def __init__(self, num_samples: int, seed: int = 0, rank: int = 0, world_size: int = 1,
-                 shuffle: bool = True, drop_last: bool = False):
+    def __init__(
+        self,
+        num_samples: int,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        shuffle: bool = True,
+        drop_last: bool = False,
+    ):
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} not in [0, {world_size})")
         self.num_samples, self.seed, self.rank, self.world_size = num_samples, seed, rank, world_size
@@ -139,12 +152,20 @@ class WindowSampler(Sampler[int]):
         self.position += n
 
     def state_dict(self) -> dict[str, int]:
-        return {"seed": self.seed, "epoch": self.epoch, "position": self.position, "offset": self.offset,
-                "num_samples": self.num_samples, "world_size": self.world_size}
+        return {
+            "seed": self.seed,
+            "epoch": self.epoch,
+            "position": self.position,
+            "offset": self.offset,
+            "num_samples": self.num_samples,
+            "world_size": self.world_size,
+        }
 
     def load_state_dict(self, state: dict[str, int]) -> None:
         if state["num_samples"] != self.num_samples:
-            raise ValueError(f"sampler state is for {state['num_samples']} samples, dataset has {self.num_samples}")
+            raise ValueError(
+                f"sampler state is for {state['num_samples']} samples, dataset has {self.num_samples}"
+            )
         self.seed, self.epoch = state["seed"], state["epoch"]
         if state["world_size"] == self.world_size:
             self.offset, self.position = state["offset"], state["position"]
@@ -188,7 +209,9 @@ def collate_windows(items: list[dict[str, Any]]) -> dict[str, Any]:
             continue
         first = values[0]
         nbytes = batch * first.numel() * first.element_size()
-        block = buffer[layout[key] : layout[key] + nbytes].view(first.dtype).view(batch, *first.shape)  # [B, ...]
+        block = (
+            buffer[layout[key] : layout[key] + nbytes].view(first.dtype).view(batch, *first.shape)
+        )  # [B, ...]
         torch.stack(values, out=block)
         out[key] = block
     return out

@@ -21,12 +21,17 @@ def bounded(kind: type, low: float | None = None, high: float | None = None) -> 
         try:
             value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not {'an integer' if kind is int else 'a number'}"
+            ) from None
         if isinstance(value, float) and not math.isfinite(value):
             raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
         if (low is not None and value < low) or (high is not None and value > high):
-            span = f"in [{low}, {high}]" if low is not None and high is not None else (
-                f">= {low}" if low is not None else f"<= {high}")
+            span = (
+                f"in [{low}, {high}]"
+                if low is not None and high is not None
+                else (f">= {low}" if low is not None else f"<= {high}")
+            )
             raise argparse.ArgumentTypeError(f"{value} is out of range: must be {span}")
         return value
 

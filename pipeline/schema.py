@@ -95,6 +95,8 @@ def load_json(path: Path | str, fs=None) -> Any:
         with fs.open(path, "rb") as f:
             return json.loads(f.read())
     except FileNotFoundError:
-        raise FormatError(f"{path}: missing (is this a dataset directory written by `pipeline ingest`?)") from None
+        raise FormatError(
+            f"{path}: missing (is this a dataset directory written by `pipeline ingest`?)"
+        ) from None
     except json.JSONDecodeError as e:
         raise FormatError(f"{path}: not valid JSON ({e})") from e

@@ -98,7 +98,11 @@ class ShardWriter:
             offsets = np.empty(length + 1, dtype=np.uint64)  # absolute file offsets, [T + 1]
             for t in range(length):
                 frame = frames[t]
-                data = frame if isinstance(frame, bytes | bytearray) else encode_image(frame, self.encoding, self.quality)
+                data = (
+                    frame
+                    if isinstance(frame, bytes | bytearray)
+                    else encode_image(frame, self.encoding, self.quality)
+                )
                 offsets[t] = self.pos
                 self.f.write(data)
                 self.pos += len(data)
@@ -164,7 +168,13 @@ class ShardReader:
         self.footer, self.episodes = self._load()
 
     def __getstate__(self):
-        return {"path": self.path, "fs": self.fs, "file": self.file, "footer": self.footer, "episodes": self.episodes}
+        return {
+            "path": self.path,
+            "fs": self.fs,
+            "file": self.file,
+            "footer": self.footer,
+            "episodes": self.episodes,
+        }
 
     def __setstate__(self, state):
         self.__dict__.update(state)
@@ -185,7 +195,9 @@ class ShardReader:
         except json.JSONDecodeError as e:
             raise FormatError(f"{self.path}: corrupt footer ({e})") from e
         if footer.get("schema_version") != SCHEMA_VERSION:
-            raise FormatError(f"{self.path}: schema_version {footer.get('schema_version')} != {SCHEMA_VERSION}")
+            raise FormatError(
+                f"{self.path}: schema_version {footer.get('schema_version')} != {SCHEMA_VERSION}"
+            )
         # The array block is contiguous: from the first array offset to the footer.
         layouts = [ep["arrays"] for ep in footer["episodes"]]
         if not layouts:
@@ -198,7 +210,9 @@ class ShardReader:
             for name, a in lay.items():
                 dtype = np.dtype(a["dtype"])
                 count = int(np.prod(a["shape"]))
-                arrs[name] = np.frombuffer(block, dtype=dtype, count=count, offset=a["offset"] - block_start).reshape(a["shape"])
+                arrs[name] = np.frombuffer(
+                    block, dtype=dtype, count=count, offset=a["offset"] - block_start
+                ).reshape(a["shape"])
             episodes.append(
                 EpisodeArrays(
                     state=arrs["observation.state"],

@@ -45,114 +45,238 @@ class Mutation:
 
 MUTATIONS = (
     # --- the composition (model/gwm_vla.py) ---
-    Mutation("wm_target_p_t", "model/gwm_vla.py",
-             "world_model_loss(pred, patches[:, 1:],", "world_model_loss(pred, patches[:, :steps],",
-             "world-model target is p_t instead of p_{t+1}"),
-    Mutation("wm_input_p_t_plus_1", "model/gwm_vla.py",
-             "self.world_model(latent, registers, patches[:, :steps])",
-             "self.world_model(latent, registers, patches[:, 1:])",
-             "p_{t+1} fed to the world model (it sees its own target)"),
-    Mutation("latent_groups_reversed", "model/gwm_vla.py",
-             "        return latent, cond\n", "        return latent.flip(1), cond\n",
-             "latent-action groups reversed relative to p_t"),
-    Mutation("head_sees_A0_only", "model/gwm_vla.py",
-             "cond = hidden[:, :num_latent] if", "cond = hidden[:, : cfg.queries_per_step] if",
-             "the action head is conditioned on A_0 only"),
-    Mutation("head_ignores_state_train", "model/gwm_vla.py",
-             "self.action_head.loss(actions, is_pad, cond, state)",
-             "self.action_head.loss(actions, is_pad, cond, torch.zeros_like(state))",
-             "the head's training loss ignores s_0"),
-    Mutation("head_ignores_state_predict", "model/gwm_vla.py",
-             "chunk = self.action_head.sample(cond, state,", "chunk = self.action_head.sample(cond, 0 * state,",
-             "predict_action_chunk ignores s_0"),
-    Mutation("lambda_hard_coded", "model/gwm_vla.py",
-             "loss = loss + cfg.wm_loss_weight * loss_wm", "loss = loss + 0.1 * loss_wm",
-             "lambda hard-coded: the config value is ignored"),
-    Mutation("lambda_one_in_loss", "model/gwm_vla.py",
-             "loss = loss + cfg.wm_loss_weight * loss_wm", "loss = loss + loss_wm",
-             "lambda = 1 in the loss"),
-    Mutation("wm_is_pad_ignored", "model/gwm_vla.py",
-             'valid_steps(wm["is_pad"].bool())', 'valid_steps(torch.zeros_like(wm["is_pad"]).bool())',
-             "wm.is_pad ignored"),
-    Mutation("state_dropout_at_eval", "model/gwm_vla.py",
-             "if self.training and cfg.state_dropout > 0:", "if cfg.state_dropout > 0:",
-             "state dropout also at deployment"),
-    Mutation("image_shift_at_eval", "model/gwm_vla.py",
-             "if self.training and cfg.image_shift > 0:", "if cfg.image_shift > 0:",
-             "image shift also at deployment"),
-    Mutation("predict_not_unnormalised", "model/gwm_vla.py",
-             "return self.normalizer.unnormalize_action(chunk)[0]", "return chunk[0]",
-             "predict_action_chunk returns normalised actions"),
-    Mutation("mixed_prob_inverted", "model/gwm_vla.py",
-             "< self.cfg.mixed_wrist_prob", "> self.cfg.mixed_wrist_prob",
-             "mixed target view: the wrist probability inverted"),
-    Mutation("lambda_zero_still_trains_wm", "model/gwm_vla.py",
-             "if cfg.wm_loss_weight > 0:\n                loss_wm", "if True:\n                loss_wm",
-             "lambda = 0 still back-propagates L_wm"),
+    Mutation(
+        "wm_target_p_t",
+        "model/gwm_vla.py",
+        "world_model_loss(pred, patches[:, 1:],",
+        "world_model_loss(pred, patches[:, :steps],",
+        "world-model target is p_t instead of p_{t+1}",
+    ),
+    Mutation(
+        "wm_input_p_t_plus_1",
+        "model/gwm_vla.py",
+        "self.world_model(latent, registers, patches[:, :steps])",
+        "self.world_model(latent, registers, patches[:, 1:])",
+        "p_{t+1} fed to the world model (it sees its own target)",
+    ),
+    Mutation(
+        "latent_groups_reversed",
+        "model/gwm_vla.py",
+        "        return latent, cond\n",
+        "        return latent.flip(1), cond\n",
+        "latent-action groups reversed relative to p_t",
+    ),
+    Mutation(
+        "head_sees_A0_only",
+        "model/gwm_vla.py",
+        "cond = hidden[:, :num_latent] if",
+        "cond = hidden[:, : cfg.queries_per_step] if",
+        "the action head is conditioned on A_0 only",
+    ),
+    Mutation(
+        "head_ignores_state_train",
+        "model/gwm_vla.py",
+        "self.action_head.loss(actions, is_pad, cond, state)",
+        "self.action_head.loss(actions, is_pad, cond, torch.zeros_like(state))",
+        "the head's training loss ignores s_0",
+    ),
+    Mutation(
+        "head_ignores_state_predict",
+        "model/gwm_vla.py",
+        "chunk = self.action_head.sample(cond, state,",
+        "chunk = self.action_head.sample(cond, 0 * state,",
+        "predict_action_chunk ignores s_0",
+    ),
+    Mutation(
+        "lambda_hard_coded",
+        "model/gwm_vla.py",
+        "loss = loss + cfg.wm_loss_weight * loss_wm",
+        "loss = loss + 0.1 * loss_wm",
+        "lambda hard-coded: the config value is ignored",
+    ),
+    Mutation(
+        "lambda_one_in_loss",
+        "model/gwm_vla.py",
+        "loss = loss + cfg.wm_loss_weight * loss_wm",
+        "loss = loss + loss_wm",
+        "lambda = 1 in the loss",
+    ),
+    Mutation(
+        "wm_is_pad_ignored",
+        "model/gwm_vla.py",
+        'valid_steps(wm["is_pad"].bool())',
+        'valid_steps(torch.zeros_like(wm["is_pad"]).bool())',
+        "wm.is_pad ignored",
+    ),
+    Mutation(
+        "state_dropout_at_eval",
+        "model/gwm_vla.py",
+        "if self.training and cfg.state_dropout > 0:",
+        "if cfg.state_dropout > 0:",
+        "state dropout also at deployment",
+    ),
+    Mutation(
+        "image_shift_at_eval",
+        "model/gwm_vla.py",
+        "if self.training and cfg.image_shift > 0:",
+        "if cfg.image_shift > 0:",
+        "image shift also at deployment",
+    ),
+    Mutation(
+        "predict_not_unnormalised",
+        "model/gwm_vla.py",
+        "return self.normalizer.unnormalize_action(chunk)[0]",
+        "return chunk[0]",
+        "predict_action_chunk returns normalised actions",
+    ),
+    Mutation(
+        "mixed_prob_inverted",
+        "model/gwm_vla.py",
+        "< self.cfg.mixed_wrist_prob",
+        "> self.cfg.mixed_wrist_prob",
+        "mixed target view: the wrist probability inverted",
+    ),
+    Mutation(
+        "lambda_zero_still_trains_wm",
+        "model/gwm_vla.py",
+        "if cfg.wm_loss_weight > 0:\n                loss_wm",
+        "if True:\n                loss_wm",
+        "lambda = 0 still back-propagates L_wm",
+    ),
     # --- the processor (model/processor.py) ---
-    Mutation("actions_not_normalised", "model/processor.py",
-             "return self.normalizer.normalize_action(action), is_pad", "return action.float(), is_pad",
-             "training actions not normalised (predict still un-normalises)"),
-    Mutation("state_not_normalised", "model/processor.py",
-             "return self.normalizer.normalize_state(torch.as_tensor(batch[STATE_KEY]).to(device))",
-             "return torch.as_tensor(batch[STATE_KEY]).to(device).float()",
-             "state not normalised"),
-    Mutation("lambda_default_one", "model/configs.py",
-             "wm_loss_weight: float = 0.1", "wm_loss_weight: float = 1.0",
-             "the default lambda changed to 1.0"),
+    Mutation(
+        "actions_not_normalised",
+        "model/processor.py",
+        "return self.normalizer.normalize_action(action), is_pad",
+        "return action.float(), is_pad",
+        "training actions not normalised (predict still un-normalises)",
+    ),
+    Mutation(
+        "state_not_normalised",
+        "model/processor.py",
+        "return self.normalizer.normalize_state(torch.as_tensor(batch[STATE_KEY]).to(device))",
+        "return torch.as_tensor(batch[STATE_KEY]).to(device).float()",
+        "state not normalised",
+    ),
+    Mutation(
+        "lambda_default_one",
+        "model/configs.py",
+        "wm_loss_weight: float = 0.1",
+        "wm_loss_weight: float = 1.0",
+        "the default lambda changed to 1.0",
+    ),
     # --- the world model (model/world_model.py) ---
-    Mutation("per_token_causal_mask", "model/world_model.py",
-             "step = torch.arange(num_steps * tokens_per_step, device=device) // tokens_per_step",
-             "step = torch.arange(num_steps * tokens_per_step, device=device)",
-             "per-token causal mask instead of block-causal"),
-    Mutation("anti_causal_mask", "model/world_model.py",
-             "return step[:, None] >= step[None, :]", "return step[:, None] <= step[None, :]",
-             "steps see the future, not the past"),
-    Mutation("wm_reads_wrong_positions", "model/world_model.py",
-             "patch_out = x[:, :, self.tokens_per_step - num_patches :]", "patch_out = x[:, :, :num_patches]",
-             "predictions read at the A/r positions"),
-    Mutation("wm_no_step_embedding", "model/world_model.py",
-             "+ self.step_pos[None, :steps, None]", "+ 0 * self.step_pos[None, :steps, None]",
-             "no step embedding"),
-    Mutation("wm_loss_sum_not_mean", "model/world_model.py",
-             ".abs().mean(dim=(2, 3))", ".abs().sum(dim=(2, 3))",
-             "L_wm summed over tokens instead of the mean"),
-    Mutation("valid_steps_one_sided", "model/world_model.py",
-             "return ~(is_pad[:, :-1] | is_pad[:, 1:])", "return ~is_pad[:, :-1]",
-             "a step whose target is padding counts"),
-    Mutation("wm_actions_dropped", "model/world_model.py",
-             "self.action_proj(actions.to(dtype)),", "0 * self.action_proj(actions.to(dtype)),",
-             "the world model ignores A"),
+    Mutation(
+        "per_token_causal_mask",
+        "model/world_model.py",
+        "step = torch.arange(num_steps * tokens_per_step, device=device) // tokens_per_step",
+        "step = torch.arange(num_steps * tokens_per_step, device=device)",
+        "per-token causal mask instead of block-causal",
+    ),
+    Mutation(
+        "anti_causal_mask",
+        "model/world_model.py",
+        "return step[:, None] >= step[None, :]",
+        "return step[:, None] <= step[None, :]",
+        "steps see the future, not the past",
+    ),
+    Mutation(
+        "wm_reads_wrong_positions",
+        "model/world_model.py",
+        "patch_out = x[:, :, self.tokens_per_step - num_patches :]",
+        "patch_out = x[:, :, :num_patches]",
+        "predictions read at the A/r positions",
+    ),
+    Mutation(
+        "wm_no_step_embedding",
+        "model/world_model.py",
+        "+ self.step_pos[None, :steps, None]",
+        "+ 0 * self.step_pos[None, :steps, None]",
+        "no step embedding",
+    ),
+    Mutation(
+        "wm_loss_sum_not_mean",
+        "model/world_model.py",
+        ".abs().mean(dim=(2, 3))",
+        ".abs().sum(dim=(2, 3))",
+        "L_wm summed over tokens instead of the mean",
+    ),
+    Mutation(
+        "valid_steps_one_sided",
+        "model/world_model.py",
+        "return ~(is_pad[:, :-1] | is_pad[:, 1:])",
+        "return ~is_pad[:, :-1]",
+        "a step whose target is padding counts",
+    ),
+    Mutation(
+        "wm_actions_dropped",
+        "model/world_model.py",
+        "self.action_proj(actions.to(dtype)),",
+        "0 * self.action_proj(actions.to(dtype)),",
+        "the world model ignores A",
+    ),
     # --- the action head (model/action_head.py) ---
-    Mutation("interpolation_openpi_direction", "model/action_head.py",
-             "return (1.0 - g) * noise + g * actions", "return g * noise + (1.0 - g) * actions",
-             "u_gamma in openpi's direction"),
-    Mutation("velocity_sign", "model/action_head.py",
-             "return actions - noise  # [B, T, Da]", "return noise - actions  # [B, T, Da]",
-             "target velocity sign flipped"),
-    Mutation("euler_backwards", "model/action_head.py",
-             "u = u + dt * velocity(u, gamma)", "u = u - dt * velocity(u, gamma)",
-             "Euler integrates the wrong way"),
-    Mutation("action_pad_ignored", "model/action_head.py",
-             "valid = (~action_is_pad).float()[..., None]", "valid = torch.ones_like(action_is_pad).float()[..., None]",
-             "padded action steps count in L_action"),
-    Mutation("head_no_cross_attention", "model/action_head.py",
-             "x = x + self.cross_attn(self.norm_cross(x), cond, cond, need_weights=False)[0]",
-             "x = x + 0 * self.cross_attn(self.norm_cross(x), cond, cond, need_weights=False)[0]",
-             "the head never reads the conditioning"),
-    Mutation("inference_noise_scale_ignored", "model/action_head.py",
-             "noise = noise * self.cfg.inference_noise_scale", "noise = noise",
-             "the sampler ignores inference_noise_scale"),
-    Mutation("beta_not_flipped", "model/action_head.py",
-             "        return 1.0 - s  # [B]", "        return s  # [B]",
-             "beta time sampling puts its mass at the data end"),
+    Mutation(
+        "interpolation_openpi_direction",
+        "model/action_head.py",
+        "return (1.0 - g) * noise + g * actions",
+        "return g * noise + (1.0 - g) * actions",
+        "u_gamma in openpi's direction",
+    ),
+    Mutation(
+        "velocity_sign",
+        "model/action_head.py",
+        "return actions - noise  # [B, T, Da]",
+        "return noise - actions  # [B, T, Da]",
+        "target velocity sign flipped",
+    ),
+    Mutation(
+        "euler_backwards",
+        "model/action_head.py",
+        "u = u + dt * velocity(u, gamma)",
+        "u = u - dt * velocity(u, gamma)",
+        "Euler integrates the wrong way",
+    ),
+    Mutation(
+        "action_pad_ignored",
+        "model/action_head.py",
+        "valid = (~action_is_pad).float()[..., None]",
+        "valid = torch.ones_like(action_is_pad).float()[..., None]",
+        "padded action steps count in L_action",
+    ),
+    Mutation(
+        "head_no_cross_attention",
+        "model/action_head.py",
+        "x = x + self.cross_attn(self.norm_cross(x), cond, cond, need_weights=False)[0]",
+        "x = x + 0 * self.cross_attn(self.norm_cross(x), cond, cond, need_weights=False)[0]",
+        "the head never reads the conditioning",
+    ),
+    Mutation(
+        "inference_noise_scale_ignored",
+        "model/action_head.py",
+        "noise = noise * self.cfg.inference_noise_scale",
+        "noise = noise",
+        "the sampler ignores inference_noise_scale",
+    ),
+    Mutation(
+        "beta_not_flipped",
+        "model/action_head.py",
+        "        return 1.0 - s  # [B]",
+        "        return s  # [B]",
+        "beta time sampling puts its mass at the data end",
+    ),
 )
 
 
 def tree_copy(dest: Path) -> None:
     """Tracked and untracked-not-ignored files of the repository into `dest`."""
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True,
-                           capture_output=True).stdout.decode().split("\0")
+    files = (
+        subprocess.run(
+            ["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True, capture_output=True
+        )
+        .stdout.decode()
+        .split("\0")
+    )
     for rel in filter(None, files):
         src = ROOT / rel
         if src.is_file():
@@ -168,7 +292,11 @@ def run_tests(copy: Path, tests: tuple[str, ...], timeout: float) -> tuple[int, 
     try:
         proc = subprocess.run(
             [sys.executable, "-m", "pytest", "-x", "-q", "-rfE", "-p", "no:cacheprovider", *tests],
-            cwd=copy, env=env, capture_output=True, text=True, timeout=timeout,
+            cwd=copy,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
         )
     except subprocess.TimeoutExpired:
         return -1, time.perf_counter() - start, "timeout"
@@ -178,7 +306,9 @@ def run_tests(copy: Path, tests: tuple[str, ...], timeout: float) -> tuple[int, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--only", nargs="*", default=None, help="mutation names (default: all)")
     parser.add_argument("--tests", nargs="*", default=list(TESTS), help="test files run against each mutant")
     parser.add_argument("--timeout", type=float, default=900.0, help="seconds per mutant run")
@@ -201,9 +331,16 @@ def main(argv: list[str] | None = None) -> int:
         for m in chosen:  # a stale list is an error before any test runs
             count = (copy / m.path).read_text().count(m.old)
             if count != 1:
-                raise SystemExit(f"mutation {m.name}: {m.old!r} occurs {count} times in {m.path} (expected 1)")
-        probe = subprocess.run([sys.executable, "-c", "import model; print(model.__file__)"], cwd=copy,
-                               env={**os.environ, "PYTHONPATH": str(copy)}, capture_output=True, text=True)
+                raise SystemExit(
+                    f"mutation {m.name}: {m.old!r} occurs {count} times in {m.path} (expected 1)"
+                )
+        probe = subprocess.run(
+            [sys.executable, "-c", "import model; print(model.__file__)"],
+            cwd=copy,
+            env={**os.environ, "PYTHONPATH": str(copy)},
+            capture_output=True,
+            text=True,
+        )
         if not probe.stdout.strip().startswith(str(copy)):
             raise SystemExit(f"the copy's model/ is not the one imported ({probe.stdout.strip()!r})")
         code, seconds, tail = run_tests(copy, tests, args.timeout)
@@ -225,8 +362,10 @@ def main(argv: list[str] | None = None) -> int:
     survivors = [r for r in rows if r[1] != "killed"]
     lines = ["| mutation | file | what | result | killed by |", "|---|---|---|---|---|"]
     lines += [f"| {m.name} | {m.path} | {m.what} | {status} | {by} |" for m, status, _s, by in rows]
-    lines.append(f"\n{len(rows) - len(survivors)} of {len(rows)} killed; survivors: "
-                 f"{', '.join(r[0].name for r in survivors) or 'none'}")
+    lines.append(
+        f"\n{len(rows) - len(survivors)} of {len(rows)} killed; survivors: "
+        f"{', '.join(r[0].name for r in survivors) or 'none'}"
+    )
     table = "\n".join(lines)
     print(table)
     if args.report:

@@ -53,8 +53,19 @@ from sim_eval.libero_env import RENDER_QUALITIES, SEED, SETTLE_STEPS, SUITES, se
 SETTINGS_FILE = "collect_settings.json"
 ATTEMPTS_FILE = "attempts.jsonl"
 # settings that change which episodes are kept or what their files hold
-CONTENT_KEYS = ("suite", "policy", "expert", "seed", "resolution", "render_quality", "robot_init_noise", "settle_steps",
-                "max_steps", "eval_seed", "action_noise")
+CONTENT_KEYS = (
+    "suite",
+    "policy",
+    "expert",
+    "seed",
+    "resolution",
+    "render_quality",
+    "robot_init_noise",
+    "settle_steps",
+    "max_steps",
+    "eval_seed",
+    "action_noise",
+)
 
 
 class CollectError(RuntimeError):
@@ -71,25 +82,53 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--suite", required=True, choices=SUITES)
     p.add_argument("--tasks", default="0", help="comma-separated task ids, or 'all'")
     p.add_argument("--episodes", type=positive(int), default=20, help="successful episodes to keep per task")
-    p.add_argument("--max-attempts", type=positive(int), default=None, help="attempts per task at most (default 3x)")
+    p.add_argument(
+        "--max-attempts", type=positive(int), default=None, help="attempts per task at most (default 3x)"
+    )
     p.add_argument("--out", required=True, help="output folder (demo files, attempts.jsonl, report.*)")
-    p.add_argument("--resolution", type=bounded(int, 16, 2048), default=128, help="camera size (px, square): the training resolution")
-    p.add_argument("--render-quality", choices=RENDER_QUALITIES, default="fast",
-                   help="renderer settings (libero_env.FAST_RENDER); evaluation must use the same")
+    p.add_argument(
+        "--resolution",
+        type=bounded(int, 16, 2048),
+        default=128,
+        help="camera size (px, square): the training resolution",
+    )
+    p.add_argument(
+        "--render-quality",
+        choices=RENDER_QUALITIES,
+        default="fast",
+        help="renderer settings (libero_env.FAST_RENDER); evaluation must use the same",
+    )
     p.add_argument("--workers", type=positive(int), default=1, help="env worker processes")
     p.add_argument("--seed", type=int, default=0, help="collection seed (initial placements: collect_seed())")
-    p.add_argument("--robot-init-noise", type=bounded(float, 0.0), default=0.02,
-                   help="gaussian noise (rad) on the arm joints of each new initial state; the official init "
-                        "states have it (robosuite's default initialization_noise, 0.02)")
-    p.add_argument("--expert-gain", type=positive(float), default=None,
-                   help="the scripted expert's P gain (action = clip(gain * (waypoint - eef))); default "
-                        "ScriptedConfig.gain")
-    p.add_argument("--action-noise", type=bounded(float, 0.0), default=0.0,
-                   help="std of gaussian noise added to the executed xyz action (DART-style: the expert then "
-                        "corrects from off-trajectory states); `actions` hold what the env received, "
-                        "`expert_actions` the expert's own commands (ingest with --action-key expert_actions)")
+    p.add_argument(
+        "--robot-init-noise",
+        type=bounded(float, 0.0),
+        default=0.02,
+        help="gaussian noise (rad) on the arm joints of each new initial state; the official init "
+        "states have it (robosuite's default initialization_noise, 0.02)",
+    )
+    p.add_argument(
+        "--expert-gain",
+        type=positive(float),
+        default=None,
+        help="the scripted expert's P gain (action = clip(gain * (waypoint - eef))); default "
+        "ScriptedConfig.gain",
+    )
+    p.add_argument(
+        "--action-noise",
+        type=bounded(float, 0.0),
+        default=0.0,
+        help="std of gaussian noise added to the executed xyz action (DART-style: the expert then "
+        "corrects from off-trajectory states); `actions` hold what the env received, "
+        "`expert_actions` the expert's own commands (ingest with --action-key expert_actions)",
+    )
     p.add_argument("--settle-steps", type=bounded(int, 0), default=SETTLE_STEPS)
-    p.add_argument("--max-steps", type=positive(int), default=None, help="expert steps per attempt (default: suite protocol)")
+    p.add_argument(
+        "--max-steps",
+        type=positive(int),
+        default=None,
+        help="expert steps per attempt (default: suite protocol)",
+    )
     p.add_argument("--no-progress", dest="progress", action="store_false")
     args = p.parse_args(argv)
     if args.max_attempts is None:
@@ -105,7 +144,9 @@ def check_settings(out: Path, settings: dict[str, Any]) -> None:
         old = json.loads(path.read_text())
         diff = {k: (old.get(k), settings.get(k)) for k in CONTENT_KEYS if old.get(k) != settings.get(k)}
         if diff:
-            raise BadInput(f"{path}: earlier attempts used other settings {diff} (old, new); use another --out")
+            raise BadInput(
+                f"{path}: earlier attempts used other settings {diff} (old, new); use another --out"
+            )
     path.write_text(json.dumps(settings, indent=1, sort_keys=True) + "\n")
 
 
@@ -121,7 +162,9 @@ def read_attempts(path: Path) -> dict[tuple[int, int], dict[str, Any]]:
 
 
 def kept_count(records: dict[tuple[int, int], dict[str, Any]], task_id: int, out: Path) -> int:
-    return sum(1 for (t, _), r in records.items() if t == task_id and r.get("file") and (out / r["file"]).is_file())
+    return sum(
+        1 for (t, _), r in records.items() if t == task_id and r.get("file") and (out / r["file"]).is_file()
+    )
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -151,24 +194,47 @@ def collect(args: argparse.Namespace) -> dict[str, Any]:
     with OutputLock(out / LOCK_FILE, f"collection output {out}", "choose another --out"):
         expert = ScriptedConfig() if args.expert_gain is None else ScriptedConfig(gain=args.expert_gain)
         settings = {
-            "suite": args.suite, "tasks": task_ids, "episodes": args.episodes, "max_attempts": args.max_attempts,
-            "policy": "scripted", "expert": asdict(expert), "seed": args.seed, "resolution": args.resolution,
-            "render_quality": args.render_quality, "robot_init_noise": args.robot_init_noise,
-            "settle_steps": args.settle_steps, "action_noise": args.action_noise,
-            "max_steps": args.max_steps or MAX_STEPS[args.suite], "eval_seed": SEED, "workers": args.workers,
+            "suite": args.suite,
+            "tasks": task_ids,
+            "episodes": args.episodes,
+            "max_attempts": args.max_attempts,
+            "policy": "scripted",
+            "expert": asdict(expert),
+            "seed": args.seed,
+            "resolution": args.resolution,
+            "render_quality": args.render_quality,
+            "robot_init_noise": args.robot_init_noise,
+            "settle_steps": args.settle_steps,
+            "action_noise": args.action_noise,
+            "max_steps": args.max_steps or MAX_STEPS[args.suite],
+            "eval_seed": SEED,
+            "workers": args.workers,
         }
         check_settings(out, settings)
         print("collect settings: " + json.dumps(settings, sort_keys=True), flush=True)
         records = read_attempts(out / ATTEMPTS_FILE)
         policy = PolicySpec("scripted", lambda slot: ScriptedPickPlace(expert))
-        worker_settings = WorkerSettings(args.resolution, True, SEED, args.settle_steps, args.max_steps, 1,
-                                         render_quality=args.render_quality, robot_init_noise=args.robot_init_noise)
+        worker_settings = WorkerSettings(
+            args.resolution,
+            True,
+            SEED,
+            args.settle_steps,
+            args.max_steps,
+            1,
+            render_quality=args.render_quality,
+            robot_init_noise=args.robot_init_noise,
+        )
         start = time.perf_counter()
         none = Condition(())
         pool = None
-        bar = tqdm(total=args.episodes * len(task_ids), desc=f"collect {args.suite}", unit="demo",
-                   disable=not args.progress, dynamic_ncols=True,
-                   initial=sum(min(args.episodes, kept_count(records, t, out)) for t in task_ids))
+        bar = tqdm(
+            total=args.episodes * len(task_ids),
+            desc=f"collect {args.suite}",
+            unit="demo",
+            disable=not args.progress,
+            dynamic_ncols=True,
+            initial=sum(min(args.episodes, kept_count(records, t, out)) for t in task_ids),
+        )
         try:
             with open(out / ATTEMPTS_FILE, "a") as log:
                 while True:
@@ -177,8 +243,17 @@ def collect(args: argparse.Namespace) -> dict[str, Any]:
                         missing = args.episodes - kept_count(records, t, out)
                         untried = [k for k in range(args.max_attempts) if (t, k) not in records]
                         for k in untried[: max(0, missing)]:
-                            jobs.append(EpisodeJob(args.suite, t, k, none, sampled_seed=collect_seed(args.seed, t, k),
-                                                   collect=True, action_noise=args.action_noise))
+                            jobs.append(
+                                EpisodeJob(
+                                    args.suite,
+                                    t,
+                                    k,
+                                    none,
+                                    sampled_seed=collect_seed(args.seed, t, k),
+                                    collect=True,
+                                    action_noise=args.action_noise,
+                                )
+                            )
                     if not jobs:
                         break
                     if pool is None:
@@ -186,10 +261,17 @@ def collect(args: argparse.Namespace) -> dict[str, Any]:
 
                     def on_result(result: dict[str, Any], trace) -> None:
                         t, k = int(result["task_id"]), int(result["trial"])
-                        rec = {"task_id": t, "attempt": k, "seed": collect_seed(args.seed, t, k),
-                               "success": bool(result["success"]), "steps": int(result["steps"]),
-                               "error": result.get("error"), "episode_seconds": result.get("episode_seconds"),
-                               "official_init_min_distance": result.get("official_init_min_distance"), "file": None}
+                        rec = {
+                            "task_id": t,
+                            "attempt": k,
+                            "seed": collect_seed(args.seed, t, k),
+                            "success": bool(result["success"]),
+                            "steps": int(result["steps"]),
+                            "error": result.get("error"),
+                            "episode_seconds": result.get("episode_seconds"),
+                            "official_init_min_distance": result.get("official_init_min_distance"),
+                            "file": None,
+                        }
                         if result["success"] and trace is not None and trace.policy_actions:
                             info = tasks_info[t]
                             rel = Path(args.suite) / info.name / f"seed{rec['seed']}_demo.hdf5"
@@ -210,42 +292,65 @@ def collect(args: argparse.Namespace) -> dict[str, Any]:
         report = write_report(out, records, task_ids, tasks_info, args, time.perf_counter() - start)
         empty = [t for t in task_ids if report["tasks"][str(t)]["kept"] == 0]
         if empty:
-            raise CollectError(f"no successful episode for task(s) {empty} of {args.suite} after "
-                               f"{args.max_attempts} attempts each (report: {out / 'report.md'})")
+            raise CollectError(
+                f"no successful episode for task(s) {empty} of {args.suite} after "
+                f"{args.max_attempts} attempts each (report: {out / 'report.md'})"
+            )
         short = [t for t in task_ids if report["tasks"][str(t)]["kept"] < args.episodes]
         if short:
-            print(f"warning: tasks {short} kept fewer than {args.episodes} episodes (--max-attempts "
-                  f"{args.max_attempts}); see {out / 'report.md'}", file=sys.stderr, flush=True)
+            print(
+                f"warning: tasks {short} kept fewer than {args.episodes} episodes (--max-attempts "
+                f"{args.max_attempts}); see {out / 'report.md'}",
+                file=sys.stderr,
+                flush=True,
+            )
         print(f"done: {report['kept']} episodes kept of {report['attempts']} attempts -> {out}", flush=True)
         return report
 
 
-def write_report(out: Path, records: dict, task_ids: list[int], tasks_info, args, wall: float) -> dict[str, Any]:
+def write_report(
+    out: Path, records: dict, task_ids: list[int], tasks_info, args, wall: float
+) -> dict[str, Any]:
     tasks = {}
     for t in task_ids:
         recs = [r for (task, _), r in sorted(records.items()) if task == t]
         kept = [r for r in recs if r["file"] and (out / r["file"]).is_file()]
-        distances = [r["official_init_min_distance"] for r in recs if r.get("official_init_min_distance") is not None]
+        distances = [
+            r["official_init_min_distance"] for r in recs if r.get("official_init_min_distance") is not None
+        ]
         tasks[str(t)] = {
-            "task": tasks_info[t].name, "instruction": tasks_info[t].language, "attempts": len(recs),
-            "kept": len(kept), "failed": sum(1 for r in recs if not r["success"]),
+            "task": tasks_info[t].name,
+            "instruction": tasks_info[t].language,
+            "attempts": len(recs),
+            "kept": len(kept),
+            "failed": sum(1 for r in recs if not r["success"]),
             "errors": sum(1 for r in recs if r.get("error")),
             "kept_steps_mean": round(sum(r["steps"] for r in kept) / len(kept), 1) if kept else None,
             "official_init_min_distance": min(distances) if distances else None,
         }
-    report = {"suite": args.suite, "attempts": sum(v["attempts"] for v in tasks.values()),
-              "kept": sum(v["kept"] for v in tasks.values()), "wall_seconds_last_run": round(wall, 1),
-              "tasks": tasks}
+    report = {
+        "suite": args.suite,
+        "attempts": sum(v["attempts"] for v in tasks.values()),
+        "kept": sum(v["kept"] for v in tasks.values()),
+        "wall_seconds_last_run": round(wall, 1),
+        "tasks": tasks,
+    }
     (out / "report.json").write_text(json.dumps(report, indent=1, sort_keys=True) + "\n")
-    lines = [f"# Collected demonstrations: {args.suite}", "",
-             f"Scripted expert, new initial states (collect seed {args.seed}), {args.resolution} px, render "
-             f"{args.render_quality}; last run {wall:.0f} s with {args.workers} worker(s).", "",
-             "| task | instruction | attempts | kept | failed | mean steps (kept) | nearest official init state |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# Collected demonstrations: {args.suite}",
+        "",
+        f"Scripted expert, new initial states (collect seed {args.seed}), {args.resolution} px, render "
+        f"{args.render_quality}; last run {wall:.0f} s with {args.workers} worker(s).",
+        "",
+        "| task | instruction | attempts | kept | failed | mean steps (kept) | nearest official init state |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for t, v in tasks.items():
         dist = "-" if v["official_init_min_distance"] is None else f"{v['official_init_min_distance']:.4f}"
-        lines.append(f"| {t} | {v['instruction']} | {v['attempts']} | {v['kept']} | {v['failed']} | "
-                     f"{v['kept_steps_mean']} | {dist} |")
+        lines.append(
+            f"| {t} | {v['instruction']} | {v['attempts']} | {v['kept']} | {v['failed']} | "
+            f"{v['kept_steps_mean']} | {dist} |"
+        )
     lines += ["", f"Total: {report['kept']} kept of {report['attempts']} attempts.", ""]
     (out / "report.md").write_text("\n".join(lines))
     return report

@@ -39,7 +39,9 @@ def demo_arrays(trace) -> dict[str, np.ndarray]:
     dones[-1] = 1  # kept episodes are successes: the last action reached the goal
     return {
         "actions": np.stack(trace.policy_actions).astype(np.float64),  # [T, 7] as the env received them
-        "expert_actions": np.stack(trace.expert_actions).astype(np.float64),  # [T, 7] the expert's, noise-free
+        "expert_actions": np.stack(trace.expert_actions).astype(
+            np.float64
+        ),  # [T, 7] the expert's, noise-free
         "states": np.stack(trace.policy_states).astype(np.float64),  # [T, S]
         "robot_states": np.concatenate([gripper, eef_pos, eef_quat], 1),  # [T, 9]
         "rewards": dones.copy(),
@@ -68,22 +70,42 @@ def write_demo(path: Path, info, trace, record: dict[str, Any], settings: dict[s
         with h5py.File(tmp, "w", track_order=True) as f:
             data = f.create_group("data")
             data.attrs["problem_info"] = json.dumps(
-                {"problem_name": problem, "language_instruction": info.language, "task_name": info.name})
-            data.attrs["env_args"] = json.dumps({
-                "env_name": problem, "bddl_file": Path(info.bddl_file).name,
-                "env_kwargs": {"camera_heights": settings["resolution"], "camera_widths": settings["resolution"],
-                               "camera_names": list(IMAGE_DATASETS)}})
+                {"problem_name": problem, "language_instruction": info.language, "task_name": info.name}
+            )
+            data.attrs["env_args"] = json.dumps(
+                {
+                    "env_name": problem,
+                    "bddl_file": Path(info.bddl_file).name,
+                    "env_kwargs": {
+                        "camera_heights": settings["resolution"],
+                        "camera_widths": settings["resolution"],
+                        "camera_names": list(IMAGE_DATASETS),
+                    },
+                }
+            )
             data.attrs["bddl_file_name"] = Path(info.bddl_file).name
             data.attrs["macros_image_convention"] = "opengl"
             data.attrs["obs_alignment"] = OBS_ALIGNMENT
-            data.attrs["render"] = json.dumps({"resolution": settings["resolution"],
-                                               "quality": settings["render_quality"],
-                                               "cameras": list(IMAGE_DATASETS)})
-            data.attrs["collection"] = json.dumps({
-                "policy": settings["policy"], "expert": settings.get("expert"), "suite": info.suite, "task_id": info.task_id,
-                "attempt": record["attempt"], "reset_seed": record["seed"], "settle_steps": settings["settle_steps"],
-                "action_noise": settings.get("action_noise", 0.0),
-                "official_init_min_distance": record["official_init_min_distance"]})
+            data.attrs["render"] = json.dumps(
+                {
+                    "resolution": settings["resolution"],
+                    "quality": settings["render_quality"],
+                    "cameras": list(IMAGE_DATASETS),
+                }
+            )
+            data.attrs["collection"] = json.dumps(
+                {
+                    "policy": settings["policy"],
+                    "expert": settings.get("expert"),
+                    "suite": info.suite,
+                    "task_id": info.task_id,
+                    "attempt": record["attempt"],
+                    "reset_seed": record["seed"],
+                    "settle_steps": settings["settle_steps"],
+                    "action_noise": settings.get("action_noise", 0.0),
+                    "official_init_min_distance": record["official_init_min_distance"],
+                }
+            )
             data.attrs["total"] = steps
             demo = data.create_group("demo_0")
             demo.attrs["num_samples"] = steps
@@ -93,8 +115,9 @@ def write_demo(path: Path, info, trace, record: dict[str, Any], settings: dict[s
                 demo.attrs["model_file"] = trace.model_xml
             for key, arr in arrays.items():
                 if arr.dtype == np.uint8 and arr.ndim == 4:
-                    demo.create_dataset(key, data=arr, chunks=(1, *arr.shape[1:]), compression="gzip",
-                                        compression_opts=1)
+                    demo.create_dataset(
+                        key, data=arr, chunks=(1, *arr.shape[1:]), compression="gzip", compression_opts=1
+                    )
                 else:
                     demo.create_dataset(key, data=arr)
         os.replace(tmp, path)

@@ -58,7 +58,9 @@ class EpisodeTrace:
     # the flattened MuJoCo state at that moment; settle steps are not part of it
     observations: list[dict[str, np.ndarray]] = field(default_factory=list)
     policy_actions: list[np.ndarray] = field(default_factory=list)  # [7] float64, as the env received them
-    expert_actions: list[np.ndarray] = field(default_factory=list)  # [7] float64, the policy's own (noise-free)
+    expert_actions: list[np.ndarray] = field(
+        default_factory=list
+    )  # [7] float64, the policy's own (noise-free)
     policy_states: list[np.ndarray] = field(default_factory=list)  # [S] float64
     init_state: np.ndarray | None = None  # flattened MuJoCo state right after the reset (before settling)
 
@@ -156,7 +158,9 @@ class LiberoEpisode:
             self.trace.observations.append({k: np.array(self.last_raw[k]) for k in COLLECT_KEYS})
             self.trace.policy_states.append(self.env.get_sim_state().copy())
             self.trace.policy_actions.append(action.copy())
-            self.trace.expert_actions.append(np.asarray(action if chosen is None else chosen, np.float64).copy())
+            self.trace.expert_actions.append(
+                np.asarray(action if chosen is None else chosen, np.float64).copy()
+            )
         raw, _, done, _ = self._step_raw(action)
         self.steps += 1
         if done and self.record:

@@ -67,7 +67,9 @@ def _benchmark(suite: str):
         raise ValueError(f"unknown suite {suite!r}; choose one of {SUITES}")
     from libero.libero import benchmark
 
-    with contextlib.redirect_stdout(io.StringIO()):  # LIBERO prints "[info] using task orders [...]" every time
+    with contextlib.redirect_stdout(
+        io.StringIO()
+    ):  # LIBERO prints "[info] using task orders [...]" every time
         return benchmark.get_benchmark_dict()[suite]()
 
 
@@ -186,7 +188,9 @@ def apply_render_quality(env, quality: str) -> None:
     vis.offsamples, vis.shadowsize = FAST_RENDER["offsamples"], FAST_RENDER["shadowsize"]
     ctx.gl_ctx.make_current()
     ctx.con.free()
-    ctx.con = mujoco.MjrContext(sim.model._model, mujoco.mjtFontScale.mjFONTSCALE_150)  # new shadow/MSAA buffers
+    ctx.con = mujoco.MjrContext(
+        sim.model._model, mujoco.mjtFontScale.mjFONTSCALE_150
+    )  # new shadow/MSAA buffers
     mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, ctx.con)
     ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(FAST_RENDER["reflection"])
     ctx.render_quality = quality

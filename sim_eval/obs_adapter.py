@@ -205,7 +205,9 @@ class ObsAdapter:
             key = IMAGE_KEYS[view.camera]
             if key in observation:
                 rotated = np.asarray(observation[key])  # [H, W, 3] = orient(rendered, "rotate180")
-                raw[f"{view.camera}_image"] = orient(rotated, "rotate180")  # [H, W, 3] as rendered (self-inverse)
+                raw[f"{view.camera}_image"] = orient(
+                    rotated, "rotate180"
+                )  # [H, W, 3] as rendered (self-inverse)
         return self.from_raw(raw, observation["task"])
 
     def describe(self) -> dict[str, Any]:

@@ -285,7 +285,9 @@ def perturb_distractor(env, severity: float, rng: np.random.Generator) -> dict[s
         return {"distractors": {}, "distractor_note": "no free goal object to crowd in this scene"}
     target_addr = _free_qpos_addr(env, env.objects_dict[target])
     centre = sim.data.qpos[target_addr : target_addr + 2].copy()  # [2] x, y of the target object
-    candidates = sorted(n for n, o in env.objects_dict.items() if n not in named and _free_qpos_addr(env, o) is not None)
+    candidates = sorted(
+        n for n, o in env.objects_dict.items() if n not in named and _free_qpos_addr(env, o) is not None
+    )
     count = min(len(candidates), max(1, int(round(severity))))
     chosen = [candidates[i] for i in rng.permutation(len(candidates))[:count]]
     radius = max(0.06, DISTRACTOR_RING_M - DISTRACTOR_STEP_M * severity)

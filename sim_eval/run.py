@@ -66,7 +66,8 @@ class DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
-        prog="sim_eval/run.py", description=__doc__.split("\n\n")[0],
+        prog="sim_eval/run.py",
+        description=__doc__.split("\n\n")[0],
         formatter_class=DefaultsFormatter,
         epilog="The defaults evaluate every task of the suite on 50 trials each: 500 episodes for a 10-task suite, "
         "hours on a CPU (measured on a 2-core machine: ~3.5 min per 10 episodes of libero_spatial at 128 px, "
@@ -84,7 +85,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--workers", type=positive(int), default=1, help="env worker processes")
     p.add_argument(
-        "--replan-steps", type=positive(int), default=5, help="actions of each chunk executed before re-querying"
+        "--replan-steps",
+        type=positive(int),
+        default=5,
+        help="actions of each chunk executed before re-querying",
     )
     p.add_argument(
         "--perturb",
@@ -99,7 +103,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--record-failures", action="store_true", help="with --record, keep failed episodes too")
     p.add_argument(
-        "--video", "--videos", dest="video", type=bounded(int, 0), default=0, help="MP4s of the first N episodes"
+        "--video",
+        "--videos",
+        dest="video",
+        type=bounded(int, 0),
+        default=0,
+        help="MP4s of the first N episodes",
     )
     p.add_argument("--out", required=True, help="output folder (results.jsonl, summary.*)")
     p.add_argument(
@@ -122,11 +131,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="evaluate a policy at another render resolution/quality than its training data (robustness runs)",
     )
     p.add_argument("--no-render", action="store_true", help="no cameras (privileged-state policies only)")
-    p.add_argument("--seed", type=int, default=SEED, help="evaluation seed (per-trial reset seeds derive from it)")
-    p.add_argument("--settle-steps", type=bounded(int, 0), default=SETTLE_STEPS,
-                   help="no-op steps after each reset before the policy acts (LIBERO protocol)")
     p.add_argument(
-        "--max-steps", type=positive(int), default=None, help=f"policy steps per episode (default per suite: {MAX_STEPS})"
+        "--seed", type=int, default=SEED, help="evaluation seed (per-trial reset seeds derive from it)"
+    )
+    p.add_argument(
+        "--settle-steps",
+        type=bounded(int, 0),
+        default=SETTLE_STEPS,
+        help="no-op steps after each reset before the policy acts (LIBERO protocol)",
+    )
+    p.add_argument(
+        "--max-steps",
+        type=positive(int),
+        default=None,
+        help=f"policy steps per episode (default per suite: {MAX_STEPS})",
     )
     args = p.parse_args(argv)
     try:
@@ -137,7 +155,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def parse_trials(text: str) -> list[int]:
-    """"20" -> 0..19; "30-49" -> 30..49; "0,5,7" -> [0, 5, 7] (sorted, unique)."""
+    """ "20" -> 0..19; "30-49" -> 30..49; "0,5,7" -> [0, 5, 7] (sorted, unique)."""
     text = str(text).strip()
     try:
         if "-" in text and "," not in text:
@@ -148,7 +166,9 @@ def parse_trials(text: str) -> list[int]:
         else:
             ids = list(range(int(text)))
     except ValueError:
-        raise ValueError(f"--trials {text!r}: expected N, A-B or a comma-separated list of integers") from None
+        raise ValueError(
+            f"--trials {text!r}: expected N, A-B or a comma-separated list of integers"
+        ) from None
     if not ids or min(ids) < 0:
         raise ValueError(f"--trials {text!r}: needs at least one trial, all >= 0")
     return ids
@@ -287,7 +307,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             f"{len(all_jobs)} episodes, {len(all_jobs) - len(jobs)} already in {out / RESULTS_FILE}, {len(jobs)} to run",
             flush=True,
         )
-        recorder = DemoRecorder(Path(args.record), success_only=not args.record_failures) if args.record else None
+        recorder = (
+            DemoRecorder(Path(args.record), success_only=not args.record_failures) if args.record else None
+        )
         worker_settings = WorkerSettings(
             resolution,
             not args.no_render,

@@ -19,8 +19,14 @@ from tfrecord.writer import TFRecordWriter
 
 H, W = 24, 32
 RLDS_VIEWS = ("exterior_image_1_left", "exterior_image_2_left", "wrist_image_left")
-ACTION_DICT = {"cartesian_position": 6, "cartesian_velocity": 6, "gripper_position": 1, "gripper_velocity": 1,
-               "joint_position": 7, "joint_velocity": 7}
+ACTION_DICT = {
+    "cartesian_position": 6,
+    "cartesian_velocity": 6,
+    "gripper_position": 1,
+    "gripper_velocity": 1,
+    "joint_position": 7,
+    "joint_velocity": 7,
+}
 OBS = {"cartesian_position": 6, "gripper_position": 1, "joint_position": 7}
 
 
@@ -31,8 +37,15 @@ def droid_args(**over) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
     DroidSource.add_arguments(parser)
     args = parser.parse_args([])
-    shared = {"workers": 1, "skip_bad": False, "max_shard_mb": 64.0, "image_encoding": "jpeg", "jpeg_quality": 95,
-              "overwrite": False, "progress": False}
+    shared = {
+        "workers": 1,
+        "skip_bad": False,
+        "max_shard_mb": 64.0,
+        "image_encoding": "jpeg",
+        "jpeg_quality": 95,
+        "overwrite": False,
+        "progress": False,
+    }
     for k, v in {**shared, **over}.items():
         setattr(args, k, v)
     return args
@@ -53,8 +66,9 @@ def jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
     return buf.tobytes()
 
 
-def rlds_episode(rng: np.random.Generator, T: int, *, file_path: str, lang=("pick the cup", "", ""),
-                 seed: int = 0) -> dict:
+def rlds_episode(
+    rng: np.random.Generator, T: int, *, file_path: str, lang=("pick the cup", "", ""), seed: int = 0
+) -> dict:
     """Flat features of one DROID episode as {key: (value, tfrecord dtype)}; values keep float64 originals
     under the '_raw' side entry for exact comparisons."""
     feats: dict = {}
@@ -67,8 +81,12 @@ def rlds_episode(rng: np.random.Generator, T: int, *, file_path: str, lang=("pic
         v = rng.standard_normal((T, d))
         raw[f"action_dict/{k}"] = v
         feats[f"steps/action_dict/{k}"] = (v.reshape(-1), "float")
-    feats["steps/action"] = (np.concatenate([raw["action_dict/cartesian_position"],
-                                             raw["action_dict/gripper_position"]], 1).reshape(-1), "float")
+    feats["steps/action"] = (
+        np.concatenate(
+            [raw["action_dict/cartesian_position"], raw["action_dict/gripper_position"]], 1
+        ).reshape(-1),
+        "float",
+    )
     for i, view in enumerate(RLDS_VIEWS):
         frames = [jpeg(pattern_frame(seed * 100 + t * 3 + i)) for t in range(T)]
         raw[view] = frames
@@ -77,17 +95,24 @@ def rlds_episode(rng: np.random.Generator, T: int, *, file_path: str, lang=("pic
     first[0] = 1
     last = np.zeros(T, np.int64)
     last[-1] = 1
-    feats.update({
-        "steps/is_first": (first, "int"), "steps/is_last": (last, "int"), "steps/is_terminal": (last, "int"),
-        "steps/discount": (np.ones(T), "float"), "steps/reward": (last.astype(float), "float"),
-        "steps/language_instruction": ([lang[0].encode()] * T, "byte"),
-        "steps/language_instruction_2": ([lang[1].encode()] * T, "byte"),
-        "steps/language_instruction_3": ([lang[2].encode()] * T, "byte"),
-        "episode_metadata/file_path": ([file_path.encode()], "byte"),
-        "episode_metadata/recording_folderpath": ([file_path.rsplit("/", 1)[0].encode() + b"/recordings/MP4"],
-                                                  "byte"),
-        "episode_metadata/extrinsics_exterior_1_left": (rng.standard_normal(6), "float"),
-    })
+    feats.update(
+        {
+            "steps/is_first": (first, "int"),
+            "steps/is_last": (last, "int"),
+            "steps/is_terminal": (last, "int"),
+            "steps/discount": (np.ones(T), "float"),
+            "steps/reward": (last.astype(float), "float"),
+            "steps/language_instruction": ([lang[0].encode()] * T, "byte"),
+            "steps/language_instruction_2": ([lang[1].encode()] * T, "byte"),
+            "steps/language_instruction_3": ([lang[2].encode()] * T, "byte"),
+            "episode_metadata/file_path": ([file_path.encode()], "byte"),
+            "episode_metadata/recording_folderpath": (
+                [file_path.rsplit("/", 1)[0].encode() + b"/recordings/MP4"],
+                "byte",
+            ),
+            "episode_metadata/extrinsics_exterior_1_left": (rng.standard_normal(6), "float"),
+        }
+    )
     return {"feats": feats, "raw": raw}
 
 
@@ -128,9 +153,21 @@ def write_mp4(path: Path, frames: list[np.ndarray], pts_ms: list[int]) -> None:
 SERIALS = {"wrist": "138422074", "ext1": "24259877", "ext2": "22008760"}
 
 
-def write_raw_episode(root: Path, lab: str, outcome: str, date: str, ts: str, rng: np.random.Generator, T: int,
-                      *, uuid: str, task: str = "put the marker in the bowl", seed: int = 0,
-                      drop_step_frames: tuple[int, ...] = (), video_frames: int | None = None) -> dict:
+def write_raw_episode(
+    root: Path,
+    lab: str,
+    outcome: str,
+    date: str,
+    ts: str,
+    rng: np.random.Generator,
+    T: int,
+    *,
+    uuid: str,
+    task: str = "put the marker in the bowl",
+    seed: int = 0,
+    drop_step_frames: tuple[int, ...] = (),
+    video_frames: int | None = None,
+) -> dict:
     """A raw DROID folder. The cameras record one frame every 66.667 ms; a step in `drop_step_frames`
     is captured one frame later than its nominal slot (its frame index is then step + offset), so
     index-based alignment would be wrong and timestamp alignment right."""
@@ -163,11 +200,22 @@ def write_raw_episode(root: Path, lab: str, outcome: str, date: str, ts: str, rn
             h5[f"observation/timestamp/cameras/{serial}_estimated_capture"] = capture
             frames = [pattern_frame(seed * 100 + k * 3 + i) for k in range(n_video)]
             raw[f"frames/{role}"] = frames
-            write_mp4(folder / "recordings" / "MP4" / f"{serial}.mp4", frames,
-                      [round(k * 1000 / 15) for k in range(n_video)])
-    meta = {"uuid": uuid, "lab": lab, "date": date, "current_task": task, "success": outcome == "success",
-            "wrist_cam_serial": SERIALS["wrist"], "ext1_cam_serial": SERIALS["ext1"],
-            "ext2_cam_serial": SERIALS["ext2"], "trajectory_length": T}
+            write_mp4(
+                folder / "recordings" / "MP4" / f"{serial}.mp4",
+                frames,
+                [round(k * 1000 / 15) for k in range(n_video)],
+            )
+    meta = {
+        "uuid": uuid,
+        "lab": lab,
+        "date": date,
+        "current_task": task,
+        "success": outcome == "success",
+        "wrist_cam_serial": SERIALS["wrist"],
+        "ext1_cam_serial": SERIALS["ext1"],
+        "ext2_cam_serial": SERIALS["ext2"],
+        "trajectory_length": T,
+    }
     (folder / f"metadata_{uuid}.json").write_text(json.dumps(meta))
     raw["folder"] = folder
     return raw

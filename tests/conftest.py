@@ -5,7 +5,9 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-ARTIFACTS = REPO / "tests" / "artifacts"  # reference data kept in the repository (copied from the shared fixtures)
+ARTIFACTS = (
+    REPO / "tests" / "artifacts"
+)  # reference data kept in the repository (copied from the shared fixtures)
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 os.environ.setdefault("MUJOCO_GL", "egl")
 

@@ -28,8 +28,14 @@ def upright_frames(rng: np.random.Generator, n: int, size: int, seed_shift: int)
     return frames
 
 
-def write_libero_file(path: Path, num_demos: int = 3, lengths: list[int] | None = None, size: int = 32,
-                      seed: int = 0, noop_steps: int = 0) -> dict:
+def write_libero_file(
+    path: Path,
+    num_demos: int = 3,
+    lengths: list[int] | None = None,
+    size: int = 32,
+    seed: int = 0,
+    noop_steps: int = 0,
+) -> dict:
     """Write one LIBERO task file; returns the upright truth per demo for assertions."""
     rng = np.random.default_rng(seed)
     lengths = lengths or [12 + 3 * i for i in range(num_demos)]
@@ -38,10 +44,19 @@ def write_libero_file(path: Path, num_demos: int = 3, lengths: list[int] | None 
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
         data.attrs["problem_info"] = json.dumps(
-            {"problem_name": "libero_spatial_pick_place", "domain_name": "robosuite",
-             "language_instruction": INSTRUCTION})
-        data.attrs["env_args"] = json.dumps({"type": 1, "env_name": "Libero_Tabletop_Manipulation",
-                                             "env_kwargs": {"camera_heights": size, "camera_widths": size}})
+            {
+                "problem_name": "libero_spatial_pick_place",
+                "domain_name": "robosuite",
+                "language_instruction": INSTRUCTION,
+            }
+        )
+        data.attrs["env_args"] = json.dumps(
+            {
+                "type": 1,
+                "env_name": "Libero_Tabletop_Manipulation",
+                "env_kwargs": {"camera_heights": size, "camera_widths": size},
+            }
+        )
         data.attrs["bddl_file_name"] = "libero/libero/bddl_files/libero_spatial/task.bddl"
         data.attrs["macros_image_convention"] = "opengl"
         data.attrs["num_demos"] = num_demos
@@ -76,7 +91,9 @@ def write_libero_file(path: Path, num_demos: int = 3, lengths: list[int] | None 
             g.create_dataset("rewards", data=np.r_[np.zeros(n - 1), 1.0])
             g.create_dataset("dones", data=np.r_[np.zeros(n - 1), 1].astype(np.uint8))
             truth[f"demo_{i}"] = {
-                "actions": actions, "agentview": agent, "eye_in_hand": wrist,
+                "actions": actions,
+                "agentview": agent,
+                "eye_in_hand": wrist,
                 "state": np.concatenate([ee_pos, ee_ori, grip, joints], 1).astype(np.float32),
             }
     return truth

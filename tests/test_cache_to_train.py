@@ -21,8 +21,24 @@ def cached_dataset(tmp_path_factory):
     write_libero_file(root / "src" / "a_demo.hdf5", num_demos=2, lengths=[6, 5], size=32)
     ds = root / "ds"
     assert pipeline_main(["ingest", "libero", str(root / "src"), "--out", str(ds), "--no-progress"]) == 0
-    assert pipeline_main(["cache-vggt", str(ds), "--checkpoint", str(fixture / "weights.safetensors"), "--config",
-                          str(fixture / "config.json"), "--resolution", "64", "--dtype", "int8", "--no-progress"]) == 0
+    assert (
+        pipeline_main(
+            [
+                "cache-vggt",
+                str(ds),
+                "--checkpoint",
+                str(fixture / "weights.safetensors"),
+                "--config",
+                str(fixture / "config.json"),
+                "--resolution",
+                "64",
+                "--dtype",
+                "int8",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     (cache_dir,) = (ds / "caches").iterdir()
     return ds, cache_dir
 
@@ -31,9 +47,20 @@ def test_trainer_uses_a_real_cache(cached_dataset, tmp_path, capsys):
     ds, cache_dir = cached_dataset
     cache = open_cache(str(cache_dir))
     assert cache.layer == 3 and list(cache.episode_lengths) == [6, 5]
-    argv = ["--config", "debug", f"--data.roots={ds}", f"--data.caches={cache_dir}", f"--out_dir={tmp_path / 'run'}",
-            "--steps=2", "--log.progress=false", "--log.tensorboard=false", "--data.batch_size=2",
-            "--model.vggt_layer=3", "--model.world_model.token_dim=128", "--model.world_model.num_patches=16"]
+    argv = [
+        "--config",
+        "debug",
+        f"--data.roots={ds}",
+        f"--data.caches={cache_dir}",
+        f"--out_dir={tmp_path / 'run'}",
+        "--steps=2",
+        "--log.progress=false",
+        "--log.tensorboard=false",
+        "--data.batch_size=2",
+        "--model.vggt_layer=3",
+        "--model.world_model.token_dim=128",
+        "--model.world_model.num_patches=16",
+    ]
     assert train_main(argv, default_recipe="debug") == 0
     assert "world-model loss OFF" not in capsys.readouterr().out
     recs = [m for m in read_metrics(tmp_path / "run") if "loss" in m]
@@ -44,7 +71,9 @@ def test_cache_of_another_dataset_is_refused(cached_dataset, tmp_path):
     ds, cache_dir = cached_dataset
     write_libero_file(tmp_path / "src" / "b_demo.hdf5", num_demos=2, lengths=[6, 5], size=32, seed=9)
     other = tmp_path / "other"
-    assert pipeline_main(["ingest", "libero", str(tmp_path / "src"), "--out", str(other), "--no-progress"]) == 0
+    assert (
+        pipeline_main(["ingest", "libero", str(tmp_path / "src"), "--out", str(other), "--no-progress"]) == 0
+    )
     shutil.copytree(cache_dir, other / "caches" / cache_dir.name)
     with pytest.raises(FormatError, match="another dataset"):
         open_cache(str(other / "caches" / cache_dir.name))
@@ -54,24 +83,61 @@ def test_trainer_refuses_a_cache_of_another_root(cached_dataset, tmp_path):
     ds, cache_dir = cached_dataset
     write_libero_file(tmp_path / "src" / "c_demo.hdf5", num_demos=2, lengths=[6, 5], size=32, seed=3)
     other = tmp_path / "other"
-    assert pipeline_main(["ingest", "libero", str(tmp_path / "src"), "--out", str(other), "--no-progress"]) == 0
-    argv = ["--config", "debug", f"--data.roots={other}", f"--data.caches={cache_dir}", f"--out_dir={tmp_path / 'r'}",
-            "--steps=1", "--log.progress=false", "--log.tensorboard=false", "--model.vggt_layer=3",
-            "--model.world_model.token_dim=128", "--model.world_model.num_patches=16"]
+    assert (
+        pipeline_main(["ingest", "libero", str(tmp_path / "src"), "--out", str(other), "--no-progress"]) == 0
+    )
+    argv = [
+        "--config",
+        "debug",
+        f"--data.roots={other}",
+        f"--data.caches={cache_dir}",
+        f"--out_dir={tmp_path / 'r'}",
+        "--steps=1",
+        "--log.progress=false",
+        "--log.tensorboard=false",
+        "--model.vggt_layer=3",
+        "--model.world_model.token_dim=128",
+        "--model.world_model.num_patches=16",
+    ]
     assert train_main(argv, default_recipe="debug") != 0
 
 
-TRAIN = ["--config", "debug", "--steps=2", "--log.progress=false", "--log.tensorboard=false", "--data.batch_size=2",
-         "--model.vggt_layer=3", "--model.world_model.token_dim=128", "--model.world_model.num_patches=16"]
+TRAIN = [
+    "--config",
+    "debug",
+    "--steps=2",
+    "--log.progress=false",
+    "--log.tensorboard=false",
+    "--data.batch_size=2",
+    "--model.vggt_layer=3",
+    "--model.world_model.token_dim=128",
+    "--model.world_model.num_patches=16",
+]
 
 
 def extra_cache(ds, *options):
     """Another cache of the fixture dataset (the parity weights); returns its directory."""
     fixture = artifact("vggt_omega_parity_a")
     before = set((ds / "caches").iterdir())
-    assert pipeline_main(["cache-vggt", str(ds), "--checkpoint", str(fixture / "weights.safetensors"), "--config",
-                          str(fixture / "config.json"), "--resolution", "64", "--dtype", "int8", "--no-progress",
-                          *options]) == 0
+    assert (
+        pipeline_main(
+            [
+                "cache-vggt",
+                str(ds),
+                "--checkpoint",
+                str(fixture / "weights.safetensors"),
+                "--config",
+                str(fixture / "config.json"),
+                "--resolution",
+                "64",
+                "--dtype",
+                "int8",
+                "--no-progress",
+                *options,
+            ]
+        )
+        == 0
+    )
     (new,) = set((ds / "caches").iterdir()) - before
     return new
 
@@ -79,18 +145,30 @@ def extra_cache(ds, *options):
 def test_mixed_target_view_trains_through_train_with_a_cache_per_role(cached_dataset, tmp_path, capsys):
     """80 % wrist / 20 % third person (the paper's ablation): data.caches = wrist, data.third_person_caches."""
     ds, wrist = cached_dataset
-    third = next((p for p in (ds / "caches").iterdir() if "-agentview-" in p.name), None) or \
-        extra_cache(ds, "--target-view", "third_person")
+    third = next((p for p in (ds / "caches").iterdir() if "-agentview-" in p.name), None) or extra_cache(
+        ds, "--target-view", "third_person"
+    )
     assert open_cache(str(third)).descriptor["target_view"] == "agentview"
-    argv = [*TRAIN, f"--data.roots={ds}", f"--data.caches={wrist}", f"--data.third_person_caches={third}",
-            "--model.target_view=mixed", f"--out_dir={tmp_path / 'mixed'}"]
+    argv = [
+        *TRAIN,
+        f"--data.roots={ds}",
+        f"--data.caches={wrist}",
+        f"--data.third_person_caches={third}",
+        "--model.target_view=mixed",
+        f"--out_dir={tmp_path / 'mixed'}",
+    ]
     assert train_main(argv, default_recipe="debug") == 0
     recs = [m for m in read_metrics(tmp_path / "mixed") if "loss" in m]
     assert [r["step"] for r in recs] == [1, 2] and all(r["loss_wm"] > 0 for r in recs)
     capsys.readouterr()
     # mixed with a single cache per root: refused before any step, naming both options
-    argv = [*TRAIN, f"--data.roots={ds}", f"--data.caches={wrist}", "--model.target_view=mixed",
-            f"--out_dir={tmp_path / 'one'}"]
+    argv = [
+        *TRAIN,
+        f"--data.roots={ds}",
+        f"--data.caches={wrist}",
+        "--model.target_view=mixed",
+        f"--out_dir={tmp_path / 'one'}",
+    ]
     assert train_main(argv, default_recipe="debug") != 0
     assert "data.third_person_caches" in capsys.readouterr().err
     assert not (tmp_path / "one" / "checkpoints").exists()
@@ -99,8 +177,13 @@ def test_mixed_target_view_trains_through_train_with_a_cache_per_role(cached_dat
 def test_a_cache_of_another_view_role_is_refused(cached_dataset, tmp_path, capsys):
     ds, wrist = cached_dataset  # the fixture cache is of the wrist view (eye_in_hand)
     assert open_cache(str(wrist)).descriptor["target_view"] == "eye_in_hand"
-    argv = [*TRAIN, f"--data.roots={ds}", f"--data.caches={wrist}", "--model.target_view=third_person",
-            f"--out_dir={tmp_path / 'r'}"]
+    argv = [
+        *TRAIN,
+        f"--data.roots={ds}",
+        f"--data.caches={wrist}",
+        "--model.target_view=third_person",
+        f"--out_dir={tmp_path / 'r'}",
+    ]
     assert train_main(argv, default_recipe="debug") != 0
     err = capsys.readouterr().err
     assert "eye_in_hand" in err and "'wrist'" in err and "model.target_view" in err
@@ -108,8 +191,9 @@ def test_a_cache_of_another_view_role_is_refused(cached_dataset, tmp_path, capsy
 
 def test_a_strided_cache_is_refused(cached_dataset, tmp_path, capsys):
     ds, _ = cached_dataset
-    strided = next((p for p in (ds / "caches").iterdir() if "-s2-" in p.name), None) or \
-        extra_cache(ds, "--frame-stride", "2")
+    strided = next((p for p in (ds / "caches").iterdir() if "-s2-" in p.name), None) or extra_cache(
+        ds, "--frame-stride", "2"
+    )
     assert open_cache(str(strided)).descriptor["frame_stride"] == 2
     argv = [*TRAIN, f"--data.roots={ds}", f"--data.caches={strided}", f"--out_dir={tmp_path / 'r'}"]
     assert train_main(argv, default_recipe="debug") != 0

@@ -32,8 +32,22 @@ def dataset(tmp_path):
 
 def cache(ds, model, *extra):
     weights, config = model
-    rc = main(["cache-vggt", str(ds), "--checkpoint", str(weights), "--config", str(config), "--resolution", "64",
-               "--batch-timesteps", "4", "--no-progress", *extra])
+    rc = main(
+        [
+            "cache-vggt",
+            str(ds),
+            "--checkpoint",
+            str(weights),
+            "--config",
+            str(config),
+            "--resolution",
+            "64",
+            "--batch-timesteps",
+            "4",
+            "--no-progress",
+            *extra,
+        ]
+    )
     assert rc == 0
     return sorted((ds / "caches").iterdir())[-1]
 
@@ -49,8 +63,12 @@ def direct_tokens(ds_path, model, episode, layer=3):
     agg = load_aggregator(weights, AggregatorConfig.from_fixture_config(load_json(config)))
     ds = ShardedDataset(str(ds_path))
     views = ["eye_in_hand", "agentview"]  # target (wrist) first
-    images = torch.stack([preprocess_views([ds.frame(episode, v, t) for v in views], 64)
-                          for t in range(int(ds.lengths[episode]))])  # [L, 2, 3, 64, 64]
+    images = torch.stack(
+        [
+            preprocess_views([ds.frame(episode, v, t) for v in views], 64)
+            for t in range(int(ds.lengths[episode]))
+        ]
+    )  # [L, 2, 3, 64, 64]
     return encode_timesteps(agg, images, layer, 0)
 
 
@@ -63,8 +81,12 @@ def test_bf16_cache_matches_direct_encoding_and_windows(dataset, fixture_model):
     patch, reg = direct_tokens(dataset, fixture_model, episode=0)  # [5, 16, 128], [5, 17, 128]
     w = tc.read_window(0, 1, horizon=3)
     assert w["wm.patch_tokens"].shape == (4, 16, 128) and w["wm.register_tokens"].shape == (3, 17, 128)
-    torch.testing.assert_close(w["wm.patch_tokens"].float(), patch[1:5].to(torch.bfloat16).float(), rtol=0, atol=0)
-    torch.testing.assert_close(w["wm.register_tokens"].float(), reg[1:4].to(torch.bfloat16).float(), rtol=0, atol=0)
+    torch.testing.assert_close(
+        w["wm.patch_tokens"].float(), patch[1:5].to(torch.bfloat16).float(), rtol=0, atol=0
+    )
+    torch.testing.assert_close(
+        w["wm.register_tokens"].float(), reg[1:4].to(torch.bfloat16).float(), rtol=0, atol=0
+    )
     assert not w["wm.is_pad"].any()
     # Past the end: padded by repeating the last frame, flagged.
     end = tc.read_window(0, 3, horizon=3)
@@ -129,11 +151,14 @@ def test_dry_run_arithmetic(dataset):
     assert p["patch_tokens"] == 256 and p["bytes_per_frame"] == (256 + 17) * 2048 * 2  # ~1 MiB per frame
     args.dtype, args.frame_stride, args.pool = "int8", 3, 2
     p = projected_size(ds, args)
-    assert p["frames"] == 2 + 1 and p["bytes_per_frame"] == (64 + 17) * (2048 + 4)  # + a float32 scale per token
+    assert p["frames"] == 2 + 1 and p["bytes_per_frame"] == (64 + 17) * (
+        2048 + 4
+    )  # + a float32 scale per token
 
 
-@pytest.mark.parametrize("h,w,resolution,pool", [(180, 320, 512, 1), (180, 320, 512, 2), (128, 128, 64, 1),
-                                                 (180, 320, 96, 3)])
+@pytest.mark.parametrize(
+    "h,w,resolution,pool", [(180, 320, 512, 1), (180, 320, 512, 2), (128, 128, 64, 1), (180, 320, 96, 3)]
+)
 def test_projection_is_what_the_encoder_and_pooling_produce(h, w, resolution, pool):
     """frame_layout (used by `cache-vggt --dry-run` and `ingest droid --dry-run`) against the real pipeline:
     preprocess an HxW frame, run the embedded encoder, pool the patch tokens."""
@@ -149,6 +174,9 @@ def test_projection_is_what_the_encoder_and_pooling_produce(h, w, resolution, po
     pooled, _, _ = pool_patches(patch, grid_h, grid_w, pool)
     layout = frame_layout(h, w, resolution, pool)
     assert layout["input_shape"] == list(x.shape[-2:])
-    assert layout["patch_tokens"] == pooled.shape[1] and layout["tokens_per_frame"] == pooled.shape[1] + reg.shape[1]
+    assert (
+        layout["patch_tokens"] == pooled.shape[1]
+        and layout["tokens_per_frame"] == pooled.shape[1] + reg.shape[1]
+    )
     if (h, w, resolution, pool) == (180, 320, 512, 1):
         assert (grid_h, grid_w) == (24, 43)  # the balanced resize of a DROID frame at the 1B model's budget

@@ -59,8 +59,20 @@ def synthetic_encoder(dim: int = 8, fail: bool = False) -> Encoder:
 
 
 def cache_args(ds, ckpt, *extra):
-    return build_parser().parse_args(["cache-vggt", str(ds), "--checkpoint", str(ckpt), "--resolution", "64",
-                                      "--batch-timesteps", "3", "--no-progress", *map(str, extra)])
+    return build_parser().parse_args(
+        [
+            "cache-vggt",
+            str(ds),
+            "--checkpoint",
+            str(ckpt),
+            "--resolution",
+            "64",
+            "--batch-timesteps",
+            "3",
+            "--no-progress",
+            *map(str, extra),
+        ]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -81,8 +93,23 @@ def synthetic_dataset(tmp_path_factory):
     ckpt = tmp / "synthetic.ckpt"
     ckpt.write_bytes(b"synthetic encoder: names the cache id only")
     out = tmp / "ds"
-    assert main(["ingest", "libero", str(src.parent), "--out", str(out), "--image-encoding", "raw",
-                 "--max-shard-mb", "0.001", "--no-progress"]) == 0  # one shard per episode
+    assert (
+        main(
+            [
+                "ingest",
+                "libero",
+                str(src.parent),
+                "--out",
+                str(out),
+                "--image-encoding",
+                "raw",
+                "--max-shard-mb",
+                "0.001",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )  # one shard per episode
     return out, ckpt
 
 
@@ -92,16 +119,22 @@ def pooled_patch_index(pool: int) -> np.ndarray:
     out = np.zeros(side * side)
     for i in range(side):
         for j in range(side):
-            out[i * side + j] = np.mean([(pool * i + a) * GRID + pool * j + b for a in range(pool) for b in range(pool)])
+            out[i * side + j] = np.mean(
+                [(pool * i + a) * GRID + pool * j + b for a in range(pool) for b in range(pool)]
+            )
     return out
 
 
 @pytest.mark.parametrize("stride,pool", [(1, 1), (2, 2), (3, 2)])
 def test_tokens_of_frame_t_belong_to_frame_t(synthetic_dataset, stride, pool):
     ds_path, ckpt = synthetic_dataset
-    res = run_cache_vggt(cache_args(ds_path, ckpt, "--dtype", "fp16", "--frame-stride", stride, "--pool", pool,
-                                    "--layer", 1), encoder=synthetic_encoder())
-    assert res["complete"] and res["frame_stride"] == stride and res["num_patch_tokens"] == (GRID // pool) ** 2
+    res = run_cache_vggt(
+        cache_args(ds_path, ckpt, "--dtype", "fp16", "--frame-stride", stride, "--pool", pool, "--layer", 1),
+        encoder=synthetic_encoder(),
+    )
+    assert (
+        res["complete"] and res["frame_stride"] == stride and res["num_patch_tokens"] == (GRID // pool) ** 2
+    )
     windows = WindowDataset(str(ds_path), horizon=HORIZON, cache=res["cache_id"])
     demos_seen, padded = set(), 0
     for index in range(len(windows)):
@@ -162,7 +195,9 @@ def test_failed_run_leaves_nothing(synthetic_dataset, tmp_path):
     ds_path, ckpt = synthetic_dataset
     before = sorted(p.name for p in (ds_path / "caches").iterdir()) if (ds_path / "caches").exists() else []
     with pytest.raises(RuntimeError, match="synthetic encoder failure"):
-        run_cache_vggt(cache_args(ds_path, ckpt, "--dtype", "int8", "--layer", 2), encoder=synthetic_encoder(fail=True))
+        run_cache_vggt(
+            cache_args(ds_path, ckpt, "--dtype", "int8", "--layer", 2), encoder=synthetic_encoder(fail=True)
+        )
     after = sorted(p.name for p in (ds_path / "caches").iterdir()) if (ds_path / "caches").exists() else []
     assert after == before  # the new cache directory was removed again, the other caches kept
 
@@ -179,11 +214,35 @@ def sharded(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sharded")
     write_libero_file(tmp / "src" / "a_demo.hdf5", num_demos=NUM_SHARDS, lengths=[6] * NUM_SHARDS, size=32)
     pristine = tmp / "pristine"
-    assert main(["ingest", "libero", str(tmp / "src"), "--out", str(pristine), "--max-shard-mb", "0.001",
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "ingest",
+                "libero",
+                str(tmp / "src"),
+                "--out",
+                str(pristine),
+                "--max-shard-mb",
+                "0.001",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert len(load_json(pristine / "manifest.json")["shards"]) == NUM_SHARDS
-    argv = ["--checkpoint", str(fixture / "weights.safetensors"), "--config", str(fixture / "config.json"),
-            "--resolution", "96", "--batch-timesteps", "2", "--dtype", "int8", "--no-progress"]
+    argv = [
+        "--checkpoint",
+        str(fixture / "weights.safetensors"),
+        "--config",
+        str(fixture / "config.json"),
+        "--resolution",
+        "96",
+        "--batch-timesteps",
+        "2",
+        "--dtype",
+        "int8",
+        "--no-progress",
+    ]
     reference = copy_dataset(pristine, tmp / "reference")
     cache_in_process(reference, argv)
     return pristine, argv, only_cache(reference)
@@ -227,7 +286,9 @@ def test_resume_after_sigkill_gives_identical_bytes(sharded, tmp_path):
     pristine, argv, reference = sharded
     ds = copy_dataset(pristine, tmp_path / "ds")
     cmd = [sys.executable, "-m", "pipeline.cli", "cache-vggt", str(ds), *argv]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=SUBPROCESS_ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        cmd, cwd=REPO, env=SUBPROCESS_ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     deadline = time.monotonic() + 120
     while not list((ds / "caches").glob("*/*.tokens.json")):
         assert proc.poll() is None, proc.stderr.read().decode()
@@ -261,9 +322,15 @@ def test_torchrun_two_ranks_partition_shards(sharded, tmp_path):
     ds = copy_dataset(pristine, tmp_path / "ds")
     torchrun = Path(sys.executable).with_name("torchrun")
     launcher = [str(torchrun)] if torchrun.exists() else [sys.executable, "-m", "torch.distributed.run"]
-    run = subprocess.run([*launcher, "--standalone", "--nproc_per_node=2", "-m", "pipeline.cli", "cache-vggt",
-                          str(ds), *argv], check=False, cwd=REPO, env=SUBPROCESS_ENV, capture_output=True, text=True,
-                         timeout=180)
+    run = subprocess.run(
+        [*launcher, "--standalone", "--nproc_per_node=2", "-m", "pipeline.cli", "cache-vggt", str(ds), *argv],
+        check=False,
+        cwd=REPO,
+        env=SUBPROCESS_ENV,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     assert run.stdout.count("wrote ") == 2  # after the gloo barrier both ranks report the complete cache
     cdir = only_cache(ds)
@@ -274,7 +341,9 @@ def test_torchrun_two_ranks_partition_shards(sharded, tmp_path):
         assert meta["world_size"] == 2
         by_rank[meta["rank"]].add(meta["shard"])
     assert by_rank[0] == set(shards[0::2]) and by_rank[1] == set(shards[1::2])  # disjoint, covering
-    assert cache_files(cdir, drop=("rank", "world_size")) == cache_files(reference, drop=("rank", "world_size"))
+    assert cache_files(cdir, drop=("rank", "world_size")) == cache_files(
+        reference, drop=("rank", "world_size")
+    )
 
 
 # --- bad input: a clear error, exit code != 0, no cache directory left ---------------------------------
@@ -309,8 +378,14 @@ def test_bad_checkpoints_and_views_are_refused(small_dataset, tmp_path, capsys):
     state["aggregator.frame_blocks.0.attn.proj.weight"] = torch.zeros(64, 32)
     save_file(state, str(tmp_path / "wrong.safetensors"))
     err = refused(capsys, small_dataset, tmp_path / "wrong.safetensors", config=config)
-    for needle in ("1 missing", "camera_token", "1 unexpected", "extra_head.weight", "1 wrong shape",
-                   "frame_blocks.0.attn.proj.weight: checkpoint (64, 32) vs model (64, 64)"):
+    for needle in (
+        "1 missing",
+        "camera_token",
+        "1 unexpected",
+        "extra_head.weight",
+        "1 wrong shape",
+        "frame_blocks.0.attn.proj.weight: checkpoint (64, 32) vs model (64, 64)",
+    ):
         assert needle in err, (needle, err)
 
     marker = tmp_path / "payload_ran"
@@ -323,8 +398,9 @@ def test_bad_checkpoints_and_views_are_refused(small_dataset, tmp_path, capsys):
     err = refused(capsys, small_dataset, tmp_path / "code.pt", config=config)
     assert "refusing to unpickle" in err and not marker.exists()
 
-    err = refused(capsys, small_dataset, fixture / "weights.safetensors", "--target-view", "front_camera",
-                  config=config)
+    err = refused(
+        capsys, small_dataset, fixture / "weights.safetensors", "--target-view", "front_camera", config=config
+    )
     assert "no view named or with role 'front_camera'" in err and "eye_in_hand" in err
     err = refused(capsys, small_dataset, fixture / "weights.safetensors", "--layer", "4", config=config)
     assert "--layer 4 outside [0, 4)" in err

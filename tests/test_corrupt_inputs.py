@@ -21,13 +21,13 @@ def corrupt_entropy(data: bytes, pairs: int = 6) -> bytes:
     bit run, which no JPEG Huffman table codes, so libjpeg warns "bad Huffman code" and decodes on. Every
     marker stays in place and the byte count is unchanged."""
     sos = data.index(b"\xff\xda")
-    start = sos + 2 + int.from_bytes(data[sos + 2:sos + 4], "big")  # first entropy-coded byte
+    start = sos + 2 + int.from_bytes(data[sos + 2 : sos + 4], "big")  # first entropy-coded byte
     end = data.rindex(b"\xff\xd9")
     mid = (start + end) // 2
     while data[mid - 1] == 0xFF:  # do not split a stuffed pair
         mid += 1
     assert mid + 2 * pairs < end, "frame too small to corrupt in the middle"
-    return data[:mid] + b"\xff\x00" * pairs + data[mid + 2 * pairs:]
+    return data[:mid] + b"\xff\x00" * pairs + data[mid + 2 * pairs :]
 
 
 @pytest.fixture
@@ -72,7 +72,8 @@ def test_ingest_refuses_corrupt_jpeg(tmp_path, run_cli, capsys, mode):
     assert run_cli("ingest", "droid", path.parent, "--out", out2, "--no-progress", "--skip-bad", *mode) == 0
     report = json.loads((out2 / "ingest_report.json").read_text())
     assert [(s["episode"], s["key"]) for s in report["skipped"]] == [
-        (f"{path.name}:0", "steps/observation/wrist_image_left")]
+        (f"{path.name}:0", "steps/observation/wrist_image_left")
+    ]
     assert json.loads((out2 / "dataset.json").read_text())["counts"]["episodes"] == 1
 
 

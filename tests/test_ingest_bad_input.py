@@ -89,7 +89,9 @@ def test_bad_episode_fails_then_skips(tmp_path, capsys, how):
     no_partial_output(out)
     assert str(src / BAD) not in open_files()  # the failed in-process ingest closed the input it stopped in
     # the failed task left nothing of its own (and a run that completed no task leaves no directory at all)
-    assert not (out / "shards").exists() or not [p for p in (out / "shards").iterdir() if "pick_up_the_bowl" in p.name]
+    assert not (out / "shards").exists() or not [
+        p for p in (out / "shards").iterdir() if "pick_up_the_bowl" in p.name
+    ]
 
     rc = main(["ingest", "libero", str(src), "--out", str(tmp_path / "skip"), "--skip-bad", "--no-progress"])
     assert rc == 0
@@ -154,9 +156,25 @@ def test_refuses_foreign_output_dir(tmp_path, capsys):
     shutil.rmtree(out)
     assert main(["ingest", "libero", str(src), "--out", str(out), "--no-progress"]) == 0
     # Other options into the same directory: refused unless --overwrite.
-    assert main(["ingest", "libero", str(src), "--out", str(out), "--jpeg-quality", "80", "--no-progress"]) == 2
-    assert main(["ingest", "libero", str(src), "--out", str(out), "--jpeg-quality", "80", "--overwrite",
-                 "--no-progress"]) == 0
+    assert (
+        main(["ingest", "libero", str(src), "--out", str(out), "--jpeg-quality", "80", "--no-progress"]) == 2
+    )
+    assert (
+        main(
+            [
+                "ingest",
+                "libero",
+                str(src),
+                "--out",
+                str(out),
+                "--jpeg-quality",
+                "80",
+                "--overwrite",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert ShardedDataset(str(out)).descriptor["jpeg_quality"] == 80
 
 
@@ -189,11 +207,17 @@ def test_a_failed_ingest_that_completed_nothing_leaves_nothing_behind(tmp_path, 
     assert sorted(r["episode"].split("/")[-1] for r in report) == ["demo_0", "demo_1"]
 
 
-@pytest.mark.parametrize("option, value, message", [
-    ("--jpeg-quality", "500", "must be in [1, 100]"), ("--jpeg-quality", "0", "must be in [1, 100]"),
-    ("--workers", "0", "must be >= 1"), ("--max-shard-mb", "-1", "must be > 0"), ("--max-shard-mb", "nan", "finite"),
-    ("--workers", "two", "not an integer"),
-])
+@pytest.mark.parametrize(
+    "option, value, message",
+    [
+        ("--jpeg-quality", "500", "must be in [1, 100]"),
+        ("--jpeg-quality", "0", "must be in [1, 100]"),
+        ("--workers", "0", "must be >= 1"),
+        ("--max-shard-mb", "-1", "must be > 0"),
+        ("--max-shard-mb", "nan", "finite"),
+        ("--workers", "two", "not an integer"),
+    ],
+)
 def test_option_values_are_checked_at_parse_time(tmp_path, capsys, option, value, message):
     src = tmp_path / "src"
     write_libero_file(src / GOOD, num_demos=1, seed=0)
@@ -205,8 +229,10 @@ def test_option_values_are_checked_at_parse_time(tmp_path, capsys, option, value
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("option, value", [("--pool", "0"), ("--frame-stride", "-2"), ("--resolution", "8"),
-                                           ("--batch-timesteps", "0")])
+@pytest.mark.parametrize(
+    "option, value",
+    [("--pool", "0"), ("--frame-stride", "-2"), ("--resolution", "8"), ("--batch-timesteps", "0")],
+)
 def test_cache_option_values_are_checked_at_parse_time(tmp_path, capsys, option, value):
     with pytest.raises(SystemExit) as e:
         main(["cache-vggt", str(tmp_path), "--encoder", "embedded", option, value])

@@ -38,10 +38,18 @@ def test_rlds_cli_roundtrip_through_loader(tmp_path, run_cli):
     for e, src_ep in enumerate(eps):
         raw = src_ep["raw"]
         state, action = ds.data.arrays(e)
-        assert np.array_equal(state, np.concatenate(
-            [raw["observation/joint_position"], raw["observation/gripper_position"]], 1).astype(np.float32))
-        assert np.array_equal(action, np.concatenate(
-            [raw["action_dict/joint_velocity"], raw["action_dict/gripper_position"]], 1).astype(np.float32))
+        assert np.array_equal(
+            state,
+            np.concatenate(
+                [raw["observation/joint_position"], raw["observation/gripper_position"]], 1
+            ).astype(np.float32),
+        )
+        assert np.array_equal(
+            action,
+            np.concatenate(
+                [raw["action_dict/joint_velocity"], raw["action_dict/gripper_position"]], 1
+            ).astype(np.float32),
+        )
         for t in range(len(raw["wrist_image_left"])):
             assert ds.data.frame_bytes(e, "wrist_left", t) == raw["wrist_image_left"][t]  # passthrough
     item = ds[5]  # episode 1, t = 0: horizon 4 over a 3-step episode -> one padded step
@@ -54,15 +62,41 @@ def test_rlds_cli_roundtrip_through_loader(tmp_path, run_cli):
 
 def test_raw_cli_roundtrip_through_loader(tmp_path, run_cli):
     rng = np.random.default_rng(6)
-    raw = write_raw_episode(tmp_path / "raw", "RAIL", "success", "2023-09-01", "Fri_Sep__1_09:00:00_2023", rng, 5,
-                            uuid="RAIL+1+x", seed=4)
+    raw = write_raw_episode(
+        tmp_path / "raw",
+        "RAIL",
+        "success",
+        "2023-09-01",
+        "Fri_Sep__1_09:00:00_2023",
+        rng,
+        5,
+        uuid="RAIL+1+x",
+        seed=4,
+    )
     out = tmp_path / "out"
-    assert run_cli("ingest", "droid", tmp_path / "raw", "--out", out, "--no-progress", "--image-size", "native",
-                   "--image-encoding", "raw") == 0
+    assert (
+        run_cli(
+            "ingest",
+            "droid",
+            tmp_path / "raw",
+            "--out",
+            out,
+            "--no-progress",
+            "--image-size",
+            "native",
+            "--image-encoding",
+            "raw",
+        )
+        == 0
+    )
     ds = WindowDataset(str(out), horizon=2)
     state, action = ds.data.arrays(0)
-    assert np.array_equal(action, np.concatenate(
-        [raw["action/joint_velocity"], raw["action/gripper_position"][:, None]], 1).astype(np.float32))
+    assert np.array_equal(
+        action,
+        np.concatenate([raw["action/joint_velocity"], raw["action/gripper_position"][:, None]], 1).astype(
+            np.float32
+        ),
+    )
     assert np.array_equal(state[:, :7], raw["joint_positions"].astype(np.float32))
     for t in range(5):  # H.264 crf 0 yuv444 -> RGB, stored raw: within 35 dB of the frame written
         assert psnr(ds.data.frame(0, "wrist_left", t), raw["frames/wrist"][t]) > 35
@@ -102,8 +136,9 @@ def test_dry_run_uses_the_cache_stage_projection(tmp_path):
 
 def test_dry_run_projection(tmp_path, run_cli, capsys):
     src, _ = _shards(tmp_path)
-    args = droid_args(dry_run_sample=2, cache_resolution=32, cache_frame_stride=2, cache_dtype="int8",
-                      cache_pooling=1)
+    args = droid_args(
+        dry_run_sample=2, cache_resolution=32, cache_frame_stride=2, cache_dtype="int8", cache_pooling=1
+    )
     report = dry_run_report(DroidSource(args), [str(src)], args)
     # sample = the 2 episodes of shard 0 (5 + 3 frames); 3 input episodes -> 3 * 4 = 12 frames projected
     assert "3 input episodes" in report and "12 frames" in report
@@ -112,7 +147,9 @@ def test_dry_run_projection(tmp_path, run_cli, capsys):
     assert frame_layout(24, 32, 32, 1) == {"input_shape": [32, 32], "patch_tokens": 4, "tokens_per_frame": 21}
     per_frame = 21 * (2048 + 4)  # int8 values + a float32 scale per token
     assert "4 patch + 17 register tokens" in report
-    assert "x 8 frames" in report  # ceil(5/2) + ceil(3/2) = 5 cached frames per 2 episodes: 3 * 2.5 = 7.5 -> 8
+    assert (
+        "x 8 frames" in report
+    )  # ceil(5/2) + ceil(3/2) = 5 cached frames per 2 episodes: 3 * 2.5 = 7.5 -> 8
     assert f"{per_frame * 7.5 / 1024:.1f} KiB" in report
     assert run_cli("ingest", "droid", src, "--out", tmp_path / "o", "--dry-run") == 0
     assert "VGGT cache (wrist_left" in capsys.readouterr().out and not (tmp_path / "o").exists()
@@ -121,13 +158,20 @@ def test_dry_run_projection(tmp_path, run_cli, capsys):
 def test_wrong_format_messages_say_what_was_expected(tmp_path, run_cli, capsys):
     from _droid_fixtures import jpeg, pattern_frame
 
-    bridge = {"steps/observation/image_0": ([jpeg(pattern_frame(1))] * 3, "byte"),
-              "steps/observation/state": (np.zeros(21), "float"), "steps/action": (np.zeros(21), "float"),
-              "steps/language_instruction": ([b"put the spoon in the pot"] * 3, "byte")}
-    shard = write_rlds(tmp_path / "bridge" / "bridge_dataset-train.tfrecord-00000-of-00001", [{"feats": bridge}])
+    bridge = {
+        "steps/observation/image_0": ([jpeg(pattern_frame(1))] * 3, "byte"),
+        "steps/observation/state": (np.zeros(21), "float"),
+        "steps/action": (np.zeros(21), "float"),
+        "steps/language_instruction": ([b"put the spoon in the pot"] * 3, "byte"),
+    }
+    shard = write_rlds(
+        tmp_path / "bridge" / "bridge_dataset-train.tfrecord-00000-of-00001", [{"feats": bridge}]
+    )
     assert run_cli("ingest", "droid", shard.parent, "--out", tmp_path / "o1", "--no-progress") == 2
     err = capsys.readouterr().err
-    assert "not DROID: these DROID keys are missing" in err and "steps/observation/exterior_image_1_left" in err
+    assert (
+        "not DROID: these DROID keys are missing" in err and "steps/observation/exterior_image_1_left" in err
+    )
     assert str(shard) in err and "record 0" in err
     (tmp_path / "empty").mkdir()
     assert run_cli("ingest", "droid", tmp_path / "empty", "--out", tmp_path / "o2", "--no-progress") == 2

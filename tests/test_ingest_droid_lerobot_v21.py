@@ -22,8 +22,11 @@ from pipeline.sources.droid import DroidSource
 from pipeline.sources.droid_lerobot import CONVERTED_MARKER
 
 H, W, FPS = 24, 32, 15
-VIEWS = {"exterior_1_left": "exterior_image_1_left", "exterior_2_left": "exterior_image_2_left",
-         "wrist_left": "wrist_image_left"}  # our view name -> IPEC column suffix
+VIEWS = {
+    "exterior_1_left": "exterior_image_1_left",
+    "exterior_2_left": "exterior_image_2_left",
+    "wrist_left": "wrist_image_left",
+}  # our view name -> IPEC column suffix
 LENGTHS = (5, 4)
 TASKS = ("put the marker in the bowl", "open the drawer")
 KEYS = {"lerobot_state_key": "observation.state", "lerobot_action_key": "action"}  # whole 8-d columns
@@ -49,8 +52,13 @@ def _write_mp4(path: Path, frames: list[np.ndarray]) -> None:
 
 
 def _stats(x: np.ndarray) -> dict:
-    return {"min": x.min(0).tolist(), "max": x.max(0).tolist(), "mean": x.mean(0).tolist(),
-            "std": x.std(0).tolist(), "count": [len(x)]}
+    return {
+        "min": x.min(0).tolist(),
+        "max": x.max(0).tolist(),
+        "mean": x.mean(0).tolist(),
+        "std": x.std(0).tolist(),
+        "count": [len(x)],
+    }
 
 
 def write_v21(root: Path) -> list[dict]:
@@ -58,59 +66,104 @@ def write_v21(root: Path) -> list[dict]:
     import datasets
     from lerobot.datasets.feature_utils import get_hf_features_from_features
 
-    video_info = {"video.fps": float(FPS), "video.height": H, "video.width": W, "video.channels": 3,
-                  "video.codec": "h264", "video.pix_fmt": "yuv444p", "video.is_depth_map": False, "has_audio": False}
-    features = {f"observation.images.{c}": {"dtype": "video", "shape": [H, W, 3],
-                                             "names": ["height", "width", "channel"], "info": video_info}
-                for c in VIEWS.values()}
+    video_info = {
+        "video.fps": float(FPS),
+        "video.height": H,
+        "video.width": W,
+        "video.channels": 3,
+        "video.codec": "h264",
+        "video.pix_fmt": "yuv444p",
+        "video.is_depth_map": False,
+        "has_audio": False,
+    }
+    features = {
+        f"observation.images.{c}": {
+            "dtype": "video",
+            "shape": [H, W, 3],
+            "names": ["height", "width", "channel"],
+            "info": video_info,
+        }
+        for c in VIEWS.values()
+    }
     features["observation.state"] = {"dtype": "float32", "shape": [8], "names": None}
     features["action"] = {"dtype": "float32", "shape": [8], "names": None}
     features["timestamp"] = {"dtype": "float32", "shape": [1], "names": None}
     for k in ("frame_index", "episode_index", "index", "task_index"):
         features[k] = {"dtype": "int64", "shape": [1], "names": None}
-    hf_features = get_hf_features_from_features({k: {**v, "shape": tuple(v["shape"])}
-                                                  for k, v in features.items() if v["dtype"] != "video"})
+    hf_features = get_hf_features_from_features(
+        {k: {**v, "shape": tuple(v["shape"])} for k, v in features.items() if v["dtype"] != "video"}
+    )
     rng = np.random.default_rng(0)
     truth, index = [], 0
     (root / "meta").mkdir(parents=True)
-    with open(root / "meta" / "episodes.jsonl", "w") as eps, open(root / "meta" / "episodes_stats.jsonl", "w") as st:
+    with (
+        open(root / "meta" / "episodes.jsonl", "w") as eps,
+        open(root / "meta" / "episodes_stats.jsonl", "w") as st,
+    ):
         for e, T in enumerate(LENGTHS):
             state = rng.standard_normal((T, 8)).astype(np.float32)
             action = rng.standard_normal((T, 8)).astype(np.float32)
-            frames = {name: [pattern_frame(e * 50 + t * 3 + i, H, W) for t in range(T)]
-                      for i, name in enumerate(VIEWS)}
-            table = {"observation.state": state, "action": action,
-                     "timestamp": np.arange(T, dtype=np.float32) / FPS, "frame_index": np.arange(T),
-                     "episode_index": np.full(T, e), "index": np.arange(index, index + T), "task_index": np.full(T, e)}
+            frames = {
+                name: [pattern_frame(e * 50 + t * 3 + i, H, W) for t in range(T)]
+                for i, name in enumerate(VIEWS)
+            }
+            table = {
+                "observation.state": state,
+                "action": action,
+                "timestamp": np.arange(T, dtype=np.float32) / FPS,
+                "frame_index": np.arange(T),
+                "episode_index": np.full(T, e),
+                "index": np.arange(index, index + T),
+                "task_index": np.full(T, e),
+            }
             path = root / "data" / "chunk-000" / f"episode_{e:06d}.parquet"
             path.parent.mkdir(parents=True, exist_ok=True)
-            datasets.Dataset.from_dict({k: list(v) for k, v in table.items()}, features=hf_features).to_parquet(path)
+            datasets.Dataset.from_dict(
+                {k: list(v) for k, v in table.items()}, features=hf_features
+            ).to_parquet(path)
             stats = {k: _stats(np.asarray(v, np.float64).reshape(T, -1)) for k, v in table.items()}
             for name, col in VIEWS.items():
-                _write_mp4(root / "videos" / "chunk-000" / f"observation.images.{col}" / f"episode_{e:06d}.mp4",
-                           frames[name])
+                _write_mp4(
+                    root / "videos" / "chunk-000" / f"observation.images.{col}" / f"episode_{e:06d}.mp4",
+                    frames[name],
+                )
                 px = np.stack(frames[name]).reshape(-1, 3) / 255.0  # [T*H*W, 3]
-                stats[f"observation.images.{col}"] = {k: np.asarray(v).reshape(3, 1, 1).tolist() if k != "count"
-                                                      else v for k, v in _stats(px).items()}
+                stats[f"observation.images.{col}"] = {
+                    k: np.asarray(v).reshape(3, 1, 1).tolist() if k != "count" else v
+                    for k, v in _stats(px).items()
+                }
             eps.write(json.dumps({"episode_index": e, "tasks": [TASKS[e]], "length": T}) + "\n")
             st.write(json.dumps({"episode_index": e, "stats": stats}) + "\n")
             truth.append({"state": state, "action": action, "frames": frames})
             index += T
-    (root / "meta" / "tasks.jsonl").write_text("".join(json.dumps({"task_index": i, "task": t}) + "\n"
-                                                       for i, t in enumerate(TASKS)))
-    info = {"codebase_version": "v2.1", "robot_type": "franka", "total_episodes": len(LENGTHS),
-            "total_frames": index, "total_tasks": len(TASKS), "total_videos": len(LENGTHS) * len(VIEWS),
-            "total_chunks": 1, "chunks_size": 1000, "fps": FPS, "splits": {"train": f"0:{len(LENGTHS)}"},
-            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-            "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
-            "features": features}
+    (root / "meta" / "tasks.jsonl").write_text(
+        "".join(json.dumps({"task_index": i, "task": t}) + "\n" for i, t in enumerate(TASKS))
+    )
+    info = {
+        "codebase_version": "v2.1",
+        "robot_type": "franka",
+        "total_episodes": len(LENGTHS),
+        "total_frames": index,
+        "total_tasks": len(TASKS),
+        "total_videos": len(LENGTHS) * len(VIEWS),
+        "total_chunks": 1,
+        "chunks_size": 1000,
+        "fps": FPS,
+        "splits": {"train": f"0:{len(LENGTHS)}"},
+        "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+        "features": features,
+    }
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=2))
     return truth
 
 
 def tree_digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -173,14 +226,30 @@ def test_v21_foreign_target_refused_and_stale_copy_rebuilt(v21, tmp_path):
 def test_v21_cli_ingest_end_to_end(v21, tmp_path, run_cli):
     root, truth = v21
     out = tmp_path / "out"
-    rc = run_cli("ingest", "droid", root, "--out", out, "--lerobot-convert-dir", tmp_path / "conv",
-                 "--lerobot-state-key", "observation.state", "--lerobot-action-key", "action", "--no-progress")
+    rc = run_cli(
+        "ingest",
+        "droid",
+        root,
+        "--out",
+        out,
+        "--lerobot-convert-dir",
+        tmp_path / "conv",
+        "--lerobot-state-key",
+        "observation.state",
+        "--lerobot-action-key",
+        "action",
+        "--no-progress",
+    )
     assert rc == 0
     descriptor = json.loads((out / "dataset.json").read_text())
     assert descriptor["counts"]["episodes"] == 2 and descriptor["counts"]["frames"] == sum(LENGTHS)
-    assert "lerobot_convert_dir" not in descriptor["options"]  # where the copy lives does not change the bytes
+    assert (
+        "lerobot_convert_dir" not in descriptor["options"]
+    )  # where the copy lives does not change the bytes
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert [r["task"] for r in rows] == list(TASKS) and {r["source_file"] for r in rows} == {str(root)}
     stats = json.loads((out / "stats.json").read_text())
     actions = np.concatenate([t["action"] for t in truth]).astype(np.float64)  # [sum T, 8]
-    assert np.allclose(stats["action"]["min"], actions.min(0)) and np.allclose(stats["action"]["max"], actions.max(0))
+    assert np.allclose(stats["action"]["min"], actions.min(0)) and np.allclose(
+        stats["action"]["max"], actions.max(0)
+    )

@@ -1,6 +1,5 @@
 """LIBERO processed HDF5 -> shards -> window loader: exact round trip and format guarantees."""
 
-
 import fsspec
 import numpy as np
 import pytest
@@ -49,8 +48,12 @@ def test_raw_round_trip_is_exact(libero_dir, tmp_path):
         np.testing.assert_array_equal(action, t["actions"].astype(np.float32))
         np.testing.assert_array_equal(state, t["state"])
         for step in (0, len(action) - 1):
-            np.testing.assert_array_equal(ds.frame(ep["episode_index"], "agentview", step), t["agentview"][step])
-            np.testing.assert_array_equal(ds.frame(ep["episode_index"], "eye_in_hand", step), t["eye_in_hand"][step])
+            np.testing.assert_array_equal(
+                ds.frame(ep["episode_index"], "agentview", step), t["agentview"][step]
+            )
+            np.testing.assert_array_equal(
+                ds.frame(ep["episode_index"], "eye_in_hand", step), t["eye_in_hand"][step]
+            )
         assert ep["instructions"][0] == INSTRUCTION
     # Upright: the bright band generated at the top of the picture is at the top after ingest.
     img = ds.frame(0, "agentview", 0)
@@ -63,8 +66,12 @@ def test_jpeg_round_trip_psnr_and_windows(libero_dir, tmp_path):
     src, truth = libero_dir
     ds = ingest(src, tmp_path / "out", "--jpeg-quality", "95")
     worst = min(
-        psnr(ds.frame(e["episode_index"], "agentview", s), truth[e["key"].split("/")[-1].split(":")[0]][e["metadata"]["demo"]]["agentview"][s])
-        for e in ds.episodes for s in range(e["length"])
+        psnr(
+            ds.frame(e["episode_index"], "agentview", s),
+            truth[e["key"].split("/")[-1].split(":")[0]][e["metadata"]["demo"]]["agentview"][s],
+        )
+        for e in ds.episodes
+        for s in range(e["length"])
     )
     assert worst > 35.0, f"JPEG q95 PSNR {worst:.1f} dB below the documented 35 dB"
     horizon = 8
@@ -78,7 +85,9 @@ def test_jpeg_round_trip_psnr_and_windows(libero_dir, tmp_path):
     t = truth[fname][demo]
     assert item["episode_index"] == 1 and item["frame_index"] == last_t
     np.testing.assert_array_equal(item["action"][:3].numpy(), t["actions"][last_t:].astype(np.float32))
-    np.testing.assert_array_equal(item["action"][3:].numpy(), np.repeat(t["actions"][-1:], 5, 0).astype(np.float32))
+    np.testing.assert_array_equal(
+        item["action"][3:].numpy(), np.repeat(t["actions"][-1:], 5, 0).astype(np.float32)
+    )
     assert item["action_is_pad"].tolist() == [False] * 3 + [True] * 5
     np.testing.assert_array_equal(item["observation.state"].numpy(), t["state"][last_t])
     assert item["observation.images.agentview"].shape == (32, 32, 3)
@@ -103,7 +112,11 @@ def test_rerun_is_byte_identical(libero_dir, tmp_path):
 def test_statistics_match_numpy(libero_dir, tmp_path):
     src, truth = libero_dir
     ds = ingest(src, tmp_path / "out")
-    acts = np.concatenate([d["actions"] for f in truth.values() for d in f.values()]).astype(np.float32).astype(np.float64)
+    acts = (
+        np.concatenate([d["actions"] for f in truth.values() for d in f.values()])
+        .astype(np.float32)
+        .astype(np.float64)
+    )
     st = ds.stats["action"]
     np.testing.assert_allclose(st["mean"], acts.mean(0), rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(st["std"], acts.std(0), rtol=1e-9, atol=1e-12)
@@ -121,14 +134,25 @@ def test_single_task_quantiles_are_exact(tmp_path):
     write_libero_file(tmp_path / "src" / TASK_A, num_demos=2, lengths=[40, 33])
     ds = ingest(tmp_path / "src", tmp_path / "out")
     state = np.concatenate([ds.arrays(i)[0] for i in range(2)]).astype(np.float64)
-    np.testing.assert_allclose(ds.stats["observation.state"]["q01"], np.quantile(state, 0.01, axis=0), rtol=1e-12)
-    np.testing.assert_allclose(ds.stats["observation.state"]["q99"], np.quantile(state, 0.99, axis=0), rtol=1e-12)
+    np.testing.assert_allclose(
+        ds.stats["observation.state"]["q01"], np.quantile(state, 0.01, axis=0), rtol=1e-12
+    )
+    np.testing.assert_allclose(
+        ds.stats["observation.state"]["q99"], np.quantile(state, 0.99, axis=0), rtol=1e-12
+    )
 
 
 def test_noops_pairing_and_orientation(tmp_path):
     truth = write_libero_file(tmp_path / "src" / TASK_A, num_demos=1, lengths=[15], noop_steps=4)["demo_0"]
-    ds = ingest(tmp_path / "src", tmp_path / "noop", "--drop-noops", "--orientation", "rotate180",
-                "--image-encoding", "raw")
+    ds = ingest(
+        tmp_path / "src",
+        tmp_path / "noop",
+        "--drop-noops",
+        "--orientation",
+        "rotate180",
+        "--image-encoding",
+        "raw",
+    )
     state, action = ds.arrays(0)
     np.testing.assert_array_equal(action, truth["actions"][4:].astype(np.float32))  # 4 leading no-ops gone
     np.testing.assert_array_equal(state, truth["state"][4:])

@@ -16,8 +16,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 def make_inputs(src: Path, files: int, demos: int, length: int, size: int) -> None:
     for i in range(files):
-        write_libero_file(src / f"task_{i:02d}_demo.hdf5", num_demos=demos, lengths=[length] * demos, size=size,
-                          seed=i)
+        write_libero_file(
+            src / f"task_{i:02d}_demo.hdf5", num_demos=demos, lengths=[length] * demos, size=size, seed=i
+        )
 
 
 def tree_bytes(root: Path) -> dict[str, bytes]:
@@ -36,8 +37,19 @@ def test_kill_worker_then_resume_gives_same_bytes(tmp_path):
     assert main(["ingest", "libero", str(src), "--out", str(ref), "--no-progress"]) == 0
 
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "pipeline.cli", "ingest", "libero", str(src), "--out", str(out), "--workers", "2",
-           "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline.cli",
+        "ingest",
+        "libero",
+        str(src),
+        "--out",
+        str(out),
+        "--workers",
+        "2",
+        "--no-progress",
+    ]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     killed = None
     deadline = time.time() + 120

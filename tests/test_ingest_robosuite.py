@@ -35,7 +35,9 @@ def lift_demo_file() -> Path:
 
 
 def make_source(limit_steps: int | None = STEPS, resolution: str = str(RES)) -> RobosuiteSource:
-    return RobosuiteSource(argparse.Namespace(cameras=CAMERAS, resolution=resolution, limit_steps=limit_steps))
+    return RobosuiteSource(
+        argparse.Namespace(cameras=CAMERAS, resolution=resolution, limit_steps=limit_steps)
+    )
 
 
 def read_file(path: Path) -> dict:
@@ -43,8 +45,11 @@ def read_file(path: Path) -> dict:
         return {
             "attrs": dict(f["data"].attrs),
             "demos": {
-                name: {"states": f["data"][name]["states"][()], "actions": f["data"][name]["actions"][()],
-                       "model_file": f["data"][name].attrs["model_file"]}
+                name: {
+                    "states": f["data"][name]["states"][()],
+                    "actions": f["data"][name]["actions"][()],
+                    "model_file": f["data"][name].attrs["model_file"],
+                }
                 for name in f["data"]
             },
         }
@@ -86,7 +91,9 @@ def replay(lift):
 
 def test_option_parsing_and_ordering():
     assert parse_cameras("agentview:third_person,robot0_eye_in_hand:wrist:wrist_cam") == (
-        Camera("agentview", "agentview", "third_person"), Camera("robot0_eye_in_hand", "wrist_cam", "wrist"))
+        Camera("agentview", "agentview", "third_person"),
+        Camera("robot0_eye_in_hand", "wrist_cam", "wrist"),
+    )
     for bad in ("agentview", "agentview:side", "a:wrist,a:wrist", ""):
         with pytest.raises(ValueError, match="--cameras"):
             parse_cameras(bad)
@@ -95,17 +102,29 @@ def test_option_parsing_and_ordering():
         parse_resolution("0x4")
     assert sorted_demo_names(["demo_10", "demo_2", "mask", "demo_1"]) == ["demo_1", "demo_2", "demo_10"]
     assert unique_labels([Path("/a/x/lift/demo.hdf5"), Path("/b/y/lift/demo.hdf5")]) == [
-        "x/lift/demo.hdf5", "y/lift/demo.hdf5"]
+        "x/lift/demo.hdf5",
+        "y/lift/demo.hdf5",
+    ]
 
 
 def test_replayed_episodes(replay, lift):
     src, spec, episodes = replay
     assert spec.source == "robosuite" and spec.fps == 20.0 and spec.robot_type == "Panda"
     assert [(v.name, v.role, v.height, v.width) for v in spec.views] == [
-        ("agentview", "third_person", RES, RES), ("robot0_eye_in_hand", "wrist", RES, RES)]
-    assert spec.state_names[:9] == ("robot0_eef_pos_x", "robot0_eef_pos_y", "robot0_eef_pos_z",
-                                    "robot0_eef_quat_x", "robot0_eef_quat_y", "robot0_eef_quat_z",
-                                    "robot0_eef_quat_w", "robot0_gripper_qpos_0", "robot0_gripper_qpos_1")
+        ("agentview", "third_person", RES, RES),
+        ("robot0_eye_in_hand", "wrist", RES, RES),
+    ]
+    assert spec.state_names[:9] == (
+        "robot0_eef_pos_x",
+        "robot0_eef_pos_y",
+        "robot0_eef_pos_z",
+        "robot0_eef_quat_x",
+        "robot0_eef_quat_y",
+        "robot0_eef_quat_z",
+        "robot0_eef_quat_w",
+        "robot0_gripper_qpos_0",
+        "robot0_gripper_qpos_1",
+    )
     assert spec.state_names[9:] == tuple(f"robot0_joint_pos_{i}" for i in range(7))
     assert spec.action_names == ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
     assert [e.key for e in episodes] == [f"lift/demo.hdf5:demo_{i}" for i in (1, 2, 3)]
@@ -126,7 +145,9 @@ def test_replayed_episodes(replay, lift):
         quat_norm = np.linalg.norm(ep.state[:, 3:7].astype(np.float64), axis=1)
         np.testing.assert_allclose(quat_norm, 1.0, atol=1e-6)
         assert ep.instructions == ["lift the cube"] and ep.success is True
-        assert ep.metadata["recorded_steps"] == len(demo["actions"]) and ep.metadata["replayed_steps"] == STEPS
+        assert (
+            ep.metadata["recorded_steps"] == len(demo["actions"]) and ep.metadata["replayed_steps"] == STEPS
+        )
         assert ep.images["agentview"].std() > 10  # a rendered scene, not a blank frame
 
 
@@ -163,7 +184,8 @@ def test_replay_fidelity(replay, lift):
     moving = np.linalg.norm(cmd, axis=1) > 0.3
     assert moving.sum() > 20
     cos = (step[moving] * cmd[moving]).sum(1) / (
-        np.linalg.norm(step[moving], axis=1) * np.linalg.norm(cmd[moving], axis=1))
+        np.linalg.norm(step[moving], axis=1) * np.linalg.norm(cmd[moving], axis=1)
+    )
     assert np.median(cos) > 0.95 and (cos > 0.5).mean() > 0.95
     assert np.linalg.norm(vec[-1, :3] - vec[0, :3]) > 0.1  # the arm travelled
     rr.set_state(env, states[0])
@@ -217,8 +239,11 @@ def test_foreign_asset_paths_replay(replay, lift, tmp_path):
 
     src, _, episodes = replay
     demo = lift["demos"]["demo_1"]
-    xml = re.sub(r'file="[^"]*/robosuite/models/assets/', 'file="/mnt/other-machine/robosuite/models/assets/',
-                 demo["model_file"])
+    xml = re.sub(
+        r'file="[^"]*/robosuite/models/assets/',
+        'file="/mnt/other-machine/robosuite/models/assets/',
+        demo["model_file"],
+    )
     files = re.findall(r'file="([^"]+)"', xml)
     assert files and all(f.startswith("/mnt/other-machine/") and not os.path.exists(f) for f in files)
     with pytest.raises(ValueError):  # as recorded, MuJoCo cannot load it: the rewrite is what makes it work
@@ -247,8 +272,10 @@ def test_bad_files_raise(tmp_path, lift):
         "no_data.hdf5": (None, "'data'"),
         "no_env_info.hdf5": ({"env": "Lift"}, "'data.attrs.env_info'"),
         "bad_json.hdf5": ({"env_info": "{not json"}, "'data.attrs.env_info'.*not valid JSON"),
-        "bad_env.hdf5": ({"env_info": json.dumps({"env_name": "NoSuchEnv", "robots": "Panda"})},
-                         "'env_info.env_name'.*NoSuchEnv"),
+        "bad_env.hdf5": (
+            {"env_info": json.dumps({"env_name": "NoSuchEnv", "robots": "Panda"})},
+            "'env_info.env_name'.*NoSuchEnv",
+        ),
     }
     for name, (attrs, pattern) in cases.items():
         if attrs is None:
@@ -308,14 +335,30 @@ def test_cli_ingest_reads_back_windows(replay, lift, tmp_path):
 
     _, _, episodes = replay
     out = tmp_path / "lift_ds"
-    rc = main(["ingest", "robosuite", str(lift_demo_file()), "--out", str(out), "--limit-steps", "4",
-               "--resolution", str(RES), "--image-encoding", "raw", "--no-progress"])
+    rc = main(
+        [
+            "ingest",
+            "robosuite",
+            str(lift_demo_file()),
+            "--out",
+            str(out),
+            "--limit-steps",
+            "4",
+            "--resolution",
+            str(RES),
+            "--image-encoding",
+            "raw",
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     ds = WindowDataset(str(out), horizon=8)
     assert len(ds) == 3 * 4
     item = ds[4 + 2]  # episode demo_2, frame 2
     assert (item["episode_index"], item["frame_index"]) == (1, 2) and item["task"] == "lift the cube"
-    np.testing.assert_array_equal(item["action"][:2].numpy(), lift["demos"]["demo_2"]["actions"][2:4].astype(np.float32))
+    np.testing.assert_array_equal(
+        item["action"][:2].numpy(), lift["demos"]["demo_2"]["actions"][2:4].astype(np.float32)
+    )
     assert item["action_is_pad"].tolist() == [False, False] + [True] * 6
     np.testing.assert_array_equal(item["observation.state"].numpy(), episodes[1].state[2])
     # A replay in a fresh env (the CLI's own source) renders the same bytes as the module's replay.

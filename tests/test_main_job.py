@@ -28,8 +28,23 @@ def collected(tmp_path_factory):
     from sim_eval.collect import main
 
     out = tmp_path_factory.mktemp("collect") / "demos"
-    argv = ["--suite", "libero_spatial", "--tasks", str(TASK), "--episodes", "2", "--resolution", str(RES),
-            "--workers", "1", "--action-noise", "0.3", "--out", str(out), "--no-progress"]
+    argv = [
+        "--suite",
+        "libero_spatial",
+        "--tasks",
+        str(TASK),
+        "--episodes",
+        "2",
+        "--resolution",
+        str(RES),
+        "--workers",
+        "1",
+        "--action-noise",
+        "0.3",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
     report = main(argv)
     return {"out": out, "argv": argv, "report": report}
 
@@ -74,8 +89,21 @@ def test_collected_demos_ingest_with_the_actions_the_env_received(collected, tmp
     from pipeline.dataset import ShardedDataset
 
     ds_dir = tmp_path / "ds"
-    assert main(["ingest", "libero", str(collected["out"]), "--out", str(ds_dir), "--image-encoding", "raw",
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "ingest",
+                "libero",
+                str(collected["out"]),
+                "--out",
+                str(ds_dir),
+                "--image-encoding",
+                "raw",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     ds = ShardedDataset(str(ds_dir))
     assert ds.spec.notes["obs_alignment"] == "before_action"
     assert ds.spec.notes["render"]["quality"] == "fast"
@@ -96,17 +124,46 @@ def test_collected_demos_ingest_with_the_actions_the_env_received(collected, tmp
             np.testing.assert_array_equal(executed[:, 3:], expert[:, 3:])
             assert np.abs(executed).max() <= 1.0
     labels = tmp_path / "labels"
-    assert main(["ingest", "libero", str(collected["out"]), "--out", str(labels), "--action-key", "expert_actions",
-                 "--image-encoding", "raw", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "ingest",
+                "libero",
+                str(collected["out"]),
+                "--out",
+                str(labels),
+                "--action-key",
+                "expert_actions",
+                "--image-encoding",
+                "raw",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     ds2 = ShardedDataset(str(labels))
     assert ds2.spec.notes["action_key"] == "expert_actions"
     for path in files:
         with h5py.File(path, "r") as f:
-            index = {e["key"].split(":")[0].split("/")[-1]: e["episode_index"] for e in ds2.episodes}[path.name]
-            np.testing.assert_array_equal(ds2.arrays(index)[1], f["data/demo_0/expert_actions"][()].astype(np.float32))
+            index = {e["key"].split(":")[0].split("/")[-1]: e["episode_index"] for e in ds2.episodes}[
+                path.name
+            ]
+            np.testing.assert_array_equal(
+                ds2.arrays(index)[1], f["data/demo_0/expert_actions"][()].astype(np.float32)
+            )
     # the pairing that would shift a before_action file by one step is refused
-    rc = main(["ingest", "libero", str(files[0]), "--out", str(tmp_path / "next"), "--pairing", "next",
-               "--no-progress"])
+    rc = main(
+        [
+            "ingest",
+            "libero",
+            str(files[0]),
+            "--out",
+            str(tmp_path / "next"),
+            "--pairing",
+            "next",
+            "--no-progress",
+        ]
+    )
     assert rc == 2 and not (tmp_path / "next" / "dataset.json").exists()
 
 
@@ -124,8 +181,10 @@ def test_evaluation_observation_is_the_training_observation(tmp_path):
     from sim_eval.policies import CheckpointPolicy, ScriptedPickPlace
 
     setup_libero()
-    episode = LiberoEpisode(EnvConfig("libero_spatial", TASK, resolution=RES, render_quality="fast",
-                                      robot_init_noise=0.02), collect=True)
+    episode = LiberoEpisode(
+        EnvConfig("libero_spatial", TASK, resolution=RES, render_quality="fast", robot_init_noise=0.02),
+        collect=True,
+    )
     try:
         obs = episode.reset(0, Condition(()), sampled_seed=123)
         expert, protocol_obs = ScriptedPickPlace(), []
@@ -139,8 +198,21 @@ def test_evaluation_observation_is_the_training_observation(tmp_path):
     settings = {"resolution": RES, "render_quality": "fast", "policy": "scripted", "settle_steps": 10}
     write_demo(tmp_path / "src" / "t_demo.hdf5", info, trace, record, settings)
     ds_dir = tmp_path / "ds"
-    assert main(["ingest", "libero", str(tmp_path / "src"), "--out", str(ds_dir), "--image-encoding", "raw",
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "ingest",
+                "libero",
+                str(tmp_path / "src"),
+                "--out",
+                str(ds_dir),
+                "--image-encoding",
+                "raw",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     ds = ShardedDataset(str(ds_dir))
     seen = []
 
@@ -160,8 +232,9 @@ def test_evaluation_observation_is_the_training_observation(tmp_path):
         for view in ds.view_names:
             train_img = ds.frame(0, view, t)  # [H, W, 3] as the loader gives it
             np.testing.assert_array_equal(got[f"observation.images.{view}"], train_img)
-            np.testing.assert_array_equal(preprocess_image(got[f"observation.images.{view}"], 64),
-                                          preprocess_image(train_img, 64))
+            np.testing.assert_array_equal(
+                preprocess_image(got[f"observation.images.{view}"], 64), preprocess_image(train_img, 64)
+            )
         np.testing.assert_array_equal(got["observation.state"], state[t])
         assert got["task"] == ds.episodes[0]["task"]
 
@@ -172,8 +245,22 @@ def cached(collected, tmp_path_factory):
 
     ds_dir = tmp_path_factory.mktemp("cached") / "ds"
     assert main(["ingest", "libero", str(collected["out"]), "--out", str(ds_dir), "--no-progress"]) == 0
-    assert main(["cache-vggt", str(ds_dir), "--encoder", "embedded", "--resolution", "32", "--dtype", "bf16",
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "cache-vggt",
+                str(ds_dir),
+                "--encoder",
+                "embedded",
+                "--resolution",
+                "32",
+                "--dtype",
+                "bf16",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     cache = next((ds_dir / "caches").iterdir())
     return ds_dir, cache
 
@@ -188,9 +275,19 @@ def test_embedded_cache_says_what_it_is_and_the_trainer_takes_its_shapes(cached,
     assert descriptor["encoder"] == "vggt-omega-embedded" and cache.name.startswith("vggt-omega-embedded-")
     assert "NOT the pretrained VGGT-Omega" in descriptor["encoder_note"]
     assert descriptor["token_dim"] == 128 and descriptor["num_patch_tokens"] == 4  # (32 / 16)^2
-    cfg = apply_overrides(debug(), [f"--data.roots={ds_dir}", f"--data.caches={cache}",
-                                    f"--out_dir={tmp_path / 'run'}", "--steps=3", "--checkpoint.interval=3",
-                                    "--data.batch_size=2", "--log.progress=false", "--log.tensorboard=false"])
+    cfg = apply_overrides(
+        debug(),
+        [
+            f"--data.roots={ds_dir}",
+            f"--data.caches={cache}",
+            f"--out_dir={tmp_path / 'run'}",
+            "--steps=3",
+            "--checkpoint.interval=3",
+            "--data.batch_size=2",
+            "--log.progress=false",
+            "--log.tensorboard=false",
+        ],
+    )
     assert (cfg.model.world_model.num_patches, cfg.model.world_model.token_dim) == (16, 32)  # the recipe's
     result = run(cfg)
     assert any("num_patches: 16 -> 4 (from the cache)" in n for n in result["notes"])
@@ -208,10 +305,23 @@ def test_a_cache_that_does_not_fit_the_model_is_refused(cached, tmp_path):
     from train.trainer import run
 
     ds_dir, cache = cached
-    cfg = apply_overrides(debug(), [f"--data.roots={ds_dir}", f"--data.caches={cache}", "--sizes_from_data=false", "--model.vggt_layer=3",
-                                    f"--out_dir={tmp_path / 'run'}", "--steps=1", "--log.progress=false"])
-    with pytest.raises(DataError, match=r"wm.patch_tokens of episode 0 has shape \(5, 4, 128\), model expects "
-                                        r"\(5, 16, 32\)"):
+    cfg = apply_overrides(
+        debug(),
+        [
+            f"--data.roots={ds_dir}",
+            f"--data.caches={cache}",
+            "--sizes_from_data=false",
+            "--model.vggt_layer=3",
+            f"--out_dir={tmp_path / 'run'}",
+            "--steps=1",
+            "--log.progress=false",
+        ],
+    )
+    with pytest.raises(
+        DataError,
+        match=r"wm.patch_tokens of episode 0 has shape \(5, 4, 128\), model expects "
+        r"\(5, 16, 32\)",
+    ):
         run(cfg)
 
 
@@ -220,8 +330,25 @@ def test_collection_without_a_success_stops_and_keeps_no_demo(tmp_path):
 
     out = tmp_path / "none"
     with pytest.raises(SystemExit, match=r"no successful episode for task\(s\) \[0\] of libero_spatial"):
-        main(["--suite", "libero_spatial", "--tasks", "0", "--episodes", "1", "--max-attempts", "1",
-              "--max-steps", "3", "--resolution", str(RES), "--out", str(out), "--no-progress"])
+        main(
+            [
+                "--suite",
+                "libero_spatial",
+                "--tasks",
+                "0",
+                "--episodes",
+                "1",
+                "--max-attempts",
+                "1",
+                "--max-steps",
+                "3",
+                "--resolution",
+                str(RES),
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
     assert not list(out.rglob("*.hdf5"))
     with pytest.raises(SystemExit, match=r"suite libero_spatial has tasks 0..9; bad ids \[12\]"):
         main(["--suite", "libero_spatial", "--tasks", "12", "--out", str(tmp_path / "bad"), "--no-progress"])

@@ -286,7 +286,9 @@ def test_inference_noise_scale_zero_integrates_from_the_priors_mean():
     with torch.no_grad():  # v = constant c: from u_0 = 0 * eps the Euler sample is exactly c
         model.action_head.out.weight.zero_()
         model.action_head.out.bias.copy_(velocity)
-    observation = {k: (v[0].numpy() if isinstance(v, torch.Tensor) else v[0]) for k, v in make_batch(1).items()}
+    observation = {
+        k: (v[0].numpy() if isinstance(v, torch.Tensor) else v[0]) for k, v in make_batch(1).items()
+    }
     chunks = []
     for seed in (1, 2):
         model.reset(seed=seed)

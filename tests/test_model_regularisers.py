@@ -60,13 +60,21 @@ def test_image_shift_translates_with_edge_replication_in_training_only():
     model = model_with(image_shift=2)
     image = torch.arange(6 * 6 * 3, dtype=torch.uint8).reshape(1, 6, 6, 3).repeat(64, 1, 1, 1)
     torch.manual_seed(0)
-    shifted = model.augment({"observation.images.wrist": image, "task": ["x"] * 64})["observation.images.wrist"]
+    shifted = model.augment({"observation.images.wrist": image, "task": ["x"] * 64})[
+        "observation.images.wrist"
+    ]
     assert shifted.shape == image.shape and shifted.dtype == torch.uint8
     seen = set()
     for b in range(64):
         # every output pixel (r, c) is the input pixel (clamp(r + dy), clamp(c + dx)) for one (dy, dx) in [-2, 2]
-        matches = [(dy, dx) for dy in range(-2, 3) for dx in range(-2, 3)
-                   if torch.equal(shifted[b], image[b][np.clip(np.arange(6) + dy, 0, 5)][:, np.clip(np.arange(6) + dx, 0, 5)])]
+        matches = [
+            (dy, dx)
+            for dy in range(-2, 3)
+            for dx in range(-2, 3)
+            if torch.equal(
+                shifted[b], image[b][np.clip(np.arange(6) + dy, 0, 5)][:, np.clip(np.arange(6) + dx, 0, 5)]
+            )
+        ]
         assert matches, f"sample {b} is not an edge-replicated translation"
         seen.update(matches)
     assert len(seen) > 10  # offsets vary per sample
@@ -119,4 +127,9 @@ def test_embedded_encoder_is_deterministic_frozen_and_the_vggt_omega_code_path()
     assert not torch.allclose(a(images, layers=[0])[0], out)
     # the official checkpoint's key names, so the same loader code serves both
     keys = set(a.state_dict())
-    assert {"camera_token", "register_token", "patch_embed.cls_token", "frame_blocks.3.attn.qkv.bias_mask"} <= keys
+    assert {
+        "camera_token",
+        "register_token",
+        "patch_embed.cls_token",
+        "frame_blocks.3.attn.qkv.bias_mask",
+    } <= keys

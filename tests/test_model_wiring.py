@@ -73,7 +73,9 @@ def group_delta(batch_size: int, hidden: int, group: int, scale: float = 3.0) ->
     """A shift of the VLM output on the K queries of latent-action group `group` only: [B, Q, H]."""
     num_queries = T * K
     delta = torch.zeros(batch_size, num_queries, hidden)
-    delta[:, group * K : (group + 1) * K] = scale * torch.randn(batch_size, K, hidden, generator=torch.Generator().manual_seed(group))
+    delta[:, group * K : (group + 1) * K] = scale * torch.randn(
+        batch_size, K, hidden, generator=torch.Generator().manual_seed(group)
+    )
     return delta
 
 
@@ -196,7 +198,9 @@ def test_lambda_is_the_papers_value_and_the_configured_one_is_used():
         model = make_model(wm_loss_weight=lam)
         torch.manual_seed(7)
         loss, metrics = model(batch)
-        assert loss.item() == pytest.approx(metrics["loss_action"].item() + lam * metrics["loss_wm"].item(), rel=1e-6)
+        assert loss.item() == pytest.approx(
+            metrics["loss_action"].item() + lam * metrics["loss_wm"].item(), rel=1e-6
+        )
         loss.backward()
         grads[lam] = model.world_model.out.weight.grad.clone()  # only L_wm reaches the world model
     torch.testing.assert_close(grads[0.5], 2.0 * grads[0.25], rtol=1e-5, atol=1e-8)

@@ -31,8 +31,11 @@ time.sleep(600)
 
 def hold_in_subprocess(path: Path, remove: bool) -> subprocess.Popen:
     """Another process holding the lock file `path` (as a concurrent run would)."""
-    proc = subprocess.Popen([sys.executable, "-c", HOLD.format(repo=str(REPO), path=str(path), remove=remove)],
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", HOLD.format(repo=str(REPO), path=str(path), remove=remove)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert proc.stdout.readline().strip() == "held"
     return proc
 
@@ -50,14 +53,18 @@ def test_second_ingest_is_refused_and_a_killed_holder_blocks_nothing(tmp_path, r
     try:
         assert run_cli("ingest", "droid", src, "--out", out, "--no-progress") == BUSY
         err = capsys.readouterr().err
-        assert f"ingest output {out} is being written by pid {holder.pid} on host " in err and str(lock) in err
+        assert (
+            f"ingest output {out} is being written by pid {holder.pid} on host " in err and str(lock) in err
+        )
         assert not out.exists()  # the refused run wrote nothing
     finally:
         holder.send_signal(signal.SIGKILL)
         holder.wait()
     assert lock.exists()  # a killed holder leaves its file; the kernel dropped its lock
     assert run_cli("ingest", "droid", src, "--out", out, "--no-progress") == OK
-    assert (out / "dataset.json").exists() and not lock.exists()  # released and removed: nothing left beside it
+    assert (
+        out / "dataset.json"
+    ).exists() and not lock.exists()  # released and removed: nothing left beside it
     assert sorted(p.name for p in tmp_path.iterdir()) == ["droid", "out"]
 
 
@@ -74,8 +81,17 @@ def test_ranks_of_one_distributed_run_lock_separately(tmp_path):
 def test_second_cache_run_is_refused(tmp_path, run_cli, capsys):
     src, out = rlds_input(tmp_path), tmp_path / "ds"
     assert run_cli("ingest", "droid", src, "--out", out, "--no-progress") == OK
-    argv = ["cache-vggt", out, "--encoder", "embedded", "--resolution", "32", "--target-view", "wrist",
-            "--no-progress"]
+    argv = [
+        "cache-vggt",
+        out,
+        "--encoder",
+        "embedded",
+        "--resolution",
+        "32",
+        "--target-view",
+        "wrist",
+        "--no-progress",
+    ]
     capsys.readouterr()
     assert run_cli(*argv) == OK  # the cache id (the lock's name) is known once one run wrote it
     (cache,) = (out / "caches").iterdir()
@@ -89,9 +105,21 @@ def test_second_cache_run_is_refused(tmp_path, run_cli, capsys):
 def test_sim_eval_out_has_one_writer(tmp_path, capsys, command):
     if command == "run":
         from sim_eval.run import main
-        argv = ["--policy", "noop", "--suite", "libero_spatial", "--tasks", "0", "--trials", "1", "--no-render"]
+
+        argv = [
+            "--policy",
+            "noop",
+            "--suite",
+            "libero_spatial",
+            "--tasks",
+            "0",
+            "--trials",
+            "1",
+            "--no-render",
+        ]
     else:
         from sim_eval.collect import main
+
         argv = ["--suite", "libero_spatial", "--tasks", "0", "--episodes", "1", "--no-progress"]
     out = tmp_path / "out"
     with OutputLock(out / LOCK_FILE, "held", "-"):
@@ -111,8 +139,13 @@ def test_bad_input_exits_2_everywhere(tmp_path, run_cli, capsys):
     assert run_entry(run_main, ["--policy", "noop", "--no-render", *bad_tasks]) == BAD_INPUT
     assert run_entry(collect_main, [*bad_tasks, "--no-progress"]) == BAD_INPUT
     assert run_cli("verify", tmp_path / "missing") == BAD_INPUT
-    assert train_main(["--config", "debug", f"--data.roots={tmp_path / 'missing'}",
-                       f"--out_dir={tmp_path / 't'}"], "debug") == BAD_INPUT
+    assert (
+        train_main(
+            ["--config", "debug", f"--data.roots={tmp_path / 'missing'}", f"--out_dir={tmp_path / 't'}"],
+            "debug",
+        )
+        == BAD_INPUT
+    )
     assert train_main(["--config", "debug", "--steps=-1"], "debug") == BAD_INPUT
     assert export_main([str(tmp_path / "missing"), "--out", str(tmp_path / "p")]) == BAD_INPUT
     err = capsys.readouterr().err
@@ -145,19 +178,30 @@ def test_a_lock_file_unlinked_by_its_releasing_holder_is_not_trusted(tmp_path, m
     assert not path.exists()
 
 
-@pytest.mark.parametrize("command,option,value,words", [
-    ("run", "--workers", "0", ">= 1"), ("run", "--replan-steps", "0", ">= 1"), ("run", "--resolution", "8", "[16, 2048]"),
-    ("run", "--max-steps", "-5", ">= 1"), ("run", "--video", "-1", ">= 0"), ("run", "--settle-steps", "x", "integer"),
-    ("collect", "--episodes", "0", ">= 1"), ("collect", "--action-noise", "-0.1", ">= 0.0"),
-    ("collect", "--expert-gain", "0", "> 0"), ("collect", "--robot-init-noise", "nan", "finite"),
-    ("collect", "--resolution", "4096", "[16, 2048]"),
-])
+@pytest.mark.parametrize(
+    "command,option,value,words",
+    [
+        ("run", "--workers", "0", ">= 1"),
+        ("run", "--replan-steps", "0", ">= 1"),
+        ("run", "--resolution", "8", "[16, 2048]"),
+        ("run", "--max-steps", "-5", ">= 1"),
+        ("run", "--video", "-1", ">= 0"),
+        ("run", "--settle-steps", "x", "integer"),
+        ("collect", "--episodes", "0", ">= 1"),
+        ("collect", "--action-noise", "-0.1", ">= 0.0"),
+        ("collect", "--expert-gain", "0", "> 0"),
+        ("collect", "--robot-init-noise", "nan", "finite"),
+        ("collect", "--resolution", "4096", "[16, 2048]"),
+    ],
+)
 def test_sim_eval_options_are_checked_at_parse_time(tmp_path, capsys, command, option, value, words):
     if command == "run":
         from sim_eval.run import parse_args
+
         argv = ["--policy", "noop", "--suite", "libero_spatial"]
     else:
         from sim_eval.collect import parse_args
+
         argv = ["--suite", "libero_spatial"]
     with pytest.raises(SystemExit) as e:
         parse_args([*argv, "--out", str(tmp_path / "o"), option, value])

@@ -18,17 +18,38 @@ from train.recipes import get_recipe
 
 def test_paper_recipes_take_droid_patch_counts_from_the_cache(tmp_path):
     rng = np.random.default_rng(1)
-    eps = [rlds_episode(rng, n, file_path=droid_path("ILIAD", "success", "2023-07-12", f"t{i}"), seed=i)
-           for i, n in enumerate((3, 2))]
+    eps = [
+        rlds_episode(rng, n, file_path=droid_path("ILIAD", "success", "2023-07-12", f"t{i}"), seed=i)
+        for i, n in enumerate((3, 2))
+    ]
     src = tmp_path / "droid" / "1.0.1"
     write_rlds(src / "droid-train.tfrecord-00000-of-00001", eps)
     ds = tmp_path / "ds"
-    assert pipeline_main(["ingest", "droid", str(src), "--out", str(ds), "--image-size", "180x320",
-                          "--no-progress"]) == 0
+    assert (
+        pipeline_main(
+            ["ingest", "droid", str(src), "--out", str(ds), "--image-size", "180x320", "--no-progress"]
+        )
+        == 0
+    )
     fixture = artifact("vggt_omega_parity_a")
-    assert pipeline_main(["cache-vggt", str(ds), "--checkpoint", str(fixture / "weights.safetensors"), "--config",
-                          str(fixture / "config.json"), "--resolution", "256", "--dtype", "int8",
-                          "--no-progress"]) == 0
+    assert (
+        pipeline_main(
+            [
+                "cache-vggt",
+                str(ds),
+                "--checkpoint",
+                str(fixture / "weights.safetensors"),
+                "--config",
+                str(fixture / "config.json"),
+                "--resolution",
+                "256",
+                "--dtype",
+                "int8",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     (cache_dir,) = (ds / "caches").iterdir()
     cache = open_cache(str(cache_dir))
     descriptor = cache.descriptor

@@ -8,14 +8,19 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-NOISE = ("No private macro file found", "It is recommended to use a private macro file", "setup_macros.py",
-         "SyntaxWarning")
+NOISE = (
+    "No private macro file found",
+    "It is recommended to use a private macro file",
+    "setup_macros.py",
+    "SyntaxWarning",
+)
 
 
 def _stderr(code: str) -> str:
     env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONDONTWRITEBYTECODE": "1"}  # uncached: the warning fires
-    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True,
-                          timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stderr
     return proc.stderr
 

@@ -15,7 +15,9 @@ def test_ranks_are_disjoint_and_cover_the_epoch():
         slices = [list(WindowSampler(n, seed=5, rank=r, world_size=world)) for r in range(world)]
         flat = [i for s in slices for i in s]
         assert sorted(flat) == list(range(n))  # disjoint and covering
-        even = [list(WindowSampler(n, seed=5, rank=r, world_size=world, drop_last=True)) for r in range(world)]
+        even = [
+            list(WindowSampler(n, seed=5, rank=r, world_size=world, drop_last=True)) for r in range(world)
+        ]
         assert len({len(s) for s in even}) == 1 and len(set(sum(even, []))) == len(sum(even, []))
 
 
@@ -58,7 +60,9 @@ def test_reshard_to_another_world_size_covers_the_rest_once():
 
 def test_dataloader_with_workers_matches_direct_reads(tmp_path):
     write_libero_file(tmp_path / "src" / "a_demo.hdf5", num_demos=3, lengths=[9, 5, 7])
-    assert main(["ingest", "libero", str(tmp_path / "src"), "--out", str(tmp_path / "ds"), "--no-progress"]) == 0
+    assert (
+        main(["ingest", "libero", str(tmp_path / "src"), "--out", str(tmp_path / "ds"), "--no-progress"]) == 0
+    )
     ds = WindowDataset(str(tmp_path / "ds"), horizon=4)
     sampler = WindowSampler(len(ds), seed=0)
     loader = DataLoader(ds, batch_size=4, sampler=sampler, num_workers=2)
@@ -67,7 +71,9 @@ def test_dataloader_with_workers_matches_direct_reads(tmp_path):
     for batch in loader:
         assert batch["observation.images.agentview"].shape[1:] == (32, 32, 3)
         assert batch["action"].shape[1:] == (4, 7)
-        for j, (e, t) in enumerate(zip(batch["episode_index"].tolist(), batch["frame_index"].tolist(), strict=True)):
+        for j, (e, t) in enumerate(
+            zip(batch["episode_index"].tolist(), batch["frame_index"].tolist(), strict=True)
+        ):
             direct = ds[order[len(seen)]]
             assert (e, t) == (direct["episode_index"], direct["frame_index"])
             np.testing.assert_array_equal(batch["action"][j].numpy(), direct["action"].numpy())
@@ -81,20 +87,28 @@ def test_collate_windows_equals_default_collate_with_shared_storages(tmp_path):
     from pipeline.loader import collate_windows
 
     write_libero_file(tmp_path / "src" / "a_demo.hdf5", num_demos=2, lengths=[9, 5])
-    assert main(["ingest", "libero", str(tmp_path / "src"), "--out", str(tmp_path / "ds"), "--no-progress"]) == 0
+    assert (
+        main(["ingest", "libero", str(tmp_path / "src"), "--out", str(tmp_path / "ds"), "--no-progress"]) == 0
+    )
     ds = WindowDataset(str(tmp_path / "ds"), horizon=4)
     items = [ds[i] for i in (0, 3, 8, 12)]
     ours, ref = collate_windows(items), default_collate(items)
     assert list(ours) == list(ref)
     for key, value in ref.items():
         if isinstance(value, torch.Tensor):
-            assert ours[key].dtype == value.dtype and ours[key].shape == value.shape and ours[key].is_contiguous()
+            assert (
+                ours[key].dtype == value.dtype
+                and ours[key].shape == value.shape
+                and ours[key].is_contiguous()
+            )
             assert torch.equal(ours[key], value), key
         else:
             assert ours[key] == value
     storage = ours["observation.images.agentview"].untyped_storage().data_ptr()
     assert ours["observation.images.eye_in_hand"].untyped_storage().data_ptr() == storage
-    assert ours["observation.state"].untyped_storage().data_ptr() == ours["action"].untyped_storage().data_ptr()
+    assert (
+        ours["observation.state"].untyped_storage().data_ptr() == ours["action"].untyped_storage().data_ptr()
+    )
     loader = DataLoader(ds, batch_size=4, num_workers=2, collate_fn=collate_windows)
     batches = list(loader)
     assert sum(len(b["task"]) for b in batches) == len(ds)

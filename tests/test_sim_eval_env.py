@@ -172,7 +172,9 @@ def test_camera_moves_agentview_only(episode, base):
     again = _reset(episode)
     noise = _diff(again["obs"][AGENT_KEY], base["obs"][AGENT_KEY])
     assert _diff(cam4["obs"][AGENT_KEY], base["obs"][AGENT_KEY]) > max(1.0, 3 * noise)
-    assert _diff(cam4["obs"][AGENT_KEY], base["obs"][AGENT_KEY]) > _diff(cam["obs"][AGENT_KEY], base["obs"][AGENT_KEY])
+    assert _diff(cam4["obs"][AGENT_KEY], base["obs"][AGENT_KEY]) > _diff(
+        cam["obs"][AGENT_KEY], base["obs"][AGENT_KEY]
+    )
 
 
 def test_light_changes_light_values_and_pixel_stats(episode, base):
@@ -224,13 +226,17 @@ def test_distractors_crowd_the_goal_object(episode, base):
     inner = episode.env.env
     goal_objects = {arg for pred in inner.parsed_problem["goal_state"] for arg in pred[1:]}
     assert applied["distractor_target"] in goal_objects and len(applied["distractors"]) == 2
-    start, _ = inner.sim.model.get_joint_qpos_addr(inner.objects_dict[applied["distractor_target"]].joints[-1])
+    start, _ = inner.sim.model.get_joint_qpos_addr(
+        inner.objects_dict[applied["distractor_target"]].joints[-1]
+    )
     centre = dis["qpos"][start : start + 2]
     for name, xy in applied["distractors"].items():
         assert name not in goal_objects
         addr, _ = inner.sim.model.get_joint_qpos_addr(inner.objects_dict[name].joints[-1])
         np.testing.assert_allclose(dis["qpos"][addr : addr + 2], xy, atol=1e-4)
-        assert np.linalg.norm(np.asarray(xy) - centre) == pytest.approx(0.13, abs=1e-3)  # ring radius at severity 2
+        assert np.linalg.norm(np.asarray(xy) - centre) == pytest.approx(
+            0.13, abs=1e-3
+        )  # ring radius at severity 2
         before = base["qpos"][addr : addr + 2]
         assert np.linalg.norm(np.asarray(xy) - before) > 0.01  # it really moved
     np.testing.assert_array_equal(dis["qpos"][start : start + 2], base["qpos"][start : start + 2])
@@ -294,14 +300,17 @@ def test_trial_scene_does_not_depend_on_earlier_trials(libero_settings):
         busy.step(np.zeros(7))
         busy.reset(3, Condition(()))
         fresh.reset(3, Condition(()))
-        for a, b in ((busy.env.env.sim.model.body_pos, fresh.env.env.sim.model.body_pos),
-                     (busy.env.get_sim_state(), fresh.env.get_sim_state())):
+        for a, b in (
+            (busy.env.env.sim.model.body_pos, fresh.env.env.sim.model.body_pos),
+            (busy.env.get_sim_state(), fresh.env.get_sim_state()),
+        ):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         other = LiberoEpisode(cfg)
         try:
             other.reset(4, Condition(()))  # another trial: the fixtures move
-            assert not np.array_equal(np.asarray(other.env.env.sim.model.body_pos),
-                                      np.asarray(fresh.env.env.sim.model.body_pos))
+            assert not np.array_equal(
+                np.asarray(other.env.env.sim.model.body_pos), np.asarray(fresh.env.env.sim.model.body_pos)
+            )
         finally:
             other.close()
     finally:
@@ -316,14 +325,20 @@ def test_fast_render_quality_is_applied_after_every_reset(libero_settings):
 
     frames = {}
     for quality in ("standard", "fast"):
-        ep = LiberoEpisode(EnvConfig("libero_spatial", 0, resolution=RES, settle_steps=0, max_steps=1,
-                                     render_quality=quality))
+        ep = LiberoEpisode(
+            EnvConfig(
+                "libero_spatial", 0, resolution=RES, settle_steps=0, max_steps=1, render_quality=quality
+            )
+        )
         try:
             for trial in (0, 1):  # LIBERO's hard reset builds a new render context each time
                 obs = ep.reset(trial, Condition(()))
                 vis = ep.env.env.sim.model.vis.quality
                 if quality == "fast":
-                    assert (vis.offsamples, vis.shadowsize) == (FAST_RENDER["offsamples"], FAST_RENDER["shadowsize"])
+                    assert (vis.offsamples, vis.shadowsize) == (
+                        FAST_RENDER["offsamples"],
+                        FAST_RENDER["shadowsize"],
+                    )
                 else:
                     assert vis.shadowsize == 4096  # LIBERO's own setting, untouched
             frames[quality] = obs[AGENT_KEY].astype(np.int16)

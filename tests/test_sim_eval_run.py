@@ -189,14 +189,22 @@ def test_trials_option_and_render_of_a_collected_policy():
     trained = {"render": {"resolution": 128, "quality": "fast"}}
 
     def args(**kw):
-        base = {"resolution": None, "render_quality": None, "allow_render_mismatch": False, "no_render": False,
-                "policy": "checkpoint:p"}
+        base = {
+            "resolution": None,
+            "render_quality": None,
+            "allow_render_mismatch": False,
+            "no_render": False,
+            "policy": "checkpoint:p",
+        }
         return argparse.Namespace(**{**base, **kw})
 
     assert resolve_render(args(), trained) == (128, "fast")  # defaults follow the training data
     assert resolve_render(args(), {}) == (256, "standard")  # the protocol otherwise
-    with pytest.raises(SystemExit, match=r"trained on renders at 128 px, quality 'fast'; this run renders at "
-                                         r"256 px, quality 'fast'"):
+    with pytest.raises(
+        SystemExit,
+        match=r"trained on renders at 128 px, quality 'fast'; this run renders at "
+        r"256 px, quality 'fast'",
+    ):
         resolve_render(args(resolution=256), trained)
     assert resolve_render(args(resolution=256, allow_render_mismatch=True), trained) == (256, "fast")
 

@@ -14,9 +14,19 @@ from train.recipes import RECIPES, OptimConfig, TrainConfig, debug, get_recipe
 
 
 def test_overrides_parse_by_annotation_and_validate():
-    cfg = apply_overrides(debug(), ["--steps=12", "--optim.betas=0.8,0.99", "--data.roots=a,b",
-                                    "--checkpoint.init_from=none", "--parallel.compile", "true",
-                                    "--model.world_model.depth=3", "--model.views=agentview"])
+    cfg = apply_overrides(
+        debug(),
+        [
+            "--steps=12",
+            "--optim.betas=0.8,0.99",
+            "--data.roots=a,b",
+            "--checkpoint.init_from=none",
+            "--parallel.compile",
+            "true",
+            "--model.world_model.depth=3",
+            "--model.views=agentview",
+        ],
+    )
     assert cfg.steps == 12 and cfg.optim.betas == (0.8, 0.99) and cfg.data.roots == ("a", "b")
     assert cfg.checkpoint.init_from is None and cfg.parallel.compile is True
     assert cfg.model.world_model.depth == 3 and cfg.model.views == ("agentview",)
@@ -47,7 +57,9 @@ def test_lr_schedule_warmup_cosine_floor():
     warm, total, floor = 4, 20, 0.1
     assert [lr_factor(s, warm, total, floor) for s in range(4)] == [0.25, 0.5, 0.75, 1.0]
     mid = warm + (total - warm) // 2
-    assert lr_factor(mid, warm, total, floor) == pytest.approx(floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi / 2)))
+    assert lr_factor(mid, warm, total, floor) == pytest.approx(
+        floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi / 2))
+    )
     assert lr_factor(total, warm, total, floor) == pytest.approx(floor)
     assert lr_factor(total + 50, warm, total, floor) == pytest.approx(floor)
     # through torch's LambdaLR on an optimizer with two peaks
@@ -64,11 +76,22 @@ def test_param_groups_per_module_lr_and_no_decay():
     cfg = debug().model
     stats = {"action": {"mean": [0.0] * 7, "std": [1.0] * 7}}
     model = StandIn(cfg, stats)
-    groups = {g["name"]: g for g in param_groups(model, OptimConfig(lr_vlm=1.0, lr_world_model=2.0,
-                                                                      lr_action_head=3.0, lr_other=4.0))}
+    groups = {
+        g["name"]: g
+        for g in param_groups(
+            model, OptimConfig(lr_vlm=1.0, lr_world_model=2.0, lr_action_head=3.0, lr_other=4.0)
+        )
+    }
     assert {n: g["lr"] for n, g in groups.items()} == {
-        "action_head": 3.0, "action_head.no_decay": 3.0, "vlm": 1.0, "vlm.no_decay": 1.0,
-        "world_model": 2.0, "world_model.no_decay": 2.0, "other": 4.0, "other.no_decay": 4.0}
+        "action_head": 3.0,
+        "action_head.no_decay": 3.0,
+        "vlm": 1.0,
+        "vlm.no_decay": 1.0,
+        "world_model": 2.0,
+        "world_model.no_decay": 2.0,
+        "other": 4.0,
+        "other.no_decay": 4.0,
+    }
     ids = {id(p): n for n, g in groups.items() for p in g["params"]}
     assert ids[id(model.action_head.blocks[0].fc1.weight)] == "action_head"
     assert ids[id(model.action_head.blocks[0].fc1.bias)] == "action_head.no_decay"
@@ -78,15 +101,30 @@ def test_param_groups_per_module_lr_and_no_decay():
 
 def test_cli_print_config_and_unknown_field():
     script = str(REPO / "train" / "pretrain.py")
-    out = subprocess.run([sys.executable, script, "--config", "ablation_spatial", "--data.batch_size=3",
-                          "--print-config"], check=False, capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, script, "--config", "ablation_spatial", "--data.batch_size=3", "--print-config"],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr
     assert '"batch_size": 3' in out.stdout and '"steps": 10000' in out.stdout
-    bad = subprocess.run([sys.executable, script, "--config=debug", "--optim.lr=1"], check=False, capture_output=True,
-                         text=True, timeout=120)
+    bad = subprocess.run(
+        [sys.executable, script, "--config=debug", "--optim.lr=1"],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode == 2 and "OptimConfig has no field 'lr'" in bad.stderr
-    ft = subprocess.run([sys.executable, str(REPO / "train" / "finetune.py"), "--config=debug"],
-                        check=False, capture_output=True, text=True, timeout=120)
+    ft = subprocess.run(
+        [sys.executable, str(REPO / "train" / "finetune.py"), "--config=debug"],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert ft.returncode == 2 and "--checkpoint.init_from" in ft.stderr
 
 

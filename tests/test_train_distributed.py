@@ -30,19 +30,48 @@ def launched(tmp_path_factory):
         {"out": "ddp_part", "overrides": ["--parallel.mode=ddp", "--max_steps_per_run=3"], "cache": True},
         {"out": "ddp_part", "overrides": ["--parallel.mode=ddp"], "cache": True},
         {"out": "fsdp_full", "overrides": ["--parallel.mode=fsdp"], "cache": True},
-        {"out": "fsdp_part", "overrides": ["--parallel.mode=fsdp", "--max_steps_per_run=3", keep,
-                                           "--checkpoint.async_save=true"], "cache": True, "record": "ids"},
+        {
+            "out": "fsdp_part",
+            "overrides": [
+                "--parallel.mode=fsdp",
+                "--max_steps_per_run=3",
+                keep,
+                "--checkpoint.async_save=true",
+            ],
+            "cache": True,
+            "record": "ids",
+        },
         {"out": "fsdp_part", "overrides": ["--parallel.mode=fsdp", keep], "cache": True},
     ]
     real = ["--steps=4", "--checkpoint.interval=2"]  # the real tiny GWM-VLA, not the stand-in
-    runs.append({"out": "real_ddp_lambda0", "overrides": ["--parallel.mode=ddp", *real, "--model.wm_loss_weight=0"],
-                 "cache": True, "real": True})  # lambda = 0 with a cache attached: the world model gets no grad
+    runs.append(
+        {
+            "out": "real_ddp_lambda0",
+            "overrides": ["--parallel.mode=ddp", *real, "--model.wm_loss_weight=0"],
+            "cache": True,
+            "real": True,
+        }
+    )  # lambda = 0 with a cache attached: the world model gets no grad
     for mode in ("ddp", "fsdp"):
         runs += [
-            {"out": f"real_{mode}_full", "overrides": [f"--parallel.mode={mode}", *real], "cache": True, "real": True},
-            {"out": f"real_{mode}_part", "overrides": [f"--parallel.mode={mode}", *real, "--max_steps_per_run=2"],
-             "cache": True, "real": True},
-            {"out": f"real_{mode}_part", "overrides": [f"--parallel.mode={mode}", *real], "cache": True, "real": True},
+            {
+                "out": f"real_{mode}_full",
+                "overrides": [f"--parallel.mode={mode}", *real],
+                "cache": True,
+                "real": True,
+            },
+            {
+                "out": f"real_{mode}_part",
+                "overrides": [f"--parallel.mode={mode}", *real, "--max_steps_per_run=2"],
+                "cache": True,
+                "real": True,
+            },
+            {
+                "out": f"real_{mode}_part",
+                "overrides": [f"--parallel.mode={mode}", *real],
+                "cache": True,
+                "real": True,
+            },
         ]
     for r in runs:
         r["out"] = str(root / r["out"])
@@ -51,9 +80,22 @@ def launched(tmp_path_factory):
     (root / "spec.json").write_text(json.dumps({"ds": str(ds), "runs": runs}))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     torchrun = Path(sys.executable).with_name("torchrun")
-    out = subprocess.run([str(torchrun), "--nproc_per_node=2", "--master_port=0", "--rdzv_backend=c10d",
-                          "--rdzv_endpoint=localhost:0", str(REPO / "tests" / "test_train_support.py"),
-                          str(root / "spec.json")], env=env, check=False, capture_output=True, text=True, timeout=900)
+    out = subprocess.run(
+        [
+            str(torchrun),
+            "--nproc_per_node=2",
+            "--master_port=0",
+            "--rdzv_backend=c10d",
+            "--rdzv_endpoint=localhost:0",
+            str(REPO / "tests" / "test_train_support.py"),
+            str(root / "spec.json"),
+        ],
+        env=env,
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-5000:]
     return root, ds
 

@@ -22,8 +22,18 @@ def ds(tmp_path_factory):
 
 
 def config(ds, out, *extra):
-    return apply_overrides(debug(), [f"--data.roots={ds}", f"--out_dir={out}", "--log.progress=false",
-                                     "--steps=4", "--checkpoint.interval=2", "--data.batch_size=2", *extra])
+    return apply_overrides(
+        debug(),
+        [
+            f"--data.roots={ds}",
+            f"--out_dir={out}",
+            "--log.progress=false",
+            "--steps=4",
+            "--checkpoint.interval=2",
+            "--data.batch_size=2",
+            *extra,
+        ],
+    )
 
 
 def test_debug_recipe_resumes_exactly_and_exports_the_same_policy(ds, tmp_path):
@@ -35,12 +45,17 @@ def test_debug_recipe_resumes_exactly_and_exports_the_same_policy(ds, tmp_path):
     run(cfg, caches=cache)
     run(config(ds, tmp_path / "part", "--max_steps_per_run=2"), caches=cache)
     part = run(config(ds, tmp_path / "part"), caches=cache)
+
     def seq(out):
-        return [(m["step"], m["loss"], m["loss_action"], m["loss_wm"]) for m in read_metrics(out) if "loss" in m]
+        return [
+            (m["step"], m["loss"], m["loss_action"], m["loss_wm"]) for m in read_metrics(out) if "loss" in m
+        ]
 
     assert len(seq(tmp_path / "full")) == 4 and seq(tmp_path / "part") == seq(tmp_path / "full")
     rec = next(m for m in read_metrics(tmp_path / "full") if "loss" in m)
-    assert rec["loss"] == pytest.approx(rec["loss_action"] + cfg.model.wm_loss_weight * rec["loss_wm"], rel=1e-5)
+    assert rec["loss"] == pytest.approx(
+        rec["loss_action"] + cfg.model.wm_loss_weight * rec["loss_wm"], rel=1e-5
+    )
     assert (tmp_path / "full" / "tensorboard").is_dir()  # TensorBoard is installed in this environment
 
     policy_dir = export_policy(tmp_path / "part" / "checkpoints", tmp_path / "policy")
@@ -51,9 +66,12 @@ def test_debug_recipe_resumes_exactly_and_exports_the_same_policy(ds, tmp_path):
     trained = part["model"].eval()
     for a, b in zip(trained.state_dict().items(), policy.state_dict().items(), strict=True):
         assert a[0] == b[0] and torch.equal(a[1], b[1])
-    obs = {"observation.images.agentview": np.full((32, 32, 3), 90, np.uint8),
-           "observation.images.eye_in_hand": np.full((32, 32, 3), 160, np.uint8),
-           "observation.state": np.linspace(-1, 1, 15, dtype=np.float32), "task": "put the bowl on the plate"}
+    obs = {
+        "observation.images.agentview": np.full((32, 32, 3), 90, np.uint8),
+        "observation.images.eye_in_hand": np.full((32, 32, 3), 160, np.uint8),
+        "observation.state": np.linspace(-1, 1, 15, dtype=np.float32),
+        "task": "put the bowl on the plate",
+    }
     trained.reset(seed=3)
     policy.reset(seed=3)
     expected = trained.predict_action_chunk(obs)
@@ -72,8 +90,15 @@ def test_debug_recipe_resumes_exactly_and_exports_the_same_policy(ds, tmp_path):
 def test_pretrain_entry_without_cache_turns_wm_loss_off(ds, tmp_path, capsys):
     from train.cli import main  # in-process: the script wrapper itself is run in test_train_config.py
 
-    argv = ["--config", "debug", f"--data.roots={ds}", f"--out_dir={tmp_path / 'cli'}", "--steps=2",
-            "--log.progress=false", "--log.tensorboard=false"]
+    argv = [
+        "--config",
+        "debug",
+        f"--data.roots={ds}",
+        f"--out_dir={tmp_path / 'cli'}",
+        "--steps=2",
+        "--log.progress=false",
+        "--log.tensorboard=false",
+    ]
     assert main(argv, default_recipe="debug") == 0
     assert "world-model loss OFF" in capsys.readouterr().out
     recs = [m for m in read_metrics(tmp_path / "cli") if "loss" in m]

@@ -23,8 +23,12 @@ from train.overrides import apply_overrides
 from train.recipes import debug
 from train.trainer import gwm_vla_factory, run
 
-FRESH = {"action_head.state_proj.weight", "action_head.action_in.weight", "action_head.out.weight",
-         "action_head.out.bias"}  # state_proj.bias / action_in.bias are [w]: the same shape, they transfer
+FRESH = {
+    "action_head.state_proj.weight",
+    "action_head.action_in.weight",
+    "action_head.out.weight",
+    "action_head.out.bias",
+}  # state_proj.bias / action_in.bias are [w]: the same shape, they transfer
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +37,10 @@ def data(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("finetune")
     rng = np.random.default_rng(3)
-    eps = [rlds_episode(rng, n, file_path=droid_path("ILIAD", "success", "2023-07-12", f"ts{i}"), seed=i)
-           for i, n in enumerate((9, 7, 8))]
+    eps = [
+        rlds_episode(rng, n, file_path=droid_path("ILIAD", "success", "2023-07-12", f"ts{i}"), seed=i)
+        for i, n in enumerate((9, 7, 8))
+    ]
     write_rlds(root / "droid" / "1.0.1" / "droid-train.tfrecord-00000-of-00001", eps)
     droid = root / "droid_ds"
     assert main(["ingest", "droid", str(root / "droid" / "1.0.1"), "--out", str(droid), "--no-progress"]) == 0
@@ -42,9 +48,19 @@ def data(tmp_path_factory):
 
 
 def config(ds, out, *extra):
-    return apply_overrides(debug(), [f"--data.roots={ds}", f"--out_dir={out}", "--log.progress=false",
-                                     "--log.tensorboard=false", "--steps=2", "--checkpoint.interval=2",
-                                     "--data.batch_size=2", *extra])
+    return apply_overrides(
+        debug(),
+        [
+            f"--data.roots={ds}",
+            f"--out_dir={out}",
+            "--log.progress=false",
+            "--log.tensorboard=false",
+            "--steps=2",
+            "--checkpoint.interval=2",
+            "--data.batch_size=2",
+            *extra,
+        ],
+    )
 
 
 def cache_for(ds, cfg):
@@ -85,7 +101,9 @@ def test_droid_pretrain_fine_tunes_on_libero_through_the_trainer(data, pretraine
             torch.testing.assert_close(tensor, before[key], msg=key)  # fresh init, not the checkpoint's
         else:
             torch.testing.assert_close(tensor, source[key], rtol=0, atol=0, msg=key)  # transferred exactly
-    np.testing.assert_allclose(after["normalizer.state_offset"].numpy(), stats["observation.state"]["mean"], rtol=1e-6)
+    np.testing.assert_allclose(
+        after["normalizer.state_offset"].numpy(), stats["observation.state"]["mean"], rtol=1e-6
+    )
     fresh_line = next(n for n in notes if n.startswith("re-initialised"))
     assert all(key in fresh_line for key in FRESH)
     assert "action_head.state_proj.weight (32, 8) -> (32, 15)" in fresh_line
@@ -108,14 +126,16 @@ def test_dataset_statistics_win_when_the_dims_match(data, pretrained, tmp_path):
         shifted[feature]["mean"] = [m + 5.0 for m in stats[feature]["mean"]]
     model = gwm_vla_factory(cfg.model, shifted)
     transfer_model_weights(policy, model)
-    np.testing.assert_allclose(model.normalizer.action_offset.numpy(), np.asarray(stats["action"]["mean"]) + 5.0,
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        model.normalizer.action_offset.numpy(), np.asarray(stats["action"]["mean"]) + 5.0, rtol=1e-6
+    )
 
 
 def test_a_trunk_shape_mismatch_is_refused_naming_the_tensor(pretrained):
     ckpt, _ = pretrained
-    other = apply_overrides(debug(), ["--model.state_dim=8", "--model.action_dim=8",
-                                      "--model.action_head.width=48"]).model
+    other = apply_overrides(
+        debug(), ["--model.state_dim=8", "--model.action_dim=8", "--model.action_head.width=48"]
+    ).model
     model = gwm_vla_factory(other, None)
     with pytest.raises(CheckpointError, match=r"action_head\..*has shape .* only action_head.state_proj"):
         transfer_model_weights(ckpt, model)

@@ -42,7 +42,9 @@ def test_resume_gives_the_uninterrupted_loss_sequence(ds, tmp_path, with_cache):
     caches = cache_for(ds, full_cfg) if with_cache else None
     full = run(full_cfg, standin_factory(), caches)
     part = [*extra, f"--checkpoint.async_save={str(with_cache).lower()}"]
-    first = run(standin_config(ds, tmp_path / "part", *part, "--max_steps_per_run=3"), standin_factory(), caches)
+    first = run(
+        standin_config(ds, tmp_path / "part", *part, "--max_steps_per_run=3"), standin_factory(), caches
+    )
     assert (first["step"], first["stopped"]) == (3, "max_steps_per_run")
     second = run(standin_config(ds, tmp_path / "part", *part), standin_factory(), caches)
     assert (second["start_step"], second["step"]) == (3, 7)
@@ -58,7 +60,9 @@ def test_resume_gives_the_uninterrupted_loss_sequence(ds, tmp_path, with_cache):
     else:
         assert any("world-model loss OFF" in e for e in events)
         torch.manual_seed(full_cfg.seed)
-        fresh = standin_factory()(full_cfg.model, read_meta(tmp_path / "full/checkpoints/step_00000007")["stats"])
+        fresh = standin_factory()(
+            full_cfg.model, read_meta(tmp_path / "full/checkpoints/step_00000007")["stats"]
+        )
         for name, p in full["model"].world_model.named_parameters():  # frozen: still the initial weights
             assert torch.equal(p, dict(fresh.world_model.named_parameters())[name])
     for rec in (r for r in records if "loss" in r):
@@ -67,7 +71,9 @@ def test_resume_gives_the_uninterrupted_loss_sequence(ds, tmp_path, with_cache):
 
 
 def test_keep_last_k_and_latest_pointer(ds, tmp_path):
-    cfg = standin_config(ds, tmp_path / "run", "--steps=7", "--checkpoint.interval=2", "--checkpoint.keep_last=2")
+    cfg = standin_config(
+        ds, tmp_path / "run", "--steps=7", "--checkpoint.interval=2", "--checkpoint.keep_last=2"
+    )
     run(cfg, standin_factory())
     ckpts = tmp_path / "run" / "checkpoints"
     assert sorted(p.name for p in ckpts.iterdir()) == ["latest", "step_00000006", "step_00000007"]
@@ -92,8 +98,10 @@ def test_nonfinite_step_is_skipped_and_repeated_ones_abort(ds, tmp_path):
     assert len(skipped) == 1 and skipped[0]["step"] == 2
     # the skipped step left the weights alone: the model equals a run whose step 3 batch made no update
     with pytest.raises(NonFiniteLossError, match="2 consecutive steps"):
-        run(standin_config(ds, tmp_path / "abort", "--steps=6", "--max_nonfinite_steps=2"),
-            standin_factory(nan_calls=(2, 3)))
+        run(
+            standin_config(ds, tmp_path / "abort", "--steps=6", "--max_nonfinite_steps=2"),
+            standin_factory(nan_calls=(2, 3)),
+        )
     assert [r["step"] for r in read_metrics(tmp_path / "abort") if "loss" in r] == [1, 2]
 
 
@@ -102,9 +110,13 @@ def test_sigterm_saves_and_resume_continues(ds, tmp_path):
     spec = {"ds": str(ds), "runs": [{"out": str(tmp_path / "sig"), "overrides": steps, "sleep": 0.2}]}
     (tmp_path / "spec.json").write_text(json.dumps(spec))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, str(REPO / "tests" / "test_train_support.py"),
-                             str(tmp_path / "spec.json")], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(REPO / "tests" / "test_train_support.py"), str(tmp_path / "spec.json")],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     metrics = tmp_path / "sig" / "metrics.jsonl"
     deadline = time.time() + 150
     while time.time() < deadline and proc.poll() is None:
@@ -135,8 +147,13 @@ def test_kill9_then_resume_continues_the_exact_sequence(ds, tmp_path):
     spec = {"ds": str(ds), "runs": [{"out": str(tmp_path / "k"), "overrides": steps, "sleep": 0.2}]}
     (tmp_path / "spec.json").write_text(json.dumps(spec))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, str(REPO / "tests" / "test_train_support.py"), str(tmp_path / "spec.json")],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(REPO / "tests" / "test_train_support.py"), str(tmp_path / "spec.json")],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     deadline = time.time() + 150
     while time.time() < deadline and proc.poll() is None:
         if (tmp_path / "k" / "metrics.jsonl").exists() and len(losses(tmp_path / "k")) >= 5:
@@ -178,12 +195,17 @@ def test_bad_input_fails_before_any_step(ds, tmp_path):
     with pytest.raises(DataError, match="VGGT layer 11"):
         run(cfg, standin_factory(), other)
     with pytest.raises(DataError, match="state 15-d / action 7-d, model.state_dim=8"):  # fitting off: refused
-        run(standin_config(ds, tmp_path / "c", "--model.state_dim=8", "--sizes_from_data=false"), standin_factory())
+        run(
+            standin_config(ds, tmp_path / "c", "--model.state_dim=8", "--sizes_from_data=false"),
+            standin_factory(),
+        )
     with pytest.raises(DataError, match="require_cache"):
         run(standin_config(ds, tmp_path / "d", "--data.require_cache=true"), standin_factory())
     assert not any((tmp_path / n / "metrics.jsonl").exists() for n in "abcd")
     fitted = run(standin_config(ds, tmp_path / "f", "--model.state_dim=8", "--steps=1"), standin_factory())
-    assert any("state_dim: 8 -> 15 (from the dataset spec)" in n for n in fitted["notes"])  # fitting on (default)
+    assert any(
+        "state_dim: 8 -> 15 (from the dataset spec)" in n for n in fitted["notes"]
+    )  # fitting on (default)
     run(standin_config(ds, tmp_path / "e", "--steps=2"), standin_factory())
     with pytest.raises(CheckpointError, match="model.world_model.depth: checkpoint 2, config 3"):
         run(standin_config(ds, tmp_path / "e", "--steps=4", "--model.world_model.depth=3"), standin_factory())
@@ -211,13 +233,26 @@ def test_workers_of_a_killed_launcher_save_and_stop(ds, tmp_path):
     torchrun = REPO / ".venv" / "bin" / "torchrun"
     torchrun = torchrun if torchrun.exists() else Path(sys.executable).with_name("torchrun")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([str(torchrun), "--nproc_per_node=1", "--master_port=0", "--rdzv_backend=c10d",
-                             "--rdzv_endpoint=localhost:0", str(REPO / "tests" / "test_train_support.py"),
-                             str(tmp_path / "spec.json")], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        [
+            str(torchrun),
+            "--nproc_per_node=1",
+            "--master_port=0",
+            "--rdzv_backend=c10d",
+            "--rdzv_endpoint=localhost:0",
+            str(REPO / "tests" / "test_train_support.py"),
+            str(tmp_path / "spec.json"),
+        ],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     deadline = time.time() + 150
-    while time.time() < deadline and len(losses(tmp_path / "o") if (tmp_path / "o" / "metrics.jsonl").exists()
-                                         else []) < 3:
+    while (
+        time.time() < deadline
+        and len(losses(tmp_path / "o") if (tmp_path / "o" / "metrics.jsonl").exists() else []) < 3
+    ):
         time.sleep(0.1)
     os.kill(proc.pid, signal.SIGKILL)  # the launcher only; its worker lives on in the session
     proc.wait(timeout=30)
@@ -228,7 +263,9 @@ def test_workers_of_a_killed_launcher_save_and_stop(ds, tmp_path):
         stopped = [m for m in read_metrics(tmp_path / "o") if m.get("event") == "stopped"]
     assert stopped and "launcher_gone" in stopped[0]["message"], "the orphaned worker kept training"
     at = stopped[0]["step"]
-    assert 3 <= at < 200 and (tmp_path / "o" / "checkpoints" / "latest").read_text().strip() == f"step_{at:08d}"
+    assert (
+        3 <= at < 200 and (tmp_path / "o" / "checkpoints" / "latest").read_text().strip() == f"step_{at:08d}"
+    )
     deadline = time.time() + 60  # the worker exits after its save: the lock becomes free
     while time.time() < deadline:
         try:

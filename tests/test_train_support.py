@@ -50,8 +50,15 @@ class StandIn(nn.Module):
     """Loss from images + state + noisy actions (global-RNG noise, like flow matching) and, with a cache,
     an L1 world-model loss on the wm.* tokens. `nan_calls`: training forward calls that return NaN."""
 
-    def __init__(self, cfg, stats: dict, width: int = 16, nan_calls: tuple[int, ...] = (), record: str | None = None,
-                 sleep: float = 0.0):
+    def __init__(
+        self,
+        cfg,
+        stats: dict,
+        width: int = 16,
+        nan_calls: tuple[int, ...] = (),
+        record: str | None = None,
+        sleep: float = 0.0,
+    ):
         super().__init__()
         self.cfg, self.width = cfg, width
         Da, Ds, D = cfg.action_dim, cfg.state_dim, cfg.world_model.token_dim
@@ -61,7 +68,9 @@ class StandIn(nn.Module):
         self.action_in, self.action_out = nn.Linear(Da, width), nn.Linear(width, Da)
         self.world_model = WorldModel(D, width)
         self.register_buffer("action_mean", torch.tensor(stats["action"]["mean"], dtype=torch.float32))
-        self.register_buffer("action_std", torch.tensor(stats["action"]["std"], dtype=torch.float32).clamp(min=1e-6))
+        self.register_buffer(
+            "action_std", torch.tensor(stats["action"]["std"], dtype=torch.float32).clamp(min=1e-6)
+        )
         self.nan_calls, self.calls, self.record, self.sleep = set(nan_calls), 0, record, sleep
 
     def forward(self, batch):
@@ -79,7 +88,9 @@ class StandIn(nn.Module):
         noise = torch.randn_like(action)  # [B, T, Da]
         h = self.action_head(self.action_in(0.5 * (action + noise)) + ctx)  # [B, T, w]
         valid = (~batch["action_is_pad"]).float()[..., None]  # [B, T, 1]
-        loss_action = (((self.action_out(h) - (action - noise)) ** 2) * valid).sum() / valid.sum().clamp(min=1)
+        loss_action = (((self.action_out(h) - (action - noise)) ** 2) * valid).sum() / valid.sum().clamp(
+            min=1
+        )
         loss, metrics = loss_action, {"loss_action": loss_action.detach()}
         if "wm.patch_tokens" in batch:
             patches = batch["wm.patch_tokens"].float()  # [B, T+1, P, D]
@@ -138,8 +149,16 @@ def standin_config(ds: Path, out: Path, *overrides: str):
     from train.overrides import apply_overrides
     from train.recipes import debug
 
-    base = [f"--data.roots={ds}", f"--out_dir={out}", "--log.progress=false", "--log.tensorboard=false",
-            "--data.batch_size=2", "--steps=6", "--checkpoint.interval=2", "--optim.warmup_steps=2"]
+    base = [
+        f"--data.roots={ds}",
+        f"--out_dir={out}",
+        "--log.progress=false",
+        "--log.tensorboard=false",
+        "--data.batch_size=2",
+        "--steps=6",
+        "--checkpoint.interval=2",
+        "--optim.warmup_steps=2",
+    ]
     return apply_overrides(debug(), base + list(overrides))
 
 
@@ -159,9 +178,15 @@ def worker(spec_path: str) -> None:
             from pipeline.dataset import ShardedDataset
 
             lengths = ShardedDataset(spec["ds"]).lengths
-            cache = [SyntheticCache(lengths, cfg.model.world_model.num_patches, cfg.model.world_model.token_dim)]
+            cache = [
+                SyntheticCache(lengths, cfg.model.world_model.num_patches, cfg.model.world_model.token_dim)
+            ]
         # "real": the tiny GWM-VLA itself (the trainer's default factory), not the stand-in
-        factory = None if item.get("real") else standin_factory(record=item.get("record"), sleep=item.get("sleep", 0.0))
+        factory = (
+            None
+            if item.get("real")
+            else standin_factory(record=item.get("record"), sleep=item.get("sleep", 0.0))
+        )
         run(cfg, factory, cache)
 
 

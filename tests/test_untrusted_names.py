@@ -17,8 +17,15 @@ from pipeline.cli import main as pipeline_main
 from pipeline.dataset import ShardedDataset
 from pipeline.schema import FormatError
 
-BAD_NAMES = ["../outside.gwms", "../../../../etc/passwd", "/etc/passwd", "shards/../../x-000.gwms",
-             "memory://x/shards/a-000.gwms", "shards/.hidden-000.gwms", "shards/a-000.gwms::s3://b/c"]
+BAD_NAMES = [
+    "../outside.gwms",
+    "../../../../etc/passwd",
+    "/etc/passwd",
+    "shards/../../x-000.gwms",
+    "memory://x/shards/a-000.gwms",
+    "shards/.hidden-000.gwms",
+    "shards/a-000.gwms::s3://b/c",
+]
 
 
 @pytest.fixture(scope="module")
@@ -28,9 +35,24 @@ def dataset(tmp_path_factory):
     ds = root / "ds"
     assert pipeline_main(["ingest", "libero", str(root / "src"), "--out", str(ds), "--no-progress"]) == 0
     fixture = artifact("vggt_omega_parity_a")
-    assert pipeline_main(["cache-vggt", str(ds), "--checkpoint", str(fixture / "weights.safetensors"), "--config",
-                          str(fixture / "config.json"), "--resolution", "64", "--dtype", "int8",
-                          "--no-progress"]) == 0
+    assert (
+        pipeline_main(
+            [
+                "cache-vggt",
+                str(ds),
+                "--checkpoint",
+                str(fixture / "weights.safetensors"),
+                "--config",
+                str(fixture / "config.json"),
+                "--resolution",
+                "64",
+                "--dtype",
+                "int8",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     return ds
 
 
@@ -49,10 +71,13 @@ def edit_json(path, change):
 @pytest.mark.parametrize("bad", BAD_NAMES)
 def test_manifest_file_names_outside_the_dataset_are_refused(dataset, tmp_path, bad, capsys):
     ds = copy_of(dataset, tmp_path)
-    (tmp_path / "outside.gwms").write_bytes((ds / json.loads((ds / "manifest.json").read_text())["shards"][0]["file"])
-                                            .read_bytes())  # a real shard outside: must still not be read
+    (tmp_path / "outside.gwms").write_bytes(
+        (ds / json.loads((ds / "manifest.json").read_text())["shards"][0]["file"]).read_bytes()
+    )  # a real shard outside: must still not be read
     edit_json(ds / "manifest.json", lambda m: m["shards"][0].update(file=bad))
-    with pytest.raises(FormatError, match=r"manifest\.json shards\[0\]\.file: file name .* not one this project writes"):
+    with pytest.raises(
+        FormatError, match=r"manifest\.json shards\[0\]\.file: file name .* not one this project writes"
+    ):
         ShardedDataset(str(ds))
     assert pipeline_main(["verify", str(ds), "--no-progress"]) == 2
     err = capsys.readouterr().err
@@ -86,7 +111,9 @@ def test_a_shard_symlinked_out_of_the_dataset_is_refused(dataset, tmp_path):
     assert len(ShardedDataset(str(ds)).episodes) == 2
 
 
-@pytest.mark.parametrize("bad", ["../../outside.tokens", "/etc/passwd", "sub/x.tokens", "memory://x/a.tokens"])
+@pytest.mark.parametrize(
+    "bad", ["../../outside.tokens", "/etc/passwd", "sub/x.tokens", "memory://x/a.tokens"]
+)
 def test_cache_file_names_outside_the_cache_are_refused(dataset, tmp_path, bad):
     ds = copy_of(dataset, tmp_path)
     (cache_dir,) = (ds / "caches").iterdir()

@@ -62,7 +62,9 @@ def rng_state() -> dict[str, torch.Tensor]:
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         out["cuda"] = torch.cuda.get_rng_state()
     _, keys, pos, has_gauss, gauss = np.random.get_state()
-    out["numpy"] = torch.from_numpy(np.concatenate([keys.astype(np.int64), [pos, has_gauss]]).astype(np.int64))
+    out["numpy"] = torch.from_numpy(
+        np.concatenate([keys.astype(np.int64), [pos, has_gauss]]).astype(np.int64)
+    )
     out["numpy_gauss"] = torch.tensor([gauss], dtype=torch.float64)
     _, state, gauss_py = random.getstate()
     out["python"] = torch.tensor(list(state), dtype=torch.int64)
@@ -75,8 +77,9 @@ def set_rng_state(s: dict[str, torch.Tensor]) -> None:
     if "cuda" in s and torch.cuda.is_available():
         torch.cuda.set_rng_state(s["cuda"])
     arr = s["numpy"].numpy()
-    np.random.set_state(("MT19937", arr[:624].astype(np.uint32), int(arr[624]), int(arr[625]),
-                         float(s["numpy_gauss"][0])))
+    np.random.set_state(
+        ("MT19937", arr[:624].astype(np.uint32), int(arr[624]), int(arr[625]), float(s["numpy_gauss"][0]))
+    )
     gauss = float(s["python_gauss"][0])
     random.setstate((3, tuple(int(v) for v in s["python"].tolist()), None if np.isnan(gauss) else gauss))
 
@@ -225,7 +228,7 @@ def read_model_tensors(path: Path) -> dict[str, torch.Tensor]:
 
     metadata = dcp.FileSystemReader(str(path)).read_metadata()
     model = {
-        key[len("model."):]: torch.empty(tuple(md.size), dtype=md.properties.dtype)
+        key[len("model.") :]: torch.empty(tuple(md.size), dtype=md.properties.dtype)
         for key, md in metadata.state_dict_metadata.items()
         if key.startswith("model.") and isinstance(md, TensorStorageMetadata)
     }
@@ -246,8 +249,10 @@ def transfer_model_weights(path: Path, model) -> list[str]:
     missing = sorted(k for k in target if k not in source and k not in keep)
     unexpected = sorted(k for k in source if k not in target and not k.startswith(NEVER_TRANSFERRED))
     if missing or unexpected:
-        raise CheckpointError(f"{path}: not this model's weights: missing {missing[:5]}, unexpected {unexpected[:5]}"
-                              f" ({len(missing)} missing, {len(unexpected)} unexpected)")
+        raise CheckpointError(
+            f"{path}: not this model's weights: missing {missing[:5]}, unexpected {unexpected[:5]}"
+            f" ({len(missing)} missing, {len(unexpected)} unexpected)"
+        )
     load, fresh = {}, []
     for key, tensor in target.items():
         if key in keep:
@@ -270,4 +275,3 @@ def transfer_model_weights(path: Path, model) -> list[str]:
     if keep:
         notes.append(f"kept from this run's dataset statistics (never transferred): {', '.join(keep)}")
     return notes
-

@@ -1,7 +1,7 @@
 """Command line shared by train/pretrain.py and train/finetune.py:
 
-    [torchrun --nproc_per_node=N] train/pretrain.py --config <recipe> [--section.field=value ...]
-    ... --print-config    prints the resolved config as JSON and exits
+[torchrun --nproc_per_node=N] train/pretrain.py --config <recipe> [--section.field=value ...]
+... --print-config    prints the resolved config as JSON and exits
 """
 
 from __future__ import annotations

@@ -71,7 +71,13 @@ def fit_model_config(model_cfg, spec, descriptor: dict[str, Any] | None) -> tupl
         wm = fitted.world_model
         put(wm, "num_patches", int(descriptor["num_patch_tokens"]), "model.world_model.num_patches", "cache")
         put(wm, "token_dim", int(descriptor["token_dim"]), "model.world_model.token_dim", "cache")
-        put(wm, "num_registers", int(descriptor["num_register_tokens"]), "model.world_model.num_registers", "cache")
+        put(
+            wm,
+            "num_registers",
+            int(descriptor["num_register_tokens"]),
+            "model.world_model.num_registers",
+            "cache",
+        )
         put(fitted, "vggt_layer", int(descriptor["layer"]), "model.vggt_layer", "cache")
     return type(fitted)(**{f: getattr(fitted, f) for f in fitted.__dataclass_fields__}), notes
 
@@ -85,7 +91,9 @@ class TrainData:
     state_dim: int
     action_dim: int
     views: list[str]
-    spec: dict[str, Any] = field(default_factory=dict)  # dataset.json `spec` of the first root, notes included
+    spec: dict[str, Any] = field(
+        default_factory=dict
+    )  # dataset.json `spec` of the first root, notes included
     model_cfg: Any = None  # the model config the data was checked against (fitted to the data when asked)
     notes: list[str] = field(default_factory=list)  # what fitting changed
 
@@ -103,43 +111,57 @@ def open_cache_dir(path: str, root: str | None = None) -> WindowCache:
     try:
         opener = importlib.import_module("pipeline.cache").open_cache
     except (ImportError, AttributeError) as e:
-        raise DataError(f"data.caches: cannot open {path}: pipeline.cache.open_cache is not available ({e}); "
-                        "pass cache objects to train.trainer.run(caches=...) instead") from e
+        raise DataError(
+            f"data.caches: cannot open {path}: pipeline.cache.open_cache is not available ({e}); "
+            "pass cache objects to train.trainer.run(caches=...) instead"
+        ) from e
     try:
         return opener(path, root)
     except (FormatError, FileNotFoundError) as e:
         raise DataError(f"data.caches: {path}: {e}") from e
 
 
-def check_cache(cache: WindowCache, ds: WindowDataset, model_cfg, where: str, role: str | None = None) -> None:
+def check_cache(
+    cache: WindowCache, ds: WindowDataset, model_cfg, where: str, role: str | None = None
+) -> None:
     """Counts, shapes, encoder, target-view role and frame stride of a cache against the dataset and the model
     config. `role`: the view role the cache must be of (default: model.target_view)."""
     lengths = ds.data.lengths
     descriptor = getattr(cache, "descriptor", None) or {}
     stride = int(descriptor.get("frame_stride", getattr(cache, "stride", 1)))
     if stride != 1:
-        raise DataError(f"{where}: cache has frame_stride={stride}: each world-model step would span {stride} frames "
-                        "while each latent action A_t and action step spans one, and no mapping between them is "
-                        "defined; rebuild the cache with `pipeline cache-vggt --frame-stride 1`")
+        raise DataError(
+            f"{where}: cache has frame_stride={stride}: each world-model step would span {stride} frames "
+            "while each latent action A_t and action step spans one, and no mapping between them is "
+            "defined; rebuild the cache with `pipeline cache-vggt --frame-stride 1`"
+        )
     want = role or model_cfg.target_view
     if "target_view" in descriptor:
         try:
             have = ds.data.spec.view(descriptor["target_view"]).role
         except KeyError as e:
-            raise DataError(f"{where}: cache target view {descriptor['target_view']!r} is not a view of "
-                            f"{ds.data.root} ({e})") from e
+            raise DataError(
+                f"{where}: cache target view {descriptor['target_view']!r} is not a view of "
+                f"{ds.data.root} ({e})"
+            ) from e
         if want == "mixed":
-            raise DataError(f"{where}: model.target_view='mixed' needs a wrist and a third-person cache per root: "
-                            "data.caches=<wrist caches> and data.third_person_caches=<third-person caches>")
+            raise DataError(
+                f"{where}: model.target_view='mixed' needs a wrist and a third-person cache per root: "
+                "data.caches=<wrist caches> and data.third_person_caches=<third-person caches>"
+            )
         if have != want:
-            raise DataError(f"{where}: cache is of view {descriptor['target_view']!r} (role {have!r}), "
-                            f"the model's world-model target is {want!r} (model.target_view)")
+            raise DataError(
+                f"{where}: cache is of view {descriptor['target_view']!r} (role {have!r}), "
+                f"the model's world-model target is {want!r} (model.target_view)"
+            )
     for attr in ("episode_lengths", "lengths"):
         if hasattr(cache, attr):
             theirs = np.asarray(getattr(cache, attr))
             if theirs.shape != lengths.shape or (theirs != lengths).any():
-                raise DataError(f"{where}: cache has {len(theirs)} episodes / {int(theirs.sum())} frames, dataset "
-                                f"{ds.data.root} has {len(lengths)} / {int(lengths.sum())}")
+                raise DataError(
+                    f"{where}: cache has {len(theirs)} episodes / {int(theirs.sum())} frames, dataset "
+                    f"{ds.data.root} has {len(lengths)} / {int(lengths.sum())}"
+                )
     layer = getattr(cache, "layer", None)
     if layer is not None and int(layer) != model_cfg.vggt_layer:
         raise DataError(f"{where}: cache is of VGGT layer {layer}, model.vggt_layer={model_cfg.vggt_layer}")
@@ -150,23 +172,38 @@ def check_cache(cache: WindowCache, ds: WindowDataset, model_cfg, where: str, ro
         try:
             out = cache.read_window(ep, t, T)
         except (IndexError, KeyError, ValueError) as e:
-            raise DataError(f"{where}: cache cannot read episode {ep} frame {t} of {ds.data.root} ({e})") from e
-        expected = {"wm.patch_tokens": (T + 1, wm.num_patches, wm.token_dim),
-                    "wm.register_tokens": (T, wm.num_registers, wm.token_dim), "wm.is_pad": (T + 1,)}
+            raise DataError(
+                f"{where}: cache cannot read episode {ep} frame {t} of {ds.data.root} ({e})"
+            ) from e
+        expected = {
+            "wm.patch_tokens": (T + 1, wm.num_patches, wm.token_dim),
+            "wm.register_tokens": (T, wm.num_registers, wm.token_dim),
+            "wm.is_pad": (T + 1,),
+        }
         for key, shape in expected.items():
             if key not in out:
                 raise DataError(f"{where}: cache window has no {key!r} (keys: {sorted(out)})")
             if tuple(out[key].shape) != shape:
-                raise DataError(f"{where}: {key} of episode {ep} has shape {tuple(out[key].shape)}, model expects "
-                                f"{shape} (world_model.num_patches/token_dim, horizon)")
+                raise DataError(
+                    f"{where}: {key} of episode {ep} has shape {tuple(out[key].shape)}, model expects "
+                    f"{shape} (world_model.num_patches/token_dim, horizon)"
+                )
         pad = np.asarray(out["wm.is_pad"]).astype(bool)
         if pad[0] or not pad[1:].all():
-            raise DataError(f"{where}: wm.is_pad of the last frame of episode {ep} (length {lengths[ep]}) is "
-                            f"{pad.astype(int).tolist()}; expected [0, 1, ...]: cache frame counts differ")
+            raise DataError(
+                f"{where}: wm.is_pad of the last frame of episode {ep} (length {lengths[ep]}) is "
+                f"{pad.astype(int).tolist()}; expected [0, 1, ...]: cache frame counts differ"
+            )
 
 
-def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
-               caches: list[WindowCache] | None = None, fit: bool = False) -> TrainData:
+def build_data(
+    cfg: DataConfig,
+    model_cfg,
+    rank: int,
+    world_size: int,
+    caches: list[WindowCache] | None = None,
+    fit: bool = False,
+) -> TrainData:
     """Datasets, caches and sampler of a run; raises DataError naming the bad root/cache. With `fit`, the
     model's data-given sizes are taken from the first root and its cache (`fit_model_config`) and every
     other root/cache is checked against them."""
@@ -174,18 +211,24 @@ def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
         raise DataError("data.roots is empty: pass --data.roots=<dataset dir>[,<dir>...]")
     mixed = model_cfg.target_view == "mixed"
     if caches is None:
-        caches = [open_cache_dir(p, r) for p, r in zip(cfg.caches, cfg.roots, strict=False)] if cfg.caches else []
+        caches = (
+            [open_cache_dir(p, r) for p, r in zip(cfg.caches, cfg.roots, strict=False)] if cfg.caches else []
+        )
         if cfg.third_person_caches:
             if not mixed:
-                raise DataError("data.third_person_caches is set but model.target_view="
-                                f"{model_cfg.target_view!r} (it is for target_view='mixed')")
+                raise DataError(
+                    "data.third_person_caches is set but model.target_view="
+                    f"{model_cfg.target_view!r} (it is for target_view='mixed')"
+                )
             third = [open_cache_dir(p, r) for p, r in zip(cfg.third_person_caches, cfg.roots, strict=False)]
             caches = [{"wrist": w, "third_person": t} for w, t in zip(caches, third, strict=True)]
     if caches and len(caches) != len(cfg.roots):
         raise DataError(f"{len(caches)} caches for {len(cfg.roots)} data.roots")
     if mixed and caches and not all(isinstance(c, dict) for c in caches):
-        raise DataError("model.target_view='mixed' needs a wrist and a third-person cache per root: "
-                        "data.caches=<wrist caches> and data.third_person_caches=<third-person caches>")
+        raise DataError(
+            "model.target_view='mixed' needs a wrist and a third-person cache per root: "
+            "data.caches=<wrist caches> and data.third_person_caches=<third-person caches>"
+        )
     if cfg.require_cache and not caches:
         raise DataError("data.require_cache=true but no VGGT cache is attached (data.caches is empty)")
     datasets, notes = [], []
@@ -193,8 +236,12 @@ def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
         if "://" not in root and not Path(root).is_dir():
             raise DataError(f"data.roots[{i}]: dataset directory {root} does not exist")
         try:
-            ds = WindowDataset(root, horizon=model_cfg.horizon, views=list(model_cfg.views) if model_cfg.views
-                               else None, cache=caches[i] if caches else None)
+            ds = WindowDataset(
+                root,
+                horizon=model_cfg.horizon,
+                views=list(model_cfg.views) if model_cfg.views else None,
+                cache=caches[i] if caches else None,
+            )
         except (FormatError, FileNotFoundError, KeyError) as e:
             raise DataError(f"data.roots[{i}]: {root} is not a readable dataset directory ({e})") from e
         by_role = (caches[i] if isinstance(caches[i], dict) else {None: caches[i]}) if caches else {}
@@ -208,18 +255,24 @@ def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
     first = datasets[0]
     for i, ds in enumerate(datasets[1:], 1):
         if ds.views != first.views or ds.data.spec.state_names != first.data.spec.state_names:
-            raise DataError(f"data.roots[{i}] ({ds.data.root}) has views {ds.views} / state "
-                            f"{len(ds.data.spec.state_names)}-d; data.roots[0] has {first.views} / "
-                            f"{len(first.data.spec.state_names)}-d")
+            raise DataError(
+                f"data.roots[{i}] ({ds.data.root}) has views {ds.views} / state "
+                f"{len(ds.data.spec.state_names)}-d; data.roots[0] has {first.views} / "
+                f"{len(first.data.spec.state_names)}-d"
+            )
         if orientation_of(ds.data.spec) != orientation_of(first.data.spec):
-            raise DataError(f"data.roots[{i}] ({ds.data.root}) stores images {orientation_of(ds.data.spec)!r}; "
-                            f"data.roots[0] ({first.data.root}) stores them {orientation_of(first.data.spec)!r} "
-                            "(spec.notes.orientation): re-ingest one of them with the other --orientation")
+            raise DataError(
+                f"data.roots[{i}] ({ds.data.root}) stores images {orientation_of(ds.data.spec)!r}; "
+                f"data.roots[0] ({first.data.root}) stores them {orientation_of(first.data.spec)!r} "
+                "(spec.notes.orientation): re-ingest one of them with the other --orientation"
+            )
     spec = first.data.spec
     state_dim, action_dim = len(spec.state_names), len(spec.action_names)
     if (state_dim, action_dim) != (model_cfg.state_dim, model_cfg.action_dim):
-        raise DataError(f"data.roots[0] ({first.data.root}) has state {state_dim}-d / action {action_dim}-d, "
-                        f"model.state_dim={model_cfg.state_dim} / model.action_dim={model_cfg.action_dim}")
+        raise DataError(
+            f"data.roots[0] ({first.data.root}) has state {state_dim}-d / action {action_dim}-d, "
+            f"model.state_dim={model_cfg.state_dim} / model.action_dim={model_cfg.action_dim}"
+        )
     sizes = [len(ds) for ds in datasets]
     kw = {"seed": cfg.seed, "rank": rank, "world_size": world_size, "drop_last": True}
     if len(datasets) == 1:
@@ -228,12 +281,30 @@ def build_data(cfg: DataConfig, model_cfg, rank: int, world_size: int,
     else:
         sampler = MixtureSampler(sizes, list(cfg.weights) or [float(s) for s in sizes], **kw)
         dataset = ConcatDataset(datasets)
-    return TrainData(dataset, sampler, first.data.stats, bool(caches), state_dim, action_dim, first.views,
-                     copy.deepcopy(first.data.descriptor["spec"]), model_cfg, notes)
+    return TrainData(
+        dataset,
+        sampler,
+        first.data.stats,
+        bool(caches),
+        state_dim,
+        action_dim,
+        first.views,
+        copy.deepcopy(first.data.descriptor["spec"]),
+        model_cfg,
+        notes,
+    )
 
 
 def make_loader(data: TrainData, cfg: DataConfig, generator: torch.Generator | None = None) -> DataLoader:
     """A fresh DataLoader over the sampler's current position (call again after set_epoch/load_state)."""
     extra = {"prefetch_factor": cfg.prefetch_factor} if cfg.num_workers > 0 else {}
-    return DataLoader(data.dataset, batch_size=cfg.batch_size, sampler=data.sampler, num_workers=cfg.num_workers,
-                      drop_last=True, generator=generator, collate_fn=collate_windows, **extra)
+    return DataLoader(
+        data.dataset,
+        batch_size=cfg.batch_size,
+        sampler=data.sampler,
+        num_workers=cfg.num_workers,
+        drop_last=True,
+        generator=generator,
+        collate_fn=collate_windows,
+        **extra,
+    )

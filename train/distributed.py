@@ -51,15 +51,19 @@ def init_distributed(device: str = "auto", timeout_s: int = 1800) -> DistInfo:
         torch.cuda.set_device(dev)
     if world > 1 and not dist.is_initialized():
         backend = "nccl" if use_cuda else "gloo"
-        dist.init_process_group(backend, timeout=datetime.timedelta(seconds=timeout_s),
-                                device_id=dev if use_cuda else None)
+        dist.init_process_group(
+            backend, timeout=datetime.timedelta(seconds=timeout_s), device_id=dev if use_cuda else None
+        )
     return DistInfo(rank, world, local_rank, dev)
 
 
 def block_lists(model: nn.Module) -> list[tuple[str, nn.ModuleList]]:
     """(name, ModuleList) of every list of transformer blocks in the model."""
-    return [(name, m) for name, m in model.named_modules()
-            if isinstance(m, nn.ModuleList) and name.rsplit(".", 1)[-1].endswith(BLOCK_LIST_SUFFIXES)]
+    return [
+        (name, m)
+        for name, m in model.named_modules()
+        if isinstance(m, nn.ModuleList) and name.rsplit(".", 1)[-1].endswith(BLOCK_LIST_SUFFIXES)
+    ]
 
 
 def apply_activation_checkpointing(model: nn.Module) -> int:

@@ -44,7 +44,9 @@ def resolve_checkpoint(path: str | Path) -> Path:
     return path
 
 
-def export_policy(checkpoint: str | Path, out_dir: str | Path, model_factory: ModelFactory | None = None) -> Path:
+def export_policy(
+    checkpoint: str | Path, out_dir: str | Path, model_factory: ModelFactory | None = None
+) -> Path:
     """Write model.safetensors + config.json + stats.json of `checkpoint` into `out_dir`."""
     ckpt = resolve_checkpoint(checkpoint)
     meta = read_meta(ckpt)
@@ -54,8 +56,12 @@ def export_policy(checkpoint: str | Path, out_dir: str | Path, model_factory: Mo
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     save_model(model, str(out / WEIGHTS))
-    config = {"model": meta["config"]["model"], "source": str(ckpt), "step": meta["step"],
-              "recipe": meta["config"]["name"]}
+    config = {
+        "model": meta["config"]["model"],
+        "source": str(ckpt),
+        "step": meta["step"],
+        "recipe": meta["config"]["name"],
+    }
     if meta.get("dataset"):
         config["dataset"] = meta["dataset"]
     (out / CONFIG).write_text(json.dumps(config, indent=1))

@@ -50,8 +50,17 @@ def truncate_metrics(path: Path, start_step: int) -> None:
 class MetricsLogger:
     """Writes metric records on rank 0; a no-op on other ranks."""
 
-    def __init__(self, out_dir: str | Path, enabled: bool, total_steps: int, start_step: int,
-                 tensorboard: bool = True, wandb: bool = False, progress: bool = True, run_name: str = "run"):
+    def __init__(
+        self,
+        out_dir: str | Path,
+        enabled: bool,
+        total_steps: int,
+        start_step: int,
+        tensorboard: bool = True,
+        wandb: bool = False,
+        progress: bool = True,
+        run_name: str = "run",
+    ):
         self.enabled = enabled
         self.out_dir = Path(out_dir)
         self._file = self._tb = self._wandb = self._bar = None
@@ -65,7 +74,9 @@ class MetricsLogger:
             from torch.utils.tensorboard import SummaryWriter
 
             # purge_step: TensorBoard drops the killed run's events from this step on, like the JSONL
-            self._tb = SummaryWriter(str(self.out_dir / "tensorboard"), purge_step=start_step + 1 if start_step else None)
+            self._tb = SummaryWriter(
+                str(self.out_dir / "tensorboard"), purge_step=start_step + 1 if start_step else None
+            )
             self.backends.append("tensorboard")
         if wandb and importlib.util.find_spec("wandb") is not None:
             import wandb as wb
@@ -76,7 +87,9 @@ class MetricsLogger:
         if progress:
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total_steps, initial=start_step, desc=run_name, unit="step", dynamic_ncols=True)
+            self._bar = tqdm(
+                total=total_steps, initial=start_step, desc=run_name, unit="step", dynamic_ncols=True
+            )
 
     def event(self, step: int, kind: str, message: str) -> None:
         """A non-metric line (world-model loss off, skipped step, checkpoint, preemption)."""

@@ -21,8 +21,12 @@ def _clean(name: str) -> str:
 
 def param_groups(model: nn.Module, cfg: OptimConfig) -> list[dict]:
     """Groups per module (vlm / world_model / action_head / other) x (decay / no decay); empty groups dropped."""
-    lrs = {"vlm": cfg.lr_vlm, "world_model": cfg.lr_world_model, "action_head": cfg.lr_action_head,
-           "other": cfg.lr_other}
+    lrs = {
+        "vlm": cfg.lr_vlm,
+        "world_model": cfg.lr_world_model,
+        "action_head": cfg.lr_action_head,
+        "other": cfg.lr_other,
+    }
     buckets: dict[tuple[str, bool], list[nn.Parameter]] = {}
     for name, param in model.named_parameters():
         if not param.requires_grad:
@@ -33,8 +37,14 @@ def param_groups(model: nn.Module, cfg: OptimConfig) -> list[dict]:
         buckets.setdefault((module, decay), []).append(param)
     groups = []
     for (module, decay), params in sorted(buckets.items()):
-        groups.append({"params": params, "lr": lrs[module], "weight_decay": cfg.weight_decay if decay else 0.0,
-                       "name": f"{module}{'' if decay else '.no_decay'}"})
+        groups.append(
+            {
+                "params": params,
+                "lr": lrs[module],
+                "weight_decay": cfg.weight_decay if decay else 0.0,
+                "name": f"{module}{'' if decay else '.no_decay'}",
+            }
+        )
     if not groups:
         raise ValueError("the model has no trainable parameters")
     return groups

@@ -61,7 +61,9 @@ def _set(obj: Any, path: list[str], text: str, full: str) -> None:
     name = path[0]
     names = [f.name for f in dataclasses.fields(obj)]
     if name not in names:
-        raise ConfigError(f"--{full}: {type(obj).__name__} has no field {name!r} (fields: {', '.join(names)})")
+        raise ConfigError(
+            f"--{full}: {type(obj).__name__} has no field {name!r} (fields: {', '.join(names)})"
+        )
     if len(path) > 1:
         child = getattr(obj, name)
         if not dataclasses.is_dataclass(child):

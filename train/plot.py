@@ -12,7 +12,12 @@ from pathlib import Path
 
 from train.metrics import read_metrics
 
-PANELS = (("loss", "L = L_action + lambda L_wm"), ("loss_action", "L_action"), ("loss_wm", "L_wm"), ("lr", "LR"))
+PANELS = (
+    ("loss", "L = L_action + lambda L_wm"),
+    ("loss_action", "L_action"),
+    ("loss_wm", "L_wm"),
+    ("lr", "LR"),
+)
 
 
 def curves(out_dir: str | Path) -> dict[str, tuple[list[int], list[float]]]:

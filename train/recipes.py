@@ -42,10 +42,14 @@ class DataConfig:
         if self.caches and len(self.caches) != len(self.roots):
             raise ValueError(f"data.caches has {len(self.caches)} entries for {len(self.roots)} data.roots")
         if self.third_person_caches and len(self.third_person_caches) != len(self.caches):
-            raise ValueError(f"data.third_person_caches has {len(self.third_person_caches)} entries for "
-                             f"{len(self.caches)} data.caches (one per root)")
+            raise ValueError(
+                f"data.third_person_caches has {len(self.third_person_caches)} entries for "
+                f"{len(self.caches)} data.caches (one per root)"
+            )
         if self.batch_size < 1 or self.num_workers < 0:
-            raise ValueError(f"data.batch_size={self.batch_size} must be >= 1, num_workers={self.num_workers} >= 0")
+            raise ValueError(
+                f"data.batch_size={self.batch_size} must be >= 1, num_workers={self.num_workers} >= 0"
+            )
 
 
 @dataclass
@@ -102,7 +106,9 @@ class CheckpointConfig:
 
     def __post_init__(self) -> None:
         if self.interval < 1 or self.keep_last < 0:
-            raise ValueError(f"checkpoint.interval={self.interval} must be >= 1, keep_last={self.keep_last} >= 0")
+            raise ValueError(
+                f"checkpoint.interval={self.interval} must be >= 1, keep_last={self.keep_last} >= 0"
+            )
 
 
 @dataclass
@@ -139,7 +145,9 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.max_nonfinite_steps < 1 or self.max_steps_per_run < 0:
-            raise ValueError(f"steps={self.steps} and max_nonfinite_steps={self.max_nonfinite_steps} must be >= 1")
+            raise ValueError(
+                f"steps={self.steps} and max_nonfinite_steps={self.max_nonfinite_steps} must be >= 1"
+            )
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device={self.device!r}; expected auto, cpu or cuda")
 
@@ -149,9 +157,14 @@ def debug() -> TrainConfig:
     model = tiny_config()
     model.state_dim = 15
     return TrainConfig(
-        name="debug", out_dir="outputs/debug", model=model, steps=8,
+        name="debug",
+        out_dir="outputs/debug",
+        model=model,
+        steps=8,
         data=DataConfig(batch_size=4, num_workers=0),
-        optim=OptimConfig(lr_vlm=1e-3, lr_world_model=1e-3, lr_action_head=1e-3, lr_other=1e-3, warmup_steps=2),
+        optim=OptimConfig(
+            lr_vlm=1e-3, lr_world_model=1e-3, lr_action_head=1e-3, lr_other=1e-3, warmup_steps=2
+        ),
         checkpoint=CheckpointConfig(interval=4, keep_last=2),
     )
 
@@ -163,21 +176,39 @@ def main_job() -> TrainConfig:
     state/action dims and the cache's token shapes come from the data (sizes_from_data)."""
     model = tiny_config()
     model.vlm = VLMConfig(
-        image_size=128, vocab_size=272, text_hidden_size=128, text_layers=2, text_heads=4, text_kv_heads=2,
-        text_head_dim=32, text_intermediate_size=256, rope_theta=10_000.0, mrope_section=(6, 5, 5),
-        vision_depth=2, vision_hidden_size=64, vision_heads=4, vision_intermediate_size=128,
-        vision_num_position_embeddings=64, deepstack_indexes=(0,),
+        image_size=128,
+        vocab_size=272,
+        text_hidden_size=128,
+        text_layers=2,
+        text_heads=4,
+        text_kv_heads=2,
+        text_head_dim=32,
+        text_intermediate_size=256,
+        rope_theta=10_000.0,
+        mrope_section=(6, 5, 5),
+        vision_depth=2,
+        vision_hidden_size=64,
+        vision_heads=4,
+        vision_intermediate_size=128,
+        vision_num_position_embeddings=64,
+        deepstack_indexes=(0,),
     )
     model.world_model = WorldModelConfig(depth=2, width=64, heads=4)
-    model.action_head = ActionHeadConfig(depth=3, width=128, heads=4, num_inference_steps=10,
-                                         time_sampling="beta", noise_samples=8)
+    model.action_head = ActionHeadConfig(
+        depth=3, width=128, heads=4, num_inference_steps=10, time_sampling="beta", noise_samples=8
+    )
     model.horizon, model.queries_per_step = 8, 2
     # from scratch on ~40 demos: without state dropout the VLM learns to ignore the images (docs/design_notes.md)
     model.state_dropout, model.image_shift = 0.5, 4
     return TrainConfig(
-        name="main_job", out_dir="outputs/main_job/train", model=model, steps=3000,
+        name="main_job",
+        out_dir="outputs/main_job/train",
+        model=model,
+        steps=3000,
         data=DataConfig(batch_size=8, num_workers=0, require_cache=True),
-        optim=OptimConfig(lr_vlm=1e-3, lr_world_model=1e-3, lr_action_head=1e-3, lr_other=1e-3, warmup_steps=100),
+        optim=OptimConfig(
+            lr_vlm=1e-3, lr_world_model=1e-3, lr_action_head=1e-3, lr_other=1e-3, warmup_steps=100
+        ),
         checkpoint=CheckpointConfig(interval=500, keep_last=2),
         log=LogConfig(interval=10, tensorboard=False),
     )
@@ -186,10 +217,16 @@ def main_job() -> TrainConfig:
 def paper_pretrain_droid() -> TrainConfig:
     """DROID pretraining of the paper model on 8 GPUs (FSDP2, bf16, activation checkpointing)."""
     model = paper_config()
-    model.state_dim, model.action_dim = 8, 8  # DROID ingest defaults: joints + gripper, joint velocity + gripper
+    model.state_dim, model.action_dim = (
+        8,
+        8,
+    )  # DROID ingest defaults: joints + gripper, joint velocity + gripper
     model.dtype = "float32"  # FSDP2 keeps fp32 master weights; bf16 compute through the MixedPrecisionPolicy
     return TrainConfig(
-        name="paper_pretrain_droid", out_dir="outputs/paper_pretrain_droid", model=model, steps=100_000,
+        name="paper_pretrain_droid",
+        out_dir="outputs/paper_pretrain_droid",
+        model=model,
+        steps=100_000,
         data=DataConfig(roots=("data/droid",), require_cache=True, batch_size=32, num_workers=8),
         optim=OptimConfig(lr_vlm=1e-5, lr_world_model=1e-4, lr_action_head=1e-4, warmup_steps=5000),
         parallel=ParallelConfig(mode="fsdp", param_dtype="bfloat16", activation_checkpointing=True),
@@ -219,7 +256,9 @@ def ablation_spatial() -> TrainConfig:
     return cfg
 
 
-RECIPES = {f.__name__: f for f in (debug, main_job, paper_pretrain_droid, paper_finetune_libero, ablation_spatial)}
+RECIPES = {
+    f.__name__: f for f in (debug, main_job, paper_pretrain_droid, paper_finetune_libero, ablation_spatial)
+}
 
 
 def get_recipe(name: str) -> TrainConfig:

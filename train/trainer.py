@@ -88,7 +88,9 @@ def model_config_diff(saved: dict, current: dict, prefix: str = "model") -> list
         a, b = saved.get(key), current.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
             diffs += model_config_diff(a, b, f"{prefix}.{key}")
-        elif (list(a) if isinstance(a, (list, tuple)) else a) != (list(b) if isinstance(b, (list, tuple)) else b):
+        elif (list(a) if isinstance(a, (list, tuple)) else a) != (
+            list(b) if isinstance(b, (list, tuple)) else b
+        ):
             diffs.append(f"{prefix}.{key}: checkpoint {a!r}, config {b!r}")
     return diffs
 
@@ -120,7 +122,9 @@ def micro_sync(model: nn.Module, last: bool):
     return contextlib.nullcontext()
 
 
-def run(cfg: TrainConfig, model_factory: ModelFactory | None = None, caches: list | None = None) -> dict[str, Any]:
+def run(
+    cfg: TrainConfig, model_factory: ModelFactory | None = None, caches: list | None = None
+) -> dict[str, Any]:
     """Train `cfg` (resuming per cfg.checkpoint.resume); returns a summary dict (rank-local). Rank 0 holds an
     exclusive lock on cfg.out_dir for the whole run; a second writer is refused on every rank."""
     info = init_distributed(cfg.device)
@@ -134,7 +138,9 @@ def run(cfg: TrainConfig, model_factory: ModelFactory | None = None, caches: lis
     if info.world_size > 1:
         failed = bool(all_reduce([float(failed)], "max", info.device)[0])
     if failed:
-        raise error or RunLockError(f"{cfg.out_dir}: rank 0 could not lock the run directory (see its message)")
+        raise error or RunLockError(
+            f"{cfg.out_dir}: rank 0 could not lock the run directory (see its message)"
+        )
     try:
         return _run(cfg, info, model_factory, caches)
     finally:
@@ -142,13 +148,17 @@ def run(cfg: TrainConfig, model_factory: ModelFactory | None = None, caches: lis
             lock.release()
 
 
-def _run(cfg: TrainConfig, info: DistInfo, model_factory: ModelFactory | None, caches: list | None) -> dict[str, Any]:
+def _run(
+    cfg: TrainConfig, info: DistInfo, model_factory: ModelFactory | None, caches: list | None
+) -> dict[str, Any]:
     set_determinism(cfg)
     factory = model_factory or gwm_vla_factory
     out_dir = Path(cfg.out_dir)
     ckpt = Checkpointer(out_dir / "checkpoints", cfg.checkpoint.keep_last, cfg.checkpoint.async_save)
     resume_path = resolve_resume(cfg, ckpt)
-    data: TrainData = build_data(cfg.data, cfg.model, info.rank, info.world_size, caches, fit=cfg.sizes_from_data)
+    data: TrainData = build_data(
+        cfg.data, cfg.model, info.rank, info.world_size, caches, fit=cfg.sizes_from_data
+    )
     cfg = dataclasses.replace(cfg, model=data.model_cfg)  # sizes from the data: what checkpoints record
     config_dict = to_dict(cfg)
     if resume_path is not None:
@@ -159,8 +169,10 @@ def _run(cfg: TrainConfig, info: DistInfo, model_factory: ModelFactory | None, c
     model_cfg = copy.deepcopy(cfg.model)
     notes = list(data.notes)
     if not data.has_cache and model_cfg.wm_loss_weight > 0:
-        notes.append(f"world-model loss OFF: no VGGT cache attached (model.wm_loss_weight={model_cfg.wm_loss_weight} "
-                     "not used; the world model is frozen)")
+        notes.append(
+            f"world-model loss OFF: no VGGT cache attached (model.wm_loss_weight={model_cfg.wm_loss_weight} "
+            "not used; the world model is frozen)"
+        )
         model_cfg.wm_loss_weight = 0.0
 
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
@@ -189,25 +201,54 @@ def _run(cfg: TrainConfig, info: DistInfo, model_factory: ModelFactory | None, c
         step, skipped, nonfinite_run = meta["step"], meta["skipped_steps"], meta["nonfinite_run"]
         if not meta["rng_restored"]:
             torch.manual_seed(cfg.seed + 1 + info.rank + 1_000_003 * step)
-        notes.append(f"resumed from {resume_path} (saved by {meta['world_size']} ranks, now {info.world_size}; "
-                     f"rng {'restored' if meta['rng_restored'] else 'reseeded'})")
+        notes.append(
+            f"resumed from {resume_path} (saved by {meta['world_size']} ranks, now {info.world_size}; "
+            f"rng {'restored' if meta['rng_restored'] else 'reseeded'})"
+        )
 
-    logger = MetricsLogger(out_dir, info.is_main, cfg.steps, step, cfg.log.tensorboard, cfg.log.wandb,
-                           cfg.log.progress, cfg.name)
+    logger = MetricsLogger(
+        out_dir, info.is_main, cfg.steps, step, cfg.log.tensorboard, cfg.log.wandb, cfg.log.progress, cfg.name
+    )
     for note in notes:
         logger.event(step, "info", note)
     try:
         with StopFlag() as stop:
-            result = _loop(cfg, info, data, model, optimizer, scheduler, ckpt, logger, stop, config_dict,
-                           step, skipped, nonfinite_run)
+            result = _loop(
+                cfg,
+                info,
+                data,
+                model,
+                optimizer,
+                scheduler,
+                ckpt,
+                logger,
+                stop,
+                config_dict,
+                step,
+                skipped,
+                nonfinite_run,
+            )
     finally:
         ckpt.wait()
         logger.close()
     return {**result, "notes": notes, "wm_loss": data.has_cache, "out_dir": str(out_dir)}
 
 
-def _loop(cfg, info: DistInfo, data: TrainData, model, optimizer, scheduler, ckpt: Checkpointer,
-          logger: MetricsLogger, stop: StopFlag, config_dict, step: int, skipped: int, nonfinite_run: int):
+def _loop(
+    cfg,
+    info: DistInfo,
+    data: TrainData,
+    model,
+    optimizer,
+    scheduler,
+    ckpt: Checkpointer,
+    logger: MetricsLogger,
+    stop: StopFlag,
+    config_dict,
+    step: int,
+    skipped: int,
+    nonfinite_run: int,
+):
     sampler, accum, batch = data.sampler, cfg.optim.grad_accum, cfg.data.batch_size
     samples_per_step = batch * accum * info.world_size
 
@@ -220,9 +261,17 @@ def _loop(cfg, info: DistInfo, data: TrainData, model, optimizer, scheduler, ckp
         return iter(make_loader(data, cfg.data, torch.Generator().manual_seed(cfg.data.seed + sampler.epoch)))
 
     def save(reason: str) -> None:
-        meta = {"config": config_dict, "scheduler": scheduler.state_dict(), "sampler": sampler.state_dict(),
-                "skipped_steps": skipped, "nonfinite_run": nonfinite_run, "world_size": info.world_size,
-                "reason": reason, "stats": data.stats, "dataset": data.spec}
+        meta = {
+            "config": config_dict,
+            "scheduler": scheduler.state_dict(),
+            "sampler": sampler.state_dict(),
+            "skipped_steps": skipped,
+            "nonfinite_run": nonfinite_run,
+            "world_size": info.world_size,
+            "reason": reason,
+            "stats": data.stats,
+            "dataset": data.spec,
+        }
         path = ckpt.save(step, model, optimizer, meta)
         logger.event(step, "checkpoint", f"{reason}: {path}")
 
@@ -248,18 +297,26 @@ def _loop(cfg, info: DistInfo, data: TrainData, model, optimizer, scheduler, ckp
                 metric_sums[key] = metric_sums.get(key, 0.0) + float(value) / accum
         grad_norm = float(clip_grad_norm(model, cfg.optim.grad_clip))
         finite = all(torch.isfinite(torch.tensor(v)) for v in metric_sums.values()) and torch.isfinite(
-            torch.tensor(grad_norm))
-        wait_max, bad_any, stop_any = all_reduce([data_wait, float(not finite), float(stop.requested)],
-                                                 "max", info.device)
+            torch.tensor(grad_norm)
+        )
+        wait_max, bad_any, stop_any = all_reduce(
+            [data_wait, float(not finite), float(stop.requested)], "max", info.device
+        )
         lrs = {g["name"]: g["lr"] for g in optimizer.param_groups}
         if bad_any:
             optimizer.zero_grad(set_to_none=True)
             skipped, nonfinite_run = skipped + 1, nonfinite_run + 1
-            logger.event(step, "skipped", f"non-finite loss/grad norm (loss={metric_sums.get('loss')}, "
-                                          f"grad_norm={grad_norm}); {nonfinite_run} in a row")
+            logger.event(
+                step,
+                "skipped",
+                f"non-finite loss/grad norm (loss={metric_sums.get('loss')}, "
+                f"grad_norm={grad_norm}); {nonfinite_run} in a row",
+            )
             if nonfinite_run >= cfg.max_nonfinite_steps:
-                raise NonFiniteLossError(f"{nonfinite_run} consecutive steps with NaN/inf loss or gradient norm "
-                                         f"(max_nonfinite_steps={cfg.max_nonfinite_steps}); last at step {step}")
+                raise NonFiniteLossError(
+                    f"{nonfinite_run} consecutive steps with NaN/inf loss or gradient norm "
+                    f"(max_nonfinite_steps={cfg.max_nonfinite_steps}); last at step {step}"
+                )
         else:
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
@@ -271,12 +328,18 @@ def _loop(cfg, info: DistInfo, data: TrainData, model, optimizer, scheduler, ckp
         means = [v / info.world_size for v in all_reduce([metric_sums[k] for k in names], "sum", info.device)]
         if step % cfg.log.interval == 0 or step == cfg.steps:
             elapsed = time.perf_counter() - t_step
-            record = {**dict(zip(names, means, strict=True)), "grad_norm": grad_norm, "skipped": float(bad_any),
-                      "lr": lrs.get("action_head", next(iter(lrs.values()))),
-                      **{f"lr/{k}": v for k, v in lrs.items()},
-                      "samples_per_s": samples_per_step / elapsed, "data_wait_max_s": wait_max,
-                      "step_time_s": elapsed, "peak_memory_mib": peak_memory_mib(info.device),
-                      "epoch": sampler.epoch}
+            record = {
+                **dict(zip(names, means, strict=True)),
+                "grad_norm": grad_norm,
+                "skipped": float(bad_any),
+                "lr": lrs.get("action_head", next(iter(lrs.values()))),
+                **{f"lr/{k}": v for k, v in lrs.items()},
+                "samples_per_s": samples_per_step / elapsed,
+                "data_wait_max_s": wait_max,
+                "step_time_s": elapsed,
+                "peak_memory_mib": peak_memory_mib(info.device),
+                "epoch": sampler.epoch,
+            }
             logger.log(step, record)
         if stop_any:
             stop_reason = "launcher_gone" if stop.orphaned else "signal"
@@ -287,6 +350,10 @@ def _loop(cfg, info: DistInfo, data: TrainData, model, optimizer, scheduler, ckp
         if stop_reason != "done":
             logger.event(step, "stopped", f"{stop_reason}; resume with the same command")
             break
-    return {"step": step, "start_step": start_step, "stopped": stop_reason, "skipped_steps": skipped,
-            "model": unwrap(model)}
-
+    return {
+        "step": step,
+        "start_step": start_step,
+        "stopped": stop_reason,
+        "skipped_steps": skipped,
+        "model": unwrap(model),
+    }

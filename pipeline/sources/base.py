@@ -103,9 +103,13 @@ def check_episode(ep: Episode, spec: DatasetSpec) -> None:
     if T == 0:
         raise BadEpisode(f, e, "action", "episode is empty (0 steps)")
     if ep.action.ndim != 2 or ep.action.shape[1] != len(spec.action_names):
-        raise BadEpisode(f, e, "action", f"expected shape [T, {len(spec.action_names)}], got {list(ep.action.shape)}")
+        raise BadEpisode(
+            f, e, "action", f"expected shape [T, {len(spec.action_names)}], got {list(ep.action.shape)}"
+        )
     if ep.state.ndim != 2 or ep.state.shape[1] != len(spec.state_names):
-        raise BadEpisode(f, e, "state", f"expected shape [T, {len(spec.state_names)}], got {list(ep.state.shape)}")
+        raise BadEpisode(
+            f, e, "state", f"expected shape [T, {len(spec.state_names)}], got {list(ep.state.shape)}"
+        )
     if ep.state.shape[0] != T:
         raise BadEpisode(f, e, "state", f"length {ep.state.shape[0]} != action length {T}")
     for key, arr in (("action", ep.action), ("state", ep.state)):
@@ -120,9 +124,12 @@ def check_episode(ep: Episode, spec: DatasetSpec) -> None:
         n = len(frames)
         if n != T:
             raise BadEpisode(f, e, f"images.{view.name}", f"{n} frames != action length {T}")
-        if isinstance(frames, np.ndarray) and (frames.dtype != np.uint8
-                                               or frames.shape[1:] != (view.height, view.width, 3)):
+        if isinstance(frames, np.ndarray) and (
+            frames.dtype != np.uint8 or frames.shape[1:] != (view.height, view.width, 3)
+        ):
             raise BadEpisode(
-                f, e, f"images.{view.name}",
+                f,
+                e,
+                f"images.{view.name}",
                 f"expected uint8 [T, {view.height}, {view.width}, 3], got {frames.dtype} {list(frames.shape)}",
             )

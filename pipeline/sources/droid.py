@@ -52,12 +52,21 @@ def detect_format(srcs: list[str]) -> str:
         elif droid_raw.find_episode_dirs([s]):
             found.add("raw")
     if not found:
-        raise BadEpisode(", ".join(srcs), "-", "-", "found no DROID input: expected RLDS shards (*.tfrecord*), "
-                         "raw episode folders (<lab>/<success|failure>/<date>/<timestamp>/trajectory.h5) or a "
-                         "LeRobot dataset root (meta/info.json)")
+        raise BadEpisode(
+            ", ".join(srcs),
+            "-",
+            "-",
+            "found no DROID input: expected RLDS shards (*.tfrecord*), "
+            "raw episode folders (<lab>/<success|failure>/<date>/<timestamp>/trajectory.h5) or a "
+            "LeRobot dataset root (meta/info.json)",
+        )
     if len(found) > 1:
-        raise BadEpisode(", ".join(srcs), "-", "--format", f"found several layouts {sorted(found)}; pass --format "
-                         "rlds|raw|lerobot to choose one")
+        raise BadEpisode(
+            ", ".join(srcs),
+            "-",
+            "--format",
+            f"found several layouts {sorted(found)}; pass --format rlds|raw|lerobot to choose one",
+        )
     return found.pop()
 
 
@@ -123,7 +132,7 @@ class DroidSource(Source):
         for parent, members in groups.items():
             base = episode_path_key(str((members[0]).resolve())).rsplit("/", 1)[0] or parent.name
             for k in range(0, len(members), group_size):
-                chunk = members[k:k + group_size]
+                chunk = members[k : k + group_size]
                 tasks.append(Task(f"raw-{safe_id(base)}-{k // group_size:03d}", tuple(str(m) for m in chunk)))
         ids = [t.task_id for t in tasks]
         if len(set(ids)) != len(ids):  # the same <lab>/<outcome>/<date> under two inputs
@@ -140,7 +149,11 @@ class DroidSource(Source):
                         break
                     episodes = episodes[:budget]
                     budget -= len(episodes)
-                prefix = f"lerobot-{safe_id(root.name)}" if len(roots) == 1 else f"lerobot-{r:03d}-{safe_id(root.name)}"
+                prefix = (
+                    f"lerobot-{safe_id(root.name)}"
+                    if len(roots) == 1
+                    else f"lerobot-{r:03d}-{safe_id(root.name)}"
+                )
                 tasks.append(Task(f"{prefix}-chunk-{chunk:03d}", (str(root),), {"episodes": episodes}))
         return tasks
 
@@ -178,8 +191,9 @@ class DroidSource(Source):
     def episodes(self, task: Task) -> Iterator[Episode | BadEpisode]:
         opts = self.opts
         if self.fmt == "rlds":
-            yield from droid_rlds.shard_episodes(opts, task.paths[0], self._sizes(task),
-                                                 task.options.get("max_records"))
+            yield from droid_rlds.shard_episodes(
+                opts, task.paths[0], self._sizes(task), task.options.get("max_records")
+            )
         elif self.fmt == "raw":
             for folder in task.paths:
                 try:
@@ -188,8 +202,13 @@ class DroidSource(Source):
                     yield err
         else:
             yield from droid_lerobot.chunk_lerobot_episodes(
-                opts, Path(task.paths[0]), list(task.options["episodes"]), self._output_sizes(task),
-                getattr(self.args, "lerobot_state_key", None), getattr(self.args, "lerobot_action_key", None))
+                opts,
+                Path(task.paths[0]),
+                list(task.options["episodes"]),
+                self._output_sizes(task),
+                getattr(self.args, "lerobot_state_key", None),
+                getattr(self.args, "lerobot_action_key", None),
+            )
 
 
 def raw_native_sizes(folders: tuple[str, ...]) -> dict[str, tuple[int, int]]:
@@ -213,5 +232,7 @@ def raw_native_sizes(folders: tuple[str, ...]) -> dict[str, tuple[int, int]]:
         except BadEpisode as e:
             first_error = first_error or e
         except (OSError, av.FFmpegError) as e:
-            first_error = first_error or BadEpisode(str(traj), folder.name, "recordings/MP4", f"unreadable ({e})")
+            first_error = first_error or BadEpisode(
+                str(traj), folder.name, "recordings/MP4", f"unreadable ({e})"
+            )
     raise first_error or BadEpisode(str(folders), "-", "-", "no episode folder")

@@ -67,7 +67,7 @@ def action_names(space: str) -> tuple[str, ...]:
 
 
 def parse_image_size(text: str) -> tuple[int, int] | None:
-    """"HxW" -> (H, W); "native" -> None (keep the recording's resolution)."""
+    """ "HxW" -> (H, W); "native" -> None (keep the recording's resolution)."""
     if text == "native":
         return None
     m = _SIZE.match(text)
@@ -89,7 +89,9 @@ class DroidOptions:
     limit_episodes: int = 0  # 0 = all; else only the first N input episodes in task order
     image_size: tuple[int, int] | None = None  # resize frames to (H, W); None keeps the native size
     decode_jpeg: bool = False  # RLDS: decode JPEGs (so the writer re-encodes) instead of passing them through
-    check_jpeg: bool = True  # RLDS passthrough: strict-decode every JPEG once at ingest (corrupt data = bad episode)
+    check_jpeg: bool = (
+        True  # RLDS passthrough: strict-decode every JPEG once at ingest (corrupt data = bad episode)
+    )
     lerobot_convert_dir: str | None = None  # lerobot: where v2.1 roots get their v3.0 copy (droid_lerobot.py)
 
     def __post_init__(self) -> None:
@@ -103,34 +105,69 @@ class DroidOptions:
 
 def add_droid_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("droid")
-    g.add_argument("--format", choices=FORMATS, default=None,
-                   help="input layout (default: detected from the files)")
-    g.add_argument("--state-space", choices=STATE_SPACES, default="joint",
-                   help="joint: joint_position(7)+gripper; cartesian: cartesian_position(6)+gripper")
-    g.add_argument("--action-space", choices=ACTION_SPACES, default="joint_velocity",
-                   help="action_dict entry (+ gripper_position) used as the action")
-    g.add_argument("--include-failures", action="store_true",
-                   help="also ingest episodes whose file_path has no /success/ (default: successes only)")
-    g.add_argument("--annotations", default=None,
-                   help="JSON keyed by episode id with language_instruction1..3 (aggregated-annotations-*.json)")
-    g.add_argument("--idle-ranges", default=None,
-                   help="JSON of non-idle [start, end) step ranges per episode (droid_sample_ranges_v1_0_1.json); "
-                        "each range becomes its own episode; episodes absent from the file are dropped")
+    g.add_argument(
+        "--format", choices=FORMATS, default=None, help="input layout (default: detected from the files)"
+    )
+    g.add_argument(
+        "--state-space",
+        choices=STATE_SPACES,
+        default="joint",
+        help="joint: joint_position(7)+gripper; cartesian: cartesian_position(6)+gripper",
+    )
+    g.add_argument(
+        "--action-space",
+        choices=ACTION_SPACES,
+        default="joint_velocity",
+        help="action_dict entry (+ gripper_position) used as the action",
+    )
+    g.add_argument(
+        "--include-failures",
+        action="store_true",
+        help="also ingest episodes whose file_path has no /success/ (default: successes only)",
+    )
+    g.add_argument(
+        "--annotations",
+        default=None,
+        help="JSON keyed by episode id with language_instruction1..3 (aggregated-annotations-*.json)",
+    )
+    g.add_argument(
+        "--idle-ranges",
+        default=None,
+        help="JSON of non-idle [start, end) step ranges per episode (droid_sample_ranges_v1_0_1.json); "
+        "each range becomes its own episode; episodes absent from the file are dropped",
+    )
     g.add_argument("--drop-unlabelled", action="store_true", help="drop episodes without any instruction")
-    g.add_argument("--limit-episodes", type=bounded(int, 0), default=0, help="only the first N input episodes (trials)")
-    g.add_argument("--image-size", default=None,
-                   help="HxW or 'native' (default: native for rlds/lerobot, 180x320 for raw, as in the RLDS release)")
-    g.add_argument("--decode-jpeg", action="store_true",
-                   help="rlds: decode the JPEGs (re-encoded by the writer) instead of passing them through")
-    g.add_argument("--no-check-jpeg", dest="check_jpeg", action="store_false",
-                   help="rlds passthrough: skip the strict decode of every JPEG at ingest (corrupt entropy data "
-                        "then reaches the shards unnoticed until `pipeline verify` or training decodes it)")
-    g.add_argument("--raw-group-size", type=positive(int), default=32, help="raw: episode folders per task (max)")
+    g.add_argument(
+        "--limit-episodes", type=bounded(int, 0), default=0, help="only the first N input episodes (trials)"
+    )
+    g.add_argument(
+        "--image-size",
+        default=None,
+        help="HxW or 'native' (default: native for rlds/lerobot, 180x320 for raw, as in the RLDS release)",
+    )
+    g.add_argument(
+        "--decode-jpeg",
+        action="store_true",
+        help="rlds: decode the JPEGs (re-encoded by the writer) instead of passing them through",
+    )
+    g.add_argument(
+        "--no-check-jpeg",
+        dest="check_jpeg",
+        action="store_false",
+        help="rlds passthrough: skip the strict decode of every JPEG at ingest (corrupt entropy data "
+        "then reaches the shards unnoticed until `pipeline verify` or training decodes it)",
+    )
+    g.add_argument(
+        "--raw-group-size", type=positive(int), default=32, help="raw: episode folders per task (max)"
+    )
     g.add_argument("--lerobot-state-key", default=None, help="lerobot: column used as the state (override)")
     g.add_argument("--lerobot-action-key", default=None, help="lerobot: column used as the action (override)")
-    g.add_argument("--lerobot-convert-dir", default=None,
-                   help="lerobot: a v2.1 root (IPEC-COMMUNITY/droid_lerobot) is converted to v3.0 by lerobot's "
-                        "converter into DIR/<root>-<hash>/ (about the input's size; reused on rerun)")
+    g.add_argument(
+        "--lerobot-convert-dir",
+        default=None,
+        help="lerobot: a v2.1 root (IPEC-COMMUNITY/droid_lerobot) is converted to v3.0 by lerobot's "
+        "converter into DIR/<root>-<hash>/ (about the input's size; reused on rerun)",
+    )
 
 
 def load_annotations(path: str) -> dict[str, list[str]]:
@@ -140,7 +177,9 @@ def load_annotations(path: str) -> dict[str, list[str]]:
     except (OSError, json.JSONDecodeError) as e:
         raise BadInput(f"--annotations {path}: cannot read JSON ({e})") from None
     if not isinstance(raw, dict):
-        raise BadInput(f"--annotations {path}: expected an object keyed by episode id, got {type(raw).__name__}")
+        raise BadInput(
+            f"--annotations {path}: expected an object keyed by episode id, got {type(raw).__name__}"
+        )
     out: dict[str, list[str]] = {}
     for ep_id, entry in raw.items():
         if isinstance(entry, str):
@@ -199,7 +238,7 @@ def episode_path_key(file_path: str) -> str:
         parts = parts[:-1]
     for i in range(len(parts) - 1, 0, -1):
         if parts[i] in ("success", "failure") and i + 2 < len(parts):
-            return "/".join(parts[i - 1:i + 3])
+            return "/".join(parts[i - 1 : i + 3])
     return ""
 
 
@@ -231,8 +270,12 @@ def build_spec(opts: DroidOptions, sizes: dict[str, tuple[int, int]], fmt: str) 
             "state_space": opts.state_space,
             "action_space": opts.action_space,
             "action_source": "action_dict (raw: action/*), not the top-level action",
-            "success_filter": "off (failures included)" if opts.include_failures else "/success/ in file_path",
-            "idle_ranges": "each non-idle [start, end) range is its own episode" if opts.idle_ranges else "none",
+            "success_filter": "off (failures included)"
+            if opts.include_failures
+            else "/success/ in file_path",
+            "idle_ranges": "each non-idle [start, end) range is its own episode"
+            if opts.idle_ranges
+            else "none",
             "images": "JPEG passthrough" if fmt == "rlds" and not opts.decode_jpeg else "decoded RGB",
         },
     )
@@ -261,8 +304,12 @@ def finish_episode(opts: DroidOptions, ep: Episode, ids: list[str]) -> Iterator[
         return  # an idle-range file lists every episode it keeps; absent ones have no usable range
     for start, end in ranges:
         if end > ep.length:
-            yield BadEpisode(ep.source_file, ep.key, "idle_ranges",
-                             f"range [{start}, {end}) exceeds the episode length {ep.length}")
+            yield BadEpisode(
+                ep.source_file,
+                ep.key,
+                "idle_ranges",
+                f"range [{start}, {end}) exceeds the episode length {ep.length}",
+            )
             return
     for start, end in ranges:
         images = {v: frames[start:end] for v, frames in ep.images.items()}

@@ -21,19 +21,32 @@ from pipeline.sources.base import BadEpisode, Episode, Source, Task
 
 # Options that only shape the projection (not the written bytes): exclude them from content fingerprints.
 DRY_RUN_ARGS = (
-    "cache_resolution", "cache_frame_stride", "cache_pooling", "cache_dtype", "cache_view", "dry_run_sample",
+    "cache_resolution",
+    "cache_frame_stride",
+    "cache_pooling",
+    "cache_dtype",
+    "cache_view",
+    "dry_run_sample",
 )
 
 
 def add_dry_run_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("dry run projection (the options of `pipeline cache-vggt`)")
-    g.add_argument("--cache-resolution", type=bounded(int, 16), default=CACHE_RESOLUTION,
-                   help="VGGT token budget side: (R/16)^2 patches")
+    g.add_argument(
+        "--cache-resolution",
+        type=bounded(int, 16),
+        default=CACHE_RESOLUTION,
+        help="VGGT token budget side: (R/16)^2 patches",
+    )
     g.add_argument("--cache-frame-stride", type=positive(int), default=1, help="cache every k-th frame")
-    g.add_argument("--cache-pooling", type=positive(int), default=1, help="k x k average pooling of patch tokens")
+    g.add_argument(
+        "--cache-pooling", type=positive(int), default=1, help="k x k average pooling of patch tokens"
+    )
     g.add_argument("--cache-dtype", choices=CACHE_DTYPES, default=CACHE_DTYPE, help="cached value type")
     g.add_argument("--cache-view", default="wrist_left", help="target view of the cache")
-    g.add_argument("--dry-run-sample", type=positive(int), default=8, help="episodes converted to measure frame sizes")
+    g.add_argument(
+        "--dry-run-sample", type=positive(int), default=8, help="episodes converted to measure frame sizes"
+    )
 
 
 def model_token_dim() -> int:
@@ -83,7 +96,9 @@ def _head(source, task: Task, n: int) -> Task:
     """The same task restricted to its first n input episodes."""
     if source.fmt == "rlds":
         cap = task.options.get("max_records")
-        return Task(task.task_id, task.paths, {**task.options, "max_records": n if cap is None else min(n, cap)})
+        return Task(
+            task.task_id, task.paths, {**task.options, "max_records": n if cap is None else min(n, cap)}
+        )
     if source.fmt == "raw":
         return Task(task.task_id, task.paths[:n], dict(task.options))
     return Task(task.task_id, task.paths, {**task.options, "episodes": list(task.options["episodes"])[:n]})
@@ -133,11 +148,15 @@ def dry_run_report(source: Source, srcs: list[str], args: argparse.Namespace) ->
     cache_bytes = cached_frames * per_cached
     lines = [
         f"droid dry run: format {source.fmt}, {len(tasks)} tasks, {n_in} input episodes",
-        (f"  sample: {inputs_seen} input episodes -> {len(lengths)} output episodes ({bad} bad), "
-         f"mean {np.mean(lengths):.1f} frames, {human(float(np.mean(per_frame)))}/frame ({encoding})"),
+        (
+            f"  sample: {inputs_seen} input episodes -> {len(lengths)} output episodes ({bad} bad), "
+            f"mean {np.mean(lengths):.1f} frames, {human(float(np.mean(per_frame)))}/frame ({encoding})"
+        ),
         f"  projected dataset: {out_episodes:.0f} episodes, {out_frames:.0f} frames, {human(out_bytes)}",
-        (f"  VGGT cache ({target}, {view.height}x{view.width} -> resolution {resolution}, pooling {pooling}, "
-         f"stride {stride}, {dtype}): {patches} patch + {NUM_REGISTER_TOKENS} register tokens = "
-         f"{human(per_cached)}/frame x {cached_frames:.0f} frames = {human(cache_bytes)}"),
+        (
+            f"  VGGT cache ({target}, {view.height}x{view.width} -> resolution {resolution}, pooling {pooling}, "
+            f"stride {stride}, {dtype}): {patches} patch + {NUM_REGISTER_TOKENS} register tokens = "
+            f"{human(per_cached)}/frame x {cached_frames:.0f} frames = {human(cache_bytes)}"
+        ),
     ]
     return "\n".join(lines)

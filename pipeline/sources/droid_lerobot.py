@@ -74,9 +74,13 @@ def read_info(root: Path) -> dict[str, Any]:
         raise BadEpisode(str(path), "-", "meta/info.json", f"cannot read ({e})") from None
     version = str(info.get("codebase_version", ""))
     if not (version.startswith("v3") or version == V21):
-        raise BadEpisode(str(path), "-", "codebase_version",
-                         f"{version!r}: lerobot 0.6 reads v3.0, and its converter takes v2.1 only; convert older "
-                         "roots to v2.1 with an older lerobot first")
+        raise BadEpisode(
+            str(path),
+            "-",
+            "codebase_version",
+            f"{version!r}: lerobot 0.6 reads v3.0, and its converter takes v2.1 only; convert older "
+            "roots to v2.1 with an older lerobot first",
+        )
     return info
 
 
@@ -85,9 +89,13 @@ def readable_root(root: Path, opts: DroidOptions) -> Path:
     if str(read_info(root)["codebase_version"]).startswith("v3"):
         return root
     if not opts.lerobot_convert_dir:
-        raise BadEpisode(str(root / "meta" / "info.json"), "-", "codebase_version",
-                         "'v2.1': lerobot 0.6 reads v3.0 only; pass --lerobot-convert-dir DIR to write a v3.0 copy "
-                         "there with lerobot's converter (convert_dataset_v21_to_v30), about the input's size")
+        raise BadEpisode(
+            str(root / "meta" / "info.json"),
+            "-",
+            "codebase_version",
+            "'v2.1': lerobot 0.6 reads v3.0 only; pass --lerobot-convert-dir DIR to write a v3.0 copy "
+            "there with lerobot's converter (convert_dataset_v21_to_v30), about the input's size",
+        )
     return convert_v21(root, Path(opts.lerobot_convert_dir))
 
 
@@ -95,8 +103,12 @@ def _conversion_marker(root: Path) -> dict[str, str]:
     from lerobot import __version__ as lerobot_version
 
     info_sha = hashlib.sha256((root / "meta" / "info.json").read_bytes()).hexdigest()
-    return {"source": str(root.resolve()), "info_sha256": info_sha, "lerobot": str(lerobot_version),
-            "converter": "lerobot.scripts.convert_dataset_v21_to_v30"}
+    return {
+        "source": str(root.resolve()),
+        "info_sha256": info_sha,
+        "lerobot": str(lerobot_version),
+        "converter": "lerobot.scripts.convert_dataset_v21_to_v30",
+    }
 
 
 def convert_v21(root: Path, convert_dir: Path) -> Path:
@@ -111,9 +123,13 @@ def convert_v21(root: Path, convert_dir: Path) -> Path:
         try:
             have = json.loads(marker.read_text())
         except (OSError, json.JSONDecodeError):
-            raise BadEpisode(str(target), "-", "--lerobot-convert-dir",
-                             f"exists but has no readable {CONVERTED_MARKER} (not written by this converter); "
-                             "remove it or choose another --lerobot-convert-dir") from None
+            raise BadEpisode(
+                str(target),
+                "-",
+                "--lerobot-convert-dir",
+                f"exists but has no readable {CONVERTED_MARKER} (not written by this converter); "
+                "remove it or choose another --lerobot-convert-dir",
+            ) from None
         if have == want:
             return target
         shutil.rmtree(target)  # ours, but of another source state or lerobot version
@@ -149,8 +165,12 @@ def view_columns(root: Path, features: dict[str, Any]) -> dict[str, str]:
     for name, candidates in VIEW_COLUMNS.items():
         col = next((c for c in candidates if c in features), None)
         if col is None:
-            raise BadEpisode(str(root / "meta" / "info.json"), "-", candidates[0],
-                             f"view missing (features: {sorted(k for k in features if 'images' in k)})")
+            raise BadEpisode(
+                str(root / "meta" / "info.json"),
+                "-",
+                candidates[0],
+                f"view missing (features: {sorted(k for k in features if 'images' in k)})",
+            )
         out[name] = col
     return out
 
@@ -175,8 +195,9 @@ def chunk_episodes(root: Path, opts: DroidOptions) -> dict[int, list[int]]:
     return {c: sorted(v) for c, v in sorted(out.items())}
 
 
-def _columns(opts: DroidOptions, features: dict[str, Any], args_state: str | None,
-             args_action: str | None, file: str) -> tuple[list[str], list[str]]:
+def _columns(
+    opts: DroidOptions, features: dict[str, Any], args_state: str | None, args_action: str | None, file: str
+) -> tuple[list[str], list[str]]:
     def pick(prefix: str, parts, whole: str, whole_ok: bool, override: str | None) -> list[str]:
         if override:
             if override not in features:
@@ -189,10 +210,20 @@ def _columns(opts: DroidOptions, features: dict[str, Any], args_state: str | Non
             return [whole]
         raise BadEpisode(file, "-", subs[0], f"column missing for this space (features: {sorted(features)})")
 
-    state = pick("observation.state", state_parts(opts.state_space), "observation.state",
-                 opts.state_space == "joint", args_state)
-    action = pick("action", action_parts(opts.action_space), "action",
-                  opts.action_space == "joint_position", args_action)
+    state = pick(
+        "observation.state",
+        state_parts(opts.state_space),
+        "observation.state",
+        opts.state_space == "joint",
+        args_state,
+    )
+    action = pick(
+        "action",
+        action_parts(opts.action_space),
+        "action",
+        opts.action_space == "joint_position",
+        args_action,
+    )
     return state, action
 
 
@@ -213,8 +244,14 @@ def _stack(file: str, ep: str, rows: dict[str, np.ndarray], cols: list[str], T: 
     return np.concatenate(parts, axis=1)  # [T, D]
 
 
-def chunk_lerobot_episodes(opts: DroidOptions, root: Path, episodes: list[int], sizes: dict[str, tuple[int, int]],
-                           state_key: str | None, action_key: str | None) -> Iterator[Episode | BadEpisode]:
+def chunk_lerobot_episodes(
+    opts: DroidOptions,
+    root: Path,
+    episodes: list[int],
+    sizes: dict[str, tuple[int, int]],
+    state_key: str | None,
+    action_key: str | None,
+) -> Iterator[Episode | BadEpisode]:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset(REPO_ID, root=readable_root(root, opts), episodes=episodes, return_uint8=True)
@@ -233,7 +270,7 @@ def chunk_lerobot_episodes(opts: DroidOptions, root: Path, episodes: list[int], 
             yield BadEpisode(file, ep, "episode_index", "episode listed in meta/episodes but has no rows")
             continue
         try:
-            rows = table[int(rel[0]):int(rel[-1]) + 1]
+            rows = table[int(rel[0]) : int(rel[-1]) + 1]
             T = rel.size
             if not np.array_equal(np.asarray(rows["frame_index"]), np.arange(T)):
                 raise BadEpisode(file, ep, "frame_index", "frames are not contiguous 0..T-1")
@@ -246,7 +283,9 @@ def chunk_lerobot_episodes(opts: DroidOptions, root: Path, episodes: list[int], 
             images = {}
             for name, col in views.items():
                 if col in video_keys:
-                    frames = np.stack([ds[int(i)][col].numpy().transpose(1, 2, 0) for i in rel])  # [T, H, W, 3]
+                    frames = np.stack(
+                        [ds[int(i)][col].numpy().transpose(1, 2, 0) for i in rel]
+                    )  # [T, H, W, 3]
                 else:
                     frames = np.asarray(rows[col], dtype=np.uint8)  # [T, H, W, 3]
                 if frames.ndim != 4 or frames.shape[-1] != 3:
@@ -258,11 +297,20 @@ def chunk_lerobot_episodes(opts: DroidOptions, root: Path, episodes: list[int], 
                 if k in rows:
                     texts.append(str(rows[k][0]))
             ids = [str(e)]
-            episode = Episode(key=ep, source_file=file, images=images, state=state, action=action,
-                              instructions=instructions_for(opts, ids, texts), success=success,
-                              metadata={"episode_index": e, **({"file_path": file_path} if has_path else {}),
-                                        "columns": {"state": state_cols, "action": action_cols}})
+            episode = Episode(
+                key=ep,
+                source_file=file,
+                images=images,
+                state=state,
+                action=action,
+                instructions=instructions_for(opts, ids, texts),
+                success=success,
+                metadata={
+                    "episode_index": e,
+                    **({"file_path": file_path} if has_path else {}),
+                    "columns": {"state": state_cols, "action": action_cols},
+                },
+            )
             yield from finish_episode(opts, episode, ids)
         except BadEpisode as err:
             yield err
-

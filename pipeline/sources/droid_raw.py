@@ -35,8 +35,11 @@ from pipeline.sources.droid_common import (
     resize_frames,
 )
 
-STATE_KEYS = {"joint_position": "joint_positions", "cartesian_position": "cartesian_position",
-              "gripper_position": "gripper_position"}
+STATE_KEYS = {
+    "joint_position": "joint_positions",
+    "cartesian_position": "cartesian_position",
+    "gripper_position": "gripper_position",
+}
 
 
 def find_episode_dirs(srcs: list[str]) -> list[Path]:
@@ -60,7 +63,7 @@ def read_metadata(folder: Path) -> tuple[str, dict[str, Any]]:
         meta = json.loads(files[0].read_text())
     except json.JSONDecodeError as e:
         raise BadEpisode(str(files[0]), folder.name, files[0].name, f"not valid JSON ({e})") from None
-    uuid = files[0].name[len("metadata_"):-len(".json")]
+    uuid = files[0].name[len("metadata_") : -len(".json")]
     return str(meta.get("uuid", uuid)), meta
 
 
@@ -87,11 +90,17 @@ def camera_roles(file: str, ep: str, h5, meta: dict[str, Any]) -> dict[str, str]
     for serial in sorted(group):
         values = np.unique(np.asarray(group[serial][()]))
         if values.size != 1 or int(values[0]) not in (0, 1):
-            raise BadEpisode(file, ep, f"observation/camera_type/{serial}", f"expected constant 0 or 1, got {values}")
+            raise BadEpisode(
+                file, ep, f"observation/camera_type/{serial}", f"expected constant 0 or 1, got {values}"
+            )
         (wrist if int(values[0]) == 0 else exterior).append(serial)
     if len(wrist) != 1 or len(exterior) != 2:
-        raise BadEpisode(file, ep, "observation/camera_type",
-                         f"need 1 wrist and 2 exterior cameras, got wrist {wrist} exterior {exterior}")
+        raise BadEpisode(
+            file,
+            ep,
+            "observation/camera_type",
+            f"need 1 wrist and 2 exterior cameras, got wrist {wrist} exterior {exterior}",
+        )
     ext_meta = [str(meta.get("ext1_cam_serial", "")), str(meta.get("ext2_cam_serial", ""))]
     if sorted(ext_meta) == sorted(exterior):
         exterior = ext_meta
@@ -136,10 +145,14 @@ def align_frames(file: str, ep: str, key: str, video_times: np.ndarray, step_ms:
     err = np.abs(rel_video[idx] - rel_steps)
     worst = int(np.argmax(err))
     if err[worst] > period * 0.75 + 1e-6:
-        raise BadEpisode(file, ep, key,
-                         f"step {worst} at {rel_steps[worst]:.3f}s has no frame within {period * 0.75:.3f}s "
-                         f"(video has {rel_video.size} frames ending at {rel_video[-1]:.3f}s; trajectory has "
-                         f"{T} steps): MP4 shorter than the trajectory or frames lost")
+        raise BadEpisode(
+            file,
+            ep,
+            key,
+            f"step {worst} at {rel_steps[worst]:.3f}s has no frame within {period * 0.75:.3f}s "
+            f"(video has {rel_video.size} frames ending at {rel_video[-1]:.3f}s; trajectory has "
+            f"{T} steps): MP4 shorter than the trajectory or frames lost",
+        )
     return idx
 
 
@@ -160,15 +173,18 @@ def folder_episodes(opts: DroidOptions, folder: Path) -> Iterator[Episode | BadE
         raise BadEpisode(file, ep, "-", f"not a readable HDF5 file ({e})") from None
     with h5:
         obs = "observation/robot_state/"
-        first_key, first_dim = ("joint_position", 7) if opts.state_space == "joint" else ("cartesian_position", 6)
+        first_key, first_dim = (
+            ("joint_position", 7) if opts.state_space == "joint" else ("cartesian_position", 6)
+        )
         parts = [_dataset(file, ep, h5, obs + STATE_KEYS[first_key], None, first_dim)]
         T = parts[0].shape[0]
         if T == 0:
             raise BadEpisode(file, ep, obs + STATE_KEYS[first_key], "episode has 0 steps")
         parts.append(_dataset(file, ep, h5, obs + "gripper_position", T, 1))
         state = np.concatenate(parts, axis=1)  # [T, Ds]
-        action = np.concatenate([_dataset(file, ep, h5, f"action/{k}", T, d)
-                                 for k, d in action_parts(opts.action_space)], axis=1)  # [T, Da]
+        action = np.concatenate(
+            [_dataset(file, ep, h5, f"action/{k}", T, d) for k, d in action_parts(opts.action_space)], axis=1
+        )  # [T, Da]
         roles = camera_roles(file, ep, h5, meta)
         images, extrinsics = {}, {}
         for name, serial in roles.items():
@@ -192,8 +208,11 @@ def folder_episodes(opts: DroidOptions, folder: Path) -> Iterator[Episode | BadE
             if ext_key in h5:
                 ext = np.asarray(h5[ext_key][()], dtype=np.float64)
                 check_finite(file, ep, ext_key, ext)
-                extrinsics[name] = {"serial": serial, "first": [float(v) for v in ext[0]],
-                                    "constant": bool(np.allclose(ext, ext[0]))}
+                extrinsics[name] = {
+                    "serial": serial,
+                    "first": [float(v) for v in ext[0]],
+                    "constant": bool(np.allclose(ext, ext[0])),
+                }
             else:
                 extrinsics[name] = {"serial": serial}
     path_key = episode_path_key(str(folder.resolve()))

@@ -77,7 +77,9 @@ def read_records(path: str, skip_data: bool = False) -> Iterator[tuple[int, byte
                 return
             ep = f"record {index}"
             if len(header) < 12:
-                yield BadEpisode(path, ep, "tfrecord.length", f"truncated record header ({len(header)} of 12 bytes)")
+                yield BadEpisode(
+                    path, ep, "tfrecord.length", f"truncated record header ({len(header)} of 12 bytes)"
+                )
                 return
             length_bytes, (length_crc,) = header[:8], struct.unpack("<I", header[8:])
             if masked_crc(length_bytes) != length_crc:
@@ -97,8 +99,9 @@ def read_records(path: str, skip_data: bool = False) -> Iterator[tuple[int, byte
             data = f.read(length)
             footer = f.read(4)
             if len(data) < length or len(footer) < 4:
-                yield BadEpisode(path, ep, "tfrecord.data",
-                                 f"truncated record ({len(data)} of {length} data bytes)")
+                yield BadEpisode(
+                    path, ep, "tfrecord.data", f"truncated record ({len(data)} of {length} data bytes)"
+                )
                 return
             if masked_crc(data) != struct.unpack("<I", footer)[0]:
                 yield BadEpisode(path, ep, "tfrecord.data_crc", "data CRC mismatch (corrupt record)")
@@ -168,6 +171,7 @@ def read_features_json(shard: Path) -> dict[str, dict[str, Any]]:
                     shape = [int(d) for d in info.get("shape", {}).get("dimensions", [])]
                     out[prefix.rstrip("/")] = {"kind": kind, "shape": shape, "dtype": info.get("dtype", "")}
                     return
+
     walk(root, "")
     return out
 
@@ -208,16 +212,22 @@ def first_image_sizes(path: str) -> dict[str, tuple[int, int]]:
             missing = missing or (index, absent, sorted(feats)[:12])
             continue
         try:
-            return {name: jpeg_size(bytes_list(feats[f"steps/observation/{key}"])[0])
-                    for name, (_, key, _) in VIEWS.items()}
+            return {
+                name: jpeg_size(bytes_list(feats[f"steps/observation/{key}"])[0])
+                for name, (_, key, _) in VIEWS.items()
+            }
         except (KeyError, IndexError, OSError):
             continue
     if first_error is not None:  # the file is unreadable as a whole
         raise first_error
     if missing is not None:
         index, absent, found = missing
-        raise BadEpisode(path, f"record {index}", absent[0],
-                         f"not DROID: these DROID keys are missing: {absent} (the record has {found} ...)")
+        raise BadEpisode(
+            path,
+            f"record {index}",
+            absent[0],
+            f"not DROID: these DROID keys are missing: {absent} (the record has {found} ...)",
+        )
     raise BadEpisode(path, "-", "steps/observation", "no readable episode to take the image sizes from")
 
 
@@ -250,8 +260,16 @@ def _steps(file: str, ep: str, feats: dict[str, Any], key: str, T: int, dim: int
     return out
 
 
-def _images(file: str, ep: str, feats: dict[str, Any], key: str, T: int,
-            size: tuple[int, int], decode: bool, check: bool = True) -> list[bytes] | np.ndarray:
+def _images(
+    file: str,
+    ep: str,
+    feats: dict[str, Any],
+    key: str,
+    T: int,
+    size: tuple[int, int],
+    decode: bool,
+    check: bool = True,
+) -> list[bytes] | np.ndarray:
     """One view's JPEGs: decoded (`decode`), or passed through after a strict decode of each (`check`)."""
     full = f"steps/observation/{key}"
     if full not in feats:
@@ -267,11 +285,15 @@ def _images(file: str, ep: str, feats: dict[str, Any], key: str, T: int,
         except OSError as e:
             raise BadEpisode(file, ep, full, f"step {t}: unreadable JPEG ({e})") from None
         if got != size:
-            raise BadEpisode(file, ep, full, f"step {t}: image {got[0]}x{got[1]}, expected {size[0]}x{size[1]}")
+            raise BadEpisode(
+                file, ep, full, f"step {t}: image {got[0]}x{got[1]}, expected {size[0]}x{size[1]}"
+            )
     if not (decode or check):
         return frames
     decoded = []
-    for t, data in enumerate(frames):  # a full strict decode: libjpeg warnings (corrupt entropy data) are errors
+    for t, data in enumerate(
+        frames
+    ):  # a full strict decode: libjpeg warnings (corrupt entropy data) are errors
         try:
             rgb = decode_jpeg(data)
         except ValueError as e:
@@ -281,8 +303,9 @@ def _images(file: str, ep: str, feats: dict[str, Any], key: str, T: int,
     return np.stack(decoded) if decode else frames  # [T, H, W, 3] | the checked JPEG bytes
 
 
-def convert_example(opts: DroidOptions, file: str, index: int, feats: dict[str, Any],
-                    sizes: dict[str, tuple[int, int]]) -> Iterator[Episode | BadEpisode]:
+def convert_example(
+    opts: DroidOptions, file: str, index: int, feats: dict[str, Any], sizes: dict[str, tuple[int, int]]
+) -> Iterator[Episode | BadEpisode]:
     """One parsed RLDS Example -> Episode(s) (several when idle ranges split it), or nothing if filtered."""
     ep = f"{Path(file).name}:{index}"
     meta = _metadata(feats)
@@ -295,10 +318,13 @@ def convert_example(opts: DroidOptions, file: str, index: int, feats: dict[str, 
     T = int(feats["steps/is_first"].size)
     if T == 0:
         raise BadEpisode(file, ep, "steps/is_first", "episode has 0 steps")
-    state = np.concatenate([_steps(file, ep, feats, f"observation/{k}", T, d)
-                            for k, d in state_parts(opts.state_space)], axis=1)  # [T, Ds]
-    action = np.concatenate([_steps(file, ep, feats, f"action_dict/{k}", T, d)
-                             for k, d in action_parts(opts.action_space)], axis=1)  # [T, Da]
+    state = np.concatenate(
+        [_steps(file, ep, feats, f"observation/{k}", T, d) for k, d in state_parts(opts.state_space)], axis=1
+    )  # [T, Ds]
+    action = np.concatenate(
+        [_steps(file, ep, feats, f"action_dict/{k}", T, d) for k, d in action_parts(opts.action_space)],
+        axis=1,
+    )  # [T, Da]
     decode = opts.decode_jpeg or opts.image_size is not None
     images: dict[str, Any] = {}
     for name, (_, key, _) in VIEWS.items():
@@ -325,8 +351,9 @@ def convert_example(opts: DroidOptions, file: str, index: int, feats: dict[str, 
     yield from finish_episode(opts, episode, ids)
 
 
-def shard_episodes(opts: DroidOptions, path: str, sizes: dict[str, tuple[int, int]],
-                   max_records: int | None) -> Iterator[Episode | BadEpisode]:
+def shard_episodes(
+    opts: DroidOptions, path: str, sizes: dict[str, tuple[int, int]], max_records: int | None
+) -> Iterator[Episode | BadEpisode]:
     for item in read_records(path):
         if isinstance(item, BadEpisode):
             yield item

@@ -50,7 +50,7 @@ def demo_names(f: h5py.File, path: str) -> list[str]:
     names = [k for k in f["data"] if k.startswith("demo_")]
 
     def order(name: str):
-        tail = name[len("demo_"):]
+        tail = name[len("demo_") :]
         return (0, int(tail), "") if tail.isdigit() else (1, 0, tail)
 
     return sorted(names, key=order)

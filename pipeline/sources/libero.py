@@ -74,17 +74,31 @@ class LiberoSource(Source):
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--state-keys", default="ee_pos,ee_ori,gripper_states,joint_states",
-                            help="comma-separated obs/ keys concatenated into observation.state")
-        parser.add_argument("--orientation", choices=ORIENTATIONS, default=DEFAULT_ORIENTATION,
-                            help="how to undo LIBERO's upside-down images")
-        parser.add_argument("--pairing", choices=["recorded", "next"], default="recorded",
-                            help="recorded: obs[k] with actions[k]; next: obs[k] with actions[k+1]")
+        parser.add_argument(
+            "--state-keys",
+            default="ee_pos,ee_ori,gripper_states,joint_states",
+            help="comma-separated obs/ keys concatenated into observation.state",
+        )
+        parser.add_argument(
+            "--orientation",
+            choices=ORIENTATIONS,
+            default=DEFAULT_ORIENTATION,
+            help="how to undo LIBERO's upside-down images",
+        )
+        parser.add_argument(
+            "--pairing",
+            choices=["recorded", "next"],
+            default="recorded",
+            help="recorded: obs[k] with actions[k]; next: obs[k] with actions[k+1]",
+        )
         parser.add_argument("--drop-noops", action="store_true", help="remove no-op steps (OpenVLA style)")
-        parser.add_argument("--action-key", default="actions",
-                            help="per-demo dataset holding the action labels: actions (default; what the env "
-                                 "received) or expert_actions (sim_eval/collect.py --action-noise: the expert's own "
-                                 "noise-free commands, DART-style labels)")
+        parser.add_argument(
+            "--action-key",
+            default="actions",
+            help="per-demo dataset holding the action labels: actions (default; what the env "
+            "received) or expert_actions (sim_eval/collect.py --action-noise: the expert's own "
+            "noise-free commands, DART-style labels)",
+        )
 
     def tasks(self, srcs: list[str]) -> list[Task]:
         files = expand_inputs(srcs)
@@ -116,12 +130,21 @@ class LiberoSource(Source):
                 names = STATE_NAMES.get(key, [])
                 state_names += names if len(names) == dim else [f"{key}_{i}" for i in range(dim)]
         return DatasetSpec(
-            source="libero", fps=LIBERO_FPS, robot_type="panda", views=tuple(views),
-            state_names=tuple(state_names), action_names=ACTION_NAMES,
-            notes={"orientation": self.args.orientation, "stored_convention": "opengl (upside-down)",
-                   "pairing": self.args.pairing, "drop_noops": bool(self.args.drop_noops),
-                   "state_keys": self._state_keys(), "action_key": getattr(self.args, "action_key", "actions"),
-                   **declared},
+            source="libero",
+            fps=LIBERO_FPS,
+            robot_type="panda",
+            views=tuple(views),
+            state_names=tuple(state_names),
+            action_names=ACTION_NAMES,
+            notes={
+                "orientation": self.args.orientation,
+                "stored_convention": "opengl (upside-down)",
+                "pairing": self.args.pairing,
+                "drop_noops": bool(self.args.drop_noops),
+                "state_keys": self._state_keys(),
+                "action_key": getattr(self.args, "action_key", "actions"),
+                **declared,
+            },
         )
 
     def _declared(self, f, path: str) -> dict:
@@ -134,17 +157,30 @@ class LiberoSource(Source):
         if alignment is not None:
             alignment = alignment.decode() if isinstance(alignment, bytes) else str(alignment)
             if alignment != "before_action":
-                raise BadEpisode(path, "-", "data.attrs.obs_alignment",
-                                 f"{alignment!r}; the only declared alignment is 'before_action'")
+                raise BadEpisode(
+                    path,
+                    "-",
+                    "data.attrs.obs_alignment",
+                    f"{alignment!r}; the only declared alignment is 'before_action'",
+                )
             if self.args.pairing == "next":
-                raise BadEpisode(path, "-", "data.attrs.obs_alignment",
-                                 "'before_action': obs[k] already pairs with actions[k]; --pairing next "
-                                 "would shift the actions by one step (use --pairing recorded)")
+                raise BadEpisode(
+                    path,
+                    "-",
+                    "data.attrs.obs_alignment",
+                    "'before_action': obs[k] already pairs with actions[k]; --pairing next "
+                    "would shift the actions by one step (use --pairing recorded)",
+                )
             out["obs_alignment"] = alignment
         render = json_attr(data, "render", path)
         if render is not None:
             if not isinstance(render, dict) or "resolution" not in render:
-                raise BadEpisode(path, "-", "data.attrs.render", f"expected a JSON object with 'resolution', got {render!r}")
+                raise BadEpisode(
+                    path,
+                    "-",
+                    "data.attrs.render",
+                    f"expected a JSON object with 'resolution', got {render!r}",
+                )
             out["render"] = render
         return out
 
@@ -153,8 +189,11 @@ class LiberoSource(Source):
         with open_hdf5(path) as f:
             demos = demo_names(f, path)
             problem = json_attr(f["data"], "problem_info", path) or {}
-            instructions = [s for s in (problem.get("language_instruction", "").strip(),
-                                        language_from_filename(path)) if s]
+            instructions = [
+                s
+                for s in (problem.get("language_instruction", "").strip(), language_from_filename(path))
+                if s
+            ]
             extra = {k: f["data"].attrs[k] for k in ("bddl_file_name",) if k in f["data"].attrs}
             extra = {k: v.decode() if isinstance(v, bytes) else str(v) for k, v in extra.items()}
             for demo in demos:
@@ -178,7 +217,12 @@ class LiberoSource(Source):
             if img.shape[0] != n:
                 raise BadEpisode(path, demo, f"obs/{key}", f"{img.shape[0]} frames but {n} actions")
             if img.dtype != np.uint8 or img.ndim != 4 or img.shape[-1] != 3:
-                raise BadEpisode(path, demo, f"obs/{key}", f"expected uint8 [T, H, W, 3], got {img.dtype} {list(img.shape)}")
+                raise BadEpisode(
+                    path,
+                    demo,
+                    f"obs/{key}",
+                    f"expected uint8 [T, H, W, 3], got {img.dtype} {list(img.shape)}",
+                )
             img = orient(img, self.args.orientation)
             images[name] = np.ascontiguousarray(img)
         parts = []

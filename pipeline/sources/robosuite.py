@@ -52,7 +52,7 @@ SUFFIXES = (".hdf5", ".h5")
 
 
 def parse_resolution(text: str) -> tuple[int, int]:
-    """"256" -> (256, 256); "128x160" -> (height 128, width 160)."""
+    """ "256" -> (256, 256); "128x160" -> (height 128, width 160)."""
     m = re.fullmatch(r"\s*(\d+)\s*(?:[xX]\s*(\d+)\s*)?", str(text))
     if m is None:
         raise ValueError(f"--resolution: expected N or HxW, got {text!r}")
@@ -97,8 +97,12 @@ class RobosuiteOptions:
     def from_args(cls, args: argparse.Namespace) -> RobosuiteOptions:
         height, width = parse_resolution(getattr(args, "resolution", DEFAULT_RESOLUTION))
         limit = getattr(args, "limit_steps", None)
-        return cls(rr.parse_cameras(getattr(args, "cameras", DEFAULT_CAMERAS)), height, width,
-                   None if limit is None else int(limit))
+        return cls(
+            rr.parse_cameras(getattr(args, "cameras", DEFAULT_CAMERAS)),
+            height,
+            width,
+            None if limit is None else int(limit),
+        )
 
 
 def _attr_str(attrs: h5py.AttributeManager, key: str) -> str | None:
@@ -117,7 +121,9 @@ def _json_attr(path: str, attrs: h5py.AttributeManager, key: str) -> dict[str, A
     except json.JSONDecodeError as e:
         raise BadEpisode(path, "-", f"data.attrs.{key}", f"not valid JSON ({e})") from e
     if not isinstance(value, dict):
-        raise BadEpisode(path, "-", f"data.attrs.{key}", f"expected a JSON object, got {type(value).__name__}")
+        raise BadEpisode(
+            path, "-", f"data.attrs.{key}", f"expected a JSON object, got {type(value).__name__}"
+        )
     return value
 
 
@@ -191,8 +197,14 @@ def _read_header(path: str, f: h5py.File) -> FileHeader:
         instruction, source = str(problem_info["language_instruction"]), "problem_info"
     else:
         instruction, source = rr.instruction_for(str(env_info["env_name"])), "env_name template"
-    return FileHeader(env_info, tuple(demos), instruction, source, _attr_str(data.attrs, "repository_version"),
-                      rl.read_problem(data.attrs, env_info))
+    return FileHeader(
+        env_info,
+        tuple(demos),
+        instruction,
+        source,
+        _attr_str(data.attrs, "repository_version"),
+        rl.read_problem(data.attrs, env_info),
+    )
 
 
 def read_demo(path: str, group: h5py.Group, name: str) -> tuple[np.ndarray, np.ndarray, str]:
@@ -206,7 +218,9 @@ def read_demo(path: str, group: h5py.Group, name: str) -> tuple[np.ndarray, np.n
         except (OSError, TypeError, ValueError) as e:
             raise BadEpisode(path, name, key, f"unreadable ({e})") from e
         if arr.ndim != 2 or arr.shape[0] == 0:
-            raise BadEpisode(path, name, key, f"expected a non-empty [T, D] array, got shape {list(arr.shape)}")
+            raise BadEpisode(
+                path, name, key, f"expected a non-empty [T, D] array, got shape {list(arr.shape)}"
+            )
         bad = ~np.isfinite(arr)
         if bad.any():
             t, d = np.argwhere(bad)[0]
@@ -235,13 +249,25 @@ class RobosuiteSource(Source):
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--cameras", type=_argparse_checked(rr.parse_cameras), default=DEFAULT_CAMERAS,
-                            help="cameras to render, camera:role[:view],... (role wrist|third_person; "
-                                 f"view name defaults to the camera name); default {DEFAULT_CAMERAS}")
-        parser.add_argument("--resolution", type=_argparse_checked(parse_resolution), default=DEFAULT_RESOLUTION,
-                            help="rendered size: N (square) or HxW; default 256")
-        parser.add_argument("--limit-steps", type=_positive_int, default=None,
-                            help="replay only the first N steps of every demo (quick trials, tests)")
+        parser.add_argument(
+            "--cameras",
+            type=_argparse_checked(rr.parse_cameras),
+            default=DEFAULT_CAMERAS,
+            help="cameras to render, camera:role[:view],... (role wrist|third_person; "
+            f"view name defaults to the camera name); default {DEFAULT_CAMERAS}",
+        )
+        parser.add_argument(
+            "--resolution",
+            type=_argparse_checked(parse_resolution),
+            default=DEFAULT_RESOLUTION,
+            help="rendered size: N (square) or HxW; default 256",
+        )
+        parser.add_argument(
+            "--limit-steps",
+            type=_positive_int,
+            default=None,
+            help="replay only the first N steps of every demo (quick trials, tests)",
+        )
 
     def __init__(self, args: argparse.Namespace):
         super().__init__(args)
@@ -293,8 +319,12 @@ class RobosuiteSource(Source):
             raise BadEpisode(dup, "-", "-", "input given more than once")
         for p in files:
             _open(str(p)).close()
-        options = {"cameras": [[c.camera, c.view, c.role] for c in self.options.cameras], "height": self.options.height,
-                   "width": self.options.width, "limit_steps": self.options.limit_steps}
+        options = {
+            "cameras": [[c.camera, c.view, c.role] for c in self.options.cameras],
+            "height": self.options.height,
+            "width": self.options.width,
+            "limit_steps": self.options.limit_steps,
+        }
         # One task per demo: replay is render-bound, so demos of one file run in parallel workers. A file
         # whose header cannot be read stays one task, so that its error surfaces (or is skipped) there.
         tasks = []
@@ -310,7 +340,9 @@ class RobosuiteSource(Source):
             if not demos:
                 tasks.append(Task(task_id=f"{safe}-{digest}", paths=(str(p),), options=base))
             for demo in demos:
-                tasks.append(Task(task_id=f"{safe}-{digest}-{demo}", paths=(str(p),), options={**base, "demo": demo}))
+                tasks.append(
+                    Task(task_id=f"{safe}-{digest}-{demo}", paths=(str(p),), options={**base, "demo": demo})
+                )
         return tasks
 
     def spec(self, task: Task) -> DatasetSpec:
@@ -327,8 +359,10 @@ class RobosuiteSource(Source):
             if action_dim is None:
                 raise BadEpisode(path, "-", "actions", "no demo has a [T, Da] actions dataset")
         env = self.env_for(path, header)
-        views = tuple(ViewSpec(name=c.view, role=c.role, height=self.options.height, width=self.options.width)
-                      for c in self.options.cameras)
+        views = tuple(
+            ViewSpec(name=c.view, role=c.role, height=self.options.height, width=self.options.width)
+            for c in self.options.cameras
+        )
         robots = env_info.get("robots")
         return DatasetSpec(
             source=self.name,
@@ -339,7 +373,7 @@ class RobosuiteSource(Source):
             action_names=rr.action_names(env_info, action_dim, len(env.robots)),
             notes={
                 "images": "re-rendered by replaying the recorded MuJoCo states; MjSim.render rows are "
-                          "bottom-up (OpenGL) and were flipped with img[::-1] (no left-right mirror) to upright",
+                "bottom-up (OpenGL) and were flipped with img[::-1] (no left-right mirror) to upright",
                 "cameras": {c.view: c.camera for c in self.options.cameras},
                 "state": "per robot: eef pos (3, world, m), eef quat xyzw (4), gripper qpos, arm joint pos (rad)",
                 "action": "the file's actions[k], taken from the observation of states[k]",
@@ -363,14 +397,25 @@ class RobosuiteSource(Source):
                     continue
                 env = self.env_for(path, header)
                 try:
-                    yield self._replay(env, path, f"{label}:{name}", name, states, actions, model_file, header)
+                    yield self._replay(
+                        env, path, f"{label}:{name}", name, states, actions, model_file, header
+                    )
                 except BadEpisode as err:
                     yield err
 
     # -- replay ---------------------------------------------------------------------------------------
 
-    def _replay(self, env, path: str, key: str, demo: str, states: np.ndarray, actions: np.ndarray,
-                model_file: str, header: FileHeader) -> Episode:
+    def _replay(
+        self,
+        env,
+        path: str,
+        key: str,
+        demo: str,
+        states: np.ndarray,
+        actions: np.ndarray,
+        model_file: str,
+        header: FileHeader,
+    ) -> Episode:
         """Force states[:N] of one demo, rendering every camera; states float64 [T, S], actions [T, Da]."""
         try:
             rr.load_model(env, model_file, edit=None if header.libero is None else rl.edit_model_xml)
@@ -378,10 +423,17 @@ class RobosuiteSource(Source):
             raise BadEpisode(path, demo, "model_file", f"model does not load: {type(e).__name__}: {e}") from e
         width = rr.state_width(env)
         if states.shape[1] != width:
-            raise BadEpisode(path, demo, "states", f"state width {states.shape[1]} != 1+nq+nv(+na) = {width} "
-                                                   "of the loaded model_file")
-        num_steps = states.shape[0] if self.options.limit_steps is None else min(states.shape[0],
-                                                                                  self.options.limit_steps)
+            raise BadEpisode(
+                path,
+                demo,
+                "states",
+                f"state width {states.shape[1]} != 1+nq+nv(+na) = {width} of the loaded model_file",
+            )
+        num_steps = (
+            states.shape[0]
+            if self.options.limit_steps is None
+            else min(states.shape[0], self.options.limit_steps)
+        )
         cameras = self.options.cameras
         height, width_px = self.options.height, self.options.width
         images = {c.view: np.empty((num_steps, height, width_px, 3), dtype=np.uint8) for c in cameras}

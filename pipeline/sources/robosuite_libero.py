@@ -100,8 +100,9 @@ def edit_model_xml(xml: str, assets_dir: Path | None = None) -> str:
     return ET.tostring(root, encoding="utf8").decode("utf8")
 
 
-def make_env(env_info: dict[str, Any], problem: LiberoProblem, cameras: tuple[Camera, ...], height: int,
-             width: int):
+def make_env(
+    env_info: dict[str, Any], problem: LiberoProblem, cameras: tuple[Camera, ...], height: int, width: int
+):
     """The LIBERO problem env (the robosuite env inside LIBERO's OffScreenRenderEnv) of a demo file."""
     from pipeline.libero_offline import libero_benchmark_root, setup_libero
 
@@ -117,10 +118,16 @@ def make_env(env_info: dict[str, Any], problem: LiberoProblem, cameras: tuple[Ca
             bddl, key = Path(tmp) / name, "data.attrs.bddl_file_content"
             bddl.write_text(problem.bddl_content)
         else:
-            bddl, key = resolve_bddl(problem, libero_benchmark_root() / "bddl_files"), "data.attrs.bddl_file_name"
+            bddl, key = (
+                resolve_bddl(problem, libero_benchmark_root() / "bddl_files"),
+                "data.attrs.bddl_file_name",
+            )
             if bddl is None:
-                raise ReplayError(key, f"BDDL file {problem.bddl_file_name!r} is neither stored in the demo file "
-                                       "(bddl_file_content) nor found in the installed libero package")
+                raise ReplayError(
+                    key,
+                    f"BDDL file {problem.bddl_file_name!r} is neither stored in the demo file "
+                    "(bddl_file_content) nor found in the installed libero package",
+                )
         try:
             problem_name = bddl_utils.get_problem_info(str(bddl))["problem_name"]
         except Exception as e:  # LIBERO's tokenizer raises bare Exceptions on malformed text
@@ -143,6 +150,7 @@ def make_env(env_info: dict[str, Any], problem: LiberoProblem, cameras: tuple[Ca
                 hard_reset=False,  # every demo reloads its own model XML anyway
             )
         except Exception as e:  # LIBERO/robosuite raise many types for a bad problem; name the source
-            raise ReplayError(key, f"LIBERO problem {problem_name!r} does not build: {type(e).__name__}: {e}") from e
+            raise ReplayError(
+                key, f"LIBERO problem {problem_name!r} does not build: {type(e).__name__}: {e}"
+            ) from e
     return wrapper.env
-

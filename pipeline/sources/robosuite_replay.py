@@ -89,7 +89,7 @@ class Camera:
 
 
 def parse_cameras(text: str) -> tuple[Camera, ...]:
-    """"cam:role[:view],..." (the --cameras option); the view name defaults to the camera name."""
+    """ "cam:role[:view],..." (the --cameras option); the view name defaults to the camera name."""
     out = []
     for item in [s.strip() for s in text.split(",") if s.strip()]:
         parts = item.split(":")
@@ -138,11 +138,15 @@ def make_env(env_info: dict[str, Any], cameras: tuple[Camera, ...], height: int,
     try:
         env = robosuite.make(**kwargs)
     except Exception as e:  # robosuite raises many types for a bad config; name the offending attr
-        raise ReplayError("env_info", f"robosuite.make({env_name!r}, ...) failed: {type(e).__name__}: {e}") from e
+        raise ReplayError(
+            "env_info", f"robosuite.make({env_name!r}, ...) failed: {type(e).__name__}: {e}"
+        ) from e
     for robot in env.robots:
         if not isinstance(robot, SingleArm):
             env.close()
-            raise ReplayError("env_info.robots", f"only single-arm robots are supported, got {type(robot).__name__}")
+            raise ReplayError(
+                "env_info.robots", f"only single-arm robots are supported, got {type(robot).__name__}"
+            )
     return env
 
 
@@ -197,7 +201,9 @@ def state_vector(env) -> np.ndarray:
     parts: list[np.ndarray] = []
     for robot in env.robots:
         parts.append(np.array(data.site_xpos[robot.eef_site_id]))  # (3,) eef pos, world frame
-        parts.append(T.convert_quat(np.array(data.get_body_xquat(robot.robot_model.eef_name)), to="xyzw"))  # (4,)
+        parts.append(
+            T.convert_quat(np.array(data.get_body_xquat(robot.robot_model.eef_name)), to="xyzw")
+        )  # (4,)
         parts.append(np.array([data.qpos[i] for i in robot._ref_gripper_joint_pos_indexes]))  # (G,)
         parts.append(np.array([data.qpos[i] for i in robot._ref_joint_pos_indexes]))  # (J,)
     return np.concatenate(parts).astype(np.float64)  # (Ds,)
