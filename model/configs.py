@@ -251,7 +251,7 @@ def config_from_dict(cls: type, values: dict[str, Any]) -> Any:
         hint = hints[name]
         union = typing.get_origin(hint) in (typing.Union, types.UnionType)
         options = typing.get_args(hint) if union else (hint,)
-        sub = next((o for o in options if dataclasses.is_dataclass(o)), None)
+        sub = next((o for o in options if isinstance(o, type) and dataclasses.is_dataclass(o)), None)
         if sub is not None and isinstance(value, dict):
             value = config_from_dict(sub, value)
         elif isinstance(value, list) and any(typing.get_origin(o) is tuple for o in options):

@@ -209,4 +209,4 @@ def load_policy(
     cfg = config_from_dict(GWMVLAConfig, model_fields)
     model = (model_factory or GWMVLA)(cfg, stats)
     load_model(model, str(Path(policy_dir) / WEIGHTS), strict=True)
-    return model.to(device).eval()
+    return model.to(device).eval()  # type: ignore[return-value]  # a factory's module stands in for GWMVLA

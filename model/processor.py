@@ -29,6 +29,12 @@ EPS = 1e-6
 class Normalizer(nn.Module):
     """Per-dimension normalisation of state and action from dataset statistics (float32 buffers)."""
 
+    state_offset: torch.Tensor  # [Ds] mean or (q01 + q99) / 2
+    state_scale: torch.Tensor  # [Ds] std or (q99 - q01) / 2
+    action_offset: torch.Tensor  # [Da]
+    action_scale: torch.Tensor  # [Da]
+    loaded: torch.Tensor  # bool scalar: statistics were set
+
     def __init__(self, state_dim: int, action_dim: int, mode: str) -> None:
         super().__init__()
         if mode not in ("mean_std", "quantile"):

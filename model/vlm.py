@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -54,6 +55,7 @@ def preprocess_image(image: torch.Tensor | np.ndarray, size: int) -> torch.Tenso
 def load_processing(cfg: VLMConfig):
     """(tokenizer, image_processor) from the local pretrained/processor dir, or the tiny test tokenizer."""
     path = cfg.pretrained_path or cfg.processor_path
+    tokenizer: Any
     if path is None:
         tokenizer = build_tiny_tokenizer()
         image_processor = Qwen2VLImageProcessor(
@@ -212,10 +214,11 @@ class LatentActionVLM(nn.Module):
                 f"{cfg.pretrained_path}: config image_token_id={self.backbone.config.image_token_id} but the "
                 f"tokenizer's {IMAGE_TOKEN} is {ids['image']}"
             )
-        self.hidden_size = int(self.backbone.config.text_config.hidden_size)
+        text_config = self.backbone.config.text_config
+        self.hidden_size = int(text_config.hidden_size)
         self.num_queries = num_queries
         self.image_token_id = ids["image"]
-        std = float(self.backbone.config.text_config.initializer_range)
+        std = float(text_config.initializer_range)
         self.queries = nn.Parameter(torch.randn(num_queries, self.hidden_size) * std)  # [Q, H]
 
     def forward(self, inputs: VLMInputs) -> torch.Tensor:

@@ -19,6 +19,8 @@ end, so valid steps never attend to padded ones under the time-causal mask. Comp
 
 from __future__ import annotations
 
+import typing
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -64,8 +66,8 @@ def _flex(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, block_mask) -> torc
     if q.is_cuda:
         if _compiled_flex is None:
             _compiled_flex = torch.compile(flex_attention, dynamic=False)
-        return _compiled_flex(q, k, v, block_mask=block_mask)
-    return flex_attention(q, k, v, block_mask=block_mask)
+        return typing.cast(torch.Tensor, _compiled_flex(q, k, v, block_mask=block_mask))
+    return typing.cast(torch.Tensor, flex_attention(q, k, v, block_mask=block_mask))  # no lse / aux requested
 
 
 class Attention(nn.Module):

@@ -19,7 +19,7 @@ from pipeline.dataset import ShardedDataset
 class WindowCache(Protocol):
     """What the window dataset needs from a token cache."""
 
-    def read_window(self, episode_index: int, frame_index: int, horizon: int) -> dict[str, np.ndarray]:
+    def read_window(self, episode_index: int, frame_index: int, horizon: int) -> dict[str, torch.Tensor]:
         """Return `wm.patch_tokens` [T+1, P, D], `wm.register_tokens` [T, 17, D], `wm.is_pad` bool [T+1]
         for frames t .. t+T of the episode (padded past its end)."""
         ...

@@ -5,4 +5,8 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export PATH="$HOME/.local/bin:$PATH"
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
+# tooling first (pyproject.toml: ruff rules, mypy files): a lint, format or type error fails the run
+uv run --locked ruff check .
+uv run --locked ruff format --check .
+uv run --locked mypy
 exec uv run --locked pytest -q "$@"

@@ -25,6 +25,9 @@ from model.vggt_omega.rope import RopePositionEmbedding
 class Aggregator(nn.Module):
     """State-dict compatible with the `aggregator.` part of the official VGGT-Omega checkpoint."""
 
+    _image_mean: Tensor  # [1, 1, 3, 1, 1] non-persistent buffers (reset_constants)
+    _image_std: Tensor
+
     def __init__(self, config: AggregatorConfig | None = None) -> None:
         super().__init__()
         config = config if config is not None else AggregatorConfig()
@@ -69,7 +72,7 @@ class Aggregator(nn.Module):
         Returns a list of `depth` entries; entry i is [B, S, 17+P, 2D] for every i in `layers` (default: the
         configured cached layers) and None otherwise. Blocks after the last requested layer are skipped.
         """
-        layers = self._check_layers(layers)
+        chosen = self._check_layers(layers)
         batch, num_frames, channels, height, width = images.shape
         if channels != 3:
             raise ValueError(f"expected images [B, S, 3, H, W], got shape {tuple(images.shape)}")
@@ -87,13 +90,13 @@ class Aggregator(nn.Module):
             rope = self.rope_embed(grid_h, grid_w)  # ([P, d], [P, d]) float32, no grad needed
 
         outputs: list[Tensor | None] = [None] * self.config.depth
-        last = max(layers) if layers else -1
+        last = max(chosen) if chosen else -1
         for index in range(last + 1):
             tokens = tokens.view(batch * num_frames, num_tokens, dim)  # [B*S, N, D]
             tokens = self.frame_blocks[index](tokens, rope)  # [B*S, N, D]
             frame_out = tokens.view(batch, num_frames, num_tokens, dim)  # [B, S, N, D]
             tokens = self._inter_frame(index, frame_out)  # [B, S, N, D]
-            if index in layers:
+            if index in chosen:
                 outputs[index] = torch.cat([frame_out, tokens], dim=-1)  # [B, S, N, 2D]
         return outputs
 

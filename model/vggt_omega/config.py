@@ -17,6 +17,14 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
+def rgb_triple(values, key: str) -> tuple[float, float, float]:
+    """Three per-channel floats from a fixture config (a clear error otherwise)."""
+    out = tuple(float(v) for v in values)
+    if len(out) != 3:
+        raise ValueError(f"config {key}: expected 3 per-channel values, got {values!r}")
+    return out[0], out[1], out[2]
+
+
 @dataclass(frozen=True)
 class BackboneConfig:
     """DINOv3 ViT used as the aggregator's patch embedder (`aggregator.patch_embed`)."""
@@ -167,8 +175,8 @@ class AggregatorConfig:
             rope_base=float(agg.get("rope", {}).get("base", 100.0)),
             rope_normalize_coords=str(agg.get("rope", {}).get("normalize_coords", "max")),
             layer_norm_eps=float(agg.get("layer_norm_eps", 1e-5)),
-            image_mean=tuple(float(v) for v in norm.get("mean", IMAGENET_MEAN)),
-            image_std=tuple(float(v) for v in norm.get("std", IMAGENET_STD)),
+            image_mean=rgb_triple(norm.get("mean", IMAGENET_MEAN), "normalization.mean"),
+            image_std=rgb_triple(norm.get("std", IMAGENET_STD), "normalization.std"),
             backbone=backbone,
         )
 

@@ -16,6 +16,8 @@ from model.vggt_omega.rope import RopeSinCos, apply_rope
 class LinearKMaskedBias(nn.Linear):
     """qkv projection whose bias is multiplied by the persistent `bias_mask` (1 on q, 0 on k, 1 on v)."""
 
+    bias_mask: Tensor  # [3D] buffer
+
     def __init__(self, in_features: int, out_features: int) -> None:
         super().__init__(in_features, out_features, bias=True)
         if out_features % 3 != 0:

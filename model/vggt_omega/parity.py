@@ -88,8 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         errors = run_parity(args.fixture_dir, args.device)
-    except (ValueError, TypeError, FileNotFoundError) as error:  # FixtureMismatch is a ValueError
-        print(f"parity: cannot compare: {error}", file=sys.stderr)
+    except (ValueError, TypeError, FileNotFoundError) as e:  # FixtureMismatch is a ValueError
+        print(f"parity: cannot compare: {e}", file=sys.stderr)
         return 2
     failed = False
     for index, error in errors.items():

@@ -19,6 +19,8 @@ RopeSinCos = tuple[Tensor, Tensor]  # (sin, cos), each [H*W, head_dim] float32
 class RopePositionEmbedding(nn.Module):
     """Produces (sin, cos) for an H x W patch grid; `periods` is a persistent buffer as in the checkpoint."""
 
+    periods: Tensor  # [head_dim / 4] buffer
+
     def __init__(self, head_dim: int, base: float, normalize_coords: str) -> None:
         super().__init__()
         if head_dim % 4 != 0:
