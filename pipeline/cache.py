@@ -48,6 +48,8 @@ from pipeline.fsutil import (
     atomic_write_bytes,
     join,
     member,
+    read_sidecar,
+    recorded_file_intact,
 )
 from pipeline.ingest import distributed_rank
 from pipeline.options import CACHE_DTYPE, CACHE_DTYPES, CACHE_RESOLUTION, bounded, positive
@@ -269,14 +271,10 @@ def shard_sidecar(cache_dir: Path, shard_file: str) -> Path:
 
 def shard_complete(cache_dir: Path, shard_file: str) -> bool:
     side = shard_sidecar(cache_dir, shard_file)
-    if not side.exists():
-        return False
-    try:
-        meta = load_json(side)
-    except FormatError:
-        return False
-    path = Path(member(str(cache_dir), meta.get("file"), TOKEN_FILE_NAME, str(side)))
-    return path.exists() and sha256_file(path) == meta["sha256"]
+    meta = read_sidecar(side)
+    return meta is not None and recorded_file_intact(
+        str(cache_dir), meta.get("file"), TOKEN_FILE_NAME, str(side), meta["sha256"]
+    )
 
 
 def run_cache_vggt(args: argparse.Namespace, encoder: Encoder | None = None) -> dict[str, Any]:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import fcntl
+import hashlib
+import json
 import os
 import re
 import socket
@@ -39,6 +41,42 @@ def open_fs(root: str | os.PathLike) -> tuple[fsspec.AbstractFileSystem | None, 
 
 def join(root: str, *parts: str) -> str:
     return "/".join([root.rstrip("/"), *parts])
+
+
+def sha256_file(path: Path | str, fs=None, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    opener = fs.open if fs is not None else open
+    with opener(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_sidecar(path: Path) -> dict | None:
+    """A resume sidecar (ingest's `<task>.task.json`, the cache's `<shard>.tokens.json`), or None when it is
+    absent or unreadable: the work it would record is redone."""
+    try:
+        out = json.loads(Path(path).read_text())
+    except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return out if isinstance(out, dict) else None
+
+
+def recorded_file_intact(
+    root: str,
+    name: object,
+    pattern: re.Pattern,
+    where: str,
+    sha256: str,
+    size: int | None = None,
+    verify: bool = True,
+) -> bool:
+    """The file a sidecar records (`name`, a writer's name inside `root`, see `member`) exists with the
+    recorded size and (`verify`) sha256: the one resume check of ingest and cache-vggt."""
+    path = Path(member(root, name, pattern, where))
+    if not path.exists() or (size is not None and path.stat().st_size != size):
+        return False
+    return not verify or sha256_file(path) == sha256
 
 
 class OutputLockError(RuntimeError):

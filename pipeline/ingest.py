@@ -25,7 +25,14 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline import SCHEMA_VERSION, stats
-from pipeline.fsutil import SHARD_NAME, TMP_SUFFIX, OutputLock, atomic_write_bytes, member
+from pipeline.fsutil import (
+    SHARD_NAME,
+    TMP_SUFFIX,
+    OutputLock,
+    atomic_write_bytes,
+    read_sidecar,
+    recorded_file_intact,
+)
 from pipeline.schema import (
     DESCRIPTOR_FILE,
     EPISODES_FILE,
@@ -34,7 +41,6 @@ from pipeline.schema import (
     SHARD_DIR,
     STATS_FILE,
     DatasetSpec,
-    FormatError,
     dumps,
     load_json,
 )
@@ -78,19 +84,19 @@ def sidecar_path(out: Path, task_id: str) -> Path:
 def task_complete(out: Path, task_id: str, verify: bool = True) -> bool:
     """True when the task's sidecar exists and every shard it lists matches size and sha256."""
     path = sidecar_path(out, task_id)
-    if not path.exists():
-        return False
-    try:
-        side = load_json(path)
-    except FormatError:
-        return False
-    for row in side["shards"]:
-        shard = Path(member(str(out), row.get("file"), SHARD_NAME, f"{path} shards[].file"))
-        if not shard.exists() or shard.stat().st_size != row["bytes"]:
-            return False
-        if verify and sha256_file(shard) != row["sha256"]:
-            return False
-    return True
+    side = read_sidecar(path)
+    return side is not None and all(
+        recorded_file_intact(
+            str(out),
+            row.get("file"),
+            SHARD_NAME,
+            f"{path} shards[].file",
+            row["sha256"],
+            row["bytes"],
+            verify,
+        )
+        for row in side["shards"]
+    )
 
 
 def _task_files(out: Path, task_id: str, temporaries_only: bool = False) -> list[Path]:

@@ -15,7 +15,6 @@ independent of episode length and shard size). Written streaming to a temporary 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import struct
@@ -28,7 +27,7 @@ import numpy as np
 import simplejpeg
 
 from pipeline import SCHEMA_VERSION
-from pipeline.fsutil import RangedFile
+from pipeline.fsutil import RangedFile, sha256_file  # noqa: F401  (sha256_file re-exported)
 from pipeline.schema import FormatError, dumps
 
 MAGIC = b"GWMSHRD1"
@@ -139,15 +138,6 @@ class ShardWriter:
     def abort(self) -> None:
         self.f.close()
         self.path.unlink(missing_ok=True)
-
-
-def sha256_file(path: Path | str, fs=None, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    opener = fs.open if fs is not None else open
-    with opener(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass
