@@ -10,7 +10,7 @@
                                                    OFFICIAL init states of the trained task(s)
     report    OUT/report.md + report.json: success of each, episodes, wall time of every stage; loss curve PNG
 
-    python scripts/main_job.py [--out outputs/main_job] [--episodes 40] [--steps 3000] [--trials 20] ...
+    python scripts/main_job.py [--out outputs/main_job] [--episodes 88] [--steps 4500] [--trials 20] ...
 
 Every stage resumes (rerun the same command: finished collection attempts, ingest shards, cache shards,
 training steps and evaluation episodes are kept). Stage times of every invocation are appended to
@@ -31,6 +31,10 @@ from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 SUITE = "libero_spatial"
+# ee_ori is left out: the scripted expert never turns the hand, so in the demos the axis-angle spans ~0.01 rad
+# (std 0.007) and the few-degree yaw drift of a closed-loop carry puts the normalised state 5-50 sigma out of
+# distribution; with it the learned policy carried the bowl past the plate (docs/benchmarks.md)
+MAIN_JOB_STATE_KEYS = "ee_pos,gripper_states,joint_states"
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -40,7 +44,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--suite", default=SUITE, help="LIBERO suite (default libero_spatial)")
     p.add_argument("--tasks", default=env("DEMO_TASKS", "0"), help="task ids trained together (comma list)")
     p.add_argument(
-        "--episodes", type=int, default=int(env("DEMO_EPISODES", "40")), help="demos kept per task"
+        "--episodes", type=int, default=int(env("DEMO_EPISODES", "88")), help="demos kept per task"
     )
     p.add_argument(
         "--resolution",
@@ -50,6 +54,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument(
         "--render-quality", default=env("DEMO_RENDER_QUALITY", "fast"), choices=("standard", "fast")
+    )
+    p.add_argument(
+        "--state-keys",
+        default=env("DEMO_STATE_KEYS", MAIN_JOB_STATE_KEYS),
+        help="LIBERO obs keys of the policy's state (ingest --state-keys); the default leaves out the "
+        "end-effector orientation (docs/design_notes.md, 'state keys of the main job')",
     )
     p.add_argument(
         "--expert-gain",
@@ -64,7 +74,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="collection: std of the noise on the executed xyz action (DART-style; 0 = off); the "
         "policy learns the expert's own noise-free commands (ingest --action-key expert_actions)",
     )
-    p.add_argument("--steps", type=int, default=int(env("DEMO_STEPS", "3000")), help="training steps")
+    p.add_argument("--steps", type=int, default=int(env("DEMO_STEPS", "4500")), help="training steps")
     p.add_argument("--batch-size", type=int, default=int(env("DEMO_BATCH_SIZE", "8")), help="per-rank batch")
     p.add_argument(
         "--nproc", type=int, default=int(env("DEMO_NPROC", "2")), help="training processes (torchrun)"
@@ -183,7 +193,15 @@ def prepare_data(args: argparse.Namespace, out: Path, stages: Stages) -> tuple[P
             str(collected),
         ),
     )
-    if not (dataset / "dataset.json").exists():
+    descriptor = dataset / "dataset.json"
+    if descriptor.exists():  # a rerun: the dataset must be the one these options make
+        recorded = json.loads(descriptor.read_text()).get("options", {}).get("state_keys")
+        if recorded != args.state_keys:
+            raise SystemExit(
+                f"main job: {dataset} holds state keys {recorded!r}, this run asks for {args.state_keys!r}; "
+                f"remove {dataset} and {out / 'train'} (or choose another --out) to rebuild"
+            )
+    else:
         stages.run(
             "ingest",
             py(
@@ -196,6 +214,8 @@ def prepare_data(args: argparse.Namespace, out: Path, stages: Stages) -> tuple[P
                 str(dataset),
                 "--action-key",
                 "expert_actions",
+                "--state-keys",
+                args.state_keys,
                 "--workers",
                 "1",
             ),

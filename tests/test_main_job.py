@@ -352,3 +352,30 @@ def test_collection_without_a_success_stops_and_keeps_no_demo(tmp_path):
     assert not list(out.rglob("*.hdf5"))
     with pytest.raises(SystemExit, match=r"suite libero_spatial has tasks 0..9; bad ids \[12\]"):
         main(["--suite", "libero_spatial", "--tasks", "12", "--out", str(tmp_path / "bad"), "--no-progress"])
+
+
+def test_main_job_ingests_the_state_it_was_measured_with(tmp_path, monkeypatch):
+    """The main job's ingest leaves the end-effector orientation out of the state (docs/design_notes.md), and a
+    rerun over a dataset ingested with other state keys stops instead of training on it."""
+    import sys as _sys
+
+    _sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import main_job
+
+    ran = []
+    monkeypatch.setattr(main_job.Stages, "run", lambda self, name, cmd, env=None: ran.append((name, cmd)))
+    out = tmp_path / "job"
+    cache = out / "dataset" / "caches" / "vggt-omega-embedded-abc-L3-r64-eye_in_hand-pool1-s1-bf16"
+    cache.mkdir(parents=True)
+    (cache / "cache.json").write_text("{}")
+    args = main_job.parse_args(["--out", str(out)])
+    assert main_job.prepare_data(args, out, main_job.Stages(out)) == (out / "dataset", cache)
+    ingest = next(cmd for name, cmd in ran if name == "ingest")
+    keys = ingest[ingest.index("--state-keys") + 1]
+    assert keys == "ee_pos,gripper_states,joint_states" and "ee_ori" not in keys
+    assert ingest[ingest.index("--action-key") + 1] == "expert_actions"
+    (out / "dataset" / "dataset.json").write_text(
+        json.dumps({"options": {"state_keys": "ee_pos,ee_ori,gripper_states,joint_states"}})
+    )
+    with pytest.raises(SystemExit, match="holds state keys 'ee_pos,ee_ori,gripper_states,joint_states'"):
+        main_job.prepare_data(args, out, main_job.Stages(out))
