@@ -17,9 +17,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import REPO, fmt, machine_lines, md_table, median, version, write_section
 from containers import CONTAINERS, EncodedEpisode
 from episodes import VIEWS, make_episodes
+
+from common import REPO, fmt, machine_lines, md_table, median, version, write_section
 
 CHOICE_DOC = REPO / "docs" / "container_choice.md"
 

@@ -29,6 +29,7 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+
 from common import REPO, fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
 
 sys.path.insert(0, str(REPO / "tests"))
@@ -176,14 +177,14 @@ def end_to_end(src: Path, out: Path, mode: str, workers: int, frames: int) -> fl
 
 def steady(pool: ProcessPoolExecutor, src: Path, out: Path, mode: str, workers: int, frames: int) -> float:
     """frames/s of the driver's process_task over every shard in an already-started pool of `workers`."""
-    from pipeline.cli import build_parser
+    from pipeline.cli import ingest_options
     from pipeline.ingest import process_task
     from pipeline.schema import SHARD_DIR
     from pipeline.sources.droid import DroidSource
 
     shutil.rmtree(out, ignore_errors=True)
     (out / SHARD_DIR).mkdir(parents=True)
-    args = build_parser("droid").parse_args(cli_args(src, out, mode, workers))
+    args = ingest_options("droid", cli_args(src, out, mode, workers)[2:])
     tasks = DroidSource(args).tasks([str(src)])
     start = time.perf_counter()
     results = list(

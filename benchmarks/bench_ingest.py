@@ -17,8 +17,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
 from episodes import make_episodes, quiet_third_party_logs, write_lerobot, write_libero_files
+
+from common import fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
 
 
 def parse_args() -> argparse.Namespace:

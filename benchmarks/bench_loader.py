@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
 from episodes import (
     ACTION_DIM,
     FPS,
@@ -34,6 +33,7 @@ from episodes import (
 )
 from torch.utils.data import DataLoader, RandomSampler
 
+from common import fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
 from pipeline.loader import collate_windows
 
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from common import fmt, machine_lines, md_table, median, write_section
 
 ATTN_STEPS, ATTN_PATCHES, ATTN_QUERIES, ATTN_REGISTERS = 8, 256, 8, 17  # T, P, K, camera+register tokens

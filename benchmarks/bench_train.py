@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from common import REPO, fmt, machine_lines, md_table, median, write_section
 
 PHASES = ("data_wait", "forward", "backward", "optimizer", "sync")
@@ -54,6 +55,7 @@ class FixtureCache:
 
     def __init__(self, lengths, num_patches: int, dim: int, layer: int = 23) -> None:
         self.episode_lengths = np.asarray(lengths)
+        self.descriptor: dict = {}  # pipeline.loader.TrainingCache: no cache.json
         self.num_patches, self.dim, self.layer = num_patches, dim, layer
 
     def tokens(self, ep: int, frame: int, n: int) -> np.ndarray:

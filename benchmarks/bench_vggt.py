@@ -20,9 +20,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import REPO, fmt, machine_lines, md_table, median, write_section
 from episodes import make_episodes
 from torch import nn
+
+from common import REPO, fmt, machine_lines, md_table, median, write_section
 
 FIXTURE = REPO / "tests" / "artifacts" / "vggt_omega_parity_a"
 DTYPES = ("fp32", "bf16", "fp16", "int8")  # fp32 is the reference (not a cache dtype)

@@ -23,7 +23,6 @@ from collections.abc import Callable
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torch.utils.checkpoint import checkpoint
 
 from model.configs import ActionHeadConfig
 
@@ -117,7 +116,6 @@ class FlowMatchingActionHead(nn.Module):
         self.blocks = nn.ModuleList([HeadBlock(width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth)])
         self.norm = nn.LayerNorm(width)
         self.out = nn.Linear(width, action_dim)
-        self.gradient_checkpointing = False
 
     def velocity(
         self, u_gamma: torch.Tensor, gamma: torch.Tensor, cond: torch.Tensor, state: torch.Tensor
@@ -133,10 +131,7 @@ class FlowMatchingActionHead(nn.Module):
         x = torch.cat([s0, act], 1) + self.pos[None, : 1 + steps]  # [B, 1+T, w]
         c = self.cond_proj(cond.to(dtype))  # [B, N, w]
         for block in self.blocks:
-            if self.gradient_checkpointing and self.training:
-                x = checkpoint(block, x, c, use_reentrant=False)  # [B, 1+T, w]
-            else:
-                x = block(x, c)  # [B, 1+T, w]
+            x = block(x, c)  # [B, 1+T, w]
         return self.out(self.norm(x[:, 1:])).float()  # [B, T, Da]
 
     def loss(

@@ -153,7 +153,6 @@ class GWMVLAConfig:
     # pixels (edge-replicated), per sample
     state_dropout: float = 0.0
     image_shift: int = 0
-    gradient_checkpointing: bool = False  # recompute activations of VLM, world model and head blocks
     dtype: str = "float32"  # parameter dtype: "float32" or "bfloat16" (losses are always computed in fp32)
 
     def __post_init__(self) -> None:
@@ -239,8 +238,16 @@ def get_config(name: str) -> GWMVLAConfig:
     return CONFIGS[name]()
 
 
+# fields that older checkpoints and exports record and this version no longer has; they never changed the
+# weights, so reading such a config drops them: GWMVLAConfig.gradient_checkpointing moved to
+# parallel.activation_checkpointing (applied from outside, train/distributed.py)
+RETIRED_FIELDS: dict[str, frozenset[str]] = {"GWMVLAConfig": frozenset({"gradient_checkpointing"})}
+
+
 def config_from_dict(cls: type, values: dict[str, Any]) -> Any:
     """Rebuild a (nested) config dataclass from `dataclasses.asdict` output; JSON lists become tuples."""
+    retired = RETIRED_FIELDS.get(cls.__name__, frozenset())
+    values = {k: v for k, v in values.items() if k not in retired}
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(values) - names)

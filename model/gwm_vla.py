@@ -58,7 +58,6 @@ class GWMVLA(nn.Module):
             self.normalizer.set_stats(stats)
         builder = VLMInputBuilder(tokenizer, image_processor, cfg.vlm.image_size, cfg.num_queries)
         self.processor = GWMProcessor(builder, self.normalizer, cfg.views)
-        self.set_gradient_checkpointing(cfg.gradient_checkpointing)
         if cfg.dtype == "bfloat16":  # the normaliser's buffers stay float32
             for module in (self.vlm, self.world_model, self.action_head):
                 module.to(torch.bfloat16)
@@ -67,17 +66,6 @@ class GWMVLA(nn.Module):
     @property
     def device(self) -> torch.device:
         return self.vlm.queries.device
-
-    def set_gradient_checkpointing(self, enabled: bool) -> None:
-        """Recompute activations of the VLM decoder/ViT blocks, world-model blocks and head blocks."""
-        if enabled:
-            self.vlm.backbone.gradient_checkpointing_enable(
-                gradient_checkpointing_kwargs={"use_reentrant": False}
-            )
-        else:
-            self.vlm.backbone.gradient_checkpointing_disable()
-        self.world_model.gradient_checkpointing = enabled
-        self.action_head.gradient_checkpointing = enabled
 
     def encode(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (A [B, T, K, H], action-head conditioning [B, N, H])."""

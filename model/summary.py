@@ -5,9 +5,12 @@ python -m model.summary paper
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
+import sys
+from typing import Annotated, Literal
 
 import torch
+import tyro
 from torch import nn
 
 from model.configs import CONFIGS, get_config
@@ -41,10 +44,18 @@ def parameter_counts(model: GWMVLA) -> dict[str, int]:
     }
 
 
+@dataclasses.dataclass
+class SummaryOptions:
+    """Parameter counts of a named model config (built on the meta device: no memory, no weights)."""
+
+    config: Annotated[Literal[tuple(sorted(CONFIGS))], tyro.conf.Positional]  # type: ignore[valid-type]
+    """named model config"""
+
+
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("config", choices=sorted(CONFIGS), help="named model config")
-    args = parser.parse_args(argv)
+    from common.typed_cli import parse
+
+    args = parse(SummaryOptions, sys.argv[1:] if argv is None else argv, prog="python -m model.summary")
     model = build_on_meta(args.config)
     cfg = model.cfg
     print(

@@ -24,7 +24,6 @@ import typing
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torch.utils.checkpoint import checkpoint
 
 from model.configs import WorldModelConfig
 
@@ -126,7 +125,6 @@ class LatentWorldModel(nn.Module):
         self.blocks = nn.ModuleList([Block(width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth)])
         self.norm = nn.LayerNorm(width)
         self.out = nn.Linear(width, cfg.token_dim)
-        self.gradient_checkpointing = False
         self._mask_cache: dict = {}
 
     def backend(self, device: torch.device) -> str:
@@ -174,10 +172,7 @@ class LatentWorldModel(nn.Module):
         x = tokens.flatten(1, 2)  # [B, T*S, d]
         mask = self.mask(steps, x.device)
         for block in self.blocks:
-            if self.gradient_checkpointing and self.training:
-                x = checkpoint(block, x, mask, use_reentrant=False)  # [B, T*S, d]
-            else:
-                x = block(x, mask)  # [B, T*S, d]
+            x = block(x, mask)  # [B, T*S, d]
         x = self.norm(x).view(batch, steps, self.tokens_per_step, -1)  # [B, T, S, d]
         patch_out = x[:, :, self.tokens_per_step - num_patches :]  # [B, T, P, d], the p_t positions
         return self.out(patch_out)  # [B, T, P, D]

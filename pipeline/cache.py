@@ -14,7 +14,7 @@ download; its tokens are random image features, not pretrained VGGT-Omega, and t
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import datetime
 import hashlib
 import os
@@ -22,14 +22,16 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
 import torch.distributed as dist
+import tyro
 from torch import Tensor
 from tqdm import tqdm
 
+from common.typed_cli import POSITIVE_INT, check_ranges, ranged
 from pipeline import SCHEMA_VERSION
 from pipeline.cache_format import (
     NUM_REGISTER_TOKENS,
@@ -52,7 +54,7 @@ from pipeline.fsutil import (
     recorded_file_intact,
 )
 from pipeline.ingest import distributed_rank
-from pipeline.options import CACHE_DTYPE, CACHE_DTYPES, CACHE_RESOLUTION, bounded, positive
+from pipeline.options import CACHE_DTYPE, CACHE_DTYPES, CACHE_RESOLUTION, CacheDtype, not_content
 from pipeline.schema import CACHE_DIR, FormatError, dumps, load_json
 from pipeline.shards import sha256_file
 
@@ -75,59 +77,61 @@ class Encoder:
     note: str | None = None  # written into the descriptor (e.g. "random init, not pretrained")
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dataset", help="dataset directory written by `pipeline ingest`")
-    p.add_argument(
-        "--encoder",
-        choices=ENCODERS,
-        default="vggt-omega",
-        help="vggt-omega: the model of --checkpoint; embedded: the reduced VGGT-Omega aggregator with "
-        "a fixed-seed RANDOM init (model/vggt_omega/embedded.py; no download, not pretrained)",
-    )
-    p.add_argument(
-        "--checkpoint",
-        default=None,
-        help="VGGT-Omega checkpoint (.pt state dict or .safetensors); required with --encoder vggt-omega",
-    )
-    p.add_argument(
-        "--config",
-        default=None,
-        help="config.json of a reduced model (fixture layout); default: the 1B-512 architecture",
-    )
-    p.add_argument("--target-view", default="wrist", help="view name, or a role (wrist / third_person)")
-    p.add_argument("--layer", type=int, default=None, help="aggregator layer index (default: the last)")
-    p.add_argument(
-        "--resolution",
-        type=bounded(int, 16),
-        default=CACHE_RESOLUTION,
-        help=f"token budget side: (R/16)^2 patches (default {CACHE_RESOLUTION})",
-    )
-    p.add_argument("--frame-stride", type=positive(int), default=1, help="cache every k-th frame (default 1)")
-    p.add_argument(
-        "--pool", type=positive(int), default=1, help="k x k average pooling of patch tokens (default 1)"
-    )
-    p.add_argument("--dtype", choices=CACHE_DTYPES, default=CACHE_DTYPE)
-    p.add_argument("--batch-timesteps", type=positive(int), default=16, help="timesteps per encoder batch")
-    p.add_argument("--device", default="auto", help="cuda / cpu / auto (default)")
-    p.add_argument(
-        "--precision",
-        choices=["auto", "bf16", "fp32"],
-        default="auto",
-        help="encoder autocast: bf16 on GPU, fp32 on CPU when auto",
-    )
-    p.add_argument("--no-progress", dest="progress", action="store_false")
-    p.add_argument("--dry-run", action="store_true", help="print the projected cache size and exit")
+@dataclasses.dataclass(frozen=True)
+class CacheOptions:
+    """Cache frozen VGGT-Omega tokens of the target view for every frame (`pipeline cache-vggt`). The content
+    fields (all but those marked not_content) decide the cache: with the encoder's weights hash, the resolved
+    layer and view order they are its descriptor (cache.json) and its id (the folder name)."""
+
+    dataset: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="DATASET")] = not_content()
+    """dataset directory written by `pipeline ingest`"""
+    encoder: Literal[ENCODERS] = ENCODER_NAME  # type: ignore[valid-type]
+    """vggt-omega: the model of --checkpoint; embedded: the reduced VGGT-Omega aggregator with a fixed-seed
+    RANDOM init (model/vggt_omega/embedded.py; no download, not pretrained)"""
+    checkpoint: str | None = not_content(None)  # its sha256 is content (checkpoint_sha256)
+    """VGGT-Omega checkpoint (.pt state dict or .safetensors); required with --encoder vggt-omega"""
+    config: str | None = None
+    """config.json of a reduced model (fixture layout); default: the 1B-512 architecture"""
+    target_view: str = "wrist"
+    """view name, or a role (wrist / third_person)"""
+    layer: Annotated[int | None, tyro.conf.arg(help_behavior_hint="(default: the last)")] = None
+    """aggregator layer index"""
+    resolution: ranged(int, 16) = CACHE_RESOLUTION
+    """token budget side: (R/16)^2 patches"""
+    frame_stride: POSITIVE_INT = 1
+    """cache every k-th frame"""
+    pool: POSITIVE_INT = 1
+    """k x k average pooling of patch tokens"""
+    dtype: CacheDtype = CACHE_DTYPE
+    """cached value type (int8: per-token float32 scale)"""
+    batch_timesteps: POSITIVE_INT = 16
+    """timesteps per encoder batch"""
+    device: str = not_content("auto")
+    """cuda / cpu / auto"""
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
+    """encoder autocast: bf16 on GPU, fp32 on CPU when auto"""
+    no_progress: bool = not_content(False)
+    """hide progress bars"""
+    dry_run: bool = not_content(False)
+    """print the projected cache size and exit"""
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+
+    @property
+    def progress(self) -> bool:
+        return not self.no_progress
 
 
-def encoder_token_dim(args: argparse.Namespace) -> int:
+def encoder_token_dim(args: CacheOptions) -> int:
     """Token width 2D of the chosen encoder (2048 for the 1B model)."""
     from model.vggt_omega.config import AggregatorConfig
 
-    if getattr(args, "encoder", ENCODER_NAME) == "embedded":
+    if args.encoder == "embedded":
         from model.vggt_omega.embedded import embedded_config
 
         return 2 * embedded_config().embed_dim
-    if getattr(args, "config", None):
+    if args.config:
         return 2 * AggregatorConfig.from_fixture_config(load_json(args.config)).embed_dim
     return 2 * AggregatorConfig().embed_dim
 
@@ -150,9 +154,7 @@ def bytes_per_frame(tokens: int, token_dim: int, dtype: str) -> int:
     return tokens * token_dim + tokens * 4 if dtype == "int8" else tokens * token_dim * 2
 
 
-def projected_size(
-    ds: ShardedDataset, args: argparse.Namespace, token_dim: int | None = None
-) -> dict[str, Any]:
+def projected_size(ds: ShardedDataset, args: CacheOptions, token_dim: int | None = None) -> dict[str, Any]:
     """Cache size from the arithmetic of REFERENCE.md §2: frames x (P + 17) x D x bytes (+ int8 scales)."""
     token_dim = encoder_token_dim(args) if token_dim is None else token_dim
     view = ds.spec.view(resolve_view_order(ds, args.target_view)[0])
@@ -197,14 +199,14 @@ def dataset_fingerprint(ds: ShardedDataset) -> str:
     return h.hexdigest()
 
 
-def load_encoder(args: argparse.Namespace, device: torch.device, autocast: torch.dtype | None) -> Encoder:
+def load_encoder(args: CacheOptions, device: torch.device, autocast: torch.dtype | None) -> Encoder:
     """The VGGT-Omega aggregator of `--checkpoint` (strict load; `--config` for reduced models), or the
     embedded random-init one (`--encoder embedded`)."""
     from model.vggt_omega.checkpoint import load_aggregator
     from model.vggt_omega.config import AggregatorConfig
     from model.vggt_omega.encode import encode_timesteps
 
-    if getattr(args, "encoder", ENCODER_NAME) == "embedded":
+    if args.encoder == "embedded":
         from model.vggt_omega.embedded import EMBEDDED_NOTE, EMBEDDED_SEED, build_embedded, weights_sha256
 
         embedded = build_embedded(EMBEDDED_SEED, device)
@@ -277,14 +279,12 @@ def shard_complete(cache_dir: Path, shard_file: str) -> bool:
     )
 
 
-def run_cache_vggt(args: argparse.Namespace, encoder: Encoder | None = None) -> dict[str, Any]:
+def run_cache_vggt(args: CacheOptions, encoder: Encoder | None = None) -> dict[str, Any]:
     """Cache this rank's shards, then write `cache.json` when every shard is complete. `encoder` replaces
     the VGGT-Omega model of `--checkpoint` (whose sha256 still names the cache)."""
     ds = ShardedDataset(args.dataset)
     if ds.fs is not None:
         raise FormatError("cache-vggt writes beside the dataset: give a local dataset path")
-    if args.frame_stride < 1 or args.pool < 1 or args.batch_timesteps < 1:
-        raise ValueError("--frame-stride, --pool and --batch-timesteps must be >= 1")
     device = torch.device(
         "cuda"
         if args.device == "auto" and torch.cuda.is_available()
@@ -295,7 +295,7 @@ def run_cache_vggt(args: argparse.Namespace, encoder: Encoder | None = None) -> 
     precision = args.precision if args.precision != "auto" else ("bf16" if device.type == "cuda" else "fp32")
     autocast = torch.bfloat16 if precision == "bf16" else None
     views = resolve_view_order(ds, args.target_view)
-    embedded = getattr(args, "encoder", ENCODER_NAME) == "embedded"
+    embedded = args.encoder == "embedded"
     if not embedded and not args.checkpoint:
         raise ValueError(
             "cache-vggt: --checkpoint is required with --encoder vggt-omega (or use --encoder embedded)"

@@ -2,90 +2,94 @@
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-from pipeline.exitcodes import BAD_INPUT, BUSY, FAILED, OK, BadInput
+from common.exitcodes import BAD_INPUT, BUSY, FAILED, OK, BadInput
+from common.typed_cli import CliError, parse
 from pipeline.fsutil import OutputLockError
 from pipeline.ingest import IngestError
-from pipeline.options import JPEG_QUALITY, bounded, positive
+from pipeline.options import DatasetDir, IngestOptions, InspectOptions, VerifyOptions
 from pipeline.schema import FormatError
 from pipeline.sources import SOURCES, get_source_class
 from pipeline.sources.base import BadEpisode
 
-
-def add_ingest_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("srcs", nargs="+", metavar="SRC", help="input files or directories")
-    p.add_argument("--out", required=True, help="output dataset directory")
-    p.add_argument("--workers", type=positive(int), default=1, help="worker processes (default 1)")
-    p.add_argument(
-        "--skip-bad",
-        action="store_true",
-        help="skip bad episodes/files and list them in ingest_report.json instead of stopping",
-    )
-    p.add_argument("--image-encoding", choices=["jpeg", "raw"], default="jpeg")
-    p.add_argument(
-        "--jpeg-quality",
-        type=bounded(int, 1, 100),
-        default=JPEG_QUALITY,
-        help=f"JPEG quality 1-100 (default {JPEG_QUALITY})",
-    )
-    p.add_argument(
-        "--max-shard-mb", type=positive(float), default=256.0, help="shard size bound in MiB (default 256)"
-    )
-    p.add_argument("--overwrite", action="store_true", help="replace an output written with other options")
-    p.add_argument("--no-progress", dest="progress", action="store_false", help="hide progress bars")
-    p.add_argument("--dry-run", action="store_true", help="print the projected sizes and exit (if supported)")
+if TYPE_CHECKING:
+    from pipeline.cache import CacheOptions
 
 
-def build_parser(ingest_source: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pipeline", description="GWM-VLA data pipeline")
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    ing = sub.add_parser("ingest", help="convert recordings into a sharded dataset directory")
-    ing_sub = ing.add_subparsers(dest="source", required=True, metavar="{" + ",".join(SOURCES) + "}")
-    for name in SOURCES:
-        sp = ing_sub.add_parser(name, help=f"ingest {name} recordings")
-        if name == ingest_source:  # import only the chosen format's module
-            add_ingest_options(sp)
-            get_source_class(name).add_arguments(sp)
-
-    m = sub.add_parser("merge", help="merge the per-task results of a partitioned (multi-rank) ingest")
-    m.add_argument("dir")
-    i = sub.add_parser("inspect", help="summarise a dataset directory")
-    i.add_argument("dir")
-    i.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    v = sub.add_parser("verify", help="check checksums, index consistency and readable windows")
-    v.add_argument("dir")
-    v.add_argument(
-        "--windows", type=bounded(int, 0), default=64, help="random windows to decode (default 64)"
-    )
-    v.add_argument(
-        "--all-frames",
-        action="store_true",
-        help="decode every frame of every view (strict: a corrupt JPEG is reported with its shard, "
-        "episode, view and frame); about 1 ms per 180x320 frame per core",
-    )
-    v.add_argument("--no-progress", dest="progress", action="store_false")
-    c = sub.add_parser("cache-vggt", help="cache frozen VGGT-Omega tokens of the target view for every frame")
-    from pipeline.cache import add_arguments as add_cache_arguments
-
-    add_cache_arguments(c)
-    return parser
+@dataclasses.dataclass
+class MergeOptions(DatasetDir):
+    """Merge the per-task results of a partitioned (multi-rank) ingest."""
 
 
-def cmd_ingest(args: argparse.Namespace) -> int:
+def _cache_options() -> type:
+    from pipeline.cache import CacheOptions
+
+    return CacheOptions
+
+
+# verb -> (one-line help, options class loader); sources and the cache stage load only when chosen
+VERBS: dict[str, tuple[str, Callable[[], type]]] = {
+    "ingest": ("convert recordings into a sharded dataset directory", lambda: IngestOptions),
+    "merge": ("merge the per-task results of a partitioned (multi-rank) ingest", lambda: MergeOptions),
+    "inspect": ("summarise a dataset directory", lambda: InspectOptions),
+    "verify": ("check checksums, index consistency and readable windows", lambda: VerifyOptions),
+    "cache-vggt": ("cache frozen VGGT-Omega tokens of the target view for every frame", _cache_options),
+}
+
+
+def usage() -> str:
+    lines = ["usage: pipeline <command> [options]   (pipeline <command> --help for its options)", ""]
+    lines += ["GWM-VLA data pipeline. Commands:", ""]
+    lines += [f"  {verb:<12}{text}" for verb, (text, _) in VERBS.items()]
+    lines += ["", f"  ingest <source>: sources {', '.join(SOURCES)}"]
+    return "\n".join(lines)
+
+
+def parse_command(argv: list[str]) -> tuple[str, str | None, Any]:
+    """(verb, source or None, typed options) of a `pipeline` command line; exits 2 on a bad one."""
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        raise SystemExit(OK if argv else BAD_INPUT)
+    verb, rest = argv[0], argv[1:]
+    if verb not in VERBS:
+        print(
+            f"error: unknown command {verb!r}; choose one of {', '.join(VERBS)}\n\n{usage()}", file=sys.stderr
+        )
+        raise SystemExit(BAD_INPUT)
+    if verb != "ingest":
+        return verb, None, parse(VERBS[verb][1](), rest, prog=f"pipeline {verb}")
+    if not rest or rest[0] not in SOURCES:
+        hint = "" if not rest or rest[0] in ("-h", "--help") else f"unknown source {rest[0]!r}; "
+        print(
+            f"{'error: ' if hint else ''}{hint}usage: pipeline ingest <{'|'.join(SOURCES)}> SRC... --out DIR",
+            file=sys.stderr,
+        )
+        raise SystemExit(BAD_INPUT if hint or not rest else OK)
+    source = rest[0]
+    return verb, source, parse(get_source_class(source).options, rest[1:], prog=f"pipeline ingest {source}")
+
+
+def ingest_options(source: str, argv: list[str]) -> IngestOptions:
+    """The options `pipeline ingest <source> ARGV...` parses to (for scripts and benchmarks)."""
+    return parse_command(["ingest", source, *argv])[2]
+
+
+def cmd_ingest(args: IngestOptions, source_name: str) -> int:
     from pipeline.ingest import run_ingest
 
     if args.dry_run:
-        source = get_source_class(args.source)(args)
-        if not hasattr(source, "dry_run_report"):
-            raise BadInput(f"--dry-run is not supported for {args.source}")
-        print(source.dry_run_report(args.srcs))
+        source = get_source_class(source_name)(args)
+        if not source.supports_dry_run:
+            raise BadInput(f"--dry-run is not supported for {source_name}")
+        print(source.dry_run_report(list(args.srcs)))
         return OK
-    res = run_ingest(args.source, args.srcs, args)
+    res = run_ingest(source_name, list(args.srcs), args)
     if res.get("merged"):
         print(
             f"wrote {args.out}: {res['episodes']} episodes, {res['frames']} frames, {res['shards']} shards, "
@@ -99,7 +103,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     return OK
 
 
-def cmd_merge(args: argparse.Namespace) -> int:
+def cmd_merge(args: MergeOptions, source_name: None = None) -> int:
     from pipeline.ingest import merge_dataset
 
     res = merge_dataset(Path(args.dir))
@@ -107,7 +111,7 @@ def cmd_merge(args: argparse.Namespace) -> int:
     return OK
 
 
-def cmd_inspect(args: argparse.Namespace) -> int:
+def cmd_inspect(args: InspectOptions, source_name: None = None) -> int:
     from pipeline.dataset import ShardedDataset
     from pipeline.inspect import format_summary, summary
 
@@ -116,7 +120,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return OK
 
 
-def cmd_verify(args: argparse.Namespace) -> int:
+def cmd_verify(args: VerifyOptions, source_name: None = None) -> int:
     from pipeline.dataset import ShardedDataset
     from pipeline.inspect import verify
 
@@ -134,7 +138,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return OK
 
 
-def cmd_cache_vggt(args: argparse.Namespace) -> int:
+def cmd_cache_vggt(args: CacheOptions, source_name: None = None) -> int:
     from pipeline.cache import projected_size, run_cache_vggt
     from pipeline.dataset import ShardedDataset
 
@@ -170,11 +174,13 @@ COMMANDS = {
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    chosen = argv[1] if len(argv) > 1 and argv[0] == "ingest" and argv[1] in SOURCES else None
-    args = build_parser(chosen).parse_args(argv)
     try:
-        return COMMANDS[args.command](args)
-    except (BadEpisode, BadInput, FormatError, IngestError, FileNotFoundError, ValueError) as e:
+        verb, source, args = parse_command(argv)
+    except SystemExit as e:  # a bad command line (reported) or --help
+        return int(e.code or 0) if isinstance(e.code, int) else BAD_INPUT
+    try:
+        return COMMANDS[verb](args, source)
+    except (BadEpisode, BadInput, CliError, FormatError, IngestError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return BAD_INPUT
     except OutputLockError as e:

@@ -13,6 +13,7 @@ from typing import Self
 
 import fsspec
 
+from common.exitcodes import OutputLockError  # noqa: F401  (raised by OutputLock; defined with its exit code)
 from pipeline.schema import FormatError
 
 TMP_SUFFIX = ".tmp"
@@ -77,10 +78,6 @@ def recorded_file_intact(
     if not path.exists() or (size is not None and path.stat().st_size != size):
         return False
     return not verify or sha256_file(path) == sha256
-
-
-class OutputLockError(RuntimeError):
-    """Another process is writing the same output directory."""
 
 
 class OutputLock:

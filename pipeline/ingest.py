@@ -11,7 +11,6 @@ are merged (in plan order) into the dataset files; `dataset.json` is written las
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
 import shutil
@@ -33,6 +32,7 @@ from pipeline.fsutil import (
     read_sidecar,
     recorded_file_intact,
 )
+from pipeline.options import IngestOptions, content_options
 from pipeline.schema import (
     DESCRIPTOR_FILE,
     EPISODES_FILE,
@@ -50,8 +50,6 @@ from pipeline.sources.base import BadEpisode, Episode, Task, check_episode
 
 PLAN_FILE = "plan.json"
 FORMAT_NAME = "gwm-vla-shards"
-# CLI arguments that do not change the bytes written (excluded from the options fingerprint).
-NON_CONTENT_ARGS = {"workers", "out", "srcs", "func", "overwrite", "progress", "command", "source", "dry_run"}
 
 
 class IngestError(RuntimeError):
@@ -66,15 +64,6 @@ def distributed_rank() -> tuple[int, int]:
                 raise IngestError(f"bad {r}={rank} for {w}={world}")
             return rank, world
     return 0, 1
-
-
-def options_fingerprint(args: argparse.Namespace, ignore: tuple[str, ...] = ()) -> dict[str, Any]:
-    out = {}
-    for k, v in sorted(vars(args).items()):
-        if k in NON_CONTENT_ARGS or k in ignore or callable(v):
-            continue
-        out[k] = v if isinstance(v, str | int | float | bool | type(None)) else repr(v)
-    return out
 
 
 def sidecar_path(out: Path, task_id: str) -> Path:
@@ -128,17 +117,17 @@ def _check_jpeg_bytes(ep: Episode, view: str, frames: list) -> None:
 _SOURCE_CACHE: dict[tuple[str, str], Any] = {}
 
 
-def _source_for(source_name: str, args: argparse.Namespace):
+def _source_for(source_name: str, args: IngestOptions):
     """One source instance per (format, options) per process, so expensive state (a simulator, a decoder)
     is built once per worker rather than once per task."""
-    key = (source_name, repr(sorted(vars(args).items())))
+    key = (source_name, repr(args))
     if key not in _SOURCE_CACHE:
         _SOURCE_CACHE.clear()
         _SOURCE_CACHE[key] = get_source_class(source_name)(args)
     return _SOURCE_CACHE[key]
 
 
-def process_task(source_name: str, args: argparse.Namespace, task: Task, out: Path) -> dict[str, Any]:
+def process_task(source_name: str, args: IngestOptions, task: Task, out: Path) -> dict[str, Any]:
     """Convert one task; returns its sidecar (also written to disk). Runs inside a worker process."""
     source = _source_for(source_name, args)
     shard_dir = out / SHARD_DIR
@@ -262,7 +251,7 @@ def _prepare_out(out: Path, plan: dict[str, Any], overwrite: bool) -> None:
     atomic_write_bytes(plan_path, dumps(plan))
 
 
-def run_ingest(source_name: str, srcs: list[str], args: argparse.Namespace) -> dict[str, Any]:
+def run_ingest(source_name: str, srcs: list[str], args: IngestOptions) -> dict[str, Any]:
     """Plan, convert this rank's tasks, and merge when every task is complete. Returns a small summary."""
     out = Path(args.out)
     source = get_source_class(source_name)(args)
@@ -275,7 +264,7 @@ def run_ingest(source_name: str, srcs: list[str], args: argparse.Namespace) -> d
     plan = {
         "schema_version": SCHEMA_VERSION,
         "source": source_name,
-        "options": options_fingerprint(args, source.non_content_args),
+        "options": content_options(args),
         "tasks": [{"task_id": t.task_id, "paths": list(t.paths)} for t in tasks],
     }
     rank, world = distributed_rank()
@@ -310,7 +299,7 @@ def _remove_unfinished_output(out: Path, tasks: list[Task], fresh: bool) -> None
 
 
 def _convert_and_merge(
-    source_name: str, args: argparse.Namespace, tasks: list[Task], out: Path, rank: int, world: int
+    source_name: str, args: IngestOptions, tasks: list[Task], out: Path, rank: int, world: int
 ) -> dict[str, Any]:
     """This rank's share of the tasks (resuming complete ones), then the merge when every task is complete."""
     mine = [t for i, t in enumerate(tasks) if i % world == rank]
@@ -328,7 +317,7 @@ def _convert_and_merge(
         initial=len(mine) - len(todo),
         desc=f"ingest {source_name}",
         unit="task",
-        disable=not getattr(args, "progress", True),
+        disable=not args.progress,
     )
     frames = 0
     try:

@@ -25,6 +25,15 @@ class WindowCache(Protocol):
         ...
 
 
+class TrainingCache(WindowCache, Protocol):
+    """What the trainer checks before using a cache (train.data.check_cache): `pipeline.cache.TokenCache` and
+    any stand-in a caller passes to `train.trainer.run(caches=...)`."""
+
+    descriptor: dict[str, Any]  # cache.json: target_view, frame_stride, ... ({} for a stand-in without one)
+    episode_lengths: np.ndarray  # frames per episode of the dataset the cache was built from
+    layer: int  # the VGGT-Omega aggregator layer of the tokens
+
+
 class WindowDataset(Dataset):
     """Map-style dataset of training windows over a dataset directory (local path or fsspec URL)."""
 

@@ -1,54 +1,114 @@
-"""Option value checks shared by the `pipeline` commands: a bad value stops at parse time (exit 2) with the
-allowed range in the message, before anything is read or written."""
+"""Typed options of the `pipeline` commands (parsed by common/typed_cli.py) and the defaults they share.
+
+A field whose value does not change the bytes a command writes (where to write, how many workers, progress
+bars, dry-run knobs) is marked `metadata={"content": False}` (`not_content(...)`); `content_options` lists
+the others, which become the dataset's (or cache's) recorded options and decide whether a rerun may resume.
+"""
 
 from __future__ import annotations
 
-import argparse
-import math
-from collections.abc import Callable
+import dataclasses
+from typing import Annotated, Any, Literal
+
+import tyro
+
+from common.typed_cli import NON_NEGATIVE_INT, POSITIVE_FLOAT, POSITIVE_INT, check_ranges, ranged
 
 JPEG_QUALITY = 95  # ingest's JPEG quality (the CLI default; the DROID dry run projects sizes with the same)
 # cache-vggt's value types and defaults (the DROID dry run projects with the same)
 CACHE_DTYPES = ("int8", "bf16", "fp16")  # int8: per-token float32 scale (pipeline.cache_format)
 CACHE_DTYPE = "bf16"
 CACHE_RESOLUTION = 512  # token budget side; the official checkpoint's training resolution
+CacheDtype = Literal["int8", "bf16", "fp16"]
 
 
-def bounded(kind: type, low: float | None = None, high: float | None = None) -> Callable[[str], float]:
-    """An argparse `type=` that parses `kind` (int or float) and requires low <= value <= high."""
-
-    def parse(text: str):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{text!r} is not {'an integer' if kind is int else 'a number'}"
-            ) from None
-        if isinstance(value, float) and not math.isfinite(value):
-            raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
-        if (low is not None and value < low) or (high is not None and value > high):
-            span = (
-                f"in [{low}, {high}]"
-                if low is not None and high is not None
-                else (f">= {low}" if low is not None else f"<= {high}")
-            )
-            raise argparse.ArgumentTypeError(f"{value} is out of range: must be {span}")
-        return value
-
-    parse.__name__ = kind.__name__  # argparse names the type in its messages
-    return parse
+def not_content(default: Any = dataclasses.MISSING) -> Any:
+    """A dataclass field whose value does not change what is written (excluded from `content_options`);
+    without a default the option is required."""
+    return dataclasses.field(default=default, metadata={"content": False})
 
 
-def positive(kind: type) -> Callable[[str], float]:
-    """> 0 for floats, >= 1 for ints."""
-    if kind is int:
-        return bounded(int, 1)
+def content_options(opts: Any) -> dict[str, Any]:
+    """{field: value} of the fields that change what is written (JSON scalars; other values as repr)."""
+    out = {}
+    for f in dataclasses.fields(opts):
+        if f.metadata.get("content", True) and f.init:
+            v = getattr(opts, f.name)
+            out[f.name] = v if isinstance(v, str | int | float | bool | type(None)) else repr(v)
+    return dict(sorted(out.items()))
 
-    def parse(text: str) -> float:
-        value = bounded(float)(text)
-        if value <= 0:
-            raise argparse.ArgumentTypeError(f"{value} is out of range: must be > 0")
-        return value
 
-    parse.__name__ = "float"
-    return parse
+@dataclasses.dataclass
+class IngestOptions:
+    """Convert recordings into a sharded dataset directory (options of every source)."""
+
+    srcs: Annotated[
+        tuple[str, ...],
+        tyro.conf.Positional,
+        tyro.conf.arg(metavar="SRC...", help_behavior_hint="(required)"),
+    ] = not_content()
+    """input files or directories"""
+    out: str = not_content()
+    """output dataset directory"""
+    workers: POSITIVE_INT = not_content(1)
+    """worker processes"""
+    skip_bad: bool = False
+    """skip bad episodes/files and list them in ingest_report.json instead of stopping"""
+    image_encoding: Literal["jpeg", "raw"] = "jpeg"
+    """how frames are stored in the shards"""
+    jpeg_quality: ranged(int, 1, 100) = JPEG_QUALITY
+    """JPEG quality; q95 keeps PSNR above 35 dB on LIBERO-like frames (tested)"""
+    max_shard_mb: POSITIVE_FLOAT = 256.0
+    """shard size bound in MiB"""
+    overwrite: bool = not_content(False)
+    """replace an output written with other options"""
+    no_progress: bool = not_content(False)
+    """hide progress bars"""
+    dry_run: bool = not_content(False)
+    """print the projected sizes and exit (if the source supports it)"""
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        self.srcs = tuple(self.srcs)
+        if not self.srcs:
+            raise ValueError("give at least one input (SRC...)")
+
+    @property
+    def progress(self) -> bool:
+        return not self.no_progress
+
+
+@dataclasses.dataclass
+class DatasetDir:
+    """A dataset directory written by `pipeline ingest`."""
+
+    dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="DIR")]
+    """dataset directory"""
+
+
+@dataclasses.dataclass
+class InspectOptions(DatasetDir):
+    """Summarise a dataset directory."""
+
+    json: bool = False
+    """print JSON instead of a table"""
+
+
+@dataclasses.dataclass
+class VerifyOptions(DatasetDir):
+    """Check checksums, index consistency and readable windows."""
+
+    windows: NON_NEGATIVE_INT = 64
+    """random windows to decode"""
+    all_frames: bool = False
+    """decode every frame of every view (strict: a corrupt JPEG is reported with its shard, episode, view and
+    frame); about 1 ms per 180x320 frame per core"""
+    no_progress: bool = False
+    """hide progress bars"""
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+
+    @property
+    def progress(self) -> bool:
+        return not self.no_progress

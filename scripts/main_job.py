@@ -19,7 +19,7 @@ OUT/stages.jsonl; the report shows the last run of each stage.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
 import shlex
@@ -27,104 +27,122 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
+
+import tyro
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from common.exitcodes import BAD_INPUT  # noqa: E402
+from common.typed_cli import POSITIVE_FLOAT, POSITIVE_INT, CliError, check_ranges, parse, ranged  # noqa: E402
+
 SUITE = "libero_spatial"
 # ee_ori is left out: the scripted expert never turns the hand, so in the demos the axis-angle spans ~0.01 rad
 # (std 0.007) and the few-degree yaw drift of a closed-loop carry puts the normalised state 5-50 sigma out of
 # distribution; with it the learned policy carried the bowl past the plate (docs/benchmarks.md)
 MAIN_JOB_STATE_KEYS = "ee_pos,gripper_states,joint_states"
+DEFAULT_EPISODES, DEFAULT_STEPS = 88, 4500  # the measured recipe (docs/benchmarks.md, e11)
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    env = os.environ.get
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", default=env("DEMO_OUT", "outputs/main_job"), help="output folder of every stage")
-    p.add_argument("--suite", default=SUITE, help="LIBERO suite (default libero_spatial)")
-    p.add_argument("--tasks", default=env("DEMO_TASKS", "0"), help="task ids trained together (comma list)")
-    p.add_argument(
-        "--episodes", type=int, default=int(env("DEMO_EPISODES", "88")), help="demos kept per task"
-    )
-    p.add_argument(
-        "--resolution",
-        type=int,
-        default=int(env("DEMO_RESOLUTION", "128")),
-        help="camera resolution of collection and evaluation (px)",
-    )
-    p.add_argument(
-        "--render-quality", default=env("DEMO_RENDER_QUALITY", "fast"), choices=("standard", "fast")
-    )
-    p.add_argument(
-        "--state-keys",
-        default=env("DEMO_STATE_KEYS", MAIN_JOB_STATE_KEYS),
-        help="LIBERO obs keys of the policy's state (ingest --state-keys); the default leaves out the "
-        "end-effector orientation (docs/design_notes.md, 'state keys of the main job')",
-    )
-    p.add_argument(
-        "--expert-gain",
-        type=float,
-        default=float(env("DEMO_EXPERT_GAIN", "12")),
-        help="scripted expert's P gain (lower = smoother demos)",
-    )
-    p.add_argument(
-        "--action-noise",
-        type=float,
-        default=float(env("DEMO_ACTION_NOISE", "0.3")),
-        help="collection: std of the noise on the executed xyz action (DART-style; 0 = off); the "
-        "policy learns the expert's own noise-free commands (ingest --action-key expert_actions)",
-    )
-    p.add_argument("--steps", type=int, default=int(env("DEMO_STEPS", "4500")), help="training steps")
-    p.add_argument("--batch-size", type=int, default=int(env("DEMO_BATCH_SIZE", "8")), help="per-rank batch")
-    p.add_argument(
-        "--nproc", type=int, default=int(env("DEMO_NPROC", "2")), help="training processes (torchrun)"
-    )
-    p.add_argument(
-        "--trials",
-        default=env("DEMO_TRIALS", "20"),
-        help="official init states evaluated per task: N (the first N), A-B, or 'all' (50)",
-    )
-    p.add_argument(
-        "--baseline-trials",
-        default=env("DEMO_BASELINE_TRIALS", None),
-        help="init states for noop / scripted (default: the same as --trials)",
-    )
-    p.add_argument(
-        "--max-steps",
-        type=int,
-        default=int(env("DEMO_EVAL_STEPS", "0")) or None,
-        help="policy steps per evaluation episode (default: the suite's protocol)",
-    )
-    p.add_argument("--workers", type=int, default=int(env("DEMO_WORKERS", "2")), help="env workers")
-    p.add_argument(
-        "--cache-resolution",
-        type=int,
-        default=int(env("DEMO_CACHE_RESOLUTION", "64")),
-        help="VGGT-Omega token budget side (patches = (R/16)^2)",
-    )
-    p.add_argument(
-        "--vggt-checkpoint",
-        default=env("VGGT_CHECKPOINT") or None,
-        help="official VGGT-Omega checkpoint; unset = the embedded random-init encoder",
-    )
-    p.add_argument("--wm-loss-weight", type=float, default=float(env("DEMO_WM_WEIGHT", "0.1")), help="lambda")
-    p.add_argument("--seed", type=int, default=int(env("DEMO_SEED", "0")), help="training seed")
-    p.add_argument("--collect-seed", type=int, default=int(env("DEMO_COLLECT_SEED", "0")))
-    p.add_argument(
-        "--train-arg",
-        action="append",
-        default=[],
-        metavar="--a.b=V",
-        help="extra override for train/pretrain.py (repeatable)",
-    )
-    p.add_argument(
-        "--skip-baselines", action="store_true", help="do not evaluate noop and the scripted expert"
-    )
-    args = p.parse_args(argv)
-    args.trials = "50" if args.trials == "all" else args.trials
-    args.baseline_trials = args.baseline_trials or args.trials
-    args.baseline_trials = "50" if args.baseline_trials == "all" else args.baseline_trials
-    return args
+@dataclasses.dataclass
+class MainJobOptions:
+    """The README's main job, end to end (collect -> ingest -> verify -> cache -> train -> export -> eval ->
+    report). Every default can also come from the environment variable named in its help (DEMO_*)."""
+
+    out: str = "outputs/main_job"
+    """output folder of every stage (DEMO_OUT)"""
+    suite: str = SUITE
+    """LIBERO suite"""
+    tasks: str = "0"
+    """task ids trained together, comma list (DEMO_TASKS)"""
+    episodes: POSITIVE_INT = DEFAULT_EPISODES
+    """demos kept per task (DEMO_EPISODES)"""
+    resolution: ranged(int, 16, 2048) = 128
+    """camera resolution of collection and evaluation, px (DEMO_RESOLUTION)"""
+    render_quality: Literal["standard", "fast"] = "fast"
+    """renderer settings of collection and evaluation (DEMO_RENDER_QUALITY)"""
+    state_keys: str = MAIN_JOB_STATE_KEYS
+    """LIBERO obs keys of the policy's state (ingest --state-keys); the default leaves out the end-effector
+    orientation (docs/design_notes.md, 'state keys of the main job') (DEMO_STATE_KEYS)"""
+    expert_gain: POSITIVE_FLOAT = 12.0
+    """scripted expert's P gain, lower = smoother demos (DEMO_EXPERT_GAIN)"""
+    action_noise: ranged(float, 0.0) = 0.3
+    """collection: std of the noise on the executed xyz action (DART-style; 0 = off); the policy learns the
+    expert's own noise-free commands (ingest --action-key expert_actions) (DEMO_ACTION_NOISE)"""
+    steps: POSITIVE_INT = DEFAULT_STEPS
+    """training steps (DEMO_STEPS)"""
+    batch_size: POSITIVE_INT = 8
+    """per-rank batch (DEMO_BATCH_SIZE)"""
+    nproc: POSITIVE_INT = 2
+    """training processes, torchrun (DEMO_NPROC)"""
+    trials: str = "20"
+    """official init states evaluated per task: N (the first N), A-B, or 'all' (50) (DEMO_TRIALS)"""
+    baseline_trials: str | None = None
+    """init states for noop / scripted; default: the same as --trials (DEMO_BASELINE_TRIALS)"""
+    max_steps: ranged(int, 1, optional=True) = None
+    """policy steps per evaluation episode; default: the suite's protocol (DEMO_EVAL_STEPS)"""
+    workers: POSITIVE_INT = 2
+    """env workers (DEMO_WORKERS)"""
+    cache_resolution: ranged(int, 16) = 64
+    """VGGT-Omega token budget side, patches = (R/16)^2 (DEMO_CACHE_RESOLUTION)"""
+    vggt_checkpoint: str | None = None
+    """official VGGT-Omega checkpoint; unset = the embedded random-init encoder (VGGT_CHECKPOINT)"""
+    wm_loss_weight: ranged(float, 0.0) = 0.1
+    """lambda, the world-model loss weight (DEMO_WM_WEIGHT)"""
+    seed: int = 0
+    """training seed (DEMO_SEED)"""
+    collect_seed: int = 0
+    """collection seed (DEMO_COLLECT_SEED)"""
+    train_arg: Annotated[tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="--a.b=V")] = ()
+    """extra override for train/pretrain.py, written --train-arg=--a.b=V (repeatable)"""
+    skip_baselines: bool = False
+    """do not evaluate noop and the scripted expert"""
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        self.trials = "50" if self.trials == "all" else self.trials
+        self.baseline_trials = self.baseline_trials or self.trials
+        self.baseline_trials = "50" if self.baseline_trials == "all" else self.baseline_trials
+
+
+# environment variable -> field: the defaults a user (or scripts/demo.sh) sets without flags
+ENV_DEFAULTS = {
+    "DEMO_OUT": "out",
+    "DEMO_TASKS": "tasks",
+    "DEMO_EPISODES": "episodes",
+    "DEMO_RESOLUTION": "resolution",
+    "DEMO_RENDER_QUALITY": "render_quality",
+    "DEMO_STATE_KEYS": "state_keys",
+    "DEMO_EXPERT_GAIN": "expert_gain",
+    "DEMO_ACTION_NOISE": "action_noise",
+    "DEMO_STEPS": "steps",
+    "DEMO_BATCH_SIZE": "batch_size",
+    "DEMO_NPROC": "nproc",
+    "DEMO_TRIALS": "trials",
+    "DEMO_BASELINE_TRIALS": "baseline_trials",
+    "DEMO_EVAL_STEPS": "max_steps",
+    "DEMO_WORKERS": "workers",
+    "DEMO_CACHE_RESOLUTION": "cache_resolution",
+    "VGGT_CHECKPOINT": "vggt_checkpoint",
+    "DEMO_WM_WEIGHT": "wm_loss_weight",
+    "DEMO_SEED": "seed",
+    "DEMO_COLLECT_SEED": "collect_seed",
+}
+
+
+def parse_args(argv: list[str] | None = None) -> MainJobOptions:
+    """The options from the command line, over defaults taken from the DEMO_* environment variables."""
+    env = {var: os.environ[var] for var in ENV_DEFAULTS if os.environ.get(var)}
+    flags = [f"--{ENV_DEFAULTS[var].replace('_', '-')}={value}" for var, value in env.items()]
+    try:
+        defaults = parse(MainJobOptions, flags, quiet=True)
+    except CliError as e:
+        bad = next((f"{v}={env[v]}" for v in env if f"--{ENV_DEFAULTS[v].replace('_', '-')}" in str(e)), "")
+        print(f"error: environment {bad or env}: {e}", file=sys.stderr)
+        raise SystemExit(BAD_INPUT) from None
+    argv = sys.argv[1:] if argv is None else argv
+    return parse(MainJobOptions, argv, default=defaults, prog="scripts/main_job.py")
 
 
 class Stages:
@@ -164,7 +182,7 @@ def py(*args: str) -> list[str]:
     return [sys.executable, *args]
 
 
-def prepare_data(args: argparse.Namespace, out: Path, stages: Stages) -> tuple[Path, Path]:
+def prepare_data(args: MainJobOptions, out: Path, stages: Stages) -> tuple[Path, Path]:
     """collect -> ingest -> verify -> cache; returns (dataset dir, cache dir)."""
     collected, dataset = out / "collected", out / "dataset"
     stages.run(
@@ -249,7 +267,7 @@ def prepare_data(args: argparse.Namespace, out: Path, stages: Stages) -> tuple[P
 
 
 def train_policy(
-    args: argparse.Namespace,
+    args: MainJobOptions,
     dataset: Path,
     cache: Path,
     train_dir: Path,
@@ -286,7 +304,7 @@ def train_policy(
 
 
 def evaluate(
-    args: argparse.Namespace,
+    args: MainJobOptions,
     policy: str,
     trials: str,
     out_dir: Path,
@@ -344,7 +362,7 @@ def _summary(path: Path) -> dict[str, Any] | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def write_report(out: Path, args: argparse.Namespace, stages: Stages, wall: float) -> dict[str, Any]:
+def write_report(out: Path, args: MainJobOptions, stages: Stages, wall: float) -> dict[str, Any]:
     rows = []
     for name in ("policy", "noop", "scripted"):
         summary = _summary(out / f"eval_{name}" / "summary.json")

@@ -33,21 +33,23 @@ each later round as many as are still missing, until every task has `--episodes`
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
 import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
+
+import tyro
 
 if __package__ in (None, ""):  # run as a script from anywhere: make the repo root importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.exitcodes import BadInput, run_entry
+from common.exitcodes import BadInput, run_entry
+from common.typed_cli import NON_NEGATIVE_INT, POSITIVE_INT, check_ranges, parse, ranged
 from pipeline.fsutil import LOCK_FILE, OutputLock
-from pipeline.options import bounded, positive
 from sim_eval.libero_env import RENDER_QUALITIES, SEED, SETTLE_STEPS, SUITES, setup_libero
 
 SETTINGS_FILE = "collect_settings.json"
@@ -77,65 +79,66 @@ def collect_seed(seed: int, task_id: int, attempt: int) -> int:
     return 1_000_000_007 * (1 + seed) + 100_000 * task_id + attempt
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="sim_eval/collect.py", description=__doc__.split("\n\n")[0])
-    p.add_argument("--suite", required=True, choices=SUITES)
-    p.add_argument("--tasks", default="0", help="comma-separated task ids, or 'all'")
-    p.add_argument("--episodes", type=positive(int), default=20, help="successful episodes to keep per task")
-    p.add_argument(
-        "--max-attempts", type=positive(int), default=None, help="attempts per task at most (default 3x)"
-    )
-    p.add_argument("--out", required=True, help="output folder (demo files, attempts.jsonl, report.*)")
-    p.add_argument(
-        "--resolution",
-        type=bounded(int, 16, 2048),
-        default=128,
-        help="camera size (px, square): the training resolution",
-    )
-    p.add_argument(
-        "--render-quality",
-        choices=RENDER_QUALITIES,
-        default="fast",
-        help="renderer settings (libero_env.FAST_RENDER); evaluation must use the same",
-    )
-    p.add_argument("--workers", type=positive(int), default=1, help="env worker processes")
-    p.add_argument("--seed", type=int, default=0, help="collection seed (initial placements: collect_seed())")
-    p.add_argument(
-        "--robot-init-noise",
-        type=bounded(float, 0.0),
-        default=0.02,
-        help="gaussian noise (rad) on the arm joints of each new initial state; the official init "
-        "states have it (robosuite's default initialization_noise, 0.02)",
-    )
-    p.add_argument(
-        "--expert-gain",
-        type=positive(float),
-        default=None,
-        help="the scripted expert's P gain (action = clip(gain * (waypoint - eef))); default "
-        "ScriptedConfig.gain",
-    )
-    p.add_argument(
-        "--action-noise",
-        type=bounded(float, 0.0),
-        default=0.0,
-        help="std of gaussian noise added to the executed xyz action (DART-style: the expert then "
-        "corrects from off-trajectory states); `actions` hold what the env received, "
-        "`expert_actions` the expert's own commands (ingest with --action-key expert_actions)",
-    )
-    p.add_argument("--settle-steps", type=bounded(int, 0), default=SETTLE_STEPS)
-    p.add_argument(
-        "--max-steps",
-        type=positive(int),
-        default=None,
-        help="expert steps per attempt (default: suite protocol)",
-    )
-    p.add_argument("--no-progress", dest="progress", action="store_false")
-    args = p.parse_args(argv)
-    if args.max_attempts is None:
-        args.max_attempts = 3 * args.episodes
-    if args.max_attempts < args.episodes:
-        p.error(f"--max-attempts {args.max_attempts} < --episodes {args.episodes}")
-    return args
+@dataclasses.dataclass
+class CollectOptions:
+    """Demonstrations from the scripted expert, on new initial states, as LIBERO files."""
+
+    suite: Literal[SUITES]  # type: ignore[valid-type]
+    """LIBERO suite"""
+    out: str
+    """output folder (demo files, attempts.jsonl, report.*)"""
+    tasks: str = "0"
+    """comma-separated task ids, or 'all'"""
+    episodes: POSITIVE_INT = 20
+    """successful episodes to keep per task"""
+    max_attempts: Annotated[
+        ranged(int, 1, optional=True), tyro.conf.arg(help_behavior_hint="(default: 3x)")
+    ] = None
+    """attempts per task at most (default 3 x --episodes)"""
+    resolution: ranged(int, 16, 2048) = 128
+    """camera size (px, square): the training resolution"""
+    render_quality: Literal[RENDER_QUALITIES] = "fast"  # type: ignore[valid-type]
+    """fast: no MSAA, 1024 px shadow maps, no reflections (2-3x faster on llvmpipe; libero_env.FAST_RENDER);
+    evaluation renders the same"""
+    workers: POSITIVE_INT = 1
+    """env worker processes"""
+    seed: int = 0
+    """collection seed (initial placements: collect_seed())"""
+    robot_init_noise: ranged(float, 0.0) = 0.02
+    """gaussian noise (rad) on the arm joints of each new initial state; the official init states have it
+    (robosuite's default initialization_noise, 0.02)"""
+    expert_gain: Annotated[
+        ranged(float, 0.0, above=True, optional=True),
+        tyro.conf.arg(help_behavior_hint="(default: ScriptedConfig.gain)"),
+    ] = None
+    """the scripted expert's P gain (action = clip(gain * (waypoint - eef)))"""
+    action_noise: ranged(float, 0.0) = 0.0
+    """std of gaussian noise added to the executed xyz action (DART-style: the expert then corrects from
+    off-trajectory states); `actions` hold what the env received, `expert_actions` the expert's own commands
+    (ingest with --action-key expert_actions)"""
+    settle_steps: NON_NEGATIVE_INT = SETTLE_STEPS
+    """no-op steps after each reset before the expert acts (LIBERO protocol)"""
+    max_steps: Annotated[
+        ranged(int, 1, optional=True), tyro.conf.arg(help_behavior_hint="(default: suite protocol)")
+    ] = None
+    """expert steps per attempt"""
+    no_progress: bool = False
+    """no progress bar"""
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        if self.max_attempts is None:
+            self.max_attempts = 3 * self.episodes
+        if self.max_attempts < self.episodes:
+            raise ValueError(f"--max-attempts {self.max_attempts} < --episodes {self.episodes}")
+
+    @property
+    def progress(self) -> bool:
+        return not self.no_progress
+
+
+def parse_args(argv: list[str] | None = None) -> CollectOptions:
+    return parse(CollectOptions, sys.argv[1:] if argv is None else argv, prog="sim_eval/collect.py")
 
 
 def check_settings(out: Path, settings: dict[str, Any]) -> None:
@@ -175,7 +178,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         raise SystemExit(f"collect: {e}") from None
 
 
-def collect(args: argparse.Namespace) -> dict[str, Any]:
+def collect(args: CollectOptions) -> dict[str, Any]:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     setup_libero(render=True)
     from tqdm import tqdm

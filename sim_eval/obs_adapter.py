@@ -62,7 +62,7 @@ LIBERO_STATE = {
     "gripper_finger_right": ("gripper_qpos", 1),
     **{f"joint_{i}": ("joint_pos", i) for i in range(7)},
 }
-# pipeline/sources/robosuite_replay.py state_names: <prefix><quantity>_<component>
+# pipeline/sources/robosuite/replay.py state_names: <prefix><quantity>_<component>
 ROBOSUITE_STATE = re.compile(r"^(robot\d+_)(eef_pos|eef_quat|gripper_qpos|joint_pos)_([xyzw]|\d+)$")
 AXES = {"eef_pos": "xyz", "eef_quat": "xyzw"}
 

@@ -262,21 +262,14 @@ def checkpoint_hash(path: Path) -> str:
 
 
 def load_checkpoint(path_text: str) -> Any:
-    """Load a GWM-VLA policy from a checkpoint through `model.gwm_vla.load_policy(path)` (lazy import)."""
+    """Load a GWM-VLA policy from a checkpoint through `model.gwm_vla.load_policy(path)`."""
     path = Path(path_text)
     if not path.exists():
         raise PolicyLoadError(f"--policy checkpoint:{path_text}: no such file or directory")
+    from model.gwm_vla import load_policy  # torch-heavy: imported only for checkpoint policies
+
     try:
-        gwm = importlib.import_module("model.gwm_vla")
-    except ImportError as e:
-        raise PolicyLoadError(f"--policy checkpoint:{path_text}: cannot import model.gwm_vla ({e})") from e
-    loader = getattr(gwm, "load_policy", None)
-    if not callable(loader):
-        raise PolicyLoadError(
-            f"--policy checkpoint:{path_text}: model.gwm_vla has no load_policy(path) function to load it with"
-        )
-    try:
-        return loader(path)
+        return load_policy(path)
     except Exception as e:  # the model package raises its own types for bad files; name the checkpoint
         raise PolicyLoadError(
             f"--policy checkpoint:{path_text}: failed to load ({type(e).__name__}: {e})"

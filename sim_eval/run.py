@@ -11,20 +11,22 @@ OUT/summary.md, OUT/summary.png, OUT/run_log.jsonl (wall time, steps/s per invoc
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
+
+import tyro
 
 if __package__ in (None, ""):  # run as a script from anywhere: make the repo root importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.exitcodes import BadInput, run_entry
+from common.exitcodes import BadInput, run_entry
+from common.typed_cli import NON_NEGATIVE_INT, POSITIVE_INT, check_ranges, parse, ranged
 from pipeline.fsutil import LOCK_FILE, OutputLock
-from pipeline.options import bounded, positive
 from sim_eval.libero_env import (
     MAX_STEPS,
     RENDER_QUALITIES,
@@ -55,103 +57,80 @@ PROTOCOL_KEYS = (
 RESET_SEEDING = "per_trial"  # np.random.seed(libero_env.reset_seed(seed, trial)) before every reset
 
 
-class DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """--help shows each default, except where None/False/[] mean "derived" or "off" (the help says which)."""
+@dataclasses.dataclass
+class EvalOptions:
+    """Evaluate a policy on LIBERO in robosuite (standard protocol + perturbations). The defaults evaluate
+    every task of the suite on 50 trials each: 500 episodes for a 10-task suite, hours on a CPU (measured on a
+    2-core machine: ~3.5 min per 10 episodes of libero_spatial at 128 px, fast render, 2 workers); narrow it
+    with --tasks and --trials."""
 
-    def _get_help_string(self, action):
-        if action.default in (None, False, []) or action.help is None:
-            return action.help
-        return super()._get_help_string(action)
+    policy: str
+    """checkpoint:PATH | scripted | noop | random | python:MODULE:ATTR"""
+    suite: Literal[SUITES]  # type: ignore[valid-type]
+    """LIBERO suite"""
+    out: str
+    """output folder (results.jsonl, summary.*)"""
+    tasks: str = "all"
+    """comma-separated task ids, or 'all'"""
+    trials: str = "50"
+    """trials per task: N (trials 0..N-1), A-B (trials A..B) or a comma list; init state = trial % 50"""
+    workers: POSITIVE_INT = 1
+    """env worker processes"""
+    replan_steps: POSITIVE_INT = 5
+    """actions of each chunk executed before re-querying"""
+    perturb: Annotated[
+        tuple[str, ...],
+        tyro.conf.arg(
+            metavar="NAME=SEVERITY ...", help_behavior_hint="(default: none = the standard protocol)"
+        ),
+    ] = ()
+    """conditions, each NAME=S or NAME=S+NAME=S (joint); 'none' = standard; 'all=S' = every dimension"""
+    paraphrases: Annotated[str | None, tyro.conf.arg(help_behavior_hint="(default: none)")] = None
+    """JSON {instruction: [paraphrase, ...]} for language"""
+    record: Annotated[str | None, tyro.conf.arg(metavar="DIR", help_behavior_hint="(default: off)")] = None
+    """save rollouts as raw robosuite demos under DIR"""
+    record_failures: bool = False
+    """with --record, keep failed episodes too"""
+    video: Annotated[NON_NEGATIVE_INT, tyro.conf.arg(aliases=("--videos",))] = 0
+    """MP4s of the first N episodes"""
+    resolution: Annotated[
+        ranged(int, 16, 2048, optional=True),
+        tyro.conf.arg(
+            help=f"render size (px, square); default: the policy's training render if it records one, else "
+            f"{RENDER_RESOLUTION} (protocol)",
+            help_behavior_hint="",
+        ),
+    ] = None
+    render_quality: Annotated[
+        Literal[RENDER_QUALITIES] | None,  # type: ignore[valid-type]
+        tyro.conf.arg(help_behavior_hint=""),
+    ] = None
+    """standard (LIBERO's) or fast (no MSAA/reflections, small shadow maps); default: the policy's training
+    render if it records one, else standard"""
+    allow_render_mismatch: bool = False
+    """evaluate a policy at another render resolution/quality than its training data (robustness runs)"""
+    no_render: bool = False
+    """no cameras (privileged-state policies only)"""
+    seed: int = SEED
+    """evaluation seed (per-trial reset seeds derive from it)"""
+    settle_steps: NON_NEGATIVE_INT = SETTLE_STEPS
+    """no-op steps after each reset before the policy acts (LIBERO protocol)"""
+    max_steps: Annotated[
+        ranged(int, 1, optional=True),
+        tyro.conf.arg(
+            help=f"policy steps per episode (default per suite: {MAX_STEPS})", help_behavior_hint=""
+        ),
+    ] = None
+    trial_ids: list[int] = dataclasses.field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        self.perturb = tuple(self.perturb)
+        self.trial_ids = parse_trials(self.trials)
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        prog="sim_eval/run.py",
-        description=__doc__.split("\n\n")[0],
-        formatter_class=DefaultsFormatter,
-        epilog="The defaults evaluate every task of the suite on 50 trials each: 500 episodes for a 10-task suite, "
-        "hours on a CPU (measured on a 2-core machine: ~3.5 min per 10 episodes of libero_spatial at 128 px, "
-        "fast render, 2 workers); narrow it with --tasks and --trials.",
-    )
-    p.add_argument(
-        "--policy", required=True, help="checkpoint:PATH | scripted | noop | random | python:MODULE:ATTR"
-    )
-    p.add_argument("--suite", required=True, choices=SUITES)
-    p.add_argument("--tasks", default="all", help="comma-separated task ids, or 'all'")
-    p.add_argument(
-        "--trials",
-        default="50",
-        help="trials per task: N (trials 0..N-1), A-B (trials A..B) or a comma list; init state = trial %% 50",
-    )
-    p.add_argument("--workers", type=positive(int), default=1, help="env worker processes")
-    p.add_argument(
-        "--replan-steps",
-        type=positive(int),
-        default=5,
-        help="actions of each chunk executed before re-querying",
-    )
-    p.add_argument(
-        "--perturb",
-        nargs="*",
-        default=[],
-        metavar="NAME=SEVERITY",
-        help="conditions, each NAME=S or NAME=S+NAME=S (joint); 'none' = standard; 'all=S' = every dimension",
-    )
-    p.add_argument("--paraphrases", default=None, help="JSON {instruction: [paraphrase, ...]} for language")
-    p.add_argument(
-        "--record", default=None, metavar="DIR", help="save rollouts as raw robosuite demos under DIR"
-    )
-    p.add_argument("--record-failures", action="store_true", help="with --record, keep failed episodes too")
-    p.add_argument(
-        "--video",
-        "--videos",
-        dest="video",
-        type=bounded(int, 0),
-        default=0,
-        help="MP4s of the first N episodes",
-    )
-    p.add_argument("--out", required=True, help="output folder (results.jsonl, summary.*)")
-    p.add_argument(
-        "--resolution",
-        type=bounded(int, 16, 2048),
-        default=None,
-        help=f"render size (px, square); default: the policy's training render if it records one, else "
-        f"{RENDER_RESOLUTION} (protocol)",
-    )
-    p.add_argument(
-        "--render-quality",
-        choices=RENDER_QUALITIES,
-        default=None,
-        help="standard (LIBERO's) or fast (no MSAA/reflections, small shadow maps); default: the policy's "
-        "training render if it records one, else standard",
-    )
-    p.add_argument(
-        "--allow-render-mismatch",
-        action="store_true",
-        help="evaluate a policy at another render resolution/quality than its training data (robustness runs)",
-    )
-    p.add_argument("--no-render", action="store_true", help="no cameras (privileged-state policies only)")
-    p.add_argument(
-        "--seed", type=int, default=SEED, help="evaluation seed (per-trial reset seeds derive from it)"
-    )
-    p.add_argument(
-        "--settle-steps",
-        type=bounded(int, 0),
-        default=SETTLE_STEPS,
-        help="no-op steps after each reset before the policy acts (LIBERO protocol)",
-    )
-    p.add_argument(
-        "--max-steps",
-        type=positive(int),
-        default=None,
-        help=f"policy steps per episode (default per suite: {MAX_STEPS})",
-    )
-    args = p.parse_args(argv)
-    try:
-        args.trial_ids = parse_trials(args.trials)
-    except ValueError as e:
-        p.error(str(e))
-    return args
+def parse_args(argv: list[str] | None = None) -> EvalOptions:
+    return parse(EvalOptions, sys.argv[1:] if argv is None else argv, prog="sim_eval/run.py")
 
 
 def parse_trials(text: str) -> list[int]:
@@ -174,7 +153,7 @@ def parse_trials(text: str) -> list[int]:
     return ids
 
 
-def resolve_render(args: argparse.Namespace, observation: dict[str, Any]) -> tuple[int, str]:
+def resolve_render(args: EvalOptions, observation: dict[str, Any]) -> tuple[int, str]:
     """(resolution, quality) of the cameras: the flags, else the policy's training render, else the protocol.
 
     A policy whose training data records its render (collected demos) is refused at another resolution or

@@ -8,14 +8,17 @@ MP4s by PyAV with explicit PTS, metadata_<uuid>.json.
 
 from __future__ import annotations
 
-import argparse
 import json
 from fractions import Fraction
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 from tfrecord.writer import TFRecordWriter
+
+if TYPE_CHECKING:
+    from pipeline.sources.droid.common import DroidIngestOptions
 
 H, W = 24, 32
 RLDS_VIEWS = ("exterior_image_1_left", "exterior_image_2_left", "wrist_image_left")
@@ -30,25 +33,12 @@ ACTION_DICT = {
 OBS = {"cartesian_position": 6, "gripper_position": 1, "joint_position": 7}
 
 
-def droid_args(**over) -> argparse.Namespace:
-    """The Namespace `pipeline ingest droid` would build (DROID options + the shared ingest options)."""
-    from pipeline.sources.droid import DroidSource
+def droid_args(**over) -> DroidIngestOptions:
+    """The options `pipeline ingest droid` would parse (DROID options + the shared ingest options)."""
+    from pipeline.sources.droid.common import DroidIngestOptions
 
-    parser = argparse.ArgumentParser()
-    DroidSource.add_arguments(parser)
-    args = parser.parse_args([])
-    shared = {
-        "workers": 1,
-        "skip_bad": False,
-        "max_shard_mb": 64.0,
-        "image_encoding": "jpeg",
-        "jpeg_quality": 95,
-        "overwrite": False,
-        "progress": False,
-    }
-    for k, v in {**shared, **over}.items():
-        setattr(args, k, v)
-    return args
+    base = {"srcs": ("unused",), "out": "unused", "max_shard_mb": 64.0, "no_progress": True}
+    return DroidIngestOptions(**{**base, **over})
 
 
 def pattern_frame(seed: int, h: int = H, w: int = W) -> np.ndarray:

@@ -1,6 +1,6 @@
 """`pipeline cache-vggt` with the reduced official VGGT-Omega model of the parity fixture."""
 
-import argparse
+import dataclasses
 import shutil
 
 import numpy as np
@@ -9,7 +9,7 @@ import torch
 from conftest import artifact
 from libero_fixtures import write_libero_file
 
-from pipeline.cache import TokenCache, projected_size
+from pipeline.cache import CacheOptions, TokenCache, projected_size
 from pipeline.cache_format import dequantize, fidelity, pool_patches, quantize
 from pipeline.cli import main
 from pipeline.dataset import ShardedDataset
@@ -146,10 +146,12 @@ def test_quantisation_and_pooling_math():
 
 def test_dry_run_arithmetic(dataset):
     ds = ShardedDataset(str(dataset))
-    args = argparse.Namespace(target_view="wrist", resolution=256, pool=1, frame_stride=1, dtype="fp16")
+    args = CacheOptions(
+        str(dataset), target_view="wrist", resolution=256, pool=1, frame_stride=1, dtype="fp16"
+    )
     p = projected_size(ds, args)
     assert p["patch_tokens"] == 256 and p["bytes_per_frame"] == (256 + 17) * 2048 * 2  # ~1 MiB per frame
-    args.dtype, args.frame_stride, args.pool = "int8", 3, 2
+    args = dataclasses.replace(args, dtype="int8", frame_stride=3, pool=2)
     p = projected_size(ds, args)
     assert p["frames"] == 2 + 1 and p["bytes_per_frame"] == (64 + 17) * (
         2048 + 4
@@ -166,7 +168,7 @@ def test_projection_is_what_the_encoder_and_pooling_produce(h, w, resolution, po
     from pipeline.cache import frame_layout, load_encoder
     from pipeline.cache_format import pool_patches
 
-    enc = load_encoder(argparse.Namespace(encoder="embedded"), torch.device("cpu"), None)
+    enc = load_encoder(CacheOptions("unused", encoder="embedded"), torch.device("cpu"), None)
     img = (np.arange(h * w * 3) % 251).astype(np.uint8).reshape(h, w, 3)
     x = preprocess_views([img], resolution)[None]  # [1, 1, 3, H', W']
     patch, reg = enc.encode(x, enc.depth - 1)  # [1, P, D], [1, 17, D]

@@ -18,7 +18,7 @@ from safetensors.torch import load_file, save_file
 
 from pipeline.cache import CACHE_DESCRIPTOR, Encoder, run_cache_vggt
 from pipeline.cache_format import TokenFileReader
-from pipeline.cli import build_parser, main
+from pipeline.cli import main, parse_command
 from pipeline.loader import WindowDataset
 from pipeline.schema import load_json
 from pipeline.shards import sha256_file
@@ -59,7 +59,7 @@ def synthetic_encoder(dim: int = 8, fail: bool = False) -> Encoder:
 
 
 def cache_args(ds, ckpt, *extra):
-    return build_parser().parse_args(
+    return parse_command(
         [
             "cache-vggt",
             str(ds),
@@ -72,7 +72,7 @@ def cache_args(ds, ckpt, *extra):
             "--no-progress",
             *map(str, extra),
         ]
-    )
+    )[2]
 
 
 @pytest.fixture(scope="module")

@@ -221,9 +221,7 @@ def test_a_failed_ingest_that_completed_nothing_leaves_nothing_behind(tmp_path, 
 def test_option_values_are_checked_at_parse_time(tmp_path, capsys, option, value, message):
     src = tmp_path / "src"
     write_libero_file(src / GOOD, num_demos=1, seed=0)
-    with pytest.raises(SystemExit) as e:
-        main(["ingest", "libero", str(src), "--out", str(tmp_path / "out"), option, value])
-    assert e.value.code == 2
+    assert main(["ingest", "libero", str(src), "--out", str(tmp_path / "out"), option, value]) == 2
     err = capsys.readouterr().err
     assert option in err and message in err
     assert not (tmp_path / "out").exists()
@@ -234,6 +232,5 @@ def test_option_values_are_checked_at_parse_time(tmp_path, capsys, option, value
     [("--pool", "0"), ("--frame-stride", "-2"), ("--resolution", "8"), ("--batch-timesteps", "0")],
 )
 def test_cache_option_values_are_checked_at_parse_time(tmp_path, capsys, option, value):
-    with pytest.raises(SystemExit) as e:
-        main(["cache-vggt", str(tmp_path), "--encoder", "embedded", option, value])
-    assert e.value.code == 2 and option in capsys.readouterr().err
+    assert main(["cache-vggt", str(tmp_path), "--encoder", "embedded", option, value]) == 2
+    assert option in capsys.readouterr().err

@@ -12,7 +12,7 @@ from _droid_fixtures import droid_args, droid_path, psnr, rlds_episode, write_ra
 from pipeline.cache import bytes_per_frame, frame_layout
 from pipeline.loader import WindowDataset
 from pipeline.sources.droid import DroidSource
-from pipeline.sources.droid_dryrun import dry_run_report, model_token_dim
+from pipeline.sources.droid.dryrun import dry_run_report, model_token_dim
 
 
 def _shards(tmp_path):

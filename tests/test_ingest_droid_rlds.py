@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from _droid_fixtures import RLDS_VIEWS, droid_args, droid_path, jpeg, pattern_frame, rlds_episode, write_rlds
 
-from pipeline.sources import droid_rlds
 from pipeline.sources.base import BadEpisode, Episode
 from pipeline.sources.droid import DroidSource, detect_format
+from pipeline.sources.droid import rlds as droid_rlds
 
 
 def _run(src, **over) -> tuple[DroidSource, list[Episode], list[BadEpisode]]:

@@ -7,7 +7,6 @@ cameras here and every LIBERO env build ~5 s, so demos are 4 steps long and repl
 
 from __future__ import annotations
 
-import argparse
 import re
 import shutil
 
@@ -17,7 +16,7 @@ import numpy as np
 import pytest
 
 from pipeline.sources.base import BadEpisode, Episode
-from pipeline.sources.robosuite import RobosuiteSource
+from pipeline.sources.robosuite import RobosuiteIngestOptions, RobosuiteSource
 
 RES = 64
 STEPS = 4  # recorded steps per demo
@@ -36,7 +35,7 @@ ACTIONS = np.array(
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     """Two 4-step demos of libero_spatial task 0 (init states 0 and 1) with what the env observed."""
-    from pipeline.libero_offline import setup_libero
+    from common.libero_offline import setup_libero
 
     setup_libero()
     from sim_eval.episode import LiberoEpisode
@@ -81,7 +80,11 @@ def recorded(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def source():
-    src = RobosuiteSource(argparse.Namespace(cameras=CAMERAS, resolution=str(RES), limit_steps=LIMIT))
+    src = RobosuiteSource(
+        RobosuiteIngestOptions(
+            srcs=("unused",), out="unused", cameras=CAMERAS, resolution=str(RES), limit_steps=LIMIT
+        )
+    )
     yield src
     src.close()
 
@@ -146,8 +149,8 @@ def test_cli_ingest_raw_libero(recorded, tmp_path):
 
 
 def test_replayed_qpos_is_the_recorded_state(recorded, source, replayed):
-    from pipeline.sources import robosuite_libero as rl
-    from pipeline.sources import robosuite_replay as rr
+    from pipeline.sources.robosuite import libero as rl
+    from pipeline.sources.robosuite import replay as rr
 
     spec, episodes = replayed
     assert spec.fps == 20.0 and spec.robot_type == "Panda" and len(spec.state_names) == 16
@@ -220,7 +223,11 @@ def test_missing_bddl_is_a_bad_episode(recorded, tmp_path):
     with h5py.File(bad, "a") as f:
         f["data"].attrs["bddl_file_name"] = "/mnt/other-machine/tasks/no_such_task.bddl"
         del f["data"].attrs["bddl_file_content"]
-    src = RobosuiteSource(argparse.Namespace(cameras=CAMERAS, resolution=str(RES), limit_steps=1))
+    src = RobosuiteSource(
+        RobosuiteIngestOptions(
+            srcs=("unused",), out="unused", cameras=CAMERAS, resolution=str(RES), limit_steps=1
+        )
+    )
     task = src.tasks([str(bad)])[0]
     with pytest.raises(BadEpisode) as err:
         src.spec(task)

@@ -6,7 +6,6 @@ Rendering costs ~0.15 s per step for two 64 px cameras on this CPU and every dem
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import json
 import os
@@ -18,8 +17,14 @@ import numpy as np
 import pytest
 
 from pipeline.sources.base import BadEpisode, Episode, check_episode
-from pipeline.sources.robosuite import RobosuiteSource, parse_resolution, sorted_demo_names, unique_labels
-from pipeline.sources.robosuite_replay import Camera, parse_cameras
+from pipeline.sources.robosuite import (
+    RobosuiteIngestOptions,
+    RobosuiteSource,
+    parse_resolution,
+    sorted_demo_names,
+    unique_labels,
+)
+from pipeline.sources.robosuite.replay import Camera, parse_cameras
 
 RES = 64
 STEPS = 5
@@ -36,7 +41,9 @@ def lift_demo_file() -> Path:
 
 def make_source(limit_steps: int | None = STEPS, resolution: str = str(RES)) -> RobosuiteSource:
     return RobosuiteSource(
-        argparse.Namespace(cameras=CAMERAS, resolution=resolution, limit_steps=limit_steps)
+        RobosuiteIngestOptions(
+            srcs=("unused",), out="unused", cameras=CAMERAS, resolution=resolution, limit_steps=limit_steps
+        )
     )
 
 
@@ -156,7 +163,7 @@ def test_replay_fidelity(replay, lift):
     the eef moves in the direction of the recorded OSC action taken from each state."""
     import mujoco
 
-    from pipeline.sources import robosuite_replay as rr
+    from pipeline.sources.robosuite import replay as rr
 
     src, _, _ = replay
     env = src._held["env"]
@@ -211,7 +218,7 @@ def test_images_are_upright(replay, lift):
     MuJoCo's own `mujoco.Renderer`, which returns rows top-to-bottom (it flips after reading pixels)."""
     import mujoco
 
-    from pipeline.sources import robosuite_replay as rr
+    from pipeline.sources.robosuite import replay as rr
 
     src, _, episodes = replay
     env = src._held["env"]

@@ -207,17 +207,25 @@ def test_config_validation_names_the_field():
         get_config("huge")
 
 
-def test_gradient_checkpointing_recomputes_blocks_with_identical_gradients():
+def test_activation_checkpointing_recomputes_blocks_with_identical_gradients():
+    """The one switch (parallel.activation_checkpointing, applied from outside by train.distributed) wraps the
+    VLM decoder and ViT blocks, the world-model blocks and the head blocks: each runs again in backward and the
+    gradients are those of the plain model."""
+    from train.distributed import apply_activation_checkpointing
+
     batch = make_batch()
     results = {}
     for enabled in (False, True):
-        model = make_model(gradient_checkpointing=enabled)
-        blocks = [
-            model.vlm.backbone.language_model.layers[0],
-            model.vlm.backbone.visual.blocks[0],
-            model.world_model.blocks[0],
-            model.action_head.blocks[0],
+        model = make_model()
+        if enabled:
+            assert apply_activation_checkpointing(model) > 0
+        lists = [
+            model.vlm.backbone.language_model.layers,
+            model.vlm.backbone.visual.blocks,
+            model.world_model.blocks,
+            model.action_head.blocks,
         ]
+        blocks = [getattr(m[0], "_checkpoint_wrapped_module", m[0]) for m in lists]
         calls = [0] * len(blocks)
 
         def count(index: int, calls: list[int] = calls):
@@ -228,13 +236,22 @@ def test_gradient_checkpointing_recomputes_blocks_with_identical_gradients():
         torch.manual_seed(1)
         loss, _ = model(batch)
         loss.backward()
-        grads = {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
-        results[enabled] = (calls, grads)
+        grads = {n.replace("._checkpoint_wrapped_module", ""): p.grad for n, p in model.named_parameters()}
+        results[enabled] = (calls, {n: g for n, g in grads.items() if g is not None})
     assert results[False][0] == [1, 1, 1, 1]
     assert results[True][0] == [2, 2, 2, 2]  # recomputed in the backward pass
     assert results[False][1].keys() == results[True][1].keys()
     for name, grad in results[False][1].items():
         torch.testing.assert_close(results[True][1][name], grad, msg=name)
+
+
+def test_a_config_with_the_retired_gradient_checkpointing_field_still_reads():
+    from model.configs import GWMVLAConfig, config_from_dict
+
+    values = dataclasses.asdict(tiny_config())
+    assert config_from_dict(GWMVLAConfig, {**values, "gradient_checkpointing": True}) == tiny_config()
+    with pytest.raises(ValueError, match="unknown fields"):
+        config_from_dict(GWMVLAConfig, {**values, "gradient_checkpointin": True})
 
 
 def test_bfloat16_parameters_with_float32_losses_and_statistics():

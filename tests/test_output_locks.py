@@ -1,5 +1,5 @@
 """One writer per output directory (ingest, cache-vggt, sim_eval run / collect) and the exit codes every
-command shares (pipeline.exitcodes: 0 ok, 1 failed, 2 bad input, 75 busy)."""
+command shares (common.exitcodes: 0 ok, 1 failed, 2 bad input, 75 busy)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from _droid_fixtures import droid_path, rlds_episode, write_rlds
 
-from pipeline.exitcodes import BAD_INPUT, BUSY, OK, run_entry
+from common.exitcodes import BAD_INPUT, BUSY, OK, run_entry
 from pipeline.fsutil import LOCK_FILE, OutputLock, OutputLockError
 
 REPO = Path(__file__).resolve().parents[1]

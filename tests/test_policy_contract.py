@@ -181,7 +181,7 @@ def test_adapter_builds_the_training_layout_from_a_real_observation(env_obs, tra
 
 
 def test_adapter_matches_the_robosuite_replay_state_vector(env_obs):
-    from pipeline.sources import robosuite_replay as rr
+    from pipeline.sources.robosuite import replay as rr
     from sim_eval.obs_adapter import ObsAdapter
 
     ep, raw, protocol = env_obs

@@ -29,12 +29,12 @@ def test_robosuite_import_notes_are_dropped_and_its_other_warnings_kept():
     plain = _stderr("import robosuite")
     assert all(n in plain for n in NOISE), plain  # what a bare import prints (the test's control)
     quiet = _stderr(
-        "from pipeline.libero_offline import setup_libero\n"
+        "from common.libero_offline import setup_libero\n"
         "setup_libero(render=False)\n"
         "import robosuite\n"
         "from robosuite.utils.log_utils import ROBOSUITE_DEFAULT_LOGGER\n"
         "ROBOSUITE_DEFAULT_LOGGER.warning('a real robosuite warning')\n"
-        "import pipeline.sources.robosuite_replay\n"
+        "import pipeline.sources.robosuite.replay\n"
     )
     assert not [n for n in NOISE if n in quiet], quiet
     assert "a real robosuite warning" in quiet

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 
 import h5py
@@ -215,6 +216,6 @@ def test_help_shows_defaults_and_what_the_default_run_costs(capsys):
     with pytest.raises(SystemExit) as e:
         parse_args(["--help"])
     assert e.value.code == 0
-    out = " ".join(capsys.readouterr().out.split())
+    out = " ".join(re.sub("[│╭╮╰╯─]", " ", capsys.readouterr().out).split())  # tyro's help boxes
     assert "(default: 50)" in out and "(default: 5)" in out and "(default: 7)" in out  # trials, replan, seed
     assert "500 episodes" in out and "(default: None)" not in out

@@ -1,6 +1,7 @@
 """Typed overrides, recipes, LR schedule and parameter groups (train/overrides.py, recipes.py, optim.py)."""
 
 import math
+import shlex
 import subprocess
 import sys
 
@@ -18,9 +19,13 @@ def test_overrides_parse_by_annotation_and_validate():
         debug(),
         [
             "--steps=12",
-            "--optim.betas=0.8,0.99",
-            "--data.roots=a,b",
-            "--checkpoint.init_from=none",
+            "--optim.betas",
+            "0.8",
+            "0.99",
+            "--data.roots",
+            "a",
+            "b",
+            "--checkpoint.init_from=None",
             "--parallel.compile",
             "true",
             "--model.world_model.depth=3",
@@ -31,16 +36,18 @@ def test_overrides_parse_by_annotation_and_validate():
     assert cfg.checkpoint.init_from is None and cfg.parallel.compile is True
     assert cfg.model.world_model.depth == 3 and cfg.model.views == ("agentview",)
     assert debug().steps == 8  # the recipe itself is untouched
-    with pytest.raises(ConfigError, match="no field 'stepz'"):
+    with pytest.raises(ConfigError, match="TrainConfig has no field 'stepz'"):
         apply_overrides(debug(), ["--stepz=3"])
-    with pytest.raises(ConfigError, match="'ten' is not a int"):
+    with pytest.raises(ConfigError, match="--steps: invalid literal for int.*'ten'"):
         apply_overrides(debug(), ["--steps=ten"])
+    with pytest.raises(ConfigError, match="--parallel.compile: 'maybe' is not a bool"):
+        apply_overrides(debug(), ["--parallel.compile=maybe"])
     with pytest.raises(ConfigError, match="parallel.mode='tp'"):
         apply_overrides(debug(), ["--parallel.mode=tp"])  # __post_init__ runs on the final values
     with pytest.raises(ConfigError, match="target_view"):
         apply_overrides(debug(), ["--model.target_view=top"])  # model config validation too
     with pytest.raises(ConfigError, match="data.weights has 1 entries for 2"):
-        apply_overrides(debug(), ["--data.roots=a,b", "--data.weights=1"])
+        apply_overrides(debug(), ["--data.roots", "a", "b", "--data.weights=1"])
 
 
 def test_recipes_validate_and_round_trip():
@@ -137,8 +144,7 @@ def test_help_lists_recipes_and_every_field_in_override_syntax(flag, capsys):
     assert main([flag, "--config", "main_job"], default_recipe="debug") == 0
     out = capsys.readouterr().out
     assert all(name in out for name in RECIPES)
-    fields = [line.strip() for line in out.splitlines() if line.startswith("  --")]
+    fields = [shlex.split(line) for line in out.splitlines() if line.startswith("  --")]
     # every printed line is a valid override, and applying them all gives the recipe back
-    settable = [f for f in fields if not f.endswith("=")]  # empty tuples (data.roots=) print as nothing
-    rebuilt = apply_overrides(get_recipe("debug"), settable)
+    rebuilt = apply_overrides(get_recipe("debug"), [token for field in fields for token in field])
     assert to_dict(rebuilt) == to_dict(get_recipe("main_job"))

@@ -108,11 +108,12 @@ class StandIn(nn.Module):
 
 
 class SyntheticCache:
-    """pipeline.loader.WindowCache over per-episode lengths: deterministic tokens of (episode, frame)."""
+    """pipeline.loader.TrainingCache over per-episode lengths: deterministic tokens of (episode, frame)."""
 
     def __init__(self, lengths, num_patches: int, dim: int, layer: int = 23):
         self._lengths = np.asarray(lengths)
-        self.episode_lengths = self._lengths  # optional attribute of the protocol, checked when present
+        self.episode_lengths = self._lengths
+        self.descriptor: dict = {}  # pipeline.loader.TrainingCache: no cache.json
         self.num_patches, self.dim, self.layer = num_patches, dim, layer
 
     def tokens(self, ep: int, frame: int, n: int) -> np.ndarray:

@@ -7,9 +7,10 @@
 from __future__ import annotations
 
 import json
+import shlex
 import sys
 
-from pipeline.exitcodes import BAD_INPUT, BUSY, FAILED, OK
+from common.exitcodes import BAD_INPUT, BUSY, FAILED, OK
 from train.overrides import ConfigError, apply_overrides, to_dict
 from train.recipes import RECIPES, TrainConfig, get_recipe
 
@@ -42,12 +43,19 @@ def flat_fields(values: dict, prefix: str = "") -> list[tuple[str, object]]:
     return out
 
 
-def override_text(value: object) -> str:
-    """A value as the override syntax writes it: none, true/false, a,b,c for lists."""
-    if value is None:
-        return "none"
+def override_text(key: str, value: object) -> str:
+    """One field as the command line writes it (common/typed_cli.py): `--a.b=v`, true/false, None, and
+    `--a.b v1 v2` for tuples (`--a.b` alone for an empty one)."""
     if isinstance(value, list | tuple):
-        return ",".join(override_text(v) for v in value)
+        return " ".join([f"--{key}", *(shlex.quote(scalar_text(v)) for v in value)])
+    return f"--{key}={shlex.quote(scalar_text(value))}"
+
+
+def scalar_text(value: object) -> str:
+    if value is None:
+        return "None"
+    if isinstance(value, bool):
+        return "true" if value else "false"
     return value if isinstance(value, str) else json.dumps(value)
 
 
@@ -61,8 +69,12 @@ def usage(argv: list[str], default_recipe: str) -> str:
     lines = [(__doc__ or "").strip(), "", f"recipes (--config NAME, default {default_recipe}):"]
     for name, factory in sorted(RECIPES.items()):
         lines.append(f"  {name:<24}{(factory.__doc__ or '').strip().splitlines()[0]}")
-    lines += ["", f"fields of --config {cfg.name} (override any with --section.field=value; lists as a,b,c):"]
-    lines += [f"  --{key}={override_text(value)}" for key, value in flat_fields(to_dict(cfg))]
+    lines += [
+        "",
+        f"fields of --config {cfg.name} (override any with --section.field=value; booleans true/false, "
+        "None for none, tuples as --section.field v1 v2):",
+    ]
+    lines += [f"  {override_text(key, value)}" for key, value in flat_fields(to_dict(cfg))]
     return "\n".join(lines)
 
 

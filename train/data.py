@@ -4,7 +4,6 @@ with the WindowSampler's resumable state, and checks that fail before any step o
 from __future__ import annotations
 
 import copy
-import importlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -13,7 +12,7 @@ import numpy as np
 import torch
 from torch.utils.data import ConcatDataset, DataLoader
 
-from pipeline.loader import WindowCache, WindowDataset, WindowSampler, collate_windows
+from pipeline.loader import TrainingCache, WindowDataset, WindowSampler, collate_windows
 from pipeline.schema import FormatError
 from train.recipes import DataConfig
 
@@ -103,32 +102,27 @@ def orientation_of(spec) -> str:
     return str(spec.notes.get("orientation", "upright"))
 
 
-def open_cache_dir(path: str, root: str | None = None) -> WindowCache:
+def open_cache_dir(path: str, root: str | None = None) -> TrainingCache:
     """A cache directory through `pipeline.cache.open_cache(path, root)`, which refuses a cache built from
     another dataset than `root` (shard checksums)."""
     if not Path(path).exists():
         raise DataError(f"data.caches: cache directory {path} does not exist")
+    from pipeline.cache import open_cache  # torch-heavy module: imported when a cache is opened
+
     try:
-        opener = importlib.import_module("pipeline.cache").open_cache
-    except (ImportError, AttributeError) as e:
-        raise DataError(
-            f"data.caches: cannot open {path}: pipeline.cache.open_cache is not available ({e}); "
-            "pass cache objects to train.trainer.run(caches=...) instead"
-        ) from e
-    try:
-        return opener(path, root)
+        return open_cache(path, root)
     except (FormatError, FileNotFoundError) as e:
         raise DataError(f"data.caches: {path}: {e}") from e
 
 
 def check_cache(
-    cache: WindowCache, ds: WindowDataset, model_cfg, where: str, role: str | None = None
+    cache: TrainingCache, ds: WindowDataset, model_cfg, where: str, role: str | None = None
 ) -> None:
     """Counts, shapes, encoder, target-view role and frame stride of a cache against the dataset and the model
     config. `role`: the view role the cache must be of (default: model.target_view)."""
     lengths = ds.data.lengths
-    descriptor = getattr(cache, "descriptor", None) or {}
-    stride = int(descriptor.get("frame_stride", getattr(cache, "stride", 1)))
+    descriptor = cache.descriptor
+    stride = int(descriptor.get("frame_stride", 1))
     if stride != 1:
         raise DataError(
             f"{where}: cache has frame_stride={stride}: each world-model step would span {stride} frames "
@@ -154,17 +148,16 @@ def check_cache(
                 f"{where}: cache is of view {descriptor['target_view']!r} (role {have!r}), "
                 f"the model's world-model target is {want!r} (model.target_view)"
             )
-    for attr in ("episode_lengths", "lengths"):
-        if hasattr(cache, attr):
-            theirs = np.asarray(getattr(cache, attr))
-            if theirs.shape != lengths.shape or (theirs != lengths).any():
-                raise DataError(
-                    f"{where}: cache has {len(theirs)} episodes / {int(theirs.sum())} frames, dataset "
-                    f"{ds.data.root} has {len(lengths)} / {int(lengths.sum())}"
-                )
-    layer = getattr(cache, "layer", None)
-    if layer is not None and int(layer) != model_cfg.vggt_layer:
-        raise DataError(f"{where}: cache is of VGGT layer {layer}, model.vggt_layer={model_cfg.vggt_layer}")
+    theirs = np.asarray(cache.episode_lengths)
+    if theirs.shape != lengths.shape or (theirs != lengths).any():
+        raise DataError(
+            f"{where}: cache has {len(theirs)} episodes / {int(theirs.sum())} frames, dataset "
+            f"{ds.data.root} has {len(lengths)} / {int(lengths.sum())}"
+        )
+    if int(cache.layer) != model_cfg.vggt_layer:
+        raise DataError(
+            f"{where}: cache is of VGGT layer {cache.layer}, model.vggt_layer={model_cfg.vggt_layer}"
+        )
     T, wm = ds.horizon, model_cfg.world_model
     probe = np.unique(np.linspace(0, len(lengths) - 1, min(PROBE_EPISODES, len(lengths))).round().astype(int))
     for ep in probe.tolist():
@@ -201,7 +194,7 @@ def build_data(
     model_cfg,
     rank: int,
     world_size: int,
-    caches: list[WindowCache] | None = None,
+    caches: list[TrainingCache] | None = None,
     fit: bool = False,
 ) -> TrainData:
     """Datasets, caches and sampler of a run; raises DataError naming the bad root/cache. With `fit`, the

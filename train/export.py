@@ -14,17 +14,20 @@ checkpoints written before it was recorded export without the key.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
+from typing import Annotated
 
+import tyro
 from safetensors.torch import save_model
 from torch import nn
 
+from common.exitcodes import BAD_INPUT, OK
+from common.typed_cli import parse
 from model.configs import GWMVLAConfig
 from model.policy_dir import CONFIG, STATS, WEIGHTS
-from pipeline.exitcodes import BAD_INPUT, OK
 from train.checkpoint import Checkpointer, CheckpointError, load_model_weights, read_meta
 from train.overrides import from_dict
 from train.trainer import ModelFactory, gwm_vla_factory
@@ -76,11 +79,18 @@ def load_policy(policy_dir: str | Path, model_factory: ModelFactory | None = Non
     return read(policy_dir, model_factory=model_factory or gwm_vla_factory)
 
 
+@dataclasses.dataclass
+class ExportOptions:
+    """Export a training checkpoint as a safetensors policy."""
+
+    checkpoint: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="CHECKPOINT")]
+    """step dir, checkpoints/ dir or checkpoints/latest"""
+    out: str
+    """output policy directory"""
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="export a training checkpoint as a safetensors policy")
-    parser.add_argument("checkpoint", help="step dir, checkpoints/ dir or checkpoints/latest")
-    parser.add_argument("--out", required=True, help="output policy directory")
-    args = parser.parse_args(argv)
+    args = parse(ExportOptions, sys.argv[1:] if argv is None else argv, prog="python -m train.export")
     try:
         out = export_policy(args.checkpoint, args.out)
     except (CheckpointError, FileNotFoundError) as e:

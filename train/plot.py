@@ -6,9 +6,12 @@ Panels: loss, L_action (loss_action), L_wm (loss_wm, when logged), learning rate
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import sys
 from pathlib import Path
+from typing import Annotated
+
+import tyro
 
 from train.metrics import read_metrics
 
@@ -64,11 +67,24 @@ def plot_runs(run_dirs: list[str | Path], out_png: str | Path) -> Path:
     return out_png
 
 
+@dataclasses.dataclass
+class PlotOptions:
+    """Plot loss curves of training runs."""
+
+    runs: Annotated[tuple[str, ...], tyro.conf.Positional, tyro.conf.arg(metavar="RUN...")]
+    """run output directories (with metrics.jsonl)"""
+    out: str = "loss_curves.png"
+    """output PNG"""
+
+    def __post_init__(self) -> None:
+        if not self.runs:
+            raise ValueError("give at least one run directory (RUN...)")
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="plot loss curves of training runs")
-    parser.add_argument("runs", nargs="+", help="run output directories (with metrics.jsonl)")
-    parser.add_argument("--out", default="loss_curves.png")
-    args = parser.parse_args(argv)
+    from common.typed_cli import parse
+
+    args = parse(PlotOptions, sys.argv[1:] if argv is None else argv, prog="python -m train.plot")
     print(f"wrote {plot_runs(args.runs, args.out)}")
     return 0
 

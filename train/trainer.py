@@ -21,6 +21,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from model.configs import RETIRED_FIELDS
 from train.checkpoint import (
     Checkpointer,
     CheckpointError,
@@ -83,8 +84,10 @@ class StopFlag:
 
 
 def model_config_diff(saved: dict, current: dict, prefix: str = "model") -> list[str]:
+    """Fields whose checkpoint and config values differ (fields this version retired are not compared)."""
     diffs = []
-    for key in sorted(set(saved) | set(current)):
+    retired = RETIRED_FIELDS["GWMVLAConfig"] if prefix == "model" else frozenset()
+    for key in sorted((set(saved) | set(current)) - retired):
         a, b = saved.get(key), current.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
             diffs += model_config_diff(a, b, f"{prefix}.{key}")

@@ -12,13 +12,15 @@ model do not fit together (keys, shapes, layers).
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import re
 import sys
 from pathlib import Path
+from typing import Annotated
 
 import torch
+import tyro
 from safetensors.torch import load_file
 from torch import Tensor
 
@@ -78,16 +80,26 @@ def run_parity(fixture_dir: str | Path, device: str = "cpu") -> dict[int, float]
     return errors
 
 
+@dataclasses.dataclass
+class ParityOptions:
+    """Compare our VGGT-Omega aggregator with a parity fixture's recorded outputs, layer by layer."""
+
+    fixture_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="FIXTURE_DIR")]
+    """folder with config.json, weights/inputs/outputs.safetensors"""
+    tol: float = DEFAULT_TOL
+    """max abs error allowed per layer"""
+    device: str = "cpu"
+    """torch device to run on"""
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument(
-        "fixture_dir", type=Path, help="folder with config.json, weights/inputs/outputs.safetensors"
+    from common.typed_cli import parse
+
+    args = parse(
+        ParityOptions, sys.argv[1:] if argv is None else argv, prog="python -m model.vggt_omega.parity"
     )
-    parser.add_argument("--tol", type=float, default=DEFAULT_TOL, help="max abs error allowed per layer")
-    parser.add_argument("--device", default="cpu", help="torch device to run on")
-    args = parser.parse_args(argv)
     try:
-        errors = run_parity(args.fixture_dir, args.device)
+        errors = run_parity(Path(args.fixture_dir), args.device)
     except (ValueError, TypeError, FileNotFoundError) as e:  # FixtureMismatch is a ValueError
         print(f"parity: cannot compare: {e}", file=sys.stderr)
         return 2

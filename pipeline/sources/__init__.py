@@ -1,4 +1,5 @@
-"""Recording formats. One module per format, each with one `Source` subclass (see base.py).
+"""Recording formats. One module (libero.py) or package (droid/, robosuite/) per format, each with one `Source`
+subclass (see base.py) as its entry.
 
 The registry maps `pipeline ingest <name>` to "module:Class"; modules are imported only when used, so a
 format's heavy dependencies (robosuite, tfrecord, rosbags, lerobot) load only for that format.
@@ -8,7 +9,7 @@ from __future__ import annotations
 
 import importlib
 
-from pipeline.exitcodes import BadInput
+from common.exitcodes import BadInput
 
 SOURCES: dict[str, str] = {
     "libero": "pipeline.sources.libero:LiberoSource",

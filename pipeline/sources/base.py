@@ -8,7 +8,6 @@ shards, and merges the per-task results into the dataset directory. Sources neve
 
 from __future__ import annotations
 
-import argparse
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -16,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.options import IngestOptions
 from pipeline.schema import DatasetSpec
 
 
@@ -72,15 +72,17 @@ class Source(ABC):
     """Base class of recording formats. Subclasses set `name` and implement the three abstract methods."""
 
     name: str = ""
-    non_content_args: tuple[str, ...] = ()  # options that do not change the bytes written (dry-run knobs)
+    # the options of `pipeline ingest <name>`: IngestOptions or a subclass with the format's own fields
+    # (fields that do not change the bytes written are marked with pipeline.options.not_content)
+    options: type[IngestOptions] = IngestOptions
+    supports_dry_run: bool = False  # implements dry_run_report (`pipeline ingest <name> --dry-run`)
 
-    @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        """Add format-specific options to `pipeline ingest <name>` (default: none)."""
-        return
-
-    def __init__(self, args: argparse.Namespace):
+    def __init__(self, args: IngestOptions):
         self.args = args
+
+    def dry_run_report(self, srcs: list[str]) -> str:
+        """Projected sizes of ingesting `srcs` (sources with supports_dry_run)."""
+        raise NotImplementedError(f"{self.name}: no dry run")
 
     @abstractmethod
     def tasks(self, srcs: list[str]) -> list[Task]:

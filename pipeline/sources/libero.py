@@ -22,13 +22,15 @@ Conversions (recorded in the dataset descriptor's `spec.notes`):
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import re
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
+from pipeline.options import IngestOptions
 from pipeline.orientation import DEFAULT_ORIENTATION, ORIENTATIONS, orient
 from pipeline.schema import DatasetSpec, ViewSpec
 from pipeline.sources.base import BadEpisode, Episode, Source, Task
@@ -69,36 +71,30 @@ def noop_mask(actions: np.ndarray) -> np.ndarray:
     return drop
 
 
+@dataclasses.dataclass
+class LiberoOptions(IngestOptions):
+    """Ingest LIBERO's processed demos (HDF5: data/demo_*/obs, actions)."""
+
+    state_keys: str = "ee_pos,ee_ori,gripper_states,joint_states"
+    """comma-separated obs/ keys concatenated into observation.state"""
+    orientation: Literal[ORIENTATIONS] = DEFAULT_ORIENTATION  # type: ignore[valid-type]
+    """how to undo LIBERO's upside-down images: img[::-1] (upright) or img[::-1, ::-1] (the evaluation
+    protocol's 180-degree rotation)"""
+    pairing: Literal["recorded", "next"] = "recorded"
+    """recorded: obs[k] with actions[k] as stored; next: obs[k] with actions[k+1] (LIBERO's files record obs[k]
+    after actions[k]); files that declare obs_alignment = before_action (sim_eval/collect.py) are exact with
+    recorded and refuse next"""
+    drop_noops: bool = False
+    """remove no-op steps (OpenVLA style)"""
+    action_key: str = "actions"
+    """per-demo dataset holding the action labels: actions (what the env received) or expert_actions
+    (sim_eval/collect.py --action-noise: the expert's own noise-free commands, DART-style labels)"""
+
+
 class LiberoSource(Source):
     name = "libero"
-
-    @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument(
-            "--state-keys",
-            default="ee_pos,ee_ori,gripper_states,joint_states",
-            help="comma-separated obs/ keys concatenated into observation.state",
-        )
-        parser.add_argument(
-            "--orientation",
-            choices=ORIENTATIONS,
-            default=DEFAULT_ORIENTATION,
-            help="how to undo LIBERO's upside-down images",
-        )
-        parser.add_argument(
-            "--pairing",
-            choices=["recorded", "next"],
-            default="recorded",
-            help="recorded: obs[k] with actions[k]; next: obs[k] with actions[k+1]",
-        )
-        parser.add_argument("--drop-noops", action="store_true", help="remove no-op steps (OpenVLA style)")
-        parser.add_argument(
-            "--action-key",
-            default="actions",
-            help="per-demo dataset holding the action labels: actions (default; what the env "
-            "received) or expert_actions (sim_eval/collect.py --action-noise: the expert's own "
-            "noise-free commands, DART-style labels)",
-        )
+    options = LiberoOptions
+    args: LiberoOptions
 
     def tasks(self, srcs: list[str]) -> list[Task]:
         files = expand_inputs(srcs)
@@ -142,7 +138,7 @@ class LiberoSource(Source):
                 "pairing": self.args.pairing,
                 "drop_noops": bool(self.args.drop_noops),
                 "state_keys": self._state_keys(),
-                "action_key": getattr(self.args, "action_key", "actions"),
+                "action_key": self.args.action_key,
                 **declared,
             },
         )
@@ -203,7 +199,7 @@ class LiberoSource(Source):
                     yield err
 
     def _episode(self, g, path: str, demo: str, instructions: list[str], extra: dict) -> Episode:
-        key = getattr(self.args, "action_key", "actions")
+        key = self.args.action_key
         actions = np.asarray(read_array(g, key, path, demo), dtype=np.float32)  # [T, 7]
         if actions.ndim != 2 or actions.shape[0] == 0:
             raise BadEpisode(path, demo, key, f"expected a non-empty [T, 7] array, got {list(actions.shape)}")

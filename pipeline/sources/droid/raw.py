@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.sources.base import BadEpisode, Episode
-from pipeline.sources.droid_common import (
+from pipeline.sources.droid.common import (
     VIEWS,
     DroidOptions,
     action_parts,

@@ -28,10 +28,12 @@ class BadInput(SystemExit):
         super().__init__(message)
 
 
+class OutputLockError(RuntimeError):
+    """Another process is writing the same output directory (exit BUSY; raised by pipeline.fsutil.OutputLock)."""
+
+
 def run_entry(main: Callable[[list[str] | None], Any], argv: list[str] | None = None) -> int:
     """Run a command's `main(argv)` and map its outcome to the exit codes above."""
-    from pipeline.fsutil import OutputLockError
-
     try:
         main(argv)
     except BadInput as e:

@@ -27,7 +27,7 @@ from tfrecord import example_pb2
 
 from pipeline.shards import decode_jpeg
 from pipeline.sources.base import BadEpisode, Episode
-from pipeline.sources.droid_common import (
+from pipeline.sources.droid.common import (
     LANGUAGE_KEYS,
     VIEWS,
     DroidOptions,

@@ -11,42 +11,12 @@ model's token width; cached frames = sum over episodes of ceil(T / frame stride)
 
 from __future__ import annotations
 
-import argparse
 import math
 
 import numpy as np
 
-from pipeline.options import CACHE_DTYPE, CACHE_DTYPES, CACHE_RESOLUTION, JPEG_QUALITY, bounded, positive
 from pipeline.sources.base import BadEpisode, Episode, Source, Task
-
-# Options that only shape the projection (not the written bytes): exclude them from content fingerprints.
-DRY_RUN_ARGS = (
-    "cache_resolution",
-    "cache_frame_stride",
-    "cache_pooling",
-    "cache_dtype",
-    "cache_view",
-    "dry_run_sample",
-)
-
-
-def add_dry_run_arguments(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group("dry run projection (the options of `pipeline cache-vggt`)")
-    g.add_argument(
-        "--cache-resolution",
-        type=bounded(int, 16),
-        default=CACHE_RESOLUTION,
-        help="VGGT token budget side: (R/16)^2 patches",
-    )
-    g.add_argument("--cache-frame-stride", type=positive(int), default=1, help="cache every k-th frame")
-    g.add_argument(
-        "--cache-pooling", type=positive(int), default=1, help="k x k average pooling of patch tokens"
-    )
-    g.add_argument("--cache-dtype", choices=CACHE_DTYPES, default=CACHE_DTYPE, help="cached value type")
-    g.add_argument("--cache-view", default="wrist_left", help="target view of the cache")
-    g.add_argument(
-        "--dry-run-sample", type=positive(int), default=8, help="episodes converted to measure frame sizes"
-    )
+from pipeline.sources.droid.common import DroidIngestOptions
 
 
 def model_token_dim() -> int:
@@ -83,7 +53,7 @@ def frame_bytes(ep: Episode, encoding: str, quality: int) -> float:
 
 def _input_counts(source, tasks) -> list[int]:
     """Input episodes per task (TFRecord records, raw folders, LeRobot episodes)."""
-    from pipeline.sources import droid_rlds
+    from pipeline.sources.droid import rlds as droid_rlds
 
     if source.fmt == "rlds":
         return [t.options.get("max_records") or droid_rlds.count_records(t.paths[0]) for t in tasks]
@@ -104,19 +74,14 @@ def _head(source, task: Task, n: int) -> Task:
     return Task(task.task_id, task.paths, {**task.options, "episodes": list(task.options["episodes"])[:n]})
 
 
-def dry_run_report(source: Source, srcs: list[str], args: argparse.Namespace) -> str:
+def dry_run_report(source: Source, srcs: list[str], args: DroidIngestOptions) -> str:
     """Human-readable projection of the dataset and VGGT cache sizes for `source` over `srcs`."""
     tasks = source.tasks(srcs)
     counts = _input_counts(source, tasks)
     n_in = sum(counts)
-    sample_n = max(1, int(getattr(args, "dry_run_sample", 8)))
-    encoding = getattr(args, "image_encoding", "jpeg")
-    quality = int(getattr(args, "jpeg_quality", JPEG_QUALITY))
-    stride = max(1, int(getattr(args, "cache_frame_stride", 1)))
-    pooling = max(1, int(getattr(args, "cache_pooling", 1)))
-    resolution = int(getattr(args, "cache_resolution", CACHE_RESOLUTION))
-    dtype = str(getattr(args, "cache_dtype", CACHE_DTYPE))
-    target = str(getattr(args, "cache_view", None) or "wrist_left")
+    sample_n, encoding, quality = args.dry_run_sample, args.image_encoding, args.jpeg_quality
+    stride, pooling, resolution = args.cache_frame_stride, args.cache_pooling, args.cache_resolution
+    dtype, target = args.cache_dtype, args.cache_view
     lengths, per_frame, cached, inputs_seen, bad = [], [], [], 0, 0
     spec = None
     for task, count in zip(tasks, counts, strict=True):

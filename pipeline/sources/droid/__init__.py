@@ -6,30 +6,30 @@
 - lerobot: a local LeRobot v3 root (`lerobot/droid_1.0.1` layout), or a v2.1 root
            (`IPEC-COMMUNITY/droid_lerobot`) converted first into --lerobot-convert-dir; one task per data chunk.
 Views: exterior_1_left, exterior_2_left -> third_person; wrist_left -> wrist. State/action spaces, the
-success filter, language and idle ranges: see droid_common.py. The format is detected from the files
+success filter, language and idle ranges: see common.py. The format is detected from the files
 when --format is not given (a SRC with meta/info.json is lerobot, *.tfrecord* files are rlds, folders
 with trajectory.h5 are raw).
 """
 
 from __future__ import annotations
 
-import argparse
 import re
 from collections.abc import Iterator
 from pathlib import Path
 
 from pipeline.schema import DatasetSpec
-from pipeline.sources import droid_lerobot, droid_raw, droid_rlds
 from pipeline.sources.base import BadEpisode, Episode, Source, Task
-from pipeline.sources.droid_common import (
+from pipeline.sources.droid import lerobot as droid_lerobot
+from pipeline.sources.droid import raw as droid_raw
+from pipeline.sources.droid import rlds as droid_rlds
+from pipeline.sources.droid.common import (
     VIEWS,
-    add_droid_arguments,
+    DroidIngestOptions,
     build_spec,
     episode_path_key,
     is_success,
     options_from_args,
 )
-from pipeline.sources.droid_dryrun import DRY_RUN_ARGS, add_dry_run_arguments
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]+")
 
@@ -74,16 +74,13 @@ class DroidSource(Source):
     """DROID RLDS shards, raw DROID folders, or a LeRobot-format port."""
 
     name = "droid"
-    non_content_args = (*DRY_RUN_ARGS, "lerobot_convert_dir")  # where the v2.1 copy lives: same bytes out
+    options = DroidIngestOptions
+    args: DroidIngestOptions
+    supports_dry_run = True
 
-    @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        add_droid_arguments(parser)
-        add_dry_run_arguments(parser)
-
-    def __init__(self, args: argparse.Namespace):
+    def __init__(self, args: DroidIngestOptions):
         super().__init__(args)
-        self.fmt: str | None = getattr(args, "format", None)
+        self.fmt: str | None = args.format
         self._opts = None
 
     @property
@@ -124,7 +121,7 @@ class DroidSource(Source):
             folders = [f for f in folders if is_success(str(f.resolve()) + "/")]
         if self.opts.limit_episodes:
             folders = folders[: self.opts.limit_episodes]
-        group_size = max(1, int(getattr(self.args, "raw_group_size", 32) or 32))
+        group_size = self.args.raw_group_size
         groups: dict[Path, list[Path]] = {}
         for f in folders:
             groups.setdefault(f.parent, []).append(f)
@@ -158,8 +155,8 @@ class DroidSource(Source):
         return tasks
 
     def dry_run_report(self, srcs: list[str]) -> str:
-        """`pipeline ingest droid --dry-run`: projected dataset and VGGT cache sizes (droid_dryrun.py)."""
-        from pipeline.sources.droid_dryrun import dry_run_report
+        """`pipeline ingest droid --dry-run`: projected dataset and VGGT cache sizes (dryrun.py)."""
+        from pipeline.sources.droid.dryrun import dry_run_report
 
         return dry_run_report(self, srcs, self.args)
 
@@ -206,8 +203,8 @@ class DroidSource(Source):
                 Path(task.paths[0]),
                 list(task.options["episodes"]),
                 self._output_sizes(task),
-                getattr(self.args, "lerobot_state_key", None),
-                getattr(self.args, "lerobot_action_key", None),
+                self.args.lerobot_state_key,
+                self.args.lerobot_action_key,
             )
 
 

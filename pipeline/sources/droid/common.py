@@ -13,17 +13,26 @@ top-level `action` (which in the RLDS release is cartesian_position + gripper, n
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
+import tyro
 
-from pipeline.exitcodes import BadInput
-from pipeline.options import bounded, positive
+from common.exitcodes import BadInput
+from common.typed_cli import NON_NEGATIVE_INT, POSITIVE_INT, ranged
+from pipeline.options import (
+    CACHE_DTYPE,
+    CACHE_RESOLUTION,
+    CacheDtype,
+    IngestOptions,
+    not_content,
+)
 from pipeline.schema import DatasetSpec, ViewSpec
 from pipeline.sources.base import BadEpisode, Episode
 
@@ -92,7 +101,7 @@ class DroidOptions:
     check_jpeg: bool = (
         True  # RLDS passthrough: strict-decode every JPEG once at ingest (corrupt data = bad episode)
     )
-    lerobot_convert_dir: str | None = None  # lerobot: where v2.1 roots get their v3.0 copy (droid_lerobot.py)
+    lerobot_convert_dir: str | None = None  # lerobot: where v2.1 roots get their v3.0 copy (lerobot.py)
 
     def __post_init__(self) -> None:
         if self.state_space not in STATE_SPACES:
@@ -103,71 +112,61 @@ class DroidOptions:
             raise ValueError(f"limit_episodes must be >= 0, got {self.limit_episodes}")
 
 
-def add_droid_arguments(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group("droid")
-    g.add_argument(
-        "--format", choices=FORMATS, default=None, help="input layout (default: detected from the files)"
-    )
-    g.add_argument(
-        "--state-space",
-        choices=STATE_SPACES,
-        default="joint",
-        help="joint: joint_position(7)+gripper; cartesian: cartesian_position(6)+gripper",
-    )
-    g.add_argument(
-        "--action-space",
-        choices=ACTION_SPACES,
-        default="joint_velocity",
-        help="action_dict entry (+ gripper_position) used as the action",
-    )
-    g.add_argument(
-        "--include-failures",
-        action="store_true",
-        help="also ingest episodes whose file_path has no /success/ (default: successes only)",
-    )
-    g.add_argument(
-        "--annotations",
-        default=None,
-        help="JSON keyed by episode id with language_instruction1..3 (aggregated-annotations-*.json)",
-    )
-    g.add_argument(
-        "--idle-ranges",
-        default=None,
-        help="JSON of non-idle [start, end) step ranges per episode (droid_sample_ranges_v1_0_1.json); "
-        "each range becomes its own episode; episodes absent from the file are dropped",
-    )
-    g.add_argument("--drop-unlabelled", action="store_true", help="drop episodes without any instruction")
-    g.add_argument(
-        "--limit-episodes", type=bounded(int, 0), default=0, help="only the first N input episodes (trials)"
-    )
-    g.add_argument(
-        "--image-size",
-        default=None,
-        help="HxW or 'native' (default: native for rlds/lerobot, 180x320 for raw, as in the RLDS release)",
-    )
-    g.add_argument(
-        "--decode-jpeg",
-        action="store_true",
-        help="rlds: decode the JPEGs (re-encoded by the writer) instead of passing them through",
-    )
-    g.add_argument(
-        "--no-check-jpeg",
-        dest="check_jpeg",
-        action="store_false",
-        help="rlds passthrough: skip the strict decode of every JPEG at ingest (corrupt entropy data "
-        "then reaches the shards unnoticed until `pipeline verify` or training decodes it)",
-    )
-    g.add_argument(
-        "--raw-group-size", type=positive(int), default=32, help="raw: episode folders per task (max)"
-    )
-    g.add_argument("--lerobot-state-key", default=None, help="lerobot: column used as the state (override)")
-    g.add_argument("--lerobot-action-key", default=None, help="lerobot: column used as the action (override)")
-    g.add_argument(
-        "--lerobot-convert-dir",
-        default=None,
-        help="lerobot: a v2.1 root (IPEC-COMMUNITY/droid_lerobot) is converted to v3.0 by lerobot's "
-        "converter into DIR/<root>-<hash>/ (about the input's size; reused on rerun)",
-    )
+@dataclasses.dataclass
+class DroidIngestOptions(IngestOptions):
+    """Ingest DROID: RLDS shards, raw DROID folders, or a LeRobot-format port."""
+
+    format: Annotated[
+        Literal[FORMATS] | None,  # type: ignore[valid-type]
+        tyro.conf.arg(help_behavior_hint="(default: detected from the files)"),
+    ] = None
+    """input layout"""
+    state_space: Literal[STATE_SPACES] = "joint"  # type: ignore[valid-type]
+    """joint: joint_position(7)+gripper; cartesian: cartesian_position(6)+gripper"""
+    action_space: Literal[ACTION_SPACES] = "joint_velocity"  # type: ignore[valid-type]
+    """action_dict entry (+ gripper_position) used as the action"""
+    include_failures: bool = False
+    """also ingest episodes whose file_path has no /success/ (default: successes only)"""
+    annotations: str | None = None
+    """JSON keyed by episode id with language_instruction1..3 (aggregated-annotations-*.json)"""
+    idle_ranges: str | None = None
+    """JSON of non-idle [start, end) step ranges per episode (droid_sample_ranges_v1_0_1.json); each range
+    becomes its own episode; episodes absent from the file are dropped"""
+    drop_unlabelled: bool = False
+    """drop episodes without any instruction"""
+    limit_episodes: NON_NEGATIVE_INT = 0
+    """only the first N input episodes (trials); 0 = all"""
+    image_size: Annotated[
+        str | None, tyro.conf.arg(help_behavior_hint="(default: native for rlds/lerobot, 180x320 for raw)")
+    ] = None
+    """HxW or 'native' (180x320 is the RLDS release's size)"""
+    decode_jpeg: bool = False
+    """rlds: decode the JPEGs (re-encoded by the writer) instead of passing them through"""
+    no_check_jpeg: bool = False
+    """rlds passthrough: skip the strict decode of every JPEG at ingest (corrupt entropy data then reaches the
+    shards unnoticed until `pipeline verify` or training decodes it)"""
+    raw_group_size: POSITIVE_INT = 32
+    """raw: episode folders per task (max)"""
+    lerobot_state_key: str | None = None
+    """lerobot: column used as the state (override)"""
+    lerobot_action_key: str | None = None
+    """lerobot: column used as the action (override)"""
+    lerobot_convert_dir: str | None = not_content(None)  # where the v2.1 copy lives: same bytes out
+    """lerobot: a v2.1 root (IPEC-COMMUNITY/droid_lerobot) is converted to v3.0 by lerobot's converter into
+    DIR/<root>-<hash>/ (about the input's size; reused on rerun)"""
+    # the dry run's projection of the VGGT cache (the options of `pipeline cache-vggt`): no content
+    cache_resolution: ranged(int, 16) = not_content(CACHE_RESOLUTION)
+    """dry run: VGGT token budget side, (R/16)^2 patches"""
+    cache_frame_stride: POSITIVE_INT = not_content(1)
+    """dry run: cache every k-th frame"""
+    cache_pooling: POSITIVE_INT = not_content(1)
+    """dry run: k x k average pooling of patch tokens"""
+    cache_dtype: CacheDtype = not_content(CACHE_DTYPE)
+    """dry run: cached value type"""
+    cache_view: str = not_content("wrist_left")
+    """dry run: target view of the cache"""
+    dry_run_sample: POSITIVE_INT = not_content(8)
+    """dry run: episodes converted to measure frame sizes"""
 
 
 def load_annotations(path: str) -> dict[str, list[str]]:
@@ -211,21 +210,20 @@ def load_idle_ranges(path: str) -> dict[str, list[tuple[int, int]]]:
     return out
 
 
-def options_from_args(args: argparse.Namespace, fmt: str) -> DroidOptions:
-    size_text = getattr(args, "image_size", None) or ("180x320" if fmt == "raw" else "native")
-    ann, idle = getattr(args, "annotations", None), getattr(args, "idle_ranges", None)
+def options_from_args(args: DroidIngestOptions, fmt: str) -> DroidOptions:
+    size_text = args.image_size or ("180x320" if fmt == "raw" else "native")
     return DroidOptions(
-        state_space=getattr(args, "state_space", "joint"),
-        action_space=getattr(args, "action_space", "joint_velocity"),
-        include_failures=bool(getattr(args, "include_failures", False)),
-        annotations=load_annotations(ann) if ann else {},
-        idle_ranges=load_idle_ranges(idle) if idle else {},
-        drop_unlabelled=bool(getattr(args, "drop_unlabelled", False)),
-        limit_episodes=int(getattr(args, "limit_episodes", 0) or 0),
+        state_space=args.state_space,
+        action_space=args.action_space,
+        include_failures=args.include_failures,
+        annotations=load_annotations(args.annotations) if args.annotations else {},
+        idle_ranges=load_idle_ranges(args.idle_ranges) if args.idle_ranges else {},
+        drop_unlabelled=args.drop_unlabelled,
+        limit_episodes=args.limit_episodes,
         image_size=parse_image_size(size_text),
-        decode_jpeg=bool(getattr(args, "decode_jpeg", False)),
-        check_jpeg=bool(getattr(args, "check_jpeg", True)),
-        lerobot_convert_dir=getattr(args, "lerobot_convert_dir", None),
+        decode_jpeg=args.decode_jpeg,
+        check_jpeg=not args.no_check_jpeg,
+        lerobot_convert_dir=args.lerobot_convert_dir,
     )
 
 

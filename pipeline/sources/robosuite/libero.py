@@ -5,12 +5,12 @@ LIBERO's collect script (and `sim_eval --record`) write robosuite's raw demo lay
 files), `problem_info` (JSON with `language_instruction`) and `env_info` whose `env_name` is the LIBERO
 problem class (e.g. `LIBERO_Tabletop_Manipulation`). As LIBERO's `scripts/create_dataset.py` does, the env
 is rebuilt from the BDDL file and each demo's `model_file` is reloaded with its asset paths rewritten onto
-this machine; then states are forced exactly as for robosuite demos (robosuite_replay.py).
+this machine; then states are forced exactly as for robosuite demos (replay.py).
 
 BDDL source, first that exists: the stored `bddl_file_content` (written to a temporary file for LIBERO's
 parser), else `bddl_file_name` resolved inside the installed libero package (the part after its last
 `bddl_files/` component), else `bddl_file_name` as written. LIBERO is set up offline first
-(pipeline/libero_offline.py).
+(common/libero_offline.py).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from typing import Any
 import h5py
 
 # robosuite_replay first: it sets MUJOCO_GL before robosuite is imported
-from pipeline.sources.robosuite_replay import Camera, ReplayError, control_freq
+from pipeline.sources.robosuite.replay import Camera, ReplayError, control_freq
 
 
 @dataclass(frozen=True)
@@ -75,11 +75,11 @@ def edit_model_xml(xml: str, assets_dir: Path | None = None) -> str:
     rule, as LIBERO's `postprocess_model_xml`); other paths with an `assets` component (LIBERO's scene,
     object and texture files) go after the installed LIBERO assets folder. Any other path is left as
     recorded, so a file that is missing here makes MuJoCo's load fail (reported on `model_file`).
-    `assets_dir` defaults to the installed assets packages' folder (pipeline/libero_offline.py).
+    `assets_dir` defaults to the installed assets packages' folder (common/libero_offline.py).
     """
     import robosuite
 
-    from pipeline.libero_offline import assets_path
+    from common.libero_offline import assets_path
 
     assets_dir = assets_dir or assets_path()
     robosuite_dir = Path(robosuite.__file__).parent
@@ -104,7 +104,7 @@ def make_env(
     env_info: dict[str, Any], problem: LiberoProblem, cameras: tuple[Camera, ...], height: int, width: int
 ):
     """The LIBERO problem env (the robosuite env inside LIBERO's OffScreenRenderEnv) of a demo file."""
-    from pipeline.libero_offline import libero_benchmark_root, setup_libero
+    from common.libero_offline import libero_benchmark_root, setup_libero
 
     try:
         setup_libero(render=True)

@@ -8,7 +8,7 @@ LIBERO's raw demos) and `repository_version`; groups `data/demo_i` with datasets
 Per input file (one task) the env is rebuilt from `env_info` and for each demo (numeric order: demo_2
 before demo_10) the model XML is reloaded (asset paths rewritten onto the installed robosuite), then each
 recorded state is forced and the chosen cameras are rendered at the chosen resolution (see
-robosuite_replay.py for the image convention). Frame k pairs the observation of `states[k]` with
+replay.py for the image convention). Frame k pairs the observation of `states[k]` with
 `actions[k]` (the action taken from it), so no re-pairing is needed.
 
 State vector per robot (names in DatasetSpec.state_names): eef position (3, world frame, m), eef
@@ -20,13 +20,13 @@ success: `env._check_success()` at the last recorded state (of the whole demo, e
 Scope: the env must be one of robosuite's registered single-arm environments, or a LIBERO problem: raw
 LIBERO demos (data attrs `bddl_file_name` / `bddl_file_content`, env_name a LIBERO problem class) are
 rebuilt from their BDDL file with LIBERO's OffScreenRenderEnv and replayed the same way
-(robosuite_libero.py); their instruction is `problem_info.language_instruction`.
+(libero.py); their instruction is `problem_info.language_instruction`.
 """
 
 from __future__ import annotations
 
-import argparse
 import atexit
+import dataclasses
 import gc
 import hashlib
 import json
@@ -40,10 +40,12 @@ from typing import Any
 import h5py
 import numpy as np
 
+from common.typed_cli import ranged
+from pipeline.options import IngestOptions
 from pipeline.schema import DatasetSpec, ViewSpec
-from pipeline.sources import robosuite_libero as rl
-from pipeline.sources import robosuite_replay as rr  # sets MUJOCO_GL=egl when unset, before robosuite loads
 from pipeline.sources.base import BadEpisode, Episode, Source, Task
+from pipeline.sources.robosuite import libero as rl
+from pipeline.sources.robosuite import replay as rr  # sets MUJOCO_GL=egl when unset, before robosuite loads
 
 DEFAULT_CAMERAS = "agentview:third_person,robot0_eye_in_hand:wrist"
 DEFAULT_RESOLUTION = "256"
@@ -63,21 +65,22 @@ def parse_resolution(text: str) -> tuple[int, int]:
     return height, width
 
 
-def _argparse_checked(parse):
-    def check(text: str) -> str:
-        try:
-            parse(text)
-        except ValueError as e:
-            raise argparse.ArgumentTypeError(str(e)) from e
-        return text
+@dataclasses.dataclass
+class RobosuiteIngestOptions(IngestOptions):
+    """Ingest raw robosuite demos (states + actions + model XML), re-rendered by replay."""
 
-    return check
+    cameras: str = DEFAULT_CAMERAS
+    """cameras to render, camera:role[:view],... (role wrist|third_person; the view name defaults to the camera
+    name)"""
+    resolution: str = DEFAULT_RESOLUTION
+    """rendered size: N (square) or HxW"""
+    limit_steps: ranged(int, 1, optional=True) = None
+    """replay only the first N steps of every demo (quick trials, tests)"""
 
-
-def _positive_int(text: str) -> int:
-    if not re.fullmatch(r"\s*\d+\s*", text) or int(text) <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return int(text)
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        rr.parse_cameras(self.cameras)  # ValueError names the option
+        parse_resolution(self.resolution)
 
 
 @dataclass(frozen=True)
@@ -94,11 +97,11 @@ class RobosuiteOptions:
             raise ValueError(f"--limit-steps must be positive, got {self.limit_steps}")
 
     @classmethod
-    def from_args(cls, args: argparse.Namespace) -> RobosuiteOptions:
-        height, width = parse_resolution(getattr(args, "resolution", DEFAULT_RESOLUTION))
-        limit = getattr(args, "limit_steps", None)
+    def from_args(cls, args: RobosuiteIngestOptions) -> RobosuiteOptions:
+        height, width = parse_resolution(args.resolution)
+        limit = args.limit_steps
         return cls(
-            rr.parse_cameras(getattr(args, "cameras", DEFAULT_CAMERAS)),
+            rr.parse_cameras(args.cameras),
             height,
             width,
             None if limit is None else int(limit),
@@ -247,31 +250,11 @@ class RobosuiteSource(Source):
 
     name = "robosuite"
 
-    @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument(
-            "--cameras",
-            type=_argparse_checked(rr.parse_cameras),
-            default=DEFAULT_CAMERAS,
-            help="cameras to render, camera:role[:view],... (role wrist|third_person; "
-            f"view name defaults to the camera name); default {DEFAULT_CAMERAS}",
-        )
-        parser.add_argument(
-            "--resolution",
-            type=_argparse_checked(parse_resolution),
-            default=DEFAULT_RESOLUTION,
-            help="rendered size: N (square) or HxW; default 256",
-        )
-        parser.add_argument(
-            "--limit-steps",
-            type=_positive_int,
-            default=None,
-            help="replay only the first N steps of every demo (quick trials, tests)",
-        )
+    options = RobosuiteIngestOptions
 
-    def __init__(self, args: argparse.Namespace):
+    def __init__(self, args: RobosuiteIngestOptions):
         super().__init__(args)
-        self.options = RobosuiteOptions.from_args(args)
+        self.render = RobosuiteOptions.from_args(args)
         # {"env": robosuite env or None, "key": its env_info JSON}; freed with the source (GL context).
         self._held: dict[str, Any] = {"env": None, "key": None, "atexit": False}
         weakref.finalize(self, _close_held, self._held).atexit = False
@@ -285,14 +268,14 @@ class RobosuiteSource(Source):
         if self._held["env"] is not None and self._held["key"] == key:
             return self._held["env"]
         self.close()
-        cams, height, width = self.options.cameras, self.options.height, self.options.width
+        cams, height, width = self.render.cameras, self.render.height, self.render.width
         try:
             if libero is not None:
                 env = rl.make_env(env_info, libero, cams, height, width)
             else:
                 env = rr.make_env(env_info, cams, height, width)
             try:
-                rr.check_cameras(env, self.options.cameras)
+                rr.check_cameras(env, self.render.cameras)
             except rr.ReplayError:
                 env.close()
                 raise
@@ -320,10 +303,10 @@ class RobosuiteSource(Source):
         for p in files:
             _open(str(p)).close()
         options = {
-            "cameras": [[c.camera, c.view, c.role] for c in self.options.cameras],
-            "height": self.options.height,
-            "width": self.options.width,
-            "limit_steps": self.options.limit_steps,
+            "cameras": [[c.camera, c.view, c.role] for c in self.render.cameras],
+            "height": self.render.height,
+            "width": self.render.width,
+            "limit_steps": self.render.limit_steps,
         }
         # One task per demo: replay is render-bound, so demos of one file run in parallel workers. A file
         # whose header cannot be read stays one task, so that its error surfaces (or is skipped) there.
@@ -360,8 +343,8 @@ class RobosuiteSource(Source):
                 raise BadEpisode(path, "-", "actions", "no demo has a [T, Da] actions dataset")
         env = self.env_for(path, header)
         views = tuple(
-            ViewSpec(name=c.view, role=c.role, height=self.options.height, width=self.options.width)
-            for c in self.options.cameras
+            ViewSpec(name=c.view, role=c.role, height=self.render.height, width=self.render.width)
+            for c in self.render.cameras
         )
         robots = env_info.get("robots")
         return DatasetSpec(
@@ -374,10 +357,10 @@ class RobosuiteSource(Source):
             notes={
                 "images": "re-rendered by replaying the recorded MuJoCo states; MjSim.render rows are "
                 "bottom-up (OpenGL) and were flipped with img[::-1] (no left-right mirror) to upright",
-                "cameras": {c.view: c.camera for c in self.options.cameras},
+                "cameras": {c.view: c.camera for c in self.render.cameras},
                 "state": "per robot: eef pos (3, world, m), eef quat xyzw (4), gripper qpos, arm joint pos (rad)",
                 "action": "the file's actions[k], taken from the observation of states[k]",
-                "limit_steps": self.options.limit_steps,
+                "limit_steps": self.render.limit_steps,
             },
         )
 
@@ -431,11 +414,11 @@ class RobosuiteSource(Source):
             )
         num_steps = (
             states.shape[0]
-            if self.options.limit_steps is None
-            else min(states.shape[0], self.options.limit_steps)
+            if self.render.limit_steps is None
+            else min(states.shape[0], self.render.limit_steps)
         )
-        cameras = self.options.cameras
-        height, width_px = self.options.height, self.options.width
+        cameras = self.render.cameras
+        height, width_px = self.render.height, self.render.width
         images = {c.view: np.empty((num_steps, height, width_px, 3), dtype=np.uint8) for c in cameras}
         state_vec = []
         for k in range(num_steps):

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.sources.base import BadEpisode, Episode
-from pipeline.sources.droid_common import (
+from pipeline.sources.droid.common import (
     LANGUAGE_KEYS,
     DroidOptions,
     action_parts,

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.libero_offline import quiet_robosuite
+from common.libero_offline import quiet_robosuite
 
 quiet_robosuite()  # before robosuite loads
 
