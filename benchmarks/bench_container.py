@@ -10,8 +10,9 @@ against the source bytes. Writes docs/container_choice.md and a short section in
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -19,23 +20,36 @@ from pathlib import Path
 import numpy as np
 from containers import CONTAINERS, EncodedEpisode
 from episodes import VIEWS, make_episodes
+from harness import REPO, fmt, machine_lines, md_table, median, version, write_section
 
-from common import REPO, fmt, machine_lines, md_table, median, version, write_section
+from common.typed_cli import parse
 
 CHOICE_DOC = REPO / "docs" / "container_choice.md"
 
 
-def parse_args() -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--episodes", type=int, default=20, help="synthetic episodes (default 20)")
-    p.add_argument("--frames", type=int, default=100, help="frames per episode (default 100)")
-    p.add_argument("--size", type=int, default=128, help="image side in px (default 128)")
-    p.add_argument("--horizon", type=int, default=8, help="action chunk T (default 8)")
-    p.add_argument("--trials", type=int, default=3, help="trials per measurement (default 3)")
-    p.add_argument("--seconds", type=float, default=2.0, help="timed seconds per read trial (default 2)")
-    p.add_argument("--work", default=None, help="work directory (default: a temporary one, removed after)")
-    p.add_argument("--no-doc", action="store_true", help="print only; do not rewrite the docs")
-    return p.parse_args()
+@dataclasses.dataclass
+class ContainerBenchOptions:
+    __doc__ = __doc__.splitlines()[0]
+    episodes: int = 20
+    """synthetic episodes"""
+    frames: int = 100
+    """frames per episode"""
+    size: int = 128
+    """image side in px"""
+    horizon: int = 8
+    """action chunk T"""
+    trials: int = 3
+    """trials per measurement"""
+    seconds: float = 2.0
+    """timed seconds per read trial"""
+    work: str | None = None
+    """work directory (default: a temporary one, removed after)"""
+    no_doc: bool = False
+    """print only; do not rewrite the docs"""
+
+
+def parse_args() -> ContainerBenchOptions:
+    return parse(ContainerBenchOptions, sys.argv[1:], prog="benchmarks/bench_container.py")
 
 
 def encode(episodes, quality: int = 95) -> list[EncodedEpisode]:

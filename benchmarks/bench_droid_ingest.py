@@ -19,7 +19,7 @@ adds what the second one added (linear scaling with the per-worker rate measured
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import shutil
 import sys
 import tempfile
@@ -29,8 +29,9 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+from harness import REPO, fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
 
-from common import REPO, fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
+from common.typed_cli import parse
 
 sys.path.insert(0, str(REPO / "tests"))
 
@@ -40,17 +41,29 @@ MODES = {"passthrough": [], "decode": ["--decode-jpeg"]}  # mode -> extra CLI ar
 VIEW_KEYS = ("exterior_image_1_left", "exterior_image_2_left", "wrist_image_left")  # RLDS step keys
 
 
-def parse_args() -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--shards", type=int, default=8, help="RLDS shard files (= ingest tasks), default 8")
-    p.add_argument("--episodes", type=int, default=4, help="episodes per shard (default 4)")
-    p.add_argument("--steps", type=int, default=60, help="steps per episode (default 60)")
-    p.add_argument("--source-quality", type=int, default=90, help="JPEG quality of the synthetic RLDS frames")
-    p.add_argument("--trials", type=int, default=5, help="interleaved trials per case (default 5)")
-    p.add_argument("--cores", default="8,32,128,512", help="core counts for the DROID projection")
-    p.add_argument("--work", default=None, help="work directory (default: a temporary one, removed after)")
-    p.add_argument("--no-doc", action="store_true", help="print only; do not rewrite docs/benchmarks.md")
-    return p.parse_args()
+@dataclasses.dataclass
+class DroidIngestBenchOptions:
+    __doc__ = __doc__.splitlines()[0]
+    shards: int = 8
+    """RLDS shard files (= ingest tasks)"""
+    episodes: int = 4
+    """episodes per shard"""
+    steps: int = 60
+    """steps per episode"""
+    source_quality: int = 90
+    """JPEG quality of the synthetic RLDS frames"""
+    trials: int = 5
+    """interleaved trials per case"""
+    cores: str = "8,32,128,512"
+    """core counts for the DROID projection"""
+    work: str | None = None
+    """work directory (default: a temporary one, removed after)"""
+    no_doc: bool = False
+    """print only; do not rewrite docs/benchmarks.md"""
+
+
+def parse_args() -> DroidIngestBenchOptions:
+    return parse(DroidIngestBenchOptions, sys.argv[1:], prog="benchmarks/bench_droid_ingest.py")
 
 
 def render_view(steps: int, rng: np.random.Generator, wrist: bool) -> np.ndarray:
@@ -126,7 +139,7 @@ def episode_features(rng: np.random.Generator, steps: int, file_path: str, quali
     return feats, nbytes
 
 
-def write_shards(args: argparse.Namespace, src: Path) -> dict[str, float]:
+def write_shards(args: DroidIngestBenchOptions, src: Path) -> dict[str, float]:
     from _droid_fixtures import droid_path, write_rlds
 
     rng = np.random.default_rng(0)

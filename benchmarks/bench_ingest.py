@@ -11,27 +11,40 @@ default mode (PNG frames, then encoding, cameras in parallel) and with `streamin
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 from episodes import make_episodes, quiet_third_party_logs, write_lerobot, write_libero_files
+from harness import fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
 
-from common import fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
+from common.typed_cli import parse
 
 
-def parse_args() -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--episodes", type=int, default=10, help="synthetic episodes (default 10)")
-    p.add_argument("--frames", type=int, default=100, help="frames per episode (default 100)")
-    p.add_argument("--size", type=int, default=128, help="image side in px (default 128)")
-    p.add_argument("--files", type=int, default=2, help="LIBERO task files the episodes are split into")
-    p.add_argument("--trials", type=int, default=2, help="interleaved trials per case (default 2)")
-    p.add_argument("--work", default=None, help="work directory (default: a temporary one, removed after)")
-    p.add_argument("--no-doc", action="store_true", help="print only; do not rewrite docs/benchmarks.md")
-    return p.parse_args()
+@dataclasses.dataclass
+class IngestBenchOptions:
+    __doc__ = __doc__.splitlines()[0]
+    episodes: int = 10
+    """synthetic episodes"""
+    frames: int = 100
+    """frames per episode"""
+    size: int = 128
+    """image side in px"""
+    files: int = 2
+    """LIBERO task files the episodes are split into"""
+    trials: int = 2
+    """interleaved trials per case"""
+    work: str | None = None
+    """work directory (default: a temporary one, removed after)"""
+    no_doc: bool = False
+    """print only; do not rewrite docs/benchmarks.md"""
+
+
+def parse_args() -> IngestBenchOptions:
+    return parse(IngestBenchOptions, sys.argv[1:], prog="benchmarks/bench_ingest.py")
 
 
 def dir_mib(path: Path) -> float:

@@ -15,7 +15,7 @@ every stored run, so earlier results stay visible. `--no-doc` prints without wri
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import datetime
 import json
 import sys
@@ -27,38 +27,60 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
 import main_job  # noqa: E402  (scripts/main_job.py)
 
-from benchmarks.common import REPO, machine_lines, md_table, write_section  # noqa: E402
+from benchmarks.harness import REPO, machine_lines, md_table, write_section  # noqa: E402
+from common.typed_cli import parse  # noqa: E402
 
 RESULTS_DIR = REPO / "docs" / "bench_learning"
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", default="outputs/bench_learning")
-    p.add_argument("--task", type=int, default=0, help="single-task runs: this libero_spatial task")
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--eval-at", default="1000,2000,3000", help="checkpoint steps evaluated (the curve)")
-    p.add_argument("--seeds", default="0,1")
-    p.add_argument("--lambdas", default="0.1,0")
-    p.add_argument(
-        "--multitask", default="0,1,2", help="tasks trained together ('' = skip the multi-task run)"
+@dataclasses.dataclass
+class LearningBenchOptions:
+    """Does the main job learn? Success on the official init states vs training steps, lambda = 0.1 vs 0, seeds,
+    and a multi-task run."""
+
+    out: str = "outputs/bench_learning"
+    """output folder of every run (resumable)"""
+    task: int = 0
+    """single-task runs: this libero_spatial task"""
+    steps: int = 3000
+    """training steps of the single-task runs"""
+    eval_at: str = "1000,2000,3000"
+    """checkpoint steps evaluated (the curve), comma list"""
+    seeds: str = "0,1"
+    """training seeds, comma list"""
+    lambdas: str = "0.1,0"
+    """world-model loss weights, comma list"""
+    multitask: str = "0,1,2"
+    """tasks trained together ('' = skip the multi-task run)"""
+    multitask_steps: int | None = None
+    """steps of the multi-task run (default: --steps)"""
+    episodes: int = 40
+    """demos per task"""
+    trials: str = "50"
+    """official init states per task and checkpoint"""
+    workers: int = 2
+    """env workers"""
+    nproc: int = 2
+    """training processes"""
+    no_doc: bool = False
+    """print only; do not write docs/bench_learning or docs/benchmarks.md"""
+    eval_points: list[int] = dataclasses.field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.eval_points = sorted(int(x) for x in self.eval_at.split(",") if x)
+        if max(self.eval_points) > self.steps:
+            raise ValueError(f"--eval-at {self.eval_points} goes past --steps {self.steps}")
+
+
+def parse_args(argv: list[str] | None = None) -> LearningBenchOptions:
+    return parse(
+        LearningBenchOptions, sys.argv[1:] if argv is None else argv, prog="benchmarks/bench_learning.py"
     )
-    p.add_argument("--multitask-steps", type=int, default=None, help="default: --steps")
-    p.add_argument("--episodes", type=int, default=40, help="demos per task")
-    p.add_argument("--trials", default="50", help="official init states per task and checkpoint")
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--nproc", type=int, default=2)
-    p.add_argument("--no-doc", action="store_true")
-    args = p.parse_args(argv)
-    args.eval_at = sorted(int(x) for x in args.eval_at.split(",") if x)
-    if max(args.eval_at) > args.steps:
-        p.error(f"--eval-at {args.eval_at} goes past --steps {args.steps}")
-    return args
 
 
 def job_args(
-    args: argparse.Namespace, tasks: str, steps: int, lam: float = 0.1, seed: int = 0
-) -> argparse.Namespace:
+    args: LearningBenchOptions, tasks: str, steps: int, lam: float = 0.1, seed: int = 0
+) -> LearningBenchOptions:
     return main_job.parse_args(
         [
             "--tasks",
@@ -155,7 +177,7 @@ def main(argv: list[str] | None = None) -> dict:
                     out / f"data_task{args.task}",
                     f"task{args.task}_lambda{lam:g}_seed{seed}",
                     stages,
-                    args.eval_at,
+                    args.eval_points,
                 )
             )
     if args.multitask:
@@ -183,7 +205,7 @@ def main(argv: list[str] | None = None) -> dict:
     result = {
         "date": datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"),
         "machine": machine_lines(),
-        "settings": {k: v for k, v in vars(args).items() if k != "no_doc"},
+        "settings": {k: v for k, v in dataclasses.asdict(args).items() if k not in ("no_doc", "eval_points")},
         "runs": runs,
         "noop": {"successes": noop["successes"], "episodes": noop["episodes"]},
         "stage_seconds": stages.times,

@@ -11,10 +11,11 @@ Also reported: two ceilings, bulk memcpy of the bytes one window needs, and JPEG
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import importlib
 import os
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -31,27 +32,40 @@ from episodes import (
     write_lerobot,
     write_libero_files,
 )
+from harness import fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
 from torch.utils.data import DataLoader, RandomSampler
 
-from common import fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
+from common.typed_cli import parse
 from pipeline.loader import collate_windows
 
 
-def parse_args() -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--episodes", type=int, default=10, help="synthetic episodes (default 10)")
-    p.add_argument("--frames", type=int, default=100, help="frames per episode (default 100)")
-    p.add_argument("--size", type=int, default=128, help="image side in px (default 128)")
-    p.add_argument("--horizon", type=int, default=8, help="action chunk T (default 8)")
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--workers", type=int, default=2, help="DataLoader workers (default 2)")
-    p.add_argument("--trials", type=int, default=3, help="interleaved trials per case (default 3)")
-    p.add_argument(
-        "--seconds", type=float, default=4.0, help="timed seconds per trial after warm-up (default 4)"
-    )
-    p.add_argument("--work", default=None, help="work directory (default: a temporary one, removed after)")
-    p.add_argument("--no-doc", action="store_true", help="print only; do not rewrite docs/benchmarks.md")
-    return p.parse_args()
+@dataclasses.dataclass
+class LoaderBenchOptions:
+    __doc__ = __doc__.splitlines()[0]
+    episodes: int = 10
+    """synthetic episodes"""
+    frames: int = 100
+    """frames per episode"""
+    size: int = 128
+    """image side in px"""
+    horizon: int = 8
+    """action chunk T"""
+    batch_size: int = 8
+    """windows per batch"""
+    workers: int = 2
+    """DataLoader workers"""
+    trials: int = 3
+    """interleaved trials per case"""
+    seconds: float = 4.0
+    """timed seconds per trial after warm-up"""
+    work: str | None = None
+    """work directory (default: a temporary one, removed after)"""
+    no_doc: bool = False
+    """print only; do not rewrite docs/benchmarks.md"""
+
+
+def parse_args() -> LoaderBenchOptions:
+    return parse(LoaderBenchOptions, sys.argv[1:], prog="benchmarks/bench_loader.py")
 
 
 def available_backends() -> list[str]:
@@ -82,7 +96,7 @@ def probe_backend(dataset, name: str) -> str | None:
     return None
 
 
-def loader_rate(dataset, args: argparse.Namespace, seed: int, collate_fn=None) -> float:
+def loader_rate(dataset, args: LoaderBenchOptions, seed: int, collate_fn=None) -> float:
     """Windows/s through a DataLoader, random order, timed after a warm-up of 2 batches per worker.
 
     Each side uses its own library's batching: ours `pipeline.loader.collate_windows` (one shared-memory

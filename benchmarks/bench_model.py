@@ -15,10 +15,11 @@ not used: it only sees Python-heap allocations, not torch's tensor storage.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import multiprocessing as mp
 import resource
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -26,28 +27,39 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from harness import fmt, machine_lines, md_table, median, write_section
 
-from common import fmt, machine_lines, md_table, median, write_section
+from common.typed_cli import parse
 
 ATTN_STEPS, ATTN_PATCHES, ATTN_QUERIES, ATTN_REGISTERS = 8, 256, 8, 17  # T, P, K, camera+register tokens
 ATTN_WIDTH, ATTN_HEADS = 1024, 8  # paper world model (model/configs.py WorldModelConfig)
 
 
-def parse_args() -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--trials", type=int, default=10, help="timed tiny-model steps per case after 2 warm-ups")
-    p.add_argument(
-        "--attn-trials", type=int, default=5, help="timed attention calls per case after 1 warm-up"
-    )
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
-    p.add_argument(
-        "--no-compile",
-        dest="compile",
-        action="store_false",
-        help="skip the torch.compile'd FlexAttention case (~25 s of compilation)",
-    )
-    p.add_argument("--no-write", dest="write", action="store_false", help="print only, leave docs/ alone")
-    return p.parse_args()
+@dataclasses.dataclass
+class ModelBenchOptions:
+    __doc__ = __doc__.splitlines()[0]
+    trials: int = 10
+    """timed tiny-model steps per case after 2 warm-ups"""
+    attn_trials: int = 5
+    """timed attention calls per case after 1 warm-up"""
+    threads: int = 1
+    """torch CPU threads"""
+    no_compile: bool = False
+    """skip the torch.compile'd FlexAttention case (~25 s of compilation)"""
+    no_write: bool = False
+    """print only, leave docs/ alone"""
+
+    @property
+    def write(self) -> bool:
+        return not self.no_write
+
+    @property
+    def compile(self) -> bool:
+        return not self.no_compile
+
+
+def parse_args() -> ModelBenchOptions:
+    return parse(ModelBenchOptions, sys.argv[1:], prog="benchmarks/bench_model.py")
 
 
 def rss_kib() -> int:

@@ -17,7 +17,7 @@ workers (rendering on), and the per-step time split into physics / rendering / o
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -28,33 +28,46 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from common import REPO, fmt, load_average, machine_lines, md_table, median, version, write_section
+from harness import REPO, fmt, load_average, machine_lines, md_table, median, version, write_section
+
+from common.typed_cli import parse
 
 sys.path.insert(0, str(REPO))
 SUITE = "libero_spatial"
 
 
-def parse_args() -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument(
-        "--trials", type=int, default=10, help="init states per task for the success run (default 10)"
-    )
-    p.add_argument("--workers", type=int, default=2, help="env workers of the success run (default 2)")
-    p.add_argument(
-        "--success-out", default=None, help="results folder of the success run (default: a temp dir)"
-    )
-    p.add_argument(
-        "--resolution", type=int, default=128, help="camera side for throughput and split (default 128)"
-    )
-    p.add_argument("--throughput-episodes", type=int, default=4, help="timed episodes per worker count")
-    p.add_argument("--throughput-steps", type=int, default=40, help="policy steps per throughput episode")
-    p.add_argument("--split-steps", type=int, default=40, help="timed policy steps per env in the split")
-    p.add_argument("--split-trials", type=int, default=2, help="interleaved repeats of the split (default 2)")
-    p.add_argument("--no-write", dest="write", action="store_false", help="print only, leave docs/ alone")
-    return p.parse_args()
+@dataclasses.dataclass
+class SimEvalBenchOptions:
+    __doc__ = __doc__.splitlines()[0]
+    trials: int = 10
+    """init states per task for the success run"""
+    workers: int = 2
+    """env workers of the success run"""
+    success_out: str | None = None
+    """results folder of the success run (default: a temp dir)"""
+    resolution: int = 128
+    """camera side for throughput and split"""
+    throughput_episodes: int = 4
+    """timed episodes per worker count"""
+    throughput_steps: int = 40
+    """policy steps per throughput episode"""
+    split_steps: int = 40
+    """timed policy steps per env in the split"""
+    split_trials: int = 2
+    """interleaved repeats of the split"""
+    no_write: bool = False
+    """print only, leave docs/ alone"""
+
+    @property
+    def write(self) -> bool:
+        return not self.no_write
 
 
-def success_run(args: argparse.Namespace, out: Path) -> dict:
+def parse_args() -> SimEvalBenchOptions:
+    return parse(SimEvalBenchOptions, sys.argv[1:], prog="benchmarks/bench_sim_eval.py")
+
+
+def success_run(args: SimEvalBenchOptions, out: Path) -> dict:
     cmd = [
         sys.executable,
         "sim_eval/run.py",
@@ -109,7 +122,7 @@ def success_rows(results: list[dict]) -> tuple[list[list[str]], int, int]:
     return rows, wins, total
 
 
-def throughput_case(n_workers: int, args: argparse.Namespace) -> dict:
+def throughput_case(n_workers: int, args: SimEvalBenchOptions) -> dict:
     from sim_eval.perturbations import Condition
     from sim_eval.policies import ScriptedPickPlace
     from sim_eval.workers import EpisodeJob, WorkerPool, WorkerSettings
@@ -145,7 +158,7 @@ def throughput_case(n_workers: int, args: argparse.Namespace) -> dict:
     }
 
 
-def split_case(render: bool, args: argparse.Namespace, trial: int) -> dict:
+def split_case(render: bool, args: SimEvalBenchOptions, trial: int) -> dict:
     """Time one episode segment: env.step, obs conversion and policy per step."""
     import numpy as np
 

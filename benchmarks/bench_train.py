@@ -14,7 +14,7 @@ read back as a cross-check. The GPU samples/s and MFU part of issue 7 needs CUDA
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -25,28 +25,39 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from harness import REPO, fmt, machine_lines, md_table, median, write_section
 
-from common import REPO, fmt, machine_lines, md_table, median, write_section
+from common.typed_cli import parse
 
 PHASES = ("data_wait", "forward", "backward", "optimizer", "sync")
 NUM_DEMOS, DEMO_LENGTH, IMAGE_SIZE = 12, 40, 64  # fixture: 480 frames, 2 views of 64 px
 
 
-def parse_args() -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=40, help="timed steps per launch after --warmup steps")
-    p.add_argument("--warmup", type=int, default=5, help="untimed steps per launch (default 5)")
-    p.add_argument(
-        "--rounds",
-        type=int,
-        default=2,
-        help="launches of the 1- and 2-process settings, interleaved (default 2; 2 threads: one)",
-    )
-    p.add_argument("--batch-size", type=int, default=4, help="per-rank batch (debug recipe default 4)")
-    p.add_argument("--num-workers", type=int, default=0, help="DataLoader workers per rank (debug default 0)")
-    p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
-    p.add_argument("--no-write", dest="write", action="store_false", help="print only, leave docs/ alone")
-    return p.parse_args()
+@dataclasses.dataclass
+class TrainBenchOptions:
+    __doc__ = __doc__.splitlines()[0]
+    steps: int = 40
+    """timed steps per launch after --warmup steps"""
+    warmup: int = 5
+    """untimed steps per launch"""
+    rounds: int = 2
+    """launches of the 1- and 2-process settings, interleaved (2 threads: one)"""
+    batch_size: int = 4
+    """per-rank batch (debug recipe default 4)"""
+    num_workers: int = 0
+    """DataLoader workers per rank (debug default 0)"""
+    worker: str | None = None
+    """internal: SPEC.json of a worker this script launches under torchrun"""
+    no_write: bool = False
+    """print only, leave docs/ alone"""
+
+    @property
+    def write(self) -> bool:
+        return not self.no_write
+
+
+def parse_args() -> TrainBenchOptions:
+    return parse(TrainBenchOptions, sys.argv[1:], prog="benchmarks/bench_train.py")
 
 
 class FixtureCache:

@@ -11,9 +11,10 @@ scenes of benchmarks/episodes.py, preprocessed as `pipeline cache-vggt` does (ba
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import multiprocessing as mp
 import resource
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -21,26 +22,36 @@ from pathlib import Path
 import numpy as np
 import torch
 from episodes import make_episodes
+from harness import REPO, fmt, machine_lines, md_table, median, write_section
 from torch import nn
 
-from common import REPO, fmt, machine_lines, md_table, median, write_section
+from common.typed_cli import parse
 
 FIXTURE = REPO / "tests" / "artifacts" / "vggt_omega_parity_a"
 DTYPES = ("fp32", "bf16", "fp16", "int8")  # fp32 is the reference (not a cache dtype)
 
 
-def parse_args() -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument(
-        "--trials", type=int, default=3, help="timed forwards per case after one warm-up (default 3)"
-    )
-    p.add_argument(
-        "--resolution", type=int, default=256, help="CPU token budget side: (R/16)^2 patches (default 256)"
-    )
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
-    p.add_argument("--gpu-batch", type=int, default=8, help="timesteps per CUDA forward (default 8)")
-    p.add_argument("--no-write", dest="write", action="store_false", help="print only, leave docs/ alone")
-    return p.parse_args()
+@dataclasses.dataclass
+class VggtBenchOptions:
+    __doc__ = __doc__.splitlines()[0]
+    trials: int = 3
+    """timed forwards per case after one warm-up"""
+    resolution: int = 256
+    """CPU token budget side: (R/16)^2 patches"""
+    threads: int = 1
+    """torch CPU threads"""
+    gpu_batch: int = 8
+    """timesteps per CUDA forward"""
+    no_write: bool = False
+    """print only, leave docs/ alone"""
+
+    @property
+    def write(self) -> bool:
+        return not self.no_write
+
+
+def parse_args() -> VggtBenchOptions:
+    return parse(VggtBenchOptions, sys.argv[1:], prog="benchmarks/bench_vggt.py")
 
 
 def configs() -> dict[str, dict]:
@@ -152,7 +163,7 @@ def forward_case(kwargs: dict, views: int, resolution: int, trials: int, threads
     }
 
 
-def cpu_forward_rows(args: argparse.Namespace) -> list[list[str]]:
+def cpu_forward_rows(args: VggtBenchOptions) -> list[list[str]]:
     rows = []
     ctx = mp.get_context("spawn")
     for name, kwargs in configs().items():
@@ -174,7 +185,7 @@ def cpu_forward_rows(args: argparse.Namespace) -> list[list[str]]:
     return rows
 
 
-def gpu_forward_rows(args: argparse.Namespace) -> list[list[str]] | None:
+def gpu_forward_rows(args: VggtBenchOptions) -> list[list[str]] | None:
     """The full VGGT-Omega-1B aggregator (random weights: timing and memory do not depend on them)."""
     if not torch.cuda.is_available():
         print("CUDA not available: skipped the full 1B model (256 and 512 token budgets, bf16)")

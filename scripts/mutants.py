@@ -13,7 +13,7 @@ must pass first. Exit status 1 when any mutation survives.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import os
 import shutil
 import subprocess
@@ -22,6 +22,11 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common.exitcodes import BAD_INPUT  # noqa: E402
+from common.typed_cli import parse  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 TESTS = (  # the composed-model wiring tests first: most mutants die there within seconds
@@ -305,16 +310,25 @@ def run_tests(copy: Path, tests: tuple[str, ...], timeout: float) -> tuple[int, 
     return proc.returncode, time.perf_counter() - start, failed[0] if failed else (lines[-1] if lines else "")
 
 
+@dataclasses.dataclass
+class MutantsOptions:
+    """Break one line of the code on purpose, run the tests, see them fail (the mutations are listed in this
+    script; --list prints them)."""
+
+    only: tuple[str, ...] | None = None
+    """mutation names (default: all)"""
+    tests: tuple[str, ...] = TESTS
+    """test files run against each mutant"""
+    timeout: float = 900.0
+    """seconds per mutant run"""
+    report: str | None = None
+    """also write the table as markdown here"""
+    list: bool = False
+    """list the mutations and exit"""
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--only", nargs="*", default=None, help="mutation names (default: all)")
-    parser.add_argument("--tests", nargs="*", default=list(TESTS), help="test files run against each mutant")
-    parser.add_argument("--timeout", type=float, default=900.0, help="seconds per mutant run")
-    parser.add_argument("--report", type=Path, default=None, help="also write the table as markdown here")
-    parser.add_argument("--list", action="store_true", help="list the mutations and exit")
-    args = parser.parse_args(argv)
+    args = parse(MutantsOptions, sys.argv[1:] if argv is None else argv, prog="scripts/mutants.py")
     names = {m.name for m in MUTATIONS}
     if args.list:
         for m in MUTATIONS:
@@ -322,7 +336,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     unknown = sorted(set(args.only or []) - names)
     if unknown:
-        parser.error(f"unknown mutation(s) {unknown}; see --list")
+        print(f"error: unknown mutation(s) {unknown}; see --list", file=sys.stderr)
+        return BAD_INPUT
     chosen = [m for m in MUTATIONS if args.only is None or m.name in args.only]
     tests = tuple(args.tests)
     with tempfile.TemporaryDirectory(prefix="gwm-mutants-") as tmp:
@@ -369,8 +384,8 @@ def main(argv: list[str] | None = None) -> int:
     table = "\n".join(lines)
     print(table)
     if args.report:
-        args.report.parent.mkdir(parents=True, exist_ok=True)
-        args.report.write_text(table + "\n")
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(table + "\n")
     return 1 if survivors else 0
 
 
