@@ -212,12 +212,20 @@ def prepare_data(args: MainJobOptions, out: Path, stages: Stages) -> tuple[Path,
         ),
     )
     descriptor = dataset / "dataset.json"
-    if descriptor.exists():  # a rerun: the dataset must be the one these options make
-        recorded = json.loads(descriptor.read_text()).get("options", {}).get("state_keys")
+    if descriptor.exists():  # a rerun: the dataset must be the one these options and demos make
+        written = json.loads(descriptor.read_text())
+        recorded = written.get("options", {}).get("state_keys")
+        kept = json.loads((collected / "report.json").read_text()).get("kept")
+        rebuild = f"remove {dataset} and {out / 'train'} (or choose another --out) to rebuild"
         if recorded != args.state_keys:
             raise SystemExit(
                 f"main job: {dataset} holds state keys {recorded!r}, this run asks for {args.state_keys!r}; "
-                f"remove {dataset} and {out / 'train'} (or choose another --out) to rebuild"
+                + rebuild
+            )
+        if written.get("counts", {}).get("episodes") != kept:
+            raise SystemExit(
+                f"main job: {dataset} holds {written.get('counts', {}).get('episodes')} episodes, the collection "
+                f"in {collected} now has {kept} (--episodes changed); " + rebuild
             )
     else:
         stages.run(

@@ -356,7 +356,8 @@ def test_collection_without_a_success_stops_and_keeps_no_demo(tmp_path):
 
 def test_main_job_ingests_the_state_it_was_measured_with(tmp_path, monkeypatch):
     """The main job's ingest leaves the end-effector orientation out of the state (docs/design_notes.md), and a
-    rerun over a dataset ingested with other state keys stops instead of training on it."""
+    rerun over a dataset ingested with other state keys, or with fewer demos than the collection now holds,
+    stops instead of training on it."""
     import sys as _sys
 
     _sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
@@ -377,5 +378,17 @@ def test_main_job_ingests_the_state_it_was_measured_with(tmp_path, monkeypatch):
     (out / "dataset" / "dataset.json").write_text(
         json.dumps({"options": {"state_keys": "ee_pos,ee_ori,gripper_states,joint_states"}})
     )
+    (out / "collected").mkdir(parents=True, exist_ok=True)
+    (out / "collected" / "report.json").write_text(json.dumps({"kept": 40, "attempts": 44}))
     with pytest.raises(SystemExit, match="holds state keys 'ee_pos,ee_ori,gripper_states,joint_states'"):
         main_job.prepare_data(args, out, main_job.Stages(out))
+    # a rerun with more demos: the collection grew, the dataset did not
+    (out / "dataset" / "dataset.json").write_text(
+        json.dumps({"options": {"state_keys": keys}, "counts": {"episodes": 30}})
+    )
+    with pytest.raises(SystemExit, match="holds 30 episodes, the collection .* now has 40"):
+        main_job.prepare_data(args, out, main_job.Stages(out))
+    (out / "dataset" / "dataset.json").write_text(
+        json.dumps({"options": {"state_keys": keys}, "counts": {"episodes": 40}})
+    )
+    assert main_job.prepare_data(args, out, main_job.Stages(out)) == (out / "dataset", cache)
