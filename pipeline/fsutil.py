@@ -13,7 +13,7 @@ from typing import Self
 
 import fsspec
 
-from common.exitcodes import OutputLockError  # noqa: F401  (raised by OutputLock; defined with its exit code)
+from common.exitcodes import BadInput, OutputLockError
 from pipeline.schema import FormatError
 
 TMP_SUFFIX = ".tmp"
@@ -217,3 +217,14 @@ class RangedFile:
         if self._f is not None:
             self._f.close()
             self._f = None
+
+
+def check_run_settings(path: Path, settings: dict, keys: tuple[str, ...], earlier: str) -> None:
+    """A resumable run's settings file: refuse to go on in a folder whose `earlier` work (results, attempts)
+    came from other values of `keys`, else (re)write `path` with `settings`."""
+    if path.exists():
+        old = json.loads(path.read_text())
+        diff = {k: (old.get(k), settings.get(k)) for k in keys if old.get(k) != settings.get(k)}
+        if diff:
+            raise BadInput(f"{path}: {earlier} used other settings {diff} (old, new); use another --out")
+    path.write_text(json.dumps(settings, indent=1, sort_keys=True) + "\n")

@@ -49,7 +49,7 @@ if __package__ in (None, ""):  # run as a script from anywhere: make the repo ro
 
 from common.exitcodes import BadInput, run_entry
 from common.typed_cli import NON_NEGATIVE_INT, POSITIVE_INT, check_ranges, parse, ranged
-from pipeline.fsutil import LOCK_FILE, OutputLock
+from pipeline.fsutil import LOCK_FILE, OutputLock, check_run_settings
 from sim_eval.libero_env import RENDER_QUALITIES, SEED, SETTLE_STEPS, SUITES, setup_libero
 
 SETTINGS_FILE = "collect_settings.json"
@@ -142,15 +142,7 @@ def parse_args(argv: list[str] | None = None) -> CollectOptions:
 
 
 def check_settings(out: Path, settings: dict[str, Any]) -> None:
-    path = out / SETTINGS_FILE
-    if path.exists():
-        old = json.loads(path.read_text())
-        diff = {k: (old.get(k), settings.get(k)) for k in CONTENT_KEYS if old.get(k) != settings.get(k)}
-        if diff:
-            raise BadInput(
-                f"{path}: earlier attempts used other settings {diff} (old, new); use another --out"
-            )
-    path.write_text(json.dumps(settings, indent=1, sort_keys=True) + "\n")
+    check_run_settings(out / SETTINGS_FILE, settings, CONTENT_KEYS, "earlier attempts")
 
 
 def read_attempts(path: Path) -> dict[tuple[int, int], dict[str, Any]]:

@@ -26,7 +26,7 @@ if __package__ in (None, ""):  # run as a script from anywhere: make the repo ro
 
 from common.exitcodes import BadInput, run_entry
 from common.typed_cli import NON_NEGATIVE_INT, POSITIVE_INT, check_ranges, parse, ranged
-from pipeline.fsutil import LOCK_FILE, OutputLock
+from pipeline.fsutil import LOCK_FILE, OutputLock, check_run_settings
 from sim_eval.libero_env import (
     MAX_STEPS,
     RENDER_QUALITIES,
@@ -187,15 +187,7 @@ def parse_tasks(text: str, n_tasks: int, suite: str) -> list[int]:
 
 def check_settings(out: Path, settings: dict[str, Any]) -> None:
     """Refuse to append to an OUT whose earlier results came from different protocol settings."""
-    path = out / "settings.json"
-    if path.exists():
-        old = json.loads(path.read_text())
-        diff = {k: (old.get(k), settings.get(k)) for k in PROTOCOL_KEYS if old.get(k) != settings.get(k)}
-        if diff:
-            raise BadInput(
-                f"{path}: earlier results used other settings {diff} (old, new); use another --out"
-            )
-    path.write_text(json.dumps(settings, indent=1, sort_keys=True) + "\n")
+    check_run_settings(out / "settings.json", settings, PROTOCOL_KEYS, "earlier results")
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

@@ -8,7 +8,8 @@ import pytest
 import torch
 from test_train_support import SyntheticCache, make_dataset
 
-from train.export import export_policy, load_policy
+from model.gwm_vla import load_policy  # the one reader of exported policies (sim_eval's too)
+from train.export import export_policy
 from train.metrics import read_metrics
 from train.overrides import apply_overrides
 from train.plot import curves, plot_runs
@@ -76,11 +77,6 @@ def test_debug_recipe_resumes_exactly_and_exports_the_same_policy(ds, tmp_path):
     policy.reset(seed=3)
     expected = trained.predict_action_chunk(obs)
     assert expected.shape == (4, 7) and np.array_equal(policy.predict_action_chunk(obs), expected)
-    from model.gwm_vla import load_policy as model_load_policy  # what sim_eval calls
-
-    deployed = model_load_policy(policy_dir)
-    deployed.reset(seed=3)
-    assert np.array_equal(deployed.predict_action_chunk(obs), expected)
 
     png = plot_runs([tmp_path / "full"], tmp_path / "loss.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

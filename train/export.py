@@ -22,7 +22,6 @@ from typing import Annotated
 
 import tyro
 from safetensors.torch import save_model
-from torch import nn
 
 from common.exitcodes import BAD_INPUT, OK
 from common.typed_cli import parse
@@ -70,13 +69,6 @@ def export_policy(
     (out / CONFIG).write_text(json.dumps(config, indent=1))
     (out / STATS).write_text(json.dumps(meta["stats"], indent=1))
     return out
-
-
-def load_policy(policy_dir: str | Path, model_factory: ModelFactory | None = None) -> nn.Module:
-    """The exported policy in eval mode: model.gwm_vla.load_policy (one reader), here with a model factory."""
-    from model.gwm_vla import load_policy as read
-
-    return read(policy_dir, model_factory=model_factory or gwm_vla_factory)
 
 
 @dataclasses.dataclass
