@@ -10,7 +10,7 @@
                                                    OFFICIAL init states of the trained task(s)
     report    OUT/report.md + report.json: success of each, episodes, wall time of every stage; loss curve PNG
 
-    python scripts/main_job.py [--out outputs/main_job] [--episodes 88] [--steps 4500] [--trials 20] ...
+    python scripts/main_job.py [--out outputs/main_job] [--episodes 40] [--steps 2000] [--trials 20] ...
 
 Every stage resumes (rerun the same command: finished collection attempts, ingest shards, cache shards,
 training steps and evaluation episodes are kept). Stage times of every invocation are appended to
@@ -42,7 +42,7 @@ SUITE = "libero_spatial"
 # (std 0.007) and the few-degree yaw drift of a closed-loop carry puts the normalised state 5-50 sigma out of
 # distribution; with it the learned policy carried the bowl past the plate (docs/benchmarks.md)
 MAIN_JOB_STATE_KEYS = "ee_pos,gripper_states,joint_states"
-DEFAULT_EPISODES, DEFAULT_STEPS = 88, 4500  # the measured recipe (docs/benchmarks.md, e11)
+DEFAULT_EPISODES, DEFAULT_STEPS = 40, 2000  # the measured run mj40: 17/20 (docs/benchmarks.md)
 
 
 @dataclasses.dataclass
