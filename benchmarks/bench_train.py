@@ -2,11 +2,10 @@
 1 vs 2 processes (torchrun, gloo, DDP) over a tiny LIBERO-fixture dataset (tests/libero_fixtures.py written
 with h5py, then `pipeline ingest libero`) with a synthetic VGGT cache, so L_wm is on as in real training.
 
-The trainer's metrics.jsonl has data wait (max over ranks) and the whole step time but not the forward /
-backward / optimizer split, so the worker times the phases itself around the same calls as
-`train/trainer.py` (`build_data`, `make_loader`, `parallelize`, `build_optimizer`, `clip_grad_norm`,
-`all_reduce`). The real `train.trainer.run` is also launched on the same data and its metrics.jsonl is
-read back as a cross-check. The GPU samples/s and MFU part of issue 7 needs CUDA and is skipped without it.
+Every launch runs the training loop itself (`train.trainer.run` with `log.phase_times=true`): its
+metrics.jsonl records the data wait (max over ranks), the forward / backward / optimizer / sync split and the
+step time of every step, so the benchmark measures the loop users run rather than a copy of it. The GPU
+samples/s and MFU part of issue 7 needs CUDA and is skipped without it.
 
     uv run python benchmarks/bench_train.py [--steps 30 --rounds 3 --no-write]
     (worker, launched by the script: torchrun ... benchmarks/bench_train.py --worker SPEC.json)
@@ -114,6 +113,7 @@ def config(spec: dict, out_dir: str):
             f"--steps={spec['warmup'] + spec['steps']}",
             "--log.progress=false",
             "--log.tensorboard=false",
+            "--log.phase_times=true",
             "--checkpoint.interval=100000",
             "--optim.warmup_steps=2",
         ],
@@ -127,73 +127,9 @@ def cache_for(cfg):
     return [FixtureCache(ShardedDataset(cfg.data.roots[0]).lengths, wm.num_patches, wm.token_dim)]
 
 
-def phase_worker(spec: dict) -> None:
-    """The trainer's step (grad_accum = 1) with a clock around each phase; writes one JSON per rank."""
-    from train.data import build_data, make_loader
-    from train.distributed import all_reduce, barrier, init_distributed, parallelize
-    from train.optim import build_optimizer, build_scheduler, clip_grad_norm
-    from train.trainer import gwm_vla_factory
-
-    cfg = config(spec, spec["out"])
-    info = init_distributed("cpu")
-    data = build_data(cfg.data, cfg.model, info.rank, info.world_size, cache_for(cfg))
-    torch.manual_seed(cfg.seed)
-    model = parallelize(gwm_vla_factory(cfg.model, data.stats), cfg.parallel, info)
-    optimizer = build_optimizer(model, cfg.optim)
-    scheduler = build_scheduler(optimizer, cfg.optim, cfg.steps)
-    sampler = data.sampler
-
-    def loader_iter():
-        return iter(make_loader(data, cfg.data, torch.Generator().manual_seed(cfg.data.seed + sampler.epoch)))
-
-    it = loader_iter()
-    records, wall = [], 0.0
-    for step in range(cfg.steps):
-        if step == spec["warmup"]:
-            barrier()
-            wall = time.perf_counter()
-        t0 = time.perf_counter()
-        try:
-            item = next(it)
-        except StopIteration:
-            sampler.set_epoch(sampler.epoch + 1)
-            it = loader_iter()
-            item = next(it)
-        sampler.advance(cfg.data.batch_size)
-        t1 = time.perf_counter()
-        loss, metrics = model(item)
-        t2 = time.perf_counter()
-        loss.backward()  # DDP: bucketed all-reduce of the gradients overlaps this
-        t3 = time.perf_counter()
-        clip_grad_norm(model, cfg.optim.grad_clip)
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        scheduler.step()
-        t4 = time.perf_counter()
-        all_reduce([t1 - t0, 0.0, 0.0], "max", info.device)  # the trainer's per-step reductions
-        all_reduce([float(v) for v in metrics.values()], "sum", info.device)
-        t5 = time.perf_counter()
-        if step >= spec["warmup"]:
-            records.append(dict(zip(PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True)))
-    barrier()
-    wall = time.perf_counter() - wall
-    out = Path(spec["out"]) / f"phases.rank{info.rank}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(
-        json.dumps(
-            {
-                "records": records,
-                "wall_s": wall,
-                "world_size": info.world_size,
-                "samples": len(records) * cfg.data.batch_size * info.world_size,
-                "loss": float(loss),
-            }
-        )
-    )
-
-
 def trainer_worker(spec: dict) -> None:
-    """The real training loop (train.trainer.run) on the same data; it writes <out>/metrics.jsonl."""
+    """The training loop itself (train.trainer.run, log.phase_times on) on the fixture; it writes
+    <out>/metrics.jsonl with the phase split of every step."""
     from train.trainer import run
 
     cfg = config(spec, spec["out"])
@@ -222,24 +158,41 @@ def launch(spec: dict, nproc: int, threads: int, work: Path) -> None:
         )
 
 
-def summarize(run_dirs: list[Path]) -> dict:
-    """Median per phase over every timed step of every launch (rank 0's clock; data wait: max over ranks)."""
+PHASE_KEYS = {  # phase -> the trainer's metrics.jsonl field (log.phase_times)
+    "data_wait": "data_wait_max_s",
+    "forward": "forward_s",
+    "backward": "backward_s",
+    "optimizer": "optimizer_s",
+    "sync": "sync_s",
+}
+
+
+def timed_records(run_dir: Path, warmup: int) -> list[dict]:
+    from train.metrics import read_metrics
+
+    return [m for m in read_metrics(run_dir) if "step_time_s" in m and m["step"] > warmup]
+
+
+def summarize(run_dirs: list[Path], warmup: int) -> dict:
+    """Median per phase over every timed step of every launch (the trainer's records: rank 0's clock, data
+    wait the max over ranks); samples/s = samples of the timed steps / their summed step time."""
     phases = {p: [] for p in PHASES}
-    throughput, step_wall = [], []
+    throughput, step_time = [], []
     for run_dir in run_dirs:
-        ranks = [json.loads(p.read_text()) for p in sorted(run_dir.glob("phases.rank*.json"))]
-        for i, rec in enumerate(ranks[0]["records"]):
+        recs = timed_records(run_dir, warmup)
+        for rec in recs:
             for p in PHASES:
-                phases[p].append(max(r["records"][i][p] for r in ranks) if p == "data_wait" else rec[p])
-        throughput.append(ranks[0]["samples"] / ranks[0]["wall_s"])
-        step_wall.append(ranks[0]["wall_s"] / len(ranks[0]["records"]))
+                phases[p].append(rec[PHASE_KEYS[p]])
+        seconds = sum(r["step_time_s"] for r in recs)
+        throughput.append(sum(r["samples_per_s"] * r["step_time_s"] for r in recs) / seconds)
+        step_time += [r["step_time_s"] for r in recs]
     med = {p: median(v) * 1e3 for p, v in phases.items()}
     return {
         "phase_ms": med,
         "sum_ms": sum(med.values()),
         "samples_s": median(throughput),
         "samples_s_all": throughput,
-        "step_ms": median(step_wall) * 1e3,
+        "step_ms": median(step_time) * 1e3,
     }
 
 
@@ -254,7 +207,7 @@ def main() -> None:
     args = parse_args()
     if args.worker:
         spec = json.loads(Path(args.worker).read_text())
-        (trainer_worker if spec["mode"] == "trainer" else phase_worker)(spec)
+        trainer_worker(spec)
         return
     if torch.cuda.is_available():
         print("CUDA is present, but this script measures the CPU/gloo setting only; GPU MFU not measured")
@@ -271,7 +224,6 @@ def main() -> None:
             "num_workers": args.num_workers,
             "warmup": args.warmup,
             "steps": args.steps,
-            "mode": "phases",
         }
         dirs: dict[str, list[Path]] = {name: [] for name in SETTINGS}
         names = list(SETTINGS)
@@ -283,27 +235,16 @@ def main() -> None:
                 out = work / f"phases_{sum(len(d) for d in dirs.values())}"
                 launch({**base, "out": str(out)}, nproc, threads, work)
                 dirs[name].append(out)
-                s = summarize([out])
+                s = summarize([out], args.warmup)
                 print(
                     f"round {rnd + 1}/{args.rounds} {name}: {s['samples_s']:.1f} samples/s, "
                     f"step {s['step_ms']:.0f} ms, data wait {s['phase_ms']['data_wait']:.1f} ms"
                 )
-        results = {name: summarize(d) for name, d in dirs.items()}
-        trainer = {}
-        for nproc in (1, 2):
-            out = work / f"trainer_{nproc}"
-            launch({**base, "out": str(out), "mode": "trainer"}, nproc, 1, work)
-            from train.metrics import read_metrics
-
-            recs = [m for m in read_metrics(out) if "step_time_s" in m][args.warmup :]
-            trainer[nproc] = {
-                k: median([m[k] for m in recs]) for k in ("step_time_s", "data_wait_max_s", "samples_per_s")
-            }
-            print(f"trainer {nproc} proc: {trainer[nproc]}")
-    write_report(args, results, trainer)
+        results = {name: summarize(d, args.warmup) for name, d in dirs.items()}
+    write_report(args, results)
 
 
-def write_report(args, results: dict, trainer: dict) -> None:
+def write_report(args, results: dict) -> None:
     rows = []
     for name, r in results.items():
         ph = r["phase_ms"]
@@ -327,11 +268,11 @@ def write_report(args, results: dict, trainer: dict) -> None:
         f"fixture ({NUM_DEMOS} demos x {DEMO_LENGTH} frames, two {IMAGE_SIZE} px views, written as LIBERO "
         "HDF5 by tests/libero_fixtures.py and ingested with `pipeline ingest libero`) plus a synthetic "
         "in-memory VGGT cache (P = 16, D = 32; L_wm on). Launched with `torchrun --nproc_per_node=N` "
-        "(gloo, DDP for N = 2; `OMP_NUM_THREADS` = threads). Phases are timed by the benchmark around the "
-        "trainer's calls: data wait = `next(loader)` (max over ranks, as the trainer logs it), forward = "
-        "`model(batch)`, backward = `loss.backward()` (includes DDP's gradient all-reduce), optimizer = "
-        "clip + AdamW step + zero_grad + scheduler, sync = the trainer's two per-step `all_reduce`s of "
-        f"metrics (on 2 ranks it also absorbs the wait for the slower rank). Medians over {args.steps} timed "
+        "(gloo, DDP for N = 2; `OMP_NUM_THREADS` = threads). The phases are the trainer's own records "
+        "(`train.trainer.run` with `log.phase_times=true`, metrics.jsonl): data wait = `next(loader)` (max "
+        "over ranks), forward = `model(batch)`, backward = `loss.backward()` (includes DDP's gradient "
+        "all-reduce), optimizer = clip + AdamW step + zero_grad + scheduler, sync = the trainer's two "
+        f"per-step `all_reduce`s (on 2 ranks it also absorbs the wait for the slower rank). Medians over {args.steps} timed "
         f"steps (after {args.warmup} warm-up) x {args.rounds} launches per setting (the 2-thread reference: "
         "one), settings interleaved; samples/s = global samples / wall time of the timed "
         "steps, median over launches (all launches listed).\n\n"
@@ -349,25 +290,6 @@ def write_report(args, results: dict, trainer: dict) -> None:
         f"x{results['1 process, 2 threads']['samples_s'] / one['samples_s']:.2f} of 1 thread). The machine "
         "is shared with other jobs (load average above), which weighs most on the 2-process case that "
         "needs both cores at once.\n"
-    )
-    body += (
-        "\n### Cross-check: `train.trainer.run` metrics.jsonl\n\nThe real loop on the same data and cache "
-        "(1 thread per process), medians of the per-step records after the warm-up steps: `step_time_s`, "
-        "`data_wait_max_s` (max over ranks) and `samples_per_s`. The trainer has no forward / backward / "
-        "optimizer split, hence the table above.\n\n"
-    )
-    body += md_table(
-        ["processes", "step ms", "data wait ms", "data wait share", "samples/s"],
-        [
-            [
-                str(n),
-                fmt(t["step_time_s"] * 1e3, 1),
-                fmt(t["data_wait_max_s"] * 1e3, 1),
-                f"{100 * t['data_wait_max_s'] / t['step_time_s']:.1f} %",
-                fmt(t["samples_per_s"], 1),
-            ]
-            for n, t in trainer.items()
-        ],
     )
     body += (
         "\n\n### Paper config on one H100 (samples/s, MFU; bf16, FSDP2 + activation checkpointing)\n\n"

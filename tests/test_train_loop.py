@@ -87,6 +87,20 @@ def test_keep_last_k_and_latest_pointer(ds, tmp_path):
     assert again["step"] == again["start_step"] == 7
 
 
+def test_phase_times_split_each_step_and_are_off_by_default(ds, tmp_path):
+    """log.phase_times adds the forward / backward / optimizer / sync split to every record (what
+    benchmarks/bench_train.py reads); the phases and the data wait fit inside the step time."""
+    run(standin_config(ds, tmp_path / "on", "--steps=4", "--log.phase_times=true"), standin_factory())
+    records = [m for m in read_metrics(tmp_path / "on") if "step_time_s" in m]
+    assert len(records) == 4
+    keys = ("forward_s", "backward_s", "optimizer_s", "sync_s")
+    for m in records:
+        assert all(m[k] > 0 for k in keys), m
+        assert sum(m[k] for k in keys) + m["data_wait_max_s"] <= m["step_time_s"] * 1.05 + 1e-3, m
+    run(standin_config(ds, tmp_path / "off", "--steps=2"), standin_factory())
+    assert not any("forward_s" in m for m in read_metrics(tmp_path / "off"))
+
+
 def test_nonfinite_step_is_skipped_and_repeated_ones_abort(ds, tmp_path):
     cfg = standin_config(ds, tmp_path / "nan", "--steps=5", "--max_nonfinite_steps=2")
     out = run(cfg, standin_factory(nan_calls=(3,)))

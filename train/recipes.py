@@ -119,6 +119,8 @@ class LogConfig:
     progress: bool = True  # tqdm progress bar with ETA on rank 0
     tensorboard: bool = True  # also write TensorBoard events (if the package is installed)
     wandb: bool = False  # also log to Weights & Biases in offline mode (if installed)
+    # also record forward_s / backward_s / optimizer_s / sync_s per step (rank 0's clock; benchmarks/bench_train.py)
+    phase_times: bool = False
 
 
 @dataclass

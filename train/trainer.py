@@ -283,6 +283,7 @@ def _loop(
     while step < cfg.steps:
         t_step = time.perf_counter()
         data_wait, metric_sums = 0.0, {}
+        phase = dict.fromkeys(("forward_s", "backward_s", "optimizer_s", "sync_s"), 0.0)  # log.phase_times
         for micro in range(accum):
             t0 = time.perf_counter()
             try:
@@ -294,17 +295,25 @@ def _loop(
             data_wait += time.perf_counter() - t0
             sampler.advance(batch)
             with micro_sync(model, micro == accum - 1):
+                t1 = time.perf_counter()
                 loss, metrics = model(item)
-                (loss / accum).backward()
+                t2 = time.perf_counter()
+                (loss / accum).backward()  # DDP: the bucketed gradient all-reduce overlaps this
+                phase["forward_s"] += t2 - t1
+                phase["backward_s"] += time.perf_counter() - t2
             for key, value in metrics.items():
                 metric_sums[key] = metric_sums.get(key, 0.0) + float(value) / accum
+        t3 = time.perf_counter()
         grad_norm = float(clip_grad_norm(model, cfg.optim.grad_clip))
         finite = all(torch.isfinite(torch.tensor(v)) for v in metric_sums.values()) and torch.isfinite(
             torch.tensor(grad_norm)
         )
+        phase["optimizer_s"] += time.perf_counter() - t3  # gradient clipping (its norm is reduced)
+        t4 = time.perf_counter()
         wait_max, bad_any, stop_any = all_reduce(
             [data_wait, float(not finite), float(stop.requested)], "max", info.device
         )
+        phase["sync_s"] += time.perf_counter() - t4
         lrs = {g["name"]: g["lr"] for g in optimizer.param_groups}
         if bad_any:
             optimizer.zero_grad(set_to_none=True)
@@ -321,14 +330,20 @@ def _loop(
                     f"(max_nonfinite_steps={cfg.max_nonfinite_steps}); last at step {step}"
                 )
         else:
+            t5 = time.perf_counter()
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
+            phase["optimizer_s"] += time.perf_counter() - t5
             nonfinite_run = 0
+        t6 = time.perf_counter()
         scheduler.step()
+        phase["optimizer_s"] += time.perf_counter() - t6
         step, run_steps = step + 1, run_steps + 1
         logger.advance()
         names = sorted(metric_sums)
+        t7 = time.perf_counter()
         means = [v / info.world_size for v in all_reduce([metric_sums[k] for k in names], "sum", info.device)]
+        phase["sync_s"] += time.perf_counter() - t7
         if step % cfg.log.interval == 0 or step == cfg.steps:
             elapsed = time.perf_counter() - t_step
             record = {
@@ -342,6 +357,7 @@ def _loop(
                 "step_time_s": elapsed,
                 "peak_memory_mib": peak_memory_mib(info.device),
                 "epoch": sampler.epoch,
+                **(phase if cfg.log.phase_times else {}),  # this rank's clock (rank 0 logs)
             }
             logger.log(step, record)
         if stop_any:
