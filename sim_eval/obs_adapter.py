@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.orientation import DEFAULT_ORIENTATION, ORIENTATIONS, orient
+from pipeline.sources.libero import STATE_KEYS
 from sim_eval.libero_env import AGENTVIEW, IMAGE_KEYS, STATE_KEY, WRIST, quat2axisangle
 
 ROLE_CAMERA = {"third_person": AGENTVIEW, "wrist": WRIST}
@@ -54,14 +55,8 @@ QUANTITIES: dict[str, Callable[[Mapping[str, Any], str], np.ndarray]] = {
     "joint_pos": lambda raw, p: np.asarray(raw[f"{p}joint_pos"]),  # (J,) rad
 }
 RAW_KEY = {"eef_axis_angle": "eef_quat"}  # quantities computed from another raw key
-# pipeline/sources/libero.py STATE_NAMES -> (quantity, index), robot0
-LIBERO_STATE = {
-    **{f"ee_{a}": ("eef_pos", i) for i, a in enumerate("xyz")},
-    **{f"ee_axis_angle_{a}": ("eef_axis_angle", i) for i, a in enumerate("xyz")},
-    "gripper_finger_left": ("gripper_qpos", 0),
-    "gripper_finger_right": ("gripper_qpos", 1),
-    **{f"joint_{i}": ("joint_pos", i) for i in range(7)},
-}
+# LIBERO ingest's state names -> (quantity, index), robot0: from the ingest's own table
+LIBERO_STATE = {name: (quantity, i) for parts in STATE_KEYS.values() for name, quantity, i in parts}
 # pipeline/sources/robosuite/replay.py state_names: <prefix><quantity>_<component>
 ROBOSUITE_STATE = re.compile(r"^(robot\d+_)(eef_pos|eef_quat|gripper_qpos|joint_pos)_([xyzw]|\d+)$")
 AXES = {"eef_pos": "xyz", "eef_quat": "xyzw"}

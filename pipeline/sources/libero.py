@@ -37,13 +37,19 @@ from pipeline.sources.base import BadEpisode, Episode, Source, Task
 from pipeline.sources.hdf5_util import demo_names, expand_inputs, json_attr, open_hdf5, read_array, task_ids
 
 CAMERAS = (("agentview_rgb", "agentview", "third_person"), ("eye_in_hand_rgb", "eye_in_hand", "wrist"))
-STATE_NAMES = {
-    "ee_pos": ["ee_x", "ee_y", "ee_z"],
-    "ee_ori": ["ee_axis_angle_x", "ee_axis_angle_y", "ee_axis_angle_z"],
-    "ee_states": ["ee_x", "ee_y", "ee_z", "ee_axis_angle_x", "ee_axis_angle_y", "ee_axis_angle_z"],
-    "gripper_states": ["gripper_finger_left", "gripper_finger_right"],
-    "joint_states": [f"joint_{i}" for i in range(7)],
+# LIBERO obs/ key -> (the state names it contributes, the robosuite observation quantity each name reads;
+# sim_eval.obs_adapter serves a trained policy's state from the same table)
+STATE_KEYS: dict[str, tuple[tuple[str, str, int], ...]] = {
+    "ee_pos": tuple((f"ee_{a}", "eef_pos", i) for i, a in enumerate("xyz")),
+    "ee_ori": tuple((f"ee_axis_angle_{a}", "eef_axis_angle", i) for i, a in enumerate("xyz")),
+    "gripper_states": (
+        ("gripper_finger_left", "gripper_qpos", 0),
+        ("gripper_finger_right", "gripper_qpos", 1),
+    ),
+    "joint_states": tuple((f"joint_{i}", "joint_pos", i) for i in range(7)),
 }
+STATE_KEYS["ee_states"] = STATE_KEYS["ee_pos"] + STATE_KEYS["ee_ori"]
+STATE_NAMES = {key: [name for name, _, _ in parts] for key, parts in STATE_KEYS.items()}
 ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
 NOOP_THRESHOLD = 1e-4
 LIBERO_FPS = 20.0
