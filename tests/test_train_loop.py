@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from test_train_support import REPO, SyntheticCache, make_dataset, standin_config, standin_factory
@@ -196,12 +197,14 @@ def test_bad_input_fails_before_any_step(ds, tmp_path):
     with pytest.raises(DataError, match="does not exist"):
         run(standin_config(ds, tmp_path / "a", f"--data.roots={tmp_path / 'missing'}"), standin_factory())
     with pytest.raises(DataError, match="data.roots is empty"):
-        run(standin_config(ds, tmp_path / "a", "--data.roots="), standin_factory())
+        run(standin_config(ds, tmp_path / "a", "--data.roots"), standin_factory())  # no value: empty tuple
     cfg = standin_config(ds, tmp_path / "b")
     wrong = cache_for(ds, cfg, lengths=[9, 5, 7, 10])  # one frame short in the last episode
     with pytest.raises(DataError, match="cache has 4 episodes / 31 frames"):
         run(cfg, standin_factory(), wrong)
-    del wrong[0].episode_lengths  # without the attribute the probe read catches it
+    wrong[0].episode_lengths = np.asarray(
+        [9, 5, 7, 11]
+    )  # declared right, reads short: the probe read catches it
     with pytest.raises(DataError, match="frame counts differ|cannot read episode"):
         run(cfg, standin_factory(), wrong)
     other = cache_for(ds, cfg)
