@@ -22,7 +22,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from harness import REPO, fmt, machine_lines, md_table, median, write_section
 
@@ -57,29 +56,6 @@ class TrainBenchOptions:
 
 def parse_args() -> TrainBenchOptions:
     return parse(TrainBenchOptions, sys.argv[1:], prog="benchmarks/bench_train.py")
-
-
-class FixtureCache:
-    """A WindowCache (pipeline.loader) of deterministic float16 tokens per (episode, frame), shaped like the
-    debug model's cache (P = 16, D = 32); stands in for `pipeline cache-vggt` output of a tiny encoder."""
-
-    def __init__(self, lengths, num_patches: int, dim: int, layer: int = 23) -> None:
-        self.episode_lengths = np.asarray(lengths)
-        self.descriptor: dict = {}  # pipeline.loader.TrainingCache: no cache.json
-        self.num_patches, self.dim, self.layer = num_patches, dim, layer
-
-    def tokens(self, ep: int, frame: int, n: int) -> np.ndarray:
-        grid = np.arange(n * self.dim, dtype=np.float32).reshape(n, self.dim)
-        return np.sin(0.01 * grid + 0.7 * ep + 0.3 * frame).astype(np.float16)  # [n, D]
-
-    def read_window(self, episode_index: int, frame_index: int, horizon: int) -> dict[str, np.ndarray]:
-        length = int(self.episode_lengths[episode_index])
-        frames = [min(frame_index + k, length - 1) for k in range(horizon + 1)]
-        return {
-            "wm.patch_tokens": np.stack([self.tokens(episode_index, f, self.num_patches) for f in frames]),
-            "wm.register_tokens": np.stack([self.tokens(episode_index, f, 17) for f in frames[:horizon]]),
-            "wm.is_pad": np.array([frame_index + k >= length for k in range(horizon + 1)]),
-        }
 
 
 def make_fixture_dataset(root: Path) -> Path:
@@ -121,10 +97,15 @@ def config(spec: dict, out_dir: str):
 
 
 def cache_for(cfg):
+    """The tests' synthetic VGGT cache (deterministic float16 tokens per episode and frame, shaped like the debug
+    model's: P = 16, D = 32): stands in for `pipeline cache-vggt` output of a tiny encoder."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from test_train_support import SyntheticCache
+
     from pipeline.dataset import ShardedDataset
 
     wm = cfg.model.world_model
-    return [FixtureCache(ShardedDataset(cfg.data.roots[0]).lengths, wm.num_patches, wm.token_dim)]
+    return [SyntheticCache(ShardedDataset(cfg.data.roots[0]).lengths, wm.num_patches, wm.token_dim)]
 
 
 def trainer_worker(spec: dict) -> None:

@@ -54,7 +54,14 @@ from pipeline.fsutil import (
     recorded_file_intact,
 )
 from pipeline.ingest import distributed_rank
-from pipeline.options import CACHE_DTYPE, CACHE_DTYPES, CACHE_RESOLUTION, CacheDtype, not_content
+from pipeline.options import (
+    CACHE_DTYPE,
+    CACHE_DTYPES,
+    CACHE_RESOLUTION,
+    CacheDtype,
+    content_options,
+    not_content,
+)
 from pipeline.schema import CACHE_DIR, FormatError, dumps, load_json
 from pipeline.shards import sha256_file
 
@@ -325,6 +332,7 @@ def run_cache_vggt(args: CacheOptions, encoder: Encoder | None = None) -> dict[s
         "batch_timesteps": args.batch_timesteps,
         "precision": precision,
         "dataset_fingerprint": dataset_fingerprint(ds),
+        "options": content_options(args),  # the content fields of CacheOptions as given (the above: resolved)
     }
     cache_dir = Path(ds.path) / CACHE_DIR / cache_id(opts)
     rank, world = distributed_rank()

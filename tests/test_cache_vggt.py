@@ -78,6 +78,11 @@ def test_bf16_cache_matches_direct_encoding_and_windows(dataset, fixture_model):
     tc = TokenCache(ds, cdir.name)
     assert tc.descriptor["target_view"] == "eye_in_hand" and tc.descriptor["layer"] == 3
     assert tc.descriptor["num_patch_tokens"] == 16 and tc.descriptor["token_dim"] == 128
+    # the content fields of CacheOptions as given; where to read/write and how to run are not content
+    recorded = tc.descriptor["options"]
+    assert recorded["resolution"] == 64 and recorded["dtype"] == "bf16" and recorded["batch_timesteps"] == 4
+    assert recorded["target_view"] == "wrist" and recorded["layer"] is None  # as given (resolved: above)
+    assert not {"dataset", "checkpoint", "device", "no_progress", "dry_run"} & set(recorded)
     patch, reg = direct_tokens(dataset, fixture_model, episode=0)  # [5, 16, 128], [5, 17, 128]
     w = tc.read_window(0, 1, horizon=3)
     assert w["wm.patch_tokens"].shape == (4, 16, 128) and w["wm.register_tokens"].shape == (3, 17, 128)
