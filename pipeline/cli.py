@@ -84,10 +84,7 @@ def cmd_ingest(args: IngestOptions, source_name: str) -> int:
     from pipeline.ingest import run_ingest
 
     if args.dry_run:
-        source = get_source_class(source_name)(args)
-        if not source.supports_dry_run:
-            raise BadInput(f"--dry-run is not supported for {source_name}")
-        print(source.dry_run_report(list(args.srcs)))
+        print(get_source_class(source_name)(args).dry_run_report(list(args.srcs)))
         return OK
     res = run_ingest(source_name, list(args.srcs), args)
     if res.get("merged"):

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from common.exitcodes import BadInput
 from pipeline.options import IngestOptions
 from pipeline.schema import DatasetSpec
 
@@ -75,14 +76,14 @@ class Source(ABC):
     # the options of `pipeline ingest <name>`: IngestOptions or a subclass with the format's own fields
     # (fields that do not change the bytes written are marked with pipeline.options.not_content)
     options: type[IngestOptions] = IngestOptions
-    supports_dry_run: bool = False  # implements dry_run_report (`pipeline ingest <name> --dry-run`)
 
     def __init__(self, args: IngestOptions):
         self.args = args
 
     def dry_run_report(self, srcs: list[str]) -> str:
-        """Projected sizes of ingesting `srcs` (sources with supports_dry_run)."""
-        raise NotImplementedError(f"{self.name}: no dry run")
+        """Projected sizes of ingesting `srcs` (`pipeline ingest <name> --dry-run`); a source without a
+        projection refuses with exit 2."""
+        raise BadInput(f"--dry-run is not supported for {self.name}")
 
     @abstractmethod
     def tasks(self, srcs: list[str]) -> list[Task]:

@@ -76,7 +76,6 @@ class DroidSource(Source):
     name = "droid"
     options = DroidIngestOptions
     args: DroidIngestOptions
-    supports_dry_run = True
 
     def __init__(self, args: DroidIngestOptions):
         super().__init__(args)
