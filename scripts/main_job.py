@@ -10,7 +10,7 @@
                                                    OFFICIAL init states of the trained task(s)
     report    OUT/report.md + report.json: success of each, episodes, wall time of every stage; loss curve PNG
 
-    python scripts/main_job.py [--out outputs/main_job] [--episodes 40] [--steps 2000] [--trials 20] ...
+    python scripts/main_job.py [--out outputs/main_job] [--episodes 40] [--steps 1500] [--trials 20] ...
 
 Every stage resumes (rerun the same command: finished collection attempts, ingest shards, cache shards,
 training steps and evaluation episodes are kept). Stage times of every invocation are appended to
@@ -42,7 +42,9 @@ SUITE = "libero_spatial"
 # (std 0.007) and the few-degree yaw drift of a closed-loop carry puts the normalised state 5-50 sigma out of
 # distribution; with it the learned policy carried the bowl past the plate (docs/benchmarks.md)
 MAIN_JOB_STATE_KEYS = "ee_pos,gripper_states,joint_states"
-DEFAULT_EPISODES, DEFAULT_STEPS = 40, 2000  # the measured run mj40: 17/20 (docs/benchmarks.md)
+DEFAULT_EPISODES, DEFAULT_STEPS = 40, 1500  # mj40 at step 1500: 17/20 (docs/benchmarks.md)
+# noop never succeeds and the expert nearly always does: 10 init states show that at a third of the cost
+DEFAULT_BASELINE_TRIALS = "10"
 
 
 @dataclasses.dataclass
@@ -78,8 +80,8 @@ class MainJobOptions:
     """training processes, torchrun (DEMO_NPROC)"""
     trials: str = "20"
     """official init states evaluated per task: N (the first N), A-B, or 'all' (50) (DEMO_TRIALS)"""
-    baseline_trials: str | None = None
-    """init states for noop / scripted; default: the same as --trials (DEMO_BASELINE_TRIALS)"""
+    baseline_trials: str = DEFAULT_BASELINE_TRIALS
+    """official init states for noop / scripted (same forms as --trials) (DEMO_BASELINE_TRIALS)"""
     max_steps: ranged(int, 1, optional=True) = None
     """policy steps per evaluation episode; default: the suite's protocol (DEMO_EVAL_STEPS)"""
     workers: POSITIVE_INT = 2
@@ -102,7 +104,6 @@ class MainJobOptions:
     def __post_init__(self) -> None:
         check_ranges(self)
         self.trials = "50" if self.trials == "all" else self.trials
-        self.baseline_trials = self.baseline_trials or self.trials
         self.baseline_trials = "50" if self.baseline_trials == "all" else self.baseline_trials
 
 

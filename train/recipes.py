@@ -206,7 +206,7 @@ def main_job() -> TrainConfig:
         name="main_job",
         out_dir="outputs/main_job/train",
         model=model,
-        steps=2000,
+        steps=1500,
         data=DataConfig(batch_size=8, num_workers=0, require_cache=True),
         optim=OptimConfig(
             lr_vlm=1e-3, lr_world_model=1e-3, lr_action_head=1e-3, lr_other=1e-3, warmup_steps=100
