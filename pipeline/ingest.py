@@ -419,6 +419,17 @@ def merge_dataset(out: Path) -> dict[str, Any]:
     atomic_write_bytes(out / EPISODES_FILE, "".join(lines).encode())
     atomic_write_bytes(out / STATS_FILE, dumps(st))
     atomic_write_bytes(out / MANIFEST_FILE, dumps({"schema_version": SCHEMA_VERSION, "shards": shards}))
-    atomic_write_bytes(out / REPORT_FILE, dumps({"skipped": skipped}))
+    report: dict[str, Any] = {"skipped": skipped}
+    # a source's per-episode conversion report (Episode.metadata["report"], e.g. the rosbag time
+    # synchronisation's dropped frames and worst gaps), keyed by episode key
+    episode_reports = {
+        ep["key"]: ep["metadata"]["report"]
+        for side in sides
+        for ep in side["episodes"]
+        if isinstance(ep.get("metadata"), dict) and "report" in ep["metadata"]
+    }
+    if episode_reports:
+        report["episodes"] = episode_reports
+    atomic_write_bytes(out / REPORT_FILE, dumps(report))
     atomic_write_bytes(out / DESCRIPTOR_FILE, dumps(descriptor))
     return {"merged": True, **descriptor["counts"]}

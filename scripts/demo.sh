@@ -7,8 +7,8 @@
 #   export   safetensors policy
 #   eval     the learned policy, noop and the scripted expert on the official init states of the task
 #   report   OUT/report.md (success of each, wall time of every stage) and OUT/loss.png
-# Knobs (environment): DEMO_OUT (outputs/main_job), DEMO_EPISODES (40), DEMO_STEPS (training steps),
-# DEMO_TRIALS (20; "all" = 50), DEMO_TASKS (0), DEMO_RESOLUTION (128), DEMO_WORKERS (2), DEMO_NPROC (2),
+# Knobs (environment): DEMO_OUT (outputs/main_job), DEMO_EPISODES (40), DEMO_STEPS (1500),
+# DEMO_TRIALS (20; "all" = 50), DEMO_BASELINE_TRIALS (10), DEMO_TASKS (0), DEMO_RESOLUTION (128), DEMO_WORKERS (2), DEMO_NPROC (2),
 # DEMO_WM_WEIGHT (0.1), DEMO_STATE_KEYS (ee_pos,gripper_states,joint_states), VGGT_CHECKPOINT. Extra arguments go to scripts/main_job.py (see --help).
 # Rerunning the same command resumes every stage.
 set -euo pipefail

@@ -19,7 +19,7 @@ from _droid_fixtures import droid_args, pattern_frame, psnr
 
 from pipeline.sources.base import BadEpisode
 from pipeline.sources.droid import DroidSource
-from pipeline.sources.droid.lerobot import CONVERTED_MARKER
+from pipeline.sources.lerobot import CONVERTED_MARKER
 
 H, W, FPS = 24, 32, 15
 VIEWS = {

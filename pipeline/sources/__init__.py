@@ -15,6 +15,8 @@ SOURCES: dict[str, str] = {
     "libero": "pipeline.sources.libero:LiberoSource",
     "robosuite": "pipeline.sources.robosuite:RobosuiteSource",
     "droid": "pipeline.sources.droid:DroidSource",
+    "lerobot": "pipeline.sources.lerobot:LeRobotSource",
+    "rosbag": "pipeline.sources.rosbag:RosbagSource",
 }
 
 

@@ -8,6 +8,7 @@ shards, and merges the per-task results into the dataset directory. Sources neve
 
 from __future__ import annotations
 
+import re
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -18,6 +19,13 @@ import numpy as np
 from common.exitcodes import BadInput
 from pipeline.options import IngestOptions
 from pipeline.schema import DatasetSpec
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9_.-]+")
+
+
+def safe_id(text: str) -> str:
+    """A filename-safe fragment of a task id ([A-Za-z0-9_.-])."""
+    return _UNSAFE.sub("_", text).strip("_") or "x"
 
 
 class BadEpisode(Exception):

@@ -13,12 +13,11 @@ with trajectory.h5 are raw).
 
 from __future__ import annotations
 
-import re
 from collections.abc import Iterator
 from pathlib import Path
 
 from pipeline.schema import DatasetSpec
-from pipeline.sources.base import BadEpisode, Episode, Source, Task
+from pipeline.sources.base import BadEpisode, Episode, Source, Task, safe_id
 from pipeline.sources.droid import lerobot as droid_lerobot
 from pipeline.sources.droid import raw as droid_raw
 from pipeline.sources.droid import rlds as droid_rlds
@@ -30,12 +29,7 @@ from pipeline.sources.droid.common import (
     is_success,
     options_from_args,
 )
-
-_UNSAFE = re.compile(r"[^A-Za-z0-9_.-]+")
-
-
-def safe_id(text: str) -> str:
-    return _UNSAFE.sub("_", text).strip("_") or "x"
+from pipeline.sources.lerobot import is_lerobot_root
 
 
 def detect_format(srcs: list[str]) -> str:
@@ -45,7 +39,7 @@ def detect_format(srcs: list[str]) -> str:
         p = Path(s)
         if not p.exists():
             raise BadEpisode(s, "-", "-", "input path does not exist")
-        if p.is_dir() and droid_lerobot.is_lerobot_root(p):
+        if p.is_dir() and is_lerobot_root(p):
             found.add("lerobot")
         elif droid_rlds.is_tfrecord(p) or (p.is_dir() and droid_rlds.find_shards([s])):
             found.add("rlds")

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +34,7 @@ from pipeline.options import (
 )
 from pipeline.schema import DatasetSpec, ViewSpec
 from pipeline.sources.base import BadEpisode, Episode
+from pipeline.sources.images import parse_image_size, resize_frames  # noqa: F401  (re-exported)
 
 FPS = 15.0
 ROBOT_TYPE = "franka_panda"
@@ -49,7 +49,6 @@ VIEWS: dict[str, tuple[str, str, int | None]] = {
     "wrist_left": ("wrist", "wrist_image_left", None),
 }
 LANGUAGE_KEYS = ("language_instruction", "language_instruction_2", "language_instruction_3")
-_SIZE = re.compile(r"^(\d+)x(\d+)$")
 
 
 def state_parts(space: str) -> tuple[tuple[str, int], ...]:
@@ -73,16 +72,6 @@ def action_names(space: str) -> tuple[str, ...]:
     if space == "cartesian_position":
         return tuple(f"cartesian_position_{n}" for n in CARTESIAN_NAMES) + ("gripper_position",)
     return tuple(f"{space}_{i}" for i in range(7)) + ("gripper_position",)
-
-
-def parse_image_size(text: str) -> tuple[int, int] | None:
-    """ "HxW" -> (H, W); "native" -> None (keep the recording's resolution)."""
-    if text == "native":
-        return None
-    m = _SIZE.match(text)
-    if not m or int(m.group(1)) <= 0 or int(m.group(2)) <= 0:
-        raise BadInput(f"--image-size: expected HxW (e.g. 180x320) or 'native', got {text!r}")
-    return int(m.group(1)), int(m.group(2))
 
 
 @dataclass
@@ -328,13 +317,3 @@ def check_finite(file: str, episode: str, key: str, arr: np.ndarray) -> None:
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         raise BadEpisode(file, episode, key, f"non-finite value {arr[idx]} at index {list(idx)}")
-
-
-def resize_frames(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
-    """uint8 [T, h, w, 3] -> [T, H, W, 3] with area interpolation (no-op when size is None or equal)."""
-    if size is None or frames.shape[1:3] == size:
-        return frames
-    import cv2
-
-    height, width = size
-    return np.stack([cv2.resize(f, (width, height), interpolation=cv2.INTER_AREA) for f in frames])
