@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -205,11 +206,22 @@ class ScriptedPickPlace:
         return loop_chunks(self, observations)
 
 
+# observation key the env workers add (sim_eval.workers.sampling_seed): the seed of the policy's sampling noise
+# for this query of this episode, a function of (eval seed, suite, task, trial, condition, query index) only
+SAMPLING_SEED = "sampling_seed"
+
+
 class CheckpointPolicy:
     """Adapter over a model policy object (model.gwm_vla): checks the contract, shares one loaded model.
 
     With an `ObsAdapter` the observation is rebuilt in the training layout; without, the protocol
     observation minus the privileged simulator state is passed on.
+
+    Sampling noise: one model serves every env worker, and the order in which the main process serves the
+    waiting workers depends on timing. When the model's `reset` takes a `seed` (GWMVLA.reset) and the
+    observation carries `sampling_seed`, the model is reseeded before each query, so an episode's chunks
+    depend on that episode alone: the same policy gives the same episodes run to run, whatever the worker
+    count or arrival order (such queries are answered one by one, not in one batched call).
     """
 
     def __init__(self, inner: Any, source: str, adapter: ObsAdapter | None = None):
@@ -219,13 +231,23 @@ class CheckpointPolicy:
                     f"{source}: loaded object {type(inner).__name__} has no callable {attr}()"
                 )
         self.inner, self.source, self.adapter = inner, source, adapter
+        self.reseeds = "seed" in inspect.signature(inner.reset).parameters
 
     def predict_action_chunk(self, observation: dict[str, Any]) -> np.ndarray:
-        return np.asarray(self.inner.predict_action_chunk(self._public(observation)), dtype=np.float32)
+        return self.predict_action_chunks([observation])[0]
 
     def predict_action_chunks(self, observations: list[dict[str, Any]]) -> list[np.ndarray]:
-        """Every waiting env's observation in one call: the model's batched call if it has one, else a loop."""
+        """Every waiting env's observation in one call: the model's batched call if it has one, else a loop
+        (always a loop, reseeded per query, for observations with a sampling seed: see the class doc)."""
+        seeds = [obs.get(SAMPLING_SEED) for obs in observations]
         public = [self._public(obs) for obs in observations]
+        if self.reseeds and any(seed is not None for seed in seeds):
+            chunks = []
+            for obs, seed in zip(public, seeds, strict=True):
+                if seed is not None:
+                    self.inner.reset(seed=int(seed))
+                chunks.append(self.inner.predict_action_chunk(obs))
+            return [np.asarray(c, dtype=np.float32) for c in chunks]
         batched = getattr(self.inner, "predict_action_chunks", None)
         if callable(batched):
             chunks = batched(public)
@@ -234,6 +256,7 @@ class CheckpointPolicy:
         return [np.asarray(c, dtype=np.float32) for c in chunks]
 
     def _public(self, observation: dict[str, Any]) -> dict[str, Any]:
+        observation = {k: v for k, v in observation.items() if k != SAMPLING_SEED}
         if self.adapter is not None:
             return self.adapter.from_protocol(observation)
         # a learned policy sees no sim state

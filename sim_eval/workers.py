@@ -23,6 +23,7 @@ import multiprocessing as mp
 import os
 import time
 import traceback
+import zlib
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -34,7 +35,7 @@ import numpy as np
 
 from sim_eval.libero_env import EnvConfig, setup_libero
 from sim_eval.perturbations import Condition
-from sim_eval.policies import Policy, validate_chunk
+from sim_eval.policies import SAMPLING_SEED, Policy, validate_chunk
 
 
 @dataclass(frozen=True)
@@ -115,6 +116,14 @@ def _worker_main(conn: Connection, settings: WorkerSettings) -> None:
         episode.close()
 
 
+def sampling_seed(seed: int, job: EpisodeJob, query: int) -> int:
+    """Seed of a stochastic policy's noise for query `query` of `job` (sent as obs["sampling_seed"]; see
+    policies.CheckpointPolicy): a function of the eval seed and the episode's identity only."""
+    base = job.sampled_seed if job.sampled_seed is not None else job.trial
+    episode = zlib.crc32(f"{job.suite}/{job.task_id}/{job.condition.label}".encode())
+    return int(np.random.SeedSequence([seed, base, episode, query]).generate_state(1)[0])
+
+
 def _run_episode(conn: Connection, episode, job: EpisodeJob, replan_steps: int):
     start = time.perf_counter()
     obs = episode.reset(job.trial, job.condition, keep_frames=job.keep_frames, sampled_seed=job.sampled_seed)
@@ -123,7 +132,7 @@ def _run_episode(conn: Connection, episode, job: EpisodeJob, replan_steps: int):
     # own stream per episode, so the kept set depends on the seeds only
     noise_rng = np.random.default_rng(job.sampled_seed if job.sampled_seed is not None else job.trial)
     while not done and not episode.out_of_steps:
-        conn.send(("obs", obs))
+        conn.send(("obs", {**obs, SAMPLING_SEED: sampling_seed(episode.cfg.seed, job, queries)}))
         queries += 1
         msg = conn.recv()
         if msg[0] == "abort":

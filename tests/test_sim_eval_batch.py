@@ -18,6 +18,7 @@ class _SharedRecorder:
     def __init__(self, close_task: str):
         self.close_task = close_task
         self.batch_sizes: list[int] = []
+        self.seeds: dict[str, list[int]] = {}
 
     def reset(self) -> None:
         pass
@@ -29,6 +30,7 @@ class _SharedRecorder:
         self.batch_sizes.append(len(observations))
         out = []
         for obs in observations:
+            self.seeds.setdefault(obs["task"], []).append(obs["sampling_seed"])
             gripper = 1.0 if obs["task"] == self.close_task else -1.0
             out.append(np.array([[0, 0, 0, 0, 0, 0, gripper]], dtype=np.float32))  # [1, 7]
         return out
@@ -37,7 +39,7 @@ class _SharedRecorder:
 def test_two_workers_one_batched_call_per_round():
     from sim_eval.libero_env import setup_libero, task_info
     from sim_eval.perturbations import Condition
-    from sim_eval.workers import EpisodeJob, WorkerPool, WorkerSettings
+    from sim_eval.workers import EpisodeJob, WorkerPool, WorkerSettings, sampling_seed
 
     setup_libero(render=False)
     close_task = task_info("libero_spatial", 0).language
@@ -61,6 +63,11 @@ def test_two_workers_one_batched_call_per_round():
     for r, trace in results:  # each env executed the chunks computed from its own observations
         grippers = np.array(trace.actions)[settings.settle_steps :, -1]  # after the settle step(s)
         np.testing.assert_array_equal(grippers, 1.0 if r["task_id"] == 0 else -1.0)
+    # every query carried its episode's own sampling seed, in query order (a function of the job only)
+    for job in jobs:
+        task = task_info("libero_spatial", job.task_id).language
+        assert policy.seeds[task] == [sampling_seed(7, job, q) for q in range(4)]
+    assert len({s for seeds in policy.seeds.values() for s in seeds}) == 8
 
 
 class _Single:
@@ -112,3 +119,34 @@ def test_predict_reports_bad_batched_output():
     assert ok.shape == (1, 7) and ok_reason is None and bad is None and "NaN" in bad_reason
     fallback = _predict(_Single(), obs)  # no batched call: one predict_action_chunk per observation
     assert [float(c[0, 0]) for c, _ in fallback] == [0.0, 1.0]
+
+
+def test_checkpoint_policy_noise_follows_the_episode_not_the_serving_order():
+    """A real (tiny) GWMVLA behind CheckpointPolicy: with sampling seeds, each observation's chunk is the same
+    whether it is served alone, first or second in a round; without them the noise comes from the global RNG,
+    so the same observation gets another chunk on every call (what made evaluations differ run to run)."""
+    from test_model_gwm_vla import make_batch, make_model
+
+    model = make_model().eval()
+    batch = make_batch(batch=2, cache=False)
+
+    def obs(i: int, seed: int | None) -> dict:
+        o = {
+            "observation.images.wrist": batch["observation.images.wrist"][i].numpy(),
+            "observation.images.agentview": batch["observation.images.agentview"][i].numpy(),
+            "observation.state": batch["observation.state"][i].numpy(),
+            "task": batch["task"][i],
+        }
+        return o if seed is None else {**o, "sampling_seed": seed}
+
+    policy = CheckpointPolicy(model, "test")
+    assert policy.reseeds
+    a, b = obs(0, 11), obs(1, 12)
+    first, second = policy.predict_action_chunks([a, b])
+    b_first, a_second = policy.predict_action_chunks([b, a])
+    np.testing.assert_array_equal(first, a_second)
+    np.testing.assert_array_equal(second, b_first)
+    np.testing.assert_array_equal(policy.predict_action_chunk(b), second)
+    assert not np.array_equal(policy.predict_action_chunk(obs(0, 13)), first)  # the seed is used
+    unseeded = [policy.predict_action_chunk(obs(0, None)) for _ in range(2)]
+    assert not np.array_equal(*unseeded)
