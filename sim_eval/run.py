@@ -51,10 +51,13 @@ PROTOCOL_KEYS = (
     "render",
     "render_quality",
     "reset_seeding",
+    "policy_noise",
     "paraphrases",
     "observation",
 )
 RESET_SEEDING = "per_trial"  # np.random.seed(libero_env.reset_seed(seed, trial)) before every reset
+# a stochastic checkpoint policy is reseeded before every query from (seed, episode, query): workers.sampling_seed
+POLICY_NOISE = "per_query_seed"
 
 
 @dataclasses.dataclass
@@ -239,6 +242,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "render": not args.no_render,
             "render_quality": render_quality,
             "reset_seeding": RESET_SEEDING,
+            "policy_noise": POLICY_NOISE,
             "rotate_180": observation.get("orientation") == "rotate180",  # what the policy's images are
             "observation": observation,
             "mujoco_gl": libero_settings["mujoco_gl"],
