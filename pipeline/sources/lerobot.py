@@ -445,8 +445,9 @@ class LeRobotSource(Source):
     def spec(self, task: Task) -> DatasetSpec:
         root = Path(task.paths[0])
         info = read_info(root)
+        chosen = self._views(root, info)
         views = []
-        for name, key in self._views(root, info).items():
+        for name, key in chosen.items():
             shape = info["features"][key]["shape"]
             names = info["features"][key].get("names") or []
             h, w = (int(shape[1]), int(shape[2])) if list(names)[:1] == ["channels"] else map(int, shape[:2])
@@ -454,7 +455,7 @@ class LeRobotSource(Source):
             views.append(ViewSpec(name=name, role=self.role(name), height=h, width=w))
         robot = str(info.get("robot_type") or "unknown")
         notes: dict[str, Any] = {
-            "view_keys": dict(self._views(root, info)),
+            "view_keys": chosen,
             "state_key": self.args.state_key,
             "action_key": self.args.action_key,
             "frames": f"closest video frame within {self.args.tolerance_s} s (lerobot's rule)",
@@ -478,9 +479,8 @@ class LeRobotSource(Source):
 
         root = Path(task.paths[0])
         file = str(root)
-        info = read_info(root)
-        views = self._views(root, info)
         spec = self.spec(task)
+        views: dict[str, str] = spec.notes["view_keys"]  # view name -> feature key
         readable = readable_root(root, self.args.convert_dir)
         ds, table, ep_col = open_rows(readable, task.options["episodes"])
         video_keys = set(ds.meta.video_keys)
