@@ -167,14 +167,21 @@ class GWMVLA(nn.Module):
         return loss, metrics
 
     @torch.no_grad()
+    def sample_normalized(self, batch: Mapping[str, Any], state: torch.Tensor) -> torch.Tensor:
+        """Batched images uint8 [B, H, W, 3] per view + task list[str], and the *normalised* state [B, Ds] ->
+        a sampled chunk [B, T, Da], normalised. The one inference path: `predict_action_chunk` and the LeRobot
+        plugin (whose processors normalise) both call it."""
+        _, cond = self.encode(batch)
+        state = state.to(self.device)
+        if self.cfg.state_dropout >= 1.0:  # trained without s_0: deploy without it too
+            state = torch.zeros_like(state)
+        return self.action_head.sample(cond, state, generator=self._generator)  # [B, T, Da]
+
+    @torch.no_grad()
     def predict_action_chunk(self, observation: Mapping[str, Any]) -> np.ndarray:
         """One observation (images uint8 [H, W, 3], state [Ds], task str) -> float32 [T, Da], robot units."""
         batch = self.processor.batch_observation(observation)
-        _, cond = self.encode(batch)
-        state = self.processor.state(batch, self.device)  # [1, Ds]
-        if self.cfg.state_dropout >= 1.0:  # trained without s_0: deploy without it too
-            state = torch.zeros_like(state)
-        chunk = self.action_head.sample(cond, state, generator=self._generator)  # [1, T, Da], normalised
+        chunk = self.sample_normalized(batch, self.processor.state(batch, self.device))  # [1, T, Da]
         return self.normalizer.unnormalize_action(chunk)[0].cpu().numpy().astype(np.float32)  # [T, Da]
 
     def reset(self, seed: int | None = None) -> None:

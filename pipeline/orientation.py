@@ -25,3 +25,13 @@ def orient(raw: np.ndarray, orientation: str) -> np.ndarray:
     if orientation == "rotate180":
         return raw[..., ::-1, ::-1, :]
     raise ValueError(f"orientation {orientation!r}; expected one of {ORIENTATIONS}")
+
+
+def reorient(frames: np.ndarray, source: str, target: str) -> np.ndarray:
+    """Frames turned as `source` -> turned as `target` (each orientation is its own inverse, so the raw render
+    is `orient(frames, source)`)."""
+    if source == target:
+        if source not in ORIENTATIONS:
+            raise ValueError(f"orientation {source!r}; expected one of {ORIENTATIONS}")
+        return frames
+    return orient(orient(frames, source), target)

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.orientation import DEFAULT_ORIENTATION, ORIENTATIONS, orient
+from pipeline.sources.images import resize
 from pipeline.sources.libero import STATE_KEYS
 from sim_eval.libero_env import AGENTVIEW, IMAGE_KEYS, STATE_KEY, WRIST, quat2axisangle
 
@@ -106,17 +107,6 @@ def state_source(name: str, where: str, dim: int) -> StateSource:
         f"{sorted(LIBERO_STATE)} and robotN_(eef_pos_x..z|eef_quat_x..w|gripper_qpos_i|joint_pos_i) "
         "(table in sim_eval/obs_adapter.py)"
     )
-
-
-def resize(img: np.ndarray, height: int, width: int) -> np.ndarray:
-    """uint8 [h, w, 3] -> [height, width, 3]; INTER_AREA when shrinking, INTER_LINEAR when enlarging."""
-    import cv2
-
-    in_h, in_w, _ = img.shape
-    if (in_h, in_w) == (height, width):
-        return img
-    shrink = height * width < in_h * in_w
-    return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
 class ObsAdapter:

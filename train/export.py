@@ -7,6 +7,12 @@
     policy/stats.json          the dataset statistics the normaliser was built from
 
     python -m train.export outputs/debug/checkpoints/latest --out outputs/debug/policy
+    python -m train.export CKPT --out DIR --format lerobot [--lerobot-inputs dataset|libero]
+
+`--format lerobot` adds the LeRobot policy files to the same folder (plugins/lerobot_policy_gwm_vla: a
+config.json of type "gwm_vla" that keeps the entries above, policy_preprocessor.json / policy_postprocessor.json
+and their safetensors state), so `lerobot-eval --policy.path=DIR` / `lerobot-rollout --policy.path=DIR` and
+`load_policy(DIR)` read one folder.
 Runs in one process (DCP reshards the saved shards into full tensors); `load_policy(dir)` reads it back.
 `dataset` is the observation layout the policy was trained on (sim_eval builds its observations from it);
 checkpoints written before it was recorded export without the key.
@@ -18,13 +24,13 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, Literal
 
 import tyro
 from safetensors.torch import save_model
 
 from common.exitcodes import BAD_INPUT, OK
-from common.typed_cli import parse
+from common.typed_cli import POSITIVE_INT, check_ranges, parse
 from model.configs import GWMVLAConfig
 from model.policy_dir import CONFIG, STATS, WEIGHTS
 from train.checkpoint import Checkpointer, CheckpointError, load_model_weights, read_meta
@@ -47,9 +53,13 @@ def resolve_checkpoint(path: str | Path) -> Path:
 
 
 def export_policy(
-    checkpoint: str | Path, out_dir: str | Path, model_factory: ModelFactory | None = None
+    checkpoint: str | Path,
+    out_dir: str | Path,
+    model_factory: ModelFactory | None = None,
+    lerobot: dict[str, Any] | None = None,
 ) -> Path:
-    """Write model.safetensors + config.json + stats.json of `checkpoint` into `out_dir`."""
+    """Write model.safetensors + config.json + stats.json of `checkpoint` into `out_dir`; with `lerobot`
+    (keyword arguments of lerobot_policy_gwm_vla.export.write_lerobot_files) the LeRobot files too."""
     ckpt = resolve_checkpoint(checkpoint)
     meta = read_meta(ckpt)
     model_cfg = from_dict(GWMVLAConfig, meta["config"]["model"])
@@ -66,8 +76,13 @@ def export_policy(
     }
     if meta.get("dataset"):
         config["dataset"] = meta["dataset"]
-    (out / CONFIG).write_text(json.dumps(config, indent=1))
     (out / STATS).write_text(json.dumps(meta["stats"], indent=1))
+    if lerobot is not None:
+        from lerobot_policy_gwm_vla.export import write_lerobot_files
+
+        write_lerobot_files(out, config, meta["stats"], **lerobot)  # its config.json keeps `config`'s entries
+    else:
+        (out / CONFIG).write_text(json.dumps(config, indent=1))
     return out
 
 
@@ -79,16 +94,36 @@ class ExportOptions:
     """step dir, checkpoints/ dir or checkpoints/latest"""
     out: str
     """output policy directory"""
+    format: Literal["native", "lerobot"] = "native"
+    """native: the project's files; lerobot: also LeRobot's config and processor files (lerobot-eval/rollout)"""
+    lerobot_inputs: Literal["dataset", "libero"] = "dataset"
+    """--format lerobot: what feeds the policy — dataset: the training data's own camera keys and state names
+    (a LeRobot robot whose recordings were ingested); libero: LeRobot's LIBERO env (lerobot-eval)"""
+    n_action_steps: POSITIVE_INT = 5
+    """--format lerobot: actions executed per predicted chunk (select_action's queue)"""
+    seed: int | None = None
+    """--format lerobot: sampling-noise seed set at every reset (default: torch's global RNG)"""
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse(ExportOptions, sys.argv[1:] if argv is None else argv, prog="python -m train.export")
     try:
-        out = export_policy(args.checkpoint, args.out)
-    except (CheckpointError, FileNotFoundError) as e:
+        lerobot = None
+        if args.format == "lerobot":
+            lerobot = {
+                "inputs": args.lerobot_inputs,
+                "n_action_steps": args.n_action_steps,
+                "seed": args.seed,
+            }
+        out = export_policy(args.checkpoint, args.out, lerobot=lerobot)
+    except (CheckpointError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return BAD_INPUT
-    print(f"wrote {out}/{WEIGHTS}, {CONFIG}, {STATS}")
+    extra = ", LeRobot config + processors" if args.format == "lerobot" else ""
+    print(f"wrote {out}/{WEIGHTS}, {CONFIG}, {STATS}{extra}")
     return OK
 
 

@@ -29,3 +29,14 @@ def resize_frames(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarra
 
     height, width = size
     return np.stack([cv2.resize(f, (width, height), interpolation=cv2.INTER_AREA) for f in frames])
+
+
+def resize(img: np.ndarray, height: int, width: int) -> np.ndarray:
+    """uint8 [h, w, 3] -> [height, width, 3]; INTER_AREA when shrinking, INTER_LINEAR when enlarging."""
+    import cv2
+
+    in_h, in_w, _ = img.shape
+    if (in_h, in_w) == (height, width):
+        return img
+    shrink = height * width < in_h * in_w
+    return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
