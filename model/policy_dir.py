@@ -4,6 +4,9 @@ reader, shared by `model.gwm_vla.load_policy` (what sim_eval deploys), `train.ex
     model.safetensors   every weight in full, incl. the normaliser's buffers
     config.json         {"model": GWMVLAConfig fields, "source", "step", "recipe", "dataset": spec}
     stats.json          the dataset statistics the normaliser was built from
+
+`train.export --format lerobot` adds LeRobot's processor files and writes config.json as a LeRobot config that
+keeps these entries (plugins/lerobot_policy_gwm_vla), so this reader reads that folder unchanged.
 """
 
 from __future__ import annotations

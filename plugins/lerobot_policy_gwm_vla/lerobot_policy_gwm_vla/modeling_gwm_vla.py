@@ -94,7 +94,7 @@ class GwmVlaPolicy(PreTrainedPolicy):
         tasks = batch.get("task")
         if tasks is None:
             raise KeyError("gwm_vla: the batch has no 'task' (the instruction)")
-        model_batch = dict(batch)
+        model_batch: dict[str, Any] = dict(batch)
         model_batch["task"] = [tasks] if isinstance(tasks, str) else list(tasks)
         return self.model.sample_normalized(model_batch, batch[STATE].float()).float()
 
@@ -113,12 +113,12 @@ class GwmVlaPolicy(PreTrainedPolicy):
         save_model(self.model, str(save_directory / WEIGHTS))
 
     @classmethod
-    def from_pretrained(cls, pretrained_name_or_path: str | Path, **kwargs: Any):  # type: ignore[override]
+    def from_pretrained(cls, pretrained_name_or_path: str | Path, **kwargs: Any):
         if os.path.isdir(pretrained_name_or_path):
             check_policy_dir(pretrained_name_or_path)
         return super().from_pretrained(pretrained_name_or_path, **kwargs)
 
     @classmethod
-    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):  # type: ignore[override]
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
         load_model(model.model, model_file, strict=True, device=str(map_location or "cpu"))
         return model
