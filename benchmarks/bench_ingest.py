@@ -6,7 +6,10 @@ Both sides start from the same LIBERO-layout HDF5 files and end with a complete 
 with `LeRobotDataset.create` + `add_frame` + `save_episode` + `finalize`, default codec (libsvtav1), in its
 default mode (PNG frames, then encoding, cameras in parallel) and with `streaming_encoding=True`.
 
-    uv run python benchmarks/bench_ingest.py [--episodes 10 --frames 100 --trials 2]
+    uv run python benchmarks/bench_ingest.py [--episodes 10 --frames 100 --trials 5]
+
+>= 5 interleaved trials; min / median / max of each case; the load average before and after; each run adds its
+own section to docs/benchmarks.md (earlier runs stay).
 """
 
 from __future__ import annotations
@@ -19,9 +22,18 @@ import time
 from pathlib import Path
 
 from episodes import make_episodes, quiet_third_party_logs, write_lerobot, write_libero_files
-from harness import fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
+from harness import (
+    fmt,
+    interleaved_trials,
+    load_average,
+    machine_lines,
+    md_table,
+    median,
+    version,
+    write_section,
+)
 
-from common.typed_cli import parse
+from common.typed_cli import check_ranges, parse, ranged
 
 
 @dataclasses.dataclass
@@ -35,12 +47,15 @@ class IngestBenchOptions:
     """image side in px"""
     files: int = 2
     """LIBERO task files the episodes are split into"""
-    trials: int = 2
-    """interleaved trials per case"""
+    trials: ranged(int, 5) = 5
+    """interleaved trials per case (>= 5)"""
     work: str | None = None
     """work directory (default: a temporary one, removed after)"""
     no_doc: bool = False
-    """print only; do not rewrite docs/benchmarks.md"""
+    """print only; do not add a section to docs/benchmarks.md"""
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
 
 
 def parse_args() -> IngestBenchOptions:
@@ -61,6 +76,7 @@ def main() -> None:
     work = Path(args.work or tempfile.mkdtemp(prefix="bench_ingest_"))
     frames = args.episodes * args.frames
     sizes: dict[str, float] = {}
+    load_before = load_average()
     try:
         print(f"generating {args.episodes} episodes x {args.frames} frames, {args.size} px, 2 views")
         shutil.rmtree(work / "src", ignore_errors=True)
@@ -106,14 +122,22 @@ def main() -> None:
             "lerobot-streaming": lambda: lerobot(True),
         }
         print(f"timing frames/s ({args.trials} trials, {frames} frames of 2 views each per trial):")
-        rates = {k: median(v) for k, v in interleaved_trials(cases, args.trials).items()}
-        report(args, rates, sizes, frames)
+        trials = interleaved_trials(cases, args.trials)
+        report(args, trials, sizes, frames, load_before, load_average())
     finally:
         if args.work is None:
             shutil.rmtree(work, ignore_errors=True)
 
 
-def report(args, rates: dict[str, float], sizes: dict[str, float], frames: int) -> None:
+def report(
+    args,
+    trials: dict[str, list[float]],
+    sizes: dict[str, float],
+    frames: int,
+    load_before: str,
+    load_after: str,
+) -> None:
+    rates = {k: median(v) for k, v in trials.items()}
     best = max(("lerobot-default", "lerobot-streaming"), key=rates.get)
     ref = rates[best]
     labels = {
@@ -122,13 +146,22 @@ def report(args, rates: dict[str, float], sizes: dict[str, float], frames: int) 
         "lerobot-default": "LeRobot writer, default (PNG frames, then libsvtav1, cameras in parallel)",
         "lerobot-streaming": "LeRobot writer, `streaming_encoding=True` (libsvtav1)",
     }
-    rows = [[labels[k], fmt(rates[k], 1), f"{rates[k] / ref:.2f}x", f"{sizes[k]:.1f}"] for k in labels]
-    table = md_table(["writer", "frames/s (median)", f"vs {best}", "output MiB"], rows)
+    rows = [
+        [
+            labels[k],
+            f"{fmt(min(trials[k]), 1)} / **{fmt(rates[k], 1)}** / {fmt(max(trials[k]), 1)}",
+            f"{rates[k] / ref:.2f}x",
+            f"{sizes[k]:.1f}",
+        ]
+        for k in labels
+    ]
+    table = md_table(["writer", "frames/s min / median / max", f"vs {best} (medians)", "output MiB"], rows)
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     body = "\n".join(
         [
             (
                 f"Script: `uv run python benchmarks/bench_ingest.py --episodes {args.episodes} --frames {args.frames} "
-                f"--trials {args.trials}`"
+                f"--trials {args.trials}` ({stamp})"
             ),
             "",
             *machine_lines({"av": version("av"), "h5py": version("h5py")}),
@@ -140,7 +173,9 @@ def report(args, rates: dict[str, float], sizes: dict[str, float], frames: int) 
                 "- both sides read the same HDF5 files and finish with a complete dataset (stats and metadata); ours "
                 "in-process through `pipeline.cli.main`, interpreter and imports already loaded on both sides"
             ),
-            f"- {args.trials} interleaved trials; medians",
+            f"- load average before / after: {load_before} / {load_after}",
+            f"- {args.trials} interleaved trials (ours workers start from a forkserver with the source's modules "
+            "preloaded, never more workers than tasks)",
             "",
             table,
             "",
@@ -148,21 +183,17 @@ def report(args, rates: dict[str, float], sizes: dict[str, float], frames: int) 
                 f"**Result: ours (--workers 1) / LeRobot ({best}) = {rates['ours-w1'] / ref:.1f}x; "
                 f"ours (--workers 2) / LeRobot = {rates['ours-w2'] / ref:.1f}x** (goal >= 3x). LeRobot's writer "
                 "already uses several processes/threads (one encoder per camera, SVT-AV1 threads). "
-                + (
-                    "Here --workers 2 is slower than --workers 1: each spawned worker pays a fresh interpreter and "
-                    "imports (no bytecode cache when PYTHONDONTWRITEBYTECODE is set; shared, loaded cores), a fixed "
-                    "cost of seconds that this small run does not amortise; it pays off on real suites. "
-                    if rates["ours-w2"] < rates["ours-w1"]
-                    else ""
-                )
+                + f"--workers 2 / --workers 1 = {rates['ours-w2'] / rates['ours-w1']:.2f}x on {args.files} input files "
+                "(goal >= 1.5x). "
                 + "LeRobot's files are smaller (AV1 at crf 30 vs JPEG q95; PSNR of each in the loader section)."
             ),
         ]
     )
     print("\n" + body)
     if not args.no_doc:
-        write_section("ingest", "Ingest: frames/s vs LeRobot's dataset writer", body)
-        print("\nwrote docs/benchmarks.md (section ingest)")
+        key = "ingest_" + stamp.replace(" ", "_").replace(":", "")
+        write_section(key, f"Ingest: frames/s vs LeRobot's dataset writer ({stamp})", body)
+        print(f"\nadded section {key} to docs/benchmarks.md")
 
 
 if __name__ == "__main__":

@@ -1,12 +1,20 @@
-"""Loader throughput: our WindowDataset vs LeRobot's LeRobotDataset (v3, mp4), same episodes, one run.
+"""Loader throughput: our WindowDataset vs LeRobot's LeRobotDataset (v3, mp4), same frames, one run.
 
-A window is T = 8 actions + state + every view (two 128 px cameras) at the start frame, read in random
-order through a torch DataLoader (batch 8, 2 workers by default). LeRobot gets `delta_timestamps` for the
-same action chunk, `return_uint8=True` (no float conversion), and every decoder backend that loads here
-(torchcodec when FFmpeg's shared libraries are present, pyav otherwise); the fastest is the reference.
-Also reported: two ceilings, bulk memcpy of the bytes one window needs, and JPEG decode alone.
+A window is T = 8 actions + state + both views at the start frame, read in random order through a torch
+DataLoader (batch 8). Data (`--content real`, the default): robosuite's shipped Lift demos re-rendered by
+`pipeline ingest robosuite` (both cameras, `--size` px); the same frames go to LeRobot's writer (default codec)
+and, through LIBERO-layout HDF5, to `pipeline ingest libero` (JPEG q95). `--content synthetic` uses generated
+moving scenes instead. LeRobot gets `delta_timestamps` for the action chunk and `return_uint8=True`, with
+each decoder backend that loads: torchcodec (its default; FFmpeg from PyAV's wheel, common/ffmpeg_libs.py)
+and pyav. Its DataLoader workers start with `spawn` (LeRobot's trainer default) and the parent's decoder cache
+is cleared before each loader is built (forked workers would inherit live decoders and crash).
 
-    uv run python benchmarks/bench_loader.py [--episodes 10 --frames 100 --trials 3 --seconds 4]
+Settings: 0 and 2 DataLoader workers (`--workers-list`), ours also with `decode_threads` 2 (the batch's JPEGs
+decoded on threads). >= 5 interleaved trials of `--seconds` each; min / median / max of every case; the load
+average before and after. Ceilings: bare `cv2.imdecode` of both views in one process, and memcpy. Each run adds
+its own section to docs/benchmarks.md (earlier runs stay).
+
+    uv run python benchmarks/bench_loader.py [--content real --size 96 --trials 5 --seconds 4]
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -32,40 +41,101 @@ from episodes import (
     write_lerobot,
     write_libero_files,
 )
-from harness import fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
+from harness import (
+    fmt,
+    interleaved_trials,
+    load_average,
+    machine_lines,
+    md_table,
+    median,
+    version,
+    write_section,
+)
 from torch.utils.data import DataLoader, RandomSampler
 
-from common.typed_cli import parse
+from common.ffmpeg_libs import reexec_with_ffmpeg_libs
+from common.typed_cli import check_ranges, parse, ranged
 from pipeline.loader import collate_windows
 
 
 @dataclasses.dataclass
 class LoaderBenchOptions:
     __doc__ = __doc__.splitlines()[0]
+    content: Literal["real", "synthetic"] = "real"
+    """real: robosuite's Lift demos re-rendered; synthetic: generated moving scenes"""
     episodes: int = 10
-    """synthetic episodes"""
+    """synthetic episodes (real: robosuite's 3 Lift demos)"""
     frames: int = 100
-    """frames per episode"""
-    size: int = 128
+    """frames per synthetic episode"""
+    size: int = 96
     """image side in px"""
     horizon: int = 8
     """action chunk T"""
     batch_size: int = 8
     """windows per batch"""
-    workers: int = 2
-    """DataLoader workers"""
-    trials: int = 3
-    """interleaved trials per case"""
+    workers_list: tuple[int, ...] = (0, 2)
+    """DataLoader worker counts, each timed (the main job's trainer uses 0)"""
+    trials: ranged(int, 5) = 5
+    """interleaved trials per case (>= 5)"""
     seconds: float = 4.0
     """timed seconds per trial after warm-up"""
     work: str | None = None
     """work directory (default: a temporary one, removed after)"""
     no_doc: bool = False
-    """print only; do not rewrite docs/benchmarks.md"""
+    """print only; do not add a section to docs/benchmarks.md"""
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
 
 
 def parse_args() -> LoaderBenchOptions:
     return parse(LoaderBenchOptions, sys.argv[1:], prog="benchmarks/bench_loader.py")
+
+
+def real_episodes(work: Path, size: int) -> list:
+    """robosuite's Lift demos rendered by `pipeline ingest robosuite` (raw frames), as benchmark Episodes: the
+    two views, the recorded actions, the state padded/cut to the LIBERO layout's 15 dims (only its bytes
+    matter here)."""
+    import robosuite
+    from episodes import Episode
+
+    from pipeline.cli import main as pipeline_main
+    from pipeline.dataset import ShardedDataset
+
+    demo = Path(robosuite.__file__).parent / "models/assets/demonstrations/lift/demo.hdf5"
+    out = work / "render"
+    if (
+        pipeline_main(
+            [
+                "ingest",
+                "robosuite",
+                str(demo),
+                "--out",
+                str(out),
+                "--resolution",
+                str(size),
+                "--image-encoding",
+                "raw",
+                "--no-progress",
+            ]
+        )
+        != 0
+    ):
+        raise SystemExit("pipeline ingest robosuite failed")
+    data = ShardedDataset(str(out))
+    cams = data.view_names  # [third-person, wrist] in the ingest's order
+    episodes = []
+    for e in range(len(data.episodes)):
+        state, action = data.arrays(e)
+        length = len(action)
+        images = {
+            v: np.stack([data.frame(e, cam, t) for t in range(length)])
+            for v, cam in zip(VIEWS, cams, strict=True)
+        }
+        padded = np.zeros((length, STATE_DIM), np.float32)
+        padded[:, : min(STATE_DIM, state.shape[1])] = state[:, :STATE_DIM]
+        episodes.append(Episode(images, padded, np.asarray(action[:, :ACTION_DIM], np.float32)))
+    return episodes
 
 
 def available_backends() -> list[str]:
@@ -96,19 +166,28 @@ def probe_backend(dataset, name: str) -> str | None:
     return None
 
 
-def loader_rate(dataset, args: LoaderBenchOptions, seed: int, collate_fn=None) -> float:
+def clear_lerobot_decoders() -> None:
+    """Drop the decoders LeRobot's module-level cache holds (the parent's probe opened them): forked DataLoader
+    workers that inherit live torchcodec decoders crash."""
+    from lerobot.datasets import video_utils
+
+    video_utils._default_decoder_cache.clear()
+
+
+def loader_rate(dataset, args: LoaderBenchOptions, workers: int, seed: int, collate_fn=None) -> float:
     """Windows/s through a DataLoader, random order, timed after a warm-up of 2 batches per worker.
 
     Each side uses its own library's batching: ours `pipeline.loader.collate_windows` (one shared-memory
     segment per batch), LeRobot torch's default collate (what its training script uses)."""
+    clear_lerobot_decoders()
     sampler = RandomSampler(
         dataset, replacement=True, num_samples=10**7, generator=torch.Generator().manual_seed(seed)
     )
     loader = DataLoader(
-        dataset, batch_size=args.batch_size, sampler=sampler, num_workers=args.workers, collate_fn=collate_fn
+        dataset, batch_size=args.batch_size, sampler=sampler, num_workers=workers, collate_fn=collate_fn
     )
     it = iter(loader)
-    for _ in range(2 * max(args.workers, 1)):
+    for _ in range(2 * max(workers, 1)):
         next(it)
     batches, start = 0, time.perf_counter()
     while (elapsed := time.perf_counter() - start) < args.seconds:
@@ -178,6 +257,7 @@ def check_same_windows(ours, theirs, episodes, args) -> dict[str, float]:
 
 def main() -> None:
     args = parse_args()
+    reexec_with_ffmpeg_libs()  # torchcodec finds FFmpeg in PyAV's wheel (restarts this command once)
     torch.set_num_threads(1)
     quiet_third_party_logs()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -186,23 +266,26 @@ def main() -> None:
     from pipeline.loader import WindowDataset
 
     work = Path(args.work or tempfile.mkdtemp(prefix="bench_loader_"))
+    load_before = load_average()
     try:
-        print(f"generating {args.episodes} episodes x {args.frames} frames, {args.size} px, views {VIEWS}")
-        episodes = make_episodes(args.episodes, args.frames, args.size)
-        for sub in ("src", "ours", "lerobot"):
+        for sub in ("src", "ours", "lerobot"):  # render/ is kept: a rerun with --work resumes (skips) it
             shutil.rmtree(work / sub, ignore_errors=True)
-        write_libero_files(episodes, work / "src", num_files=2)
-        if (
-            pipeline_main(
-                ["ingest", "libero", str(work / "src"), "--out", str(work / "ours"), "--no-progress"]
+        if args.content == "real":
+            print(f"rendering robosuite's Lift demos at {args.size} px (pipeline ingest robosuite)")
+            episodes = real_episodes(work, args.size)
+        else:
+            print(
+                f"generating {args.episodes} episodes x {args.frames} frames, {args.size} px, views {VIEWS}"
             )
-            != 0
-        ):
+            episodes = make_episodes(args.episodes, args.frames, args.size)
+        write_libero_files(episodes, work / "src", num_files=2)
+        argv = ["ingest", "libero", str(work / "src"), "--out", str(work / "ours"), "--no-progress"]
+        if pipeline_main(argv) != 0:
             raise SystemExit("pipeline ingest failed")
         print("writing the LeRobot dataset with LeRobotDataset.create + add_frame + save_episode")
         write_lerobot(episodes, work / "lerobot", args.size)
 
-        ours = WindowDataset(str(work / "ours"), horizon=args.horizon)
+        ours = {t: WindowDataset(str(work / "ours"), horizon=args.horizon, decode_threads=t) for t in (1, 2)}
         delta = {"action": [k / FPS for k in range(args.horizon)]}
         backends = available_backends()
         theirs = {
@@ -220,36 +303,37 @@ def main() -> None:
         working = [b for b in backends if b not in failed]
         if not working:
             raise SystemExit(f"no LeRobot decoder backend could read every window: {failed}")
-        fidelity = check_same_windows(ours, theirs[working[0]], episodes, args)
+        fidelity = check_same_windows(ours[1], theirs[working[0]], episodes, args)
         print(
             f"same windows on both sides; PSNR vs truth: ours {fidelity['ours']:.1f} dB, "
             f"LeRobot {fidelity['lerobot']:.1f} dB"
         )
 
-        cases = {"ours": lambda: loader_rate(ours, args, seed=0, collate_fn=collate_windows)}
-
-        def lerobot_case(b: str) -> float:
+        def lerobot_case(b: str, workers: int) -> float:
             if b in failed:
                 return float("nan")
             try:
-                return loader_rate(theirs[b], args, seed=0)
-            except RuntimeError as e:  # torchcodec can fail inside a worker although the probe passed
+                return loader_rate(theirs[b], args, workers, seed=0)
+            except RuntimeError as e:  # a decoder can still fail inside a worker although the probe passed
                 failed[b] = f"crashed a DataLoader worker while timed ({str(e).strip().splitlines()[-1]})"
                 print(f"LeRobot video_backend={b}: {failed[b]}")
                 return float("nan")
 
-        for b in working:
-            cases[f"lerobot-{b}"] = lambda b=b: lerobot_case(b)
+        cases = {}
+        for w in args.workers_list:
+            for t in (1, 2):
+                cases[f"ours w{w} t{t}"] = lambda w=w, t=t: loader_rate(ours[t], args, w, 0, collate_windows)
+            for b in working:
+                cases[f"lerobot-{b} w{w}"] = lambda b=b, w=w: lerobot_case(b, w)
         print(
-            f"timing windows/s ({args.trials} trials x {args.seconds:.0f} s per case, "
-            f"{args.workers} workers, batch {args.batch_size}):"
+            f"timing windows/s ({args.trials} interleaved trials x {args.seconds:g} s per case, batch {args.batch_size}):"
         )
-        rates = {k: median(v) for k, v in interleaved_trials(cases, args.trials).items()}
+        rates = interleaved_trials(cases, args.trials)
         working = [b for b in working if b not in failed]
         if not working:
             raise SystemExit(f"no LeRobot decoder backend survived the timing: {failed}")
 
-        data = ours.data
+        data = ours[1].data
         jpeg_bytes = np.mean(
             [
                 len(data.frame_bytes(e, v, t))
@@ -261,60 +345,116 @@ def main() -> None:
         window_bytes = jpeg_bytes + 4 * STATE_DIM + 4 * ACTION_DIM * args.horizon
         bandwidth = memcpy_gbps()
         decode = {
-            bare: median([jpeg_decode_rate(ours, 400, seed=s, bare=bare) for s in range(args.trials)])
+            bare: [jpeg_decode_rate(ours[1], 400, seed=s, bare=bare) for s in range(args.trials)]
             for bare in (True, False)
         }
-        report(args, rates, working, failed, fidelity, window_bytes, bandwidth, decode, work)
+        report(
+            args,
+            rates,
+            working,
+            failed,
+            fidelity,
+            window_bytes,
+            bandwidth,
+            decode,
+            work,
+            episodes,
+            load_before,
+            load_average(),
+        )
     finally:
         if args.work is None:
             shutil.rmtree(work, ignore_errors=True)
 
 
-def report(args, rates, backends, failed, fidelity, window_bytes, bandwidth, decode, work) -> None:
-    best = max(backends, key=lambda b: rates[f"lerobot-{b}"])
-    ref = rates[f"lerobot-{best}"]
+def spread(values: list[float]) -> str:
+    """min / median / max of the trials."""
+    return f"{fmt(min(values))} / **{fmt(median(values))}** / {fmt(max(values))}"
+
+
+def report(
+    args,
+    rates,
+    backends,
+    failed,
+    fidelity,
+    window_bytes,
+    bandwidth,
+    decode,
+    work,
+    episodes,
+    load_before,
+    load_after,
+) -> None:
     cores = os.cpu_count() or 1
-    memcpy_ceiling = bandwidth * 1e9 / window_bytes
-    procs = min(max(args.workers, 1), cores)
-    decode_bound = decode[True] * procs
-    rows = [["ours (WindowDataset, JPEG shards)", fmt(rates["ours"]), f"{rates['ours'] / ref:.1f}x"]]
+    med = {k: median(v) for k, v in rates.items()}
+    rows = []
+    headline = []
+    for w in args.workers_list:
+        best = max(backends, key=lambda b: med[f"lerobot-{b} w{w}"])
+        ref = med[f"lerobot-{best} w{w}"]
+        procs = min(max(w, 1), cores)
+        # the decode bound: the faster of bare cv2.imdecode and the loader's own decoder (simplejpeg), x processes
+        bound = max(median(decode[True]), median(decode[False])) * procs
+        for t in (1, 2):
+            key = f"ours w{w} t{t}"
+            rows.append(
+                [
+                    f"ours, {w} workers, decode_threads {t}",
+                    spread(rates[key]),
+                    f"{med[key] / ref:.1f}x",
+                    f"{med[key] / bound:.0%}",
+                ]
+            )
+        for b in backends:
+            key = f"lerobot-{b} w{w}"
+            rows.append(
+                [
+                    f"LeRobotDataset video_backend={b}, {w} workers",
+                    spread(rates[key]),
+                    f"{med[key] / ref:.2f}x",
+                    f"{med[key] / bound:.0%}",
+                ]
+            )
+        top = max((1, 2), key=lambda t: med[f"ours w{w} t{t}"])
+        headline.append(
+            f"{w} workers: ours (decode_threads {top}) / LeRobot ({best}) = **{med[f'ours w{w} t{top}'] / ref:.1f}x**, "
+            f"ours at {med[f'ours w{w} t{top}'] / bound:.0%} of the JPEG-decode bound for {procs} process(es)"
+        )
     rows += [
-        [
-            f"LeRobotDataset, video_backend={b}",
-            fmt(rates[f"lerobot-{b}"]),
-            f"{rates[f'lerobot-{b}'] / ref:.2f}x",
-        ]
-        for b in backends
-    ]
-    rows += [
-        [f"LeRobotDataset, video_backend={b}", "not timed: " + err.replace("|", "/"), "-"]
+        [f"LeRobotDataset video_backend={b}", "not timed: " + err.replace("|", "/"), "-", "-"]
         for b, err in failed.items()
     ]
     rows += [
-        [
-            (
-                f"JPEG decode only via pipeline.shards.decode_image, 1 process (x{procs} = "
-                f"{fmt(decode[False] * procs)})"
-            ),
-            fmt(decode[False]),
-            f"{decode[False] / ref:.1f}x",
-        ],
-        [
-            f"ceiling: bare cv2.imdecode to RGB, 1 process (x{procs} = {fmt(decode_bound)})",
-            fmt(decode[True]),
-            f"{decode[True] / ref:.1f}x",
-        ],
+        ["JPEG decode only via pipeline.shards.decode_image, 1 process", spread(decode[False]), "-", "-"],
+        ["ceiling: bare cv2.imdecode of both views to RGB, 1 process", spread(decode[True]), "-", "-"],
         [
             f"ceiling: memcpy of {window_bytes / 1024:.1f} KiB/window at {bandwidth:.1f} GB/s",
-            fmt(memcpy_ceiling),
-            f"{memcpy_ceiling / ref:,.0f}x",
+            fmt(bandwidth * 1e9 / window_bytes),
+            "-",
+            "-",
         ],
     ]
-    table = md_table(["reader", "windows/s (median)", f"vs LeRobot ({best})"], rows)
+    table = md_table(
+        [
+            "reader",
+            "windows/s min / median / max",
+            "vs LeRobot's best (same workers)",
+            "of the JPEG-decode bound",
+        ],
+        rows,
+    )
     sizes = {
         k: sum(f.stat().st_size for f in (work / k).rglob("*") if f.is_file()) / 2**20
         for k in ("ours", "lerobot")
     }
+    frames = sum(len(e.action) for e in episodes)
+    content = (
+        f"robosuite's shipped Lift demos ({len(episodes)} episodes, {frames} frames) re-rendered by `pipeline ingest "
+        f"robosuite` at {args.size} px, both cameras"
+        if args.content == "real"
+        else f"{args.episodes} synthetic episodes x {args.frames} frames (smooth moving scenes), {args.size} px"
+    )
     lines = machine_lines(
         {
             "decoders that loaded": ", ".join([*backends, *failed]),
@@ -322,48 +462,43 @@ def report(args, rates, backends, failed, fidelity, window_bytes, bandwidth, dec
             "av": version("av"),
         }
     )
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     body = "\n".join(
         [
-            (
-                f"Script: `uv run python benchmarks/bench_loader.py --episodes {args.episodes} --frames {args.frames} "
-                f"--trials {args.trials} --seconds {args.seconds:g}`"
-            ),
+            f"Script: `uv run python benchmarks/bench_loader.py {' '.join(sys.argv[1:])}` ({stamp})",
             "",
             *lines,
+            f"- load average before / after: {load_before} / {load_after}",
             (
-                f"- data: {args.episodes} synthetic episodes x {args.frames} frames (smooth moving scenes), 2 views "
-                f"{args.size} px; ours: `pipeline ingest libero` of LIBERO-layout HDF5 (JPEG q95, {sizes['ours']:.1f} MiB); "
-                f"LeRobot: v3 written by `LeRobotDataset.create/add_frame/save_episode` from the same arrays (default "
-                f"codec libsvtav1, {sizes['lerobot']:.1f} MiB)"
+                f"- data: {content}; ours: `pipeline ingest libero` of LIBERO-layout HDF5 holding the same frames "
+                f"(JPEG q95, {sizes['ours']:.1f} MiB); LeRobot: v3 written by `LeRobotDataset.create/add_frame/"
+                f"save_episode` from the same arrays (default codec libsvtav1, {sizes['lerobot']:.1f} MiB)"
             ),
             (
                 f"- window: T={args.horizon} action chunk (`delta_timestamps` on LeRobot's side), state, both views at t; "
-                f"random order, torch DataLoader batch {args.batch_size}, {args.workers} workers (ours batched with "
+                f"random order, torch DataLoader batch {args.batch_size} (ours batched with "
                 "`pipeline.loader.collate_windows`, LeRobot with torch's default collate); LeRobot with "
-                f"`return_uint8=True`; fastest LeRobot decoder here: **{best}**"
+                "`return_uint8=True`, its decoder cache cleared before each loader, forked workers"
             ),
             (
                 f"- check: both sides return the same (episode, frame) and action chunk for 16 random indices; image "
-                f"PSNR vs the generated truth: ours {fidelity['ours']:.1f} dB, LeRobot {fidelity['lerobot']:.1f} dB"
+                f"PSNR vs the rendered frames: ours {fidelity['ours']:.1f} dB, LeRobot {fidelity['lerobot']:.1f} dB"
             ),
             *[f"- LeRobot video_backend={b} was not timed: it {err}" for b, err in failed.items()],
-            f"- {args.trials} interleaved trials of {args.seconds:g} s each after warm-up; medians",
+            f"- {args.trials} interleaved trials of {args.seconds:g} s per case after warm-up",
             "",
             table,
             "",
-            (
-                f"**Result: ours / LeRobot ({best}) = {rates['ours'] / ref:.1f}x** (goal >= 10x). Ours reaches "
-                f"{rates['ours'] / decode_bound:.0%} of the bare JPEG-decode bound for {procs} processes on {cores} "
-                "cores; the memcpy ceiling shows that bytes are not the limit: JPEG decoding, per-item Python and the "
-                "DataLoader's worker-to-main transfer are (collate_windows sends one shared-memory segment per batch "
-                "instead of one per key)."
-            ),
+            "**Result** (goal: >= 10x LeRobot's default decoder at the trainer's setting, >= 60 % of the decode bound): "
+            + "; ".join(headline)
+            + ".",
         ]
     )
     print("\n" + body)
     if not args.no_doc:
-        write_section("loader", "Loader: windows/s vs LeRobotDataset", body)
-        print("\nwrote docs/benchmarks.md (section loader)")
+        key = "loader_" + stamp.replace(" ", "_").replace(":", "")
+        write_section(key, f"Loader: windows/s vs LeRobotDataset ({stamp})", body)
+        print(f"\nadded section {key} to docs/benchmarks.md")
 
 
 if __name__ == "__main__":

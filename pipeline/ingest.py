@@ -298,6 +298,17 @@ def _remove_unfinished_output(out: Path, tasks: list[Task], fresh: bool) -> None
         shard_dir.rmdir()
 
 
+def worker_context(source_name: str):
+    """forkserver with the source's modules preloaded: the interpreter start-up and the imports (h5py, cv2,
+    torch for some sources) are paid once by the server, not once per worker; each worker is a fork of a
+    process that started no threads (fork-safe, unlike forking the driver)."""
+    from pipeline.sources import SOURCES
+
+    ctx = get_context("forkserver")
+    ctx.set_forkserver_preload(["pipeline.ingest", SOURCES[source_name].split(":")[0]])
+    return ctx
+
+
 def _convert_and_merge(
     source_name: str, args: IngestOptions, tasks: list[Task], out: Path, rank: int, world: int
 ) -> dict[str, Any]:
@@ -320,16 +331,16 @@ def _convert_and_merge(
         disable=not args.progress,
     )
     frames = 0
+    workers = min(args.workers, len(todo))  # a worker without a task would only pay its start-up
     try:
-        if args.workers <= 1:
+        if workers <= 1:
             for t in todo:
                 res = process_task(source_name, args, t, out)
                 frames += res["frames"]
                 bar.update(1)
                 bar.set_postfix(frames=frames)
         else:
-            ctx = get_context("spawn")
-            with ProcessPoolExecutor(max_workers=args.workers, mp_context=ctx) as pool:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(source_name)) as pool:
                 futures = [pool.submit(process_task, source_name, args, t, out) for t in todo]
                 pending = set(futures)
                 while pending:

@@ -7,6 +7,8 @@ decoded. A cache (VGGT-Omega tokens, see pipeline.cache) attaches through `Windo
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Protocol
 
 import numpy as np
@@ -44,11 +46,18 @@ class WindowDataset(Dataset):
         views: list[str] | None = None,
         cache: WindowCache | str | dict[str, WindowCache | str] | None = None,
         episodes: list[int] | None = None,
+        decode_threads: int = 1,
     ):
+        """`decode_threads` > 1 decodes the images of a batch (`__getitems__`) on that many threads."""
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         self.data = root if isinstance(root, ShardedDataset) else ShardedDataset(root)
         self.horizon = horizon
+        if decode_threads < 1:
+            raise ValueError(f"decode_threads must be >= 1, got {decode_threads}")
+        self.decode_threads = decode_threads
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_pid: int | None = None
         self.views = list(views) if views is not None else self.data.view_names
         for v in self.views:
             self.data.spec.view(v)  # raises on an unknown view
@@ -70,7 +79,38 @@ class WindowDataset(Dataset):
         return int(self.episode_ids[k]), int(index - self.starts[k])
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        ep_idx, t = self.locate(int(index))
+        return self._window(int(index), decode=True)
+
+    def __getitems__(self, indices: list[int]) -> list[dict[str, Any]]:
+        """A batch of windows (torch's DataLoader calls this with the batch's indices): the same items as
+        `__getitem__`, with every image of the batch decoded in one pass, on `decode_threads` threads when > 1
+        (libjpeg-turbo releases the GIL while it decodes)."""
+        items = [self._window(int(i), decode=False) for i in indices]
+        jobs = [(item, key) for item in items for key in item if key.startswith("observation.images.")]
+        # the bytes on this thread (shard file handles are not thread-safe), the decoding on the pool
+        blobs = [(*item[key], self.data.frame_bytes(*item[key])) for item, key in jobs]
+        if self.decode_threads > 1 and len(jobs) > 1:
+            decoded = list(self._decode_pool().map(lambda blob: self.data.decode_frame(*blob), blobs))
+        else:
+            decoded = [self.data.decode_frame(*blob) for blob in blobs]
+        for (item, key), img in zip(jobs, decoded, strict=True):
+            item[key] = torch.from_numpy(img if img.flags.writeable else img.copy())
+        return items
+
+    def _decode_pool(self) -> ThreadPoolExecutor:
+        # one pool per process: a DataLoader worker forked from a parent that had one must not reuse its threads
+        if self._pool is None or self._pool_pid != os.getpid():
+            self._pool, self._pool_pid = ThreadPoolExecutor(self.decode_threads), os.getpid()
+        return self._pool
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_pool"] = state["_pool_pid"] = None  # threads do not pickle (spawned DataLoader workers)
+        return state
+
+    def _window(self, index: int, decode: bool) -> dict[str, Any]:
+        """The window at `index`; with decode=False its images are left as (episode, view, t) to decode."""
+        ep_idx, t = self.locate(index)
         T = self.horizon
         state, action = self.data.arrays(ep_idx)  # [L, Ds], [L, Da]
         length = action.shape[0]
@@ -80,10 +120,11 @@ class WindowDataset(Dataset):
         ep = self.data.episodes[ep_idx]
         item: dict[str, Any] = {}
         for v in self.views:
-            img = self.data.frame(
-                ep_idx, v, t
-            )  # [H, W, 3] uint8, freshly decoded (raw frames: read-only view)
-            item[f"observation.images.{v}"] = torch.from_numpy(img if img.flags.writeable else img.copy())
+            if decode:
+                img = self.data.frame(ep_idx, v, t)  # [H, W, 3] uint8 (raw frames: read-only view)
+                item[f"observation.images.{v}"] = torch.from_numpy(img if img.flags.writeable else img.copy())
+            else:
+                item[f"observation.images.{v}"] = (ep_idx, v, t)
         item["observation.state"] = torch.from_numpy(state[t].copy())
         item["action"] = torch.from_numpy(chunk.copy())
         item["action_is_pad"] = torch.from_numpy(is_pad)
