@@ -25,7 +25,9 @@ def test_torchcodec_decodes_with_pyavs_ffmpeg(tmp_path):
         stream = out.add_stream("mpeg4", rate=10)
         stream.width, stream.height, stream.pix_fmt = 64, 48, "yuv420p"
         for _ in range(5):
-            frame = av.VideoFrame.from_ndarray(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), format="rgb24")
+            frame = av.VideoFrame.from_ndarray(
+                rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), format="rgb24"
+            )
             out.mux(stream.encode(frame))
         out.mux(stream.encode())
     with av.open(str(video)) as f:
@@ -35,7 +37,7 @@ def test_torchcodec_decodes_with_pyavs_ffmpeg(tmp_path):
 import numpy as np
 from torchcodec.decoders import VideoDecoder
 frames = VideoDecoder({str(video)!r})[:].permute(0, 2, 3, 1).numpy()   # [T, H, W, 3]
-expected = np.load({str(tmp_path / 'expected.npy')!r})
+expected = np.load({str(tmp_path / "expected.npy")!r})
 assert frames.shape == expected.shape, (frames.shape, expected.shape)
 print("max diff", int(np.abs(frames.astype(int) - expected).max()))
 """
@@ -43,7 +45,9 @@ print("max diff", int(np.abs(frames.astype(int) - expected).max()))
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     diff = int(run.stdout.split("max diff")[1])
-    assert diff <= 2, run.stdout  # the same FFmpeg decodes; only the YUV -> RGB conversion may round differently
+    assert diff <= 2, (
+        run.stdout
+    )  # the same FFmpeg decodes; only the YUV -> RGB conversion may round differently
     # the links are plain SONAMEs to PyAV's files
     links = sorted(os.listdir(tmp_path / "links"))
     assert "libavutil.so.59" in links or any(n.startswith("libavutil.so.") for n in links)

@@ -11,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from _training import train_tiny
 
 SIZE = 32  # fixture image size (training resolution)
 # the dataset's state layout (ingest --state-keys gripper_states,ee_pos): another order than LeRobot's LIBERO
@@ -31,9 +32,6 @@ def trained(tmp_path_factory):
 
     from pipeline.cli import main as pipeline_main
     from train.export import main as export_main
-    from train.overrides import apply_overrides
-    from train.recipes import debug
-    from train.trainer import run
 
     root = tmp_path_factory.mktemp("plugin")
     write_libero_file(root / "src" / "a_demo.hdf5", num_demos=2, lengths=[6, 7], size=SIZE)
@@ -49,19 +47,7 @@ def trained(tmp_path_factory):
         STATE_KEYS,
     ]
     assert pipeline_main(args) == 0
-    cfg = apply_overrides(
-        debug(),
-        [
-            f"--data.roots={ds}",
-            f"--out_dir={root / 'run'}",
-            "--steps=2",
-            "--checkpoint.interval=2",
-            "--data.batch_size=2",
-            "--log.progress=false",
-            "--log.tensorboard=false",
-        ],
-    )
-    run(cfg)
+    train_tiny(ds, root / "run")
     ckpt = str(root / "run" / "checkpoints")
     libero, native = root / "policy_libero", root / "policy_native"
     assert (

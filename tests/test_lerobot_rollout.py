@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _lerobot_fixtures import NAMES, TASKS, H, W, write_so101
+from _training import train_tiny
 
 PLUGINS = Path(__file__).parent / "plugins"
 sys.path.insert(0, str(PLUGINS))  # the fake robot, for its frame() (subprocesses get it on PYTHONPATH)
@@ -26,27 +27,12 @@ N_ACTION_STEPS, SEED, FPS = 4, 3, 10
 def so101_policy(tmp_path_factory):
     from pipeline.cli import main as pipeline_main
     from train.export import main as export_main
-    from train.overrides import apply_overrides
-    from train.recipes import debug
-    from train.trainer import run
 
     root = tmp_path_factory.mktemp("so101_rollout")
     write_so101(root / "lerobot")
     ds = root / "ds"
     assert pipeline_main(["ingest", "lerobot", str(root / "lerobot"), "--out", str(ds), "--no-progress"]) == 0
-    cfg = apply_overrides(
-        debug(),
-        [
-            f"--data.roots={ds}",
-            f"--out_dir={root / 'run'}",
-            "--steps=2",
-            "--checkpoint.interval=2",
-            "--data.batch_size=2",
-            "--log.progress=false",
-            "--log.tensorboard=false",
-        ],
-    )
-    run(cfg)
+    train_tiny(ds, root / "run")
     policy = root / "policy"
     assert (
         export_main(
@@ -132,7 +118,9 @@ def test_fake_so101_receives_the_models_actions_in_joint_units_and_order(so101_p
     second = _model_chunk(model, by_index[ticks[N_ACTION_STEPS]])
     expected = np.concatenate([first[:N_ACTION_STEPS], second[: 6 - N_ACTION_STEPS]])
     got = np.asarray([[a["values"][n] for n in NAMES] for a in actions], np.float32)
-    np.testing.assert_array_equal(got, expected)  # robot units: the postprocessor unnormalised them
+    # robot units (the postprocessor unnormalised them); equal up to float reduction order: the rollout process
+    # and this one may run torch with other thread counts (in one process the plugin test checks bitwise)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
     # the rollout's rate: never faster than --fps (the first tick pays warm-up)
     gaps = np.diff([a["t"] for a in actions])
     assert np.median(gaps) >= 0.9 / FPS, gaps

@@ -14,6 +14,7 @@ import shutil
 
 import numpy as np
 import pytest
+from _training import train_tiny
 
 SIZE = 32  # fixture image size (training resolution)
 
@@ -34,25 +35,10 @@ def _ingest(root, name, *options):
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     from train.export import export_policy
-    from train.overrides import apply_overrides
-    from train.recipes import debug
-    from train.trainer import run
 
     root = tmp_path_factory.mktemp("contract")
     ds = _ingest(root, "ds")
-    cfg = apply_overrides(
-        debug(),
-        [
-            f"--data.roots={ds}",
-            f"--out_dir={root / 'run'}",
-            "--steps=2",
-            "--checkpoint.interval=2",
-            "--data.batch_size=2",
-            "--log.progress=false",
-            "--log.tensorboard=false",
-        ],
-    )
-    run(cfg)
+    train_tiny(ds, root / "run")
     policy = export_policy(root / "run" / "checkpoints", root / "policy")
     return {"root": root, "ds": ds, "policy": policy}
 

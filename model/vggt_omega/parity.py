@@ -50,17 +50,29 @@ def load_fixture(
     fixture_dir: str | Path, device: str = "cpu"
 ) -> tuple[Aggregator, Tensor, dict[str, Tensor]]:
     """-> (strictly loaded model, images [B, S, 3, H, W], outputs dict) for a fixture folder."""
+    root, config, images, outputs = _read_fixture(fixture_dir)
+    model = load_aggregator(
+        root / "weights.safetensors", AggregatorConfig.from_fixture_config(config), device=device
+    )
+    return model, images.to(device), outputs
+
+
+def _read_fixture(fixture_dir: str | Path) -> tuple[Path, dict, Tensor, dict[str, Tensor]]:
+    """(folder, config.json content, inputs' images, outputs) of a fixture folder; FixtureMismatch naming a
+    missing file or tensor."""
     root = Path(fixture_dir)
     for name in _FIXTURE_FILES:
         if not (root / name).is_file():
             raise FixtureMismatch(f"{root}: missing {name}")
-    config = AggregatorConfig.from_fixture_config(json.loads((root / "config.json").read_text()))
-    model = load_aggregator(root / "weights.safetensors", config, device=device)
     inputs = load_file(str(root / "inputs.safetensors"))
     if "images" not in inputs:
         raise FixtureMismatch(f"{root / 'inputs.safetensors'}: no 'images' tensor (keys: {sorted(inputs)})")
-    outputs = load_file(str(root / "outputs.safetensors"))
-    return model, inputs["images"].to(device), outputs
+    return (
+        root,
+        json.loads((root / "config.json").read_text()),
+        inputs["images"],
+        load_file(str(root / "outputs.safetensors")),
+    )
 
 
 def run_parity(fixture_dir: str | Path, device: str = "cpu") -> dict[int, float]:
@@ -140,22 +152,16 @@ def load_heads_fixture(
     fixture_dir: str | Path, device: str = "cpu"
 ) -> tuple[VGGTOmegaWithHeads, Tensor, dict[str, Tensor], dict[str, Tensor]]:
     """-> (strictly loaded full model, images [B, S, 3, H, W], outputs, intermediates ({} if absent))."""
-    root = Path(fixture_dir)
-    for name in _FIXTURE_FILES:
-        if not (root / name).is_file():
-            raise FixtureMismatch(f"{root}: missing {name}")
-    config = VGGTOmegaConfig.from_fixture_config(json.loads((root / "config.json").read_text()))
-    model = load_vggt_omega(root / "weights.safetensors", config, device=device)
-    inputs = load_file(str(root / "inputs.safetensors"))
-    if "images" not in inputs:
-        raise FixtureMismatch(f"{root / 'inputs.safetensors'}: no 'images' tensor (keys: {sorted(inputs)})")
-    outputs = load_file(str(root / "outputs.safetensors"))
+    root, config, images, outputs = _read_fixture(fixture_dir)
+    model = load_vggt_omega(
+        root / "weights.safetensors", VGGTOmegaConfig.from_fixture_config(config), device=device
+    )
     missing = [k for k in _REQUIRED_HEAD_OUTPUTS if k not in outputs]
     if missing:
         raise FixtureMismatch(f"{root / 'outputs.safetensors'}: no {missing} (keys: {sorted(outputs)})")
     inter_path = root / "intermediates.safetensors"
     intermediates = load_file(str(inter_path)) if inter_path.is_file() else {}
-    return model, inputs["images"].to(device), outputs, intermediates
+    return model, images.to(device), outputs, intermediates
 
 
 def run_heads_parity(
