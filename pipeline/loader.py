@@ -7,6 +7,7 @@ decoded. A cache (VGGT-Omega tokens, see pipeline.cache) attaches through `Windo
 
 from __future__ import annotations
 
+import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Protocol
@@ -86,7 +87,8 @@ class WindowDataset(Dataset):
         `__getitem__`, with every image of the batch decoded in one pass, on `decode_threads` threads when > 1
         (libjpeg-turbo releases the GIL while it decodes)."""
         items = [self._window(int(i), decode=False) for i in indices]
-        jobs = [(item, key) for item in items for key in item if key.startswith("observation.images.")]
+        keys = [f"observation.images.{v}" for v in self.views]
+        jobs = [(item, key) for item in items for key in keys]
         # the bytes on this thread (shard file handles are not thread-safe), the decoding on the pool
         blobs = [(*item[key], self.data.frame_bytes(*item[key])) for item, key in jobs]
         if self.decode_threads > 1 and len(jobs) > 1:
@@ -240,28 +242,33 @@ def collate_windows(items: list[dict[str, Any]]) -> dict[str, Any]:
         raise ValueError("collate_windows needs at least one item")
     batch = len(items)
 
-    def as_tensor(value):
-        return torch.tensor(int(value)) if isinstance(value, int | np.integer) else value
-
-    columns = {key: [as_tensor(it[key]) for it in items] for key in items[0]}  # key -> B values
+    first = items[0]
+    # key -> (dtype, item shape) of its block; ints become an int64 [B] block, other values stay lists
+    blocks: dict[str, tuple[torch.dtype, tuple[int, ...]]] = {}
+    for key, value in first.items():
+        if isinstance(value, torch.Tensor):
+            blocks[key] = (value.dtype, tuple(value.shape))
+        elif isinstance(value, int | np.integer) and not isinstance(value, bool):
+            blocks[key] = (torch.int64, ())
     layout, total = {}, 0
-    for key, values in columns.items():
-        if isinstance(values[0], torch.Tensor):
-            layout[key] = total
-            total += -(-batch * values[0].numel() * values[0].element_size() // ALIGN) * ALIGN
+    for key, (dtype, shape) in blocks.items():
+        layout[key] = total
+        total += -(-batch * math.prod(shape) * dtype.itemsize // ALIGN) * ALIGN
     buffer = torch.empty(total, dtype=torch.uint8)  # [bytes] one storage for the whole batch
     if get_worker_info() is not None:
         buffer.share_memory_()
     out: dict[str, Any] = {}
-    for key, values in columns.items():
-        if key not in layout:
+    for key in first:
+        values = [it[key] for it in items]
+        if key not in blocks:
             out[key] = values
             continue
-        first = values[0]
-        nbytes = batch * first.numel() * first.element_size()
-        block = (
-            buffer[layout[key] : layout[key] + nbytes].view(first.dtype).view(batch, *first.shape)
-        )  # [B, ...]
-        torch.stack(values, out=block)
+        dtype, shape = blocks[key]
+        nbytes = batch * math.prod(shape) * dtype.itemsize
+        block = buffer[layout[key] : layout[key] + nbytes].view(dtype).view(batch, *shape)  # [B, ...]
+        if shape == () and dtype == torch.int64 and not isinstance(values[0], torch.Tensor):
+            block.copy_(torch.tensor([int(v) for v in values], dtype=torch.int64))
+        else:
+            torch.stack(values, out=block)
         out[key] = block
     return out
