@@ -367,6 +367,20 @@ def main() -> None:
             shutil.rmtree(work, ignore_errors=True)
 
 
+def shown_args() -> str:
+    """The command's arguments as the docs show them: without the machine-specific `--work` folder."""
+    argv, shown = sys.argv[1:], []
+    skip = False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == "--work":
+            skip = True
+        elif not arg.startswith("--work="):
+            shown.append(arg)
+    return " ".join(shown)
+
+
 def spread(values: list[float]) -> str:
     """min / median / max of the trials."""
     return f"{fmt(min(values))} / **{fmt(median(values))}** / {fmt(max(values))}"
@@ -465,7 +479,7 @@ def report(
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     body = "\n".join(
         [
-            f"Script: `uv run python benchmarks/bench_loader.py {' '.join(sys.argv[1:])}` ({stamp})",
+            f"Script: `uv run python benchmarks/bench_loader.py {shown_args()}` ({stamp})",
             "",
             *lines,
             f"- load average before / after: {load_before} / {load_after}",

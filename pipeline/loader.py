@@ -80,13 +80,13 @@ class WindowDataset(Dataset):
         return int(self.episode_ids[k]), int(index - self.starts[k])
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        return self._window(int(index), decode=True)
+        return self.__getitems__([index])[0]
 
     def __getitems__(self, indices: list[int]) -> list[dict[str, Any]]:
         """A batch of windows (torch's DataLoader calls this with the batch's indices): the same items as
         `__getitem__`, with every image of the batch decoded in one pass, on `decode_threads` threads when > 1
         (libjpeg-turbo releases the GIL while it decodes)."""
-        items = [self._window(int(i), decode=False) for i in indices]
+        items = [self._window(int(i)) for i in indices]
         keys = [f"observation.images.{v}" for v in self.views]
         jobs = [(item, key) for item in items for key in keys]
         # the bytes on this thread (shard file handles are not thread-safe), the decoding on the pool
@@ -110,8 +110,8 @@ class WindowDataset(Dataset):
         state["_pool"] = state["_pool_pid"] = None  # threads do not pickle (spawned DataLoader workers)
         return state
 
-    def _window(self, index: int, decode: bool) -> dict[str, Any]:
-        """The window at `index`; with decode=False its images are left as (episode, view, t) to decode."""
+    def _window(self, index: int) -> dict[str, Any]:
+        """The window at `index`, its images left as (episode, view, t) for `__getitems__` to decode."""
         ep_idx, t = self.locate(index)
         T = self.horizon
         state, action = self.data.arrays(ep_idx)  # [L, Ds], [L, Da]
@@ -122,11 +122,7 @@ class WindowDataset(Dataset):
         ep = self.data.episodes[ep_idx]
         item: dict[str, Any] = {}
         for v in self.views:
-            if decode:
-                img = self.data.frame(ep_idx, v, t)  # [H, W, 3] uint8 (raw frames: read-only view)
-                item[f"observation.images.{v}"] = torch.from_numpy(img if img.flags.writeable else img.copy())
-            else:
-                item[f"observation.images.{v}"] = (ep_idx, v, t)
+            item[f"observation.images.{v}"] = (ep_idx, v, t)
         item["observation.state"] = torch.from_numpy(state[t].copy())
         item["action"] = torch.from_numpy(chunk.copy())
         item["action_is_pad"] = torch.from_numpy(is_pad)

@@ -88,8 +88,8 @@ MUTATIONS = (
     Mutation(
         "head_ignores_state_predict",
         "model/gwm_vla.py",
-        "chunk = self.action_head.sample(cond, state,",
-        "chunk = self.action_head.sample(cond, 0 * state,",
+        "return self.action_head.sample(cond, state,",
+        "return self.action_head.sample(cond, 0 * state,",
         "predict_action_chunk ignores s_0",
     ),
     Mutation(

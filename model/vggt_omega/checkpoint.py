@@ -67,16 +67,21 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
     return obj
 
 
+def renamed(key: str) -> str:
+    """A checkpoint key under the official renames (`LEGACY_RENAMES`)."""
+    for old, new in LEGACY_RENAMES:
+        if key.startswith(old) and not key.startswith(new):
+            return new + key[len(old) :]
+    return key
+
+
 def split_aggregator_state(state: dict[str, Tensor], source: str) -> tuple[dict[str, Tensor], list[str]]:
     """-> (aggregator state without the prefix, ignored head keys); unknown prefixes raise."""
     aggregator: dict[str, Tensor] = {}
     ignored: list[str] = []
     unknown: list[str] = []
     for key, value in state.items():
-        for old, new in LEGACY_RENAMES:
-            if key.startswith(old) and not key.startswith(new):
-                key = new + key[len(old) :]
-                break
+        key = renamed(key)
         if key.startswith(AGGREGATOR_PREFIX):
             aggregator[key[len(AGGREGATOR_PREFIX) :]] = value
         elif key.startswith(IGNORED_PREFIXES):
@@ -162,10 +167,7 @@ def prepare_model_state(state: dict[str, Tensor]) -> tuple[dict[str, Tensor], li
     prepared: dict[str, Tensor] = {}
     ignored: list[str] = []
     for key, value in state.items():
-        for old, new in LEGACY_RENAMES:
-            if key.startswith(old) and not key.startswith(new):
-                key = new + key[len(old) :]
-                break
+        key = renamed(key)
         if key.startswith(MODEL_IGNORED_PREFIXES):
             ignored.append(key)
         else:

@@ -11,6 +11,7 @@ writes for the project's loader, so one exported folder serves LeRobot (`--polic
 
 from __future__ import annotations
 
+import json
 import os
 from collections import deque
 from pathlib import Path
@@ -34,8 +35,6 @@ PROCESSOR_FILES = (f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json", f"{POLICY_POSTPRO
 def check_policy_dir(path: str | Path) -> None:
     """A local LeRobot policy folder of this type with its processor files, or a ValueError /
     FileNotFoundError that names what is wrong."""
-    import json
-
     path = Path(path)
     config = path / "config.json"
     if not config.is_file():
