@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -80,7 +81,7 @@ def parse_args(argv: list[str] | None = None) -> LearningBenchOptions:
 
 def job_args(
     args: LearningBenchOptions, tasks: str, steps: int, lam: float = 0.1, seed: int = 0
-) -> LearningBenchOptions:
+) -> main_job.MainJobOptions:
     return main_job.parse_args(
         [
             "--tasks",
@@ -103,61 +104,83 @@ def job_args(
     )
 
 
-def run_one(args, job, data_dir: Path, name: str, stages, eval_at: list[int]) -> dict:
-    """Train one configuration (keeping the checkpoints of eval_at) and evaluate each of them."""
-    out = Path(args.out)
-    dataset, cache = main_job.prepare_data(job, data_dir, stages)
-    train_dir = out / name
-    interval = (
-        eval_at[0]
-        if len(eval_at) == 1
-        else min(b - a for a, b in zip([0, *eval_at[:-1]], eval_at, strict=True))
-    )
+@dataclasses.dataclass
+class Config:
+    """One trained configuration of the benchmark."""
+
+    name: str
+    job: main_job.MainJobOptions
+    data_dir: Path
+    eval_at: list[int]
+    points: dict[int, dict] = dataclasses.field(default_factory=dict)
+
+
+def train_one(args: LearningBenchOptions, cfg: Config, stages) -> tuple[Path, Path]:
+    """Train one configuration, keeping the checkpoints of its evaluation points (resumes)."""
+    dataset, cache = main_job.prepare_data(cfg.job, cfg.data_dir, stages)
+    gaps = [b - a for a, b in zip([0, *cfg.eval_at[:-1]], cfg.eval_at, strict=True)]
+    interval = math.gcd(*gaps)
     main_job.train_policy(
-        job,
+        cfg.job,
         dataset,
         cache,
-        train_dir,
+        Path(args.out) / cfg.name,
         stages,
-        name=f"train {name}",
+        name=f"train {cfg.name}",
         extra=[f"--checkpoint.interval={interval}", "--checkpoint.keep_last=0"],
     )
-    points = []
-    for step in eval_at:
-        ckpt = train_dir / "checkpoints" / f"step_{step:08d}"
-        policy = train_dir / f"policy_{step:08d}"
-        stages.run(
-            f"export {name}@{step}", main_job.py("-m", "train.export", str(ckpt), "--out", str(policy))
-        )
-        summary = main_job.evaluate(
-            job,
-            f"checkpoint:{policy}",
-            job.trials,
-            train_dir / f"eval_{step:08d}",
-            stages,
-            f"eval {name}@{step}",
-        )
-        tasks = summary["conditions"]["none"]["suites"][job.suite]["tasks"]
-        points.append(
-            {
-                "step": step,
-                "successes": summary["successes"],
-                "episodes": summary["episodes"],
-                "per_task": {t: [v["successes"], v["episodes"]] for t, v in tasks.items()},
-            }
-        )
-    metrics = [json.loads(x) for x in (train_dir / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    return dataset, cache
+
+
+def eval_point(args: LearningBenchOptions, cfg: Config, step: int, stages) -> None:
+    train_dir = Path(args.out) / cfg.name
+    ckpt = train_dir / "checkpoints" / f"step_{step:08d}"
+    policy = train_dir / f"policy_{step:08d}"
+    stages.run(
+        f"export {cfg.name}@{step}", main_job.py("-m", "train.export", str(ckpt), "--out", str(policy))
+    )
+    summary = main_job.evaluate(
+        cfg.job,
+        f"checkpoint:{policy}",
+        cfg.job.trials,
+        train_dir / f"eval_{step:08d}",
+        stages,
+        f"eval {cfg.name}@{step}",
+    )
+    tasks = summary["conditions"]["none"]["suites"][cfg.job.suite]["tasks"]
+    cfg.points[step] = {
+        "step": step,
+        "successes": summary["successes"],
+        "episodes": summary["episodes"],
+        "per_task": {t: [v["successes"], v["episodes"]] for t, v in tasks.items()},
+    }
+
+
+def run_record(args: LearningBenchOptions, cfg: Config) -> dict:
+    metrics_file = Path(args.out) / cfg.name / "metrics.jsonl"
+    metrics = [json.loads(x) for x in metrics_file.read_text().splitlines() if x.strip()]
     last = [m for m in metrics if "loss_action" in m][-1]
     return {
-        "name": name,
-        "tasks": job.tasks,
-        "lambda": job.wm_loss_weight,
-        "seed": job.seed,
-        "points": points,
+        "name": cfg.name,
+        "tasks": cfg.job.tasks,
+        "lambda": cfg.job.wm_loss_weight,
+        "seed": cfg.job.seed,
+        "points": [cfg.points[s] for s in cfg.eval_at if s in cfg.points],
         "final_loss_action": last["loss_action"],
         "final_loss_wm": last.get("loss_wm"),
-        "train_seconds": stages.times.get(f"train {name}"),
+        "train_seconds": stage_seconds(Path(args.out)).get(f"train {cfg.name}"),
     }
+
+
+def stage_seconds(out: Path) -> dict[str, float]:
+    """Seconds of every finished stage of this output folder, over all invocations (a resumed stage: its runs
+    summed)."""
+    seconds: dict[str, float] = {}
+    log = out / "stages.jsonl"
+    for line in log.read_text().splitlines() if log.exists() else []:
+        entry = json.loads(line)
+        seconds[entry["stage"]] = round(seconds.get(entry["stage"], 0.0) + entry["seconds"], 1)
+    return seconds
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -166,35 +189,66 @@ def main(argv: list[str] | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     stages = main_job.Stages(out)
     started = time.perf_counter()
-    runs = []
-    for lam in [float(x) for x in args.lambdas.split(",")]:
-        for seed in [int(x) for x in args.seeds.split(",")]:
-            job = job_args(args, str(args.task), args.steps, lam, seed)
-            runs.append(
-                run_one(
-                    args,
-                    job,
-                    out / f"data_task{args.task}",
-                    f"task{args.task}_lambda{lam:g}_seed{seed}",
-                    stages,
-                    args.eval_points,
-                )
-            )
+    # one result file per output folder: a resumed benchmark rewrites its own file, never another run's
+    id_file = out / "bench_id.txt"
+    if not id_file.exists():
+        id_file.write_text(datetime.datetime.now().strftime("%Y-%m-%dT%H%M") + "\n")
+    bench_id = id_file.read_text().strip()
+    configs = [
+        Config(
+            f"task{args.task}_lambda{lam:g}_seed{seed}",
+            job_args(args, str(args.task), args.steps, lam, seed),
+            out / f"data_task{args.task}",
+            args.eval_points,
+        )
+        for lam in [float(x) for x in args.lambdas.split(",")]
+        for seed in [int(x) for x in args.seeds.split(",")]
+    ]
     if args.multitask:
         steps = args.multitask_steps or args.steps
-        job = job_args(args, args.multitask, steps)
-        runs.append(
-            run_one(
-                args,
-                job,
-                out / f"data_tasks{args.multitask.replace(',', '-')}",
+        configs.append(
+            Config(
                 f"tasks{args.multitask.replace(',', '-')}_lambda0.1_seed0",
-                stages,
+                job_args(args, args.multitask, steps),
+                out / f"data_tasks{args.multitask.replace(',', '-')}",
                 [steps],
             )
         )
-    noop = main_job.evaluate(
-        job_args(args, ",".join(sorted({str(args.task), *args.multitask.split(",")} - {""})), args.steps),
+    noop: dict = {}
+
+    def record(complete: bool) -> dict:
+        result = {
+            "date": datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"),
+            "complete": complete,
+            "machine": machine_lines(),
+            "settings": {
+                k: v
+                for k, v in dataclasses.asdict(args).items()
+                if k not in ("no_doc", "eval_points", "out")  # no machine paths in the docs
+            },
+            "runs": [run_record(args, c) for c in configs if c.points],
+            "noop": noop,
+            "stage_seconds": stage_seconds(out),
+            "wall_seconds": round(time.perf_counter() - started, 1),
+        }
+        if not args.no_doc:
+            RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+            (RESULTS_DIR / f"{bench_id}-learning.json").write_text(
+                json.dumps(result, indent=1, sort_keys=True) + "\n"
+            )
+            render_docs()
+        return result
+
+    # 1. every training first; 2. every run's last point, then noop; 3. the earlier points (the curve). An
+    # interrupted benchmark thus has the lambda / seed comparison first, and its file holds what finished.
+    for cfg in configs:
+        train_one(args, cfg, stages)
+    for cfg in configs:
+        eval_point(args, cfg, cfg.eval_at[-1], stages)
+        record(complete=False)
+    noop_tasks = ",".join(sorted({str(args.task), *args.multitask.split(",")} - {""}))
+    summary = main_job.evaluate(
+        job_args(args, noop_tasks, args.steps),
         "noop",
         args.trials,
         out / "eval_noop",
@@ -202,28 +256,21 @@ def main(argv: list[str] | None = None) -> dict:
         "eval noop",
         no_render=True,
     )
-    result = {
-        "date": datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z"),
-        "machine": machine_lines(),
-        "settings": {k: v for k, v in dataclasses.asdict(args).items() if k not in ("no_doc", "eval_points")},
-        "runs": runs,
-        "noop": {"successes": noop["successes"], "episodes": noop["episodes"]},
-        "stage_seconds": stages.times,
-        "wall_seconds": round(time.perf_counter() - started, 1),
-    }
+    noop.update(successes=summary["successes"], episodes=summary["episodes"])
+    for cfg in configs:
+        for step in cfg.eval_at[:-1]:
+            eval_point(args, cfg, step, stages)
+            record(complete=False)
+    result = record(complete=True)
     print(
         json.dumps(
-            {r["name"]: [(p["step"], p["successes"], p["episodes"]) for p in r["points"]] for r in runs},
+            {
+                r["name"]: [(p["step"], p["successes"], p["episodes"]) for p in r["points"]]
+                for r in result["runs"]
+            },
             indent=1,
         )
     )
-    if not args.no_doc:
-        RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-        stamp = datetime.datetime.now().strftime("%Y-%m-%dT%H%M")
-        (RESULTS_DIR / f"{stamp}-learning.json").write_text(
-            json.dumps(result, indent=1, sort_keys=True) + "\n"
-        )
-        render_docs()
     return result
 
 
@@ -255,8 +302,22 @@ def render_docs() -> None:
             *res["machine"],
             f"- settings: {s['episodes']} demos per task (new initial states), recipe `main_job`, "
             f"{s['nproc']} training processes, evaluation on official init states `--trials {s['trials']}`, "
-            f"{s['workers']} env workers; wall {res['wall_seconds'] / 3600:.1f} h",
-            f"- noop on the same init states: {res['noop']['successes']}/{res['noop']['episodes']}",
+            f"{s['workers']} env workers, {s['steps']} training steps; stages "
+            f"{sum(res['stage_seconds'].values()) / 3600:.1f} h in all"
+            + (
+                ""
+                if res.get("complete", True)
+                else " — **incomplete** (interrupted; rerun the command to finish)"
+            ),
+            "- noop on the same init states: "
+            + (f"{res['noop']['successes']}/{res['noop']['episodes']}" if res["noop"] else "not run yet"),
+            "- final losses (mean of the trainer's last log line): "
+            + "; ".join(
+                f"{r['name']} L_action {r['final_loss_action']:.3f}"
+                + (f", L_wm {r['final_loss_wm']:.3f}" if r.get("final_loss_wm") is not None else "")
+                + (f", train {r['train_seconds'] / 60:.0f} min" if r.get("train_seconds") else "")
+                for r in res["runs"]
+            ),
             "",
             md_table(["run", "tasks", "lambda", "seed", "step", "success", "rate", "per task"], rows),
             "",
