@@ -55,7 +55,7 @@ from torch.utils.data import DataLoader, RandomSampler
 
 from common.ffmpeg_libs import reexec_with_ffmpeg_libs
 from common.typed_cli import check_ranges, parse, ranged
-from pipeline.loader import collate_windows
+from pipeline.loader import collate_windows, window_loader
 
 
 @dataclasses.dataclass
@@ -174,18 +174,24 @@ def clear_lerobot_decoders() -> None:
     video_utils._default_decoder_cache.clear()
 
 
-def loader_rate(dataset, args: LoaderBenchOptions, workers: int, seed: int, collate_fn=None) -> float:
+def loader_rate(
+    dataset, args: LoaderBenchOptions, workers: int, seed: int, collate_fn=None, batched: bool = False
+) -> float:
     """Windows/s through a DataLoader, random order, timed after a warm-up of 2 batches per worker.
 
-    Each side uses its own library's batching: ours `pipeline.loader.collate_windows` (one shared-memory
-    segment per batch), LeRobot torch's default collate (what its training script uses)."""
+    Each side uses its own library's batching: ours either `pipeline.loader.window_loader` (`batched`: the
+    trainer's path, whole batches built by `WindowDataset.batch`) or per-window items batched by
+    `collate_windows`; LeRobot torch's default collate (what its training script uses)."""
     clear_lerobot_decoders()
     sampler = RandomSampler(
         dataset, replacement=True, num_samples=10**7, generator=torch.Generator().manual_seed(seed)
     )
-    loader = DataLoader(
-        dataset, batch_size=args.batch_size, sampler=sampler, num_workers=workers, collate_fn=collate_fn
-    )
+    if batched:
+        loader = window_loader(dataset, sampler, args.batch_size, drop_last=True, num_workers=workers)
+    else:
+        loader = DataLoader(
+            dataset, batch_size=args.batch_size, sampler=sampler, num_workers=workers, collate_fn=collate_fn
+        )
     it = iter(loader)
     for _ in range(2 * max(workers, 1)):
         next(it)
@@ -322,7 +328,10 @@ def main() -> None:
         cases = {}
         for w in args.workers_list:
             for t in (1, 2):
-                cases[f"ours w{w} t{t}"] = lambda w=w, t=t: loader_rate(ours[t], args, w, 0, collate_windows)
+                cases[f"ours w{w} t{t}"] = lambda w=w, t=t: loader_rate(ours[t], args, w, 0, batched=True)
+                cases[f"ours-items w{w} t{t}"] = lambda w=w, t=t: loader_rate(
+                    ours[t], args, w, 0, collate_windows
+                )
             for b in working:
                 cases[f"lerobot-{b} w{w}"] = lambda b=b, w=w: lerobot_case(b, w)
         print(
@@ -410,16 +419,23 @@ def report(
         procs = min(max(w, 1), cores)
         # the decode bound: the faster of bare cv2.imdecode and the loader's own decoder (simplejpeg), x processes
         bound = max(median(decode[True]), median(decode[False])) * procs
-        for t in (1, 2):
-            key = f"ours w{w} t{t}"
-            rows.append(
-                [
-                    f"ours, {w} workers, decode_threads {t}",
-                    spread(rates[key]),
-                    f"{med[key] / ref:.1f}x",
-                    f"{med[key] / bound:.0%}",
-                ]
-            )
+        for key, label in [
+            *(
+                (
+                    f"ours w{w} t{t}",
+                    f"ours, window_loader (the trainer's path), {w} workers, decode_threads {t}",
+                )
+                for t in (1, 2)
+            ),
+            *(
+                (
+                    f"ours-items w{w} t{t}",
+                    f"ours, per-window items + collate_windows, {w} workers, decode_threads {t}",
+                )
+                for t in (1, 2)
+            ),
+        ]:
+            rows.append([label, spread(rates[key]), f"{med[key] / ref:.1f}x", f"{med[key] / bound:.0%}"])
         for b in backends:
             key = f"lerobot-{b} w{w}"
             rows.append(
@@ -490,8 +506,9 @@ def report(
             ),
             (
                 f"- window: T={args.horizon} action chunk (`delta_timestamps` on LeRobot's side), state, both views at t; "
-                f"random order, torch DataLoader batch {args.batch_size} (ours batched with "
-                "`pipeline.loader.collate_windows`, LeRobot with torch's default collate); LeRobot with "
+                f"random order, torch DataLoader batch {args.batch_size} (ours through `pipeline.loader.window_loader`, "
+                "the trainer's path: each batch built whole by `WindowDataset.batch`, images decoded into the batch "
+                "buffer; and per-window items batched by `collate_windows`; LeRobot with torch's default collate); LeRobot with "
                 "`return_uint8=True`, its decoder cache cleared before each loader, forked workers"
             ),
             (

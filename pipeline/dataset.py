@@ -114,12 +114,15 @@ class ShardedDataset:
         """Decoded uint8 RGB [H, W, 3] image of one view at step t."""
         return self.decode_frame(episode_index, view, t, self.frame_bytes(episode_index, view, t))
 
-    def decode_frame(self, episode_index: int, view: str, t: int, data: bytes) -> np.ndarray:
-        """`frame_bytes(...)` -> uint8 RGB [H, W, 3]; touches no file, so threads may decode in parallel (the
-        shard readers' file handles are not thread-safe: read the bytes on one thread)."""
+    def decode_frame(
+        self, episode_index: int, view: str, t: int, data: bytes, out: np.ndarray | None = None
+    ) -> np.ndarray:
+        """`frame_bytes(...)` -> uint8 RGB [H, W, 3] (into `out` when given: a C-contiguous [H, W, 3] uint8
+        slot); touches no file, so threads may decode in parallel (the shard readers' file handles are not
+        thread-safe: read the bytes on one thread)."""
         v = self.spec.view(view)
         try:
-            return decode_image(data, self.encoding, v.height, v.width)
+            return decode_image(data, self.encoding, v.height, v.width, out)
         except ValueError as e:
             ep, reader, _ = self._locate(episode_index)
             raise FormatError(f"{reader.path}: episode {ep['key']}: images.{view} frame {t}: {e}") from e

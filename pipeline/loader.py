@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Protocol
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset, Sampler, get_worker_info
+from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler, get_worker_info
 
 from pipeline.dataset import ShardedDataset
 
@@ -99,6 +100,70 @@ class WindowDataset(Dataset):
             item[key] = torch.from_numpy(img if img.flags.writeable else img.copy())
         return items
 
+    def batch(self, indices: list[int]) -> dict[str, Any]:
+        """`collate_windows(self.__getitems__(indices))` built in one pass: the same keys, order, values and
+        dtypes, every tensor a view of one byte buffer, the images decoded straight into it (no per-window
+        items, tensors or stacking)."""
+        if not len(indices):
+            raise ValueError("batch needs at least one index")
+        n, T = len(indices), self.horizon
+        located = [self.locate(int(i)) for i in indices]
+        state0, action0 = self.data.arrays(located[0][0])
+        cached = [self._cached(ep, t) for ep, t in located]
+        blocks: dict[str, tuple[torch.dtype, tuple[int, ...]]] = {}
+        for v in self.views:
+            spec = self.data.spec.view(v)
+            blocks[f"observation.images.{v}"] = (torch.uint8, (spec.height, spec.width, 3))
+        blocks["observation.state"] = (_torch_dtype(state0.dtype), tuple(state0.shape[1:]))
+        blocks["action"] = (_torch_dtype(action0.dtype), (T, *action0.shape[1:]))
+        blocks["action_is_pad"] = (torch.bool, (T,))
+        blocks["episode_index"] = blocks["frame_index"] = (torch.int64, ())
+        for key, value in cached[0].items():
+            blocks[key] = (value.dtype, tuple(value.shape))
+        views = batch_blocks(blocks, n)
+        arrays = {k: b.numpy() for k, b in views.items() if not k.startswith("wm.")}
+        state_out, action_out, pad_out = (
+            arrays["observation.state"],
+            arrays["action"],
+            arrays["action_is_pad"],
+        )
+        steps = np.arange(T)
+        tasks = []
+        for i, (ep, t) in enumerate(located):
+            state, action = self.data.arrays(ep)
+            length = action.shape[0]
+            state_out[i] = state[t]
+            action_out[i] = action[np.minimum(steps + t, length - 1)]
+            pad_out[i] = steps + t >= length
+            tasks.append(self.data.episodes[ep]["task"])
+            for key, value in cached[i].items():
+                views[key][i].copy_(value)
+        arrays["episode_index"][:] = [ep for ep, _ in located]
+        arrays["frame_index"][:] = [t for _, t in located]
+        # the bytes on this thread (shard file handles are not thread-safe), the decoding on the pool
+        jobs = [
+            (ep, v, t, self.data.frame_bytes(ep, v, t), arrays[f"observation.images.{v}"][i])
+            for i, (ep, t) in enumerate(located)
+            for v in self.views
+        ]
+        if self.decode_threads > 1 and len(jobs) > 1:
+            list(self._decode_pool().map(lambda job: self.data.decode_frame(*job), jobs))
+        else:
+            for job in jobs:
+                self.data.decode_frame(*job)
+        out: dict[str, Any] = {}
+        for key in (
+            *(f"observation.images.{v}" for v in self.views),
+            "observation.state",
+            "action",
+            "action_is_pad",
+        ):
+            out[key] = views[key]
+        out["task"] = tasks
+        out["episode_index"], out["frame_index"] = views["episode_index"], views["frame_index"]
+        out.update((key, views[key]) for key in cached[0])
+        return out
+
     def _decode_pool(self) -> ThreadPoolExecutor:
         # one pool per process: a DataLoader worker forked from a parent that had one must not reuse its threads
         if self._pool is None or self._pool_pid != os.getpid():
@@ -129,16 +194,22 @@ class WindowDataset(Dataset):
         item["task"] = ep["task"]
         item["episode_index"] = ep_idx
         item["frame_index"] = t
+        item.update(self._cached(ep_idx, t))
+        return item
+
+    def _cached(self, ep_idx: int, t: int) -> dict[str, torch.Tensor]:
+        """The caches' tensors of window (episode, t): keys wm.<name>, or wm.<role>.<name> by role."""
+        out = {}
         for role, cache in self.caches.items():
-            for key, value in cache.read_window(ep_idx, t, T).items():
+            for key, value in cache.read_window(ep_idx, t, self.horizon).items():
                 if role:
                     key = key.replace("wm.", f"wm.{role}.", 1)
-                item[key] = (
+                out[key] = (
                     value
                     if isinstance(value, torch.Tensor)
                     else torch.from_numpy(np.ascontiguousarray(value))
                 )
-        return item
+        return out
 
     def _open_cache(self, cache: WindowCache | str) -> WindowCache:
         if isinstance(cache, str):  # a cache id under DIR/caches/ or a cache directory
@@ -223,7 +294,30 @@ class WindowSampler(Sampler[int]):
             self.offset, self.position = state["offset"] + state["position"] * state["world_size"], 0
 
 
+def _torch_dtype(dtype: np.dtype) -> torch.dtype:
+    return torch.from_numpy(np.zeros(0, dtype=dtype)).dtype
+
+
 ALIGN = 64  # bytes; every key's block in the batch buffer starts on this boundary
+
+
+def batch_blocks(
+    blocks: dict[str, tuple[torch.dtype, tuple[int, ...]]], batch: int
+) -> dict[str, torch.Tensor]:
+    """key -> (dtype, item shape) -> key -> [batch, *shape] tensor, every one a typed view of ONE byte buffer
+    (in shared memory inside a DataLoader worker), each block aligned to ALIGN bytes."""
+    layout, total = {}, 0
+    for key, (dtype, shape) in blocks.items():
+        layout[key] = total
+        total += -(-batch * math.prod(shape) * dtype.itemsize // ALIGN) * ALIGN
+    buffer = torch.empty(total, dtype=torch.uint8)  # [bytes] one storage for the whole batch
+    if get_worker_info() is not None:
+        buffer.share_memory_()
+    out = {}
+    for key, (dtype, shape) in blocks.items():
+        nbytes = batch * math.prod(shape) * dtype.itemsize
+        out[key] = buffer[layout[key] : layout[key] + nbytes].view(dtype).view(batch, *shape)  # [B, ...]
+    return out
 
 
 def collate_windows(items: list[dict[str, Any]]) -> dict[str, Any]:
@@ -232,12 +326,10 @@ def collate_windows(items: list[dict[str, Any]]) -> dict[str, Any]:
 
     A DataLoader worker hands a batch to the main process through one shared-memory segment per storage;
     with the default collate that is one per key (7+ per window batch), which costs more than decoding the
-    images. Here it is one per batch.
+    images. Here it is one per batch. (`WindowDataset.batch` builds the same batch without the items.)
     """
     if not items:
         raise ValueError("collate_windows needs at least one item")
-    batch = len(items)
-
     first = items[0]
     # key -> (dtype, item shape) of its block; ints become an int64 [B] block, other values stay lists
     blocks: dict[str, tuple[torch.dtype, tuple[int, ...]]] = {}
@@ -246,25 +338,54 @@ def collate_windows(items: list[dict[str, Any]]) -> dict[str, Any]:
             blocks[key] = (value.dtype, tuple(value.shape))
         elif isinstance(value, int | np.integer) and not isinstance(value, bool):
             blocks[key] = (torch.int64, ())
-    layout, total = {}, 0
-    for key, (dtype, shape) in blocks.items():
-        layout[key] = total
-        total += -(-batch * math.prod(shape) * dtype.itemsize // ALIGN) * ALIGN
-    buffer = torch.empty(total, dtype=torch.uint8)  # [bytes] one storage for the whole batch
-    if get_worker_info() is not None:
-        buffer.share_memory_()
+    views = batch_blocks(blocks, len(items))
     out: dict[str, Any] = {}
     for key in first:
         values = [it[key] for it in items]
         if key not in blocks:
             out[key] = values
-            continue
-        dtype, shape = blocks[key]
-        nbytes = batch * math.prod(shape) * dtype.itemsize
-        block = buffer[layout[key] : layout[key] + nbytes].view(dtype).view(batch, *shape)  # [B, ...]
-        if shape == () and dtype == torch.int64 and not isinstance(values[0], torch.Tensor):
-            block.copy_(torch.tensor([int(v) for v in values], dtype=torch.int64))
+        elif blocks[key] == (torch.int64, ()) and not isinstance(values[0], torch.Tensor):
+            out[key] = views[key].copy_(torch.tensor([int(v) for v in values], dtype=torch.int64))
         else:
-            torch.stack(values, out=block)
-        out[key] = block
+            out[key] = torch.stack(values, out=views[key])
     return out
+
+
+class BatchedWindows(Dataset):
+    """`WindowDataset` indexed by a whole batch of window indices: `ds[indices]` = `windows.batch(indices)`.
+    Use with `DataLoader(BatchedWindows(w), sampler=BatchSampler(sampler, B, drop_last), batch_size=None,
+    collate_fn=identity)`: the worker builds the collated batch in one pass, no per-window items."""
+
+    def __init__(self, windows: WindowDataset):
+        self.windows = windows
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, indices: list[int]) -> dict[str, Any]:
+        return self.windows.batch(indices)
+
+
+def identity(batch: Any) -> Any:
+    """collate_fn of a DataLoader over `BatchedWindows` (the batch is already collated; picklable for spawn)."""
+    return batch
+
+
+def window_loader(
+    windows: WindowDataset,
+    sampler: Sampler[int] | Iterable[int],
+    batch_size: int,
+    drop_last: bool = True,
+    **kwargs: Any,
+) -> DataLoader:
+    """A DataLoader of collated window batches in `sampler`'s order: each worker (or the main process) builds
+    a whole batch with `WindowDataset.batch`. `kwargs` go to DataLoader (num_workers, prefetch_factor,
+    generator, ...); the batches equal `DataLoader(windows, batch_size, sampler=sampler,
+    collate_fn=collate_windows)`'s."""
+    return DataLoader(
+        BatchedWindows(windows),
+        sampler=BatchSampler(sampler, batch_size, drop_last),
+        batch_size=None,
+        collate_fn=identity,
+        **kwargs,
+    )

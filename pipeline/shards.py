@@ -44,24 +44,31 @@ def encode_image(img: np.ndarray, encoding: str, quality: int) -> bytes:
     return buf.tobytes()
 
 
-def decode_jpeg(data: bytes) -> np.ndarray:
+def decode_jpeg(data: bytes, out: np.ndarray | None = None) -> np.ndarray:
     """JPEG bytes -> uint8 RGB [H, W, 3], strictly: libjpeg's warnings ("Corrupt JPEG data: ...", premature
     end of data), which OpenCV and Pillow only print and decode through, raise ValueError here. libjpeg-turbo
-    via simplejpeg; the pixels equal OpenCV's (same library, same IDCT)."""
+    via simplejpeg; the pixels equal OpenCV's (same library, same IDCT). `out`: a writable C-contiguous uint8
+    array to decode into (the returned array is a view of it; check its shape)."""
     try:
-        return simplejpeg.decode_jpeg(data, colorspace="rgb", strict=True)
+        return simplejpeg.decode_jpeg(data, colorspace="rgb", strict=True, buffer=out)
     except ValueError as e:
         raise ValueError(f"corrupt JPEG ({e})") from None
 
 
-def decode_image(data: bytes, encoding: str, height: int, width: int) -> np.ndarray:
-    """bytes -> uint8 RGB [H, W, 3]; raises ValueError on corrupt data (a libjpeg warning counts)."""
+def decode_image(
+    data: bytes, encoding: str, height: int, width: int, out: np.ndarray | None = None
+) -> np.ndarray:
+    """bytes -> uint8 RGB [H, W, 3]; raises ValueError on corrupt data (a libjpeg warning counts). `out`: a
+    uint8 [H, W, 3] C-contiguous array to decode into (a batch slot), returned."""
     if encoding == "raw":
         arr = np.frombuffer(data, dtype=np.uint8)
         if arr.size != height * width * 3:
             raise ValueError(f"raw frame has {arr.size} bytes, expected {height * width * 3}")
-        return arr.reshape(height, width, 3)
-    img = decode_jpeg(data)
+        if out is None:
+            return arr.reshape(height, width, 3)
+        out[...] = arr.reshape(height, width, 3)
+        return out
+    img = decode_jpeg(data, out)
     if img.shape[:2] != (height, width):
         raise ValueError(f"JPEG is {img.shape[1]}x{img.shape[0]}, expected {width}x{height}")
     return img

@@ -91,4 +91,11 @@ def test_unchecked_passthrough_is_caught_by_verify_and_the_loader(tmp_path, run_
     with pytest.raises(FormatError, match="exterior_2_left frame 1: corrupt JPEG"):
         ds.frame(ep, "exterior_2_left", 1)  # what the training loader calls
     ds.frame(ep, "exterior_2_left", 0)  # its neighbours decode
+    from pipeline.loader import WindowDataset
+
+    windows = WindowDataset(ds, horizon=2)
+    at = int(windows.starts[ep])  # window (ep, 0); (ep, 1) holds the bad frame
+    with pytest.raises(FormatError, match="exterior_2_left frame 1: corrupt JPEG"):
+        windows.batch([at, at + 1])  # the trainer's batch path
+    windows.batch([at, at])
     assert run_cli("verify", out, "--no-progress", "--windows", "0") == 0  # the structure itself is sound

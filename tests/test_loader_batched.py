@@ -1,5 +1,7 @@
 """WindowDataset.__getitems__ (what torch's DataLoader calls per batch): the same windows as __getitem__, with the
-batch's images decoded in one pass (on threads when asked), also inside DataLoader workers."""
+batch's images decoded in one pass (on threads when asked), also inside DataLoader workers; WindowDataset.batch /
+window_loader (the trainer's path): the collated batch built in one pass equals torch's default_collate of the
+windows."""
 
 from __future__ import annotations
 
@@ -76,3 +78,54 @@ def test_threaded_decoding_of_many_batches_is_exact(dataset_dir):
         indices = rng.integers(0, len(plain), 16).tolist()
         for index, item in zip(indices, threaded.__getitems__(indices), strict=True):
             _equal(item, plain[index])
+
+
+class _Cache:
+    """A stand-in token cache (WindowCache): bf16 tokens that encode (episode, frame), as a cache would."""
+
+    def read_window(self, episode_index, frame_index, horizon):
+        base = torch.arange(horizon + 1, dtype=torch.float32)[:, None, None] + frame_index  # [T+1, 1, 1]
+        patch = (base + 100 * episode_index).expand(horizon + 1, 3, 2).to(torch.bfloat16)  # [T+1, P=3, D=2]
+        return {
+            "wm.patch_tokens": patch.contiguous(),
+            "wm.is_pad": torch.arange(horizon + 1) + frame_index >= 9,
+        }
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_batch_equals_default_collate_of_the_windows(dataset_dir, threads):
+    from torch.utils.data import default_collate
+
+    from pipeline.loader import WindowDataset
+
+    ds = WindowDataset(str(dataset_dir), horizon=4, cache=_Cache(), decode_threads=threads)
+    indices = [15, 0, 8, 3, 3, 12, 6]  # both episodes, a window past an episode's end (padding), a repeat
+    got = ds.batch(indices)
+    ref = default_collate([ds[i] for i in indices])
+    assert list(got) == list(ref)  # same keys in the same order
+    for key, value in ref.items():
+        if isinstance(value, torch.Tensor):
+            assert got[key].dtype == value.dtype and got[key].shape == value.shape, key
+            assert torch.equal(got[key], value), key
+            assert got[key].is_contiguous()
+        else:
+            assert got[key] == value, key
+    assert got["action_is_pad"].any()  # the padded window is in the batch
+    storages = {v.untyped_storage().data_ptr() for v in got.values() if isinstance(v, torch.Tensor)}
+    assert len(storages) == 1  # one buffer: one shared-memory segment per batch from a worker
+    with pytest.raises(IndexError, match="out of range"):
+        ds.batch([0, len(ds)])
+
+
+def test_window_loader_with_workers_equals_the_plain_dataloader(dataset_dir):
+    from torch.utils.data import default_collate
+
+    from pipeline.loader import WindowDataset, window_loader
+
+    ds = WindowDataset(str(dataset_dir), horizon=4, cache=_Cache())
+    order = [5, 1, 14, 2, 9, 0, 11, 7, 13, 4]
+    for workers, drop_last in ((0, False), (2, True)):
+        got = list(window_loader(ds, order, 4, drop_last=drop_last, num_workers=workers))
+        assert [len(b["task"]) for b in got] == ([4, 4, 2] if not drop_last else [4, 4])
+        for b, batch in enumerate(got):
+            _equal(batch, default_collate([ds[i] for i in order[4 * b : 4 * b + 4]]))

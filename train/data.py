@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch.utils.data import ConcatDataset, DataLoader
 
-from pipeline.loader import TrainingCache, WindowDataset, WindowSampler, collate_windows
+from pipeline.loader import TrainingCache, WindowDataset, WindowSampler, collate_windows, window_loader
 from pipeline.schema import FormatError
 from train.recipes import DataConfig
 
@@ -290,7 +290,17 @@ def build_data(
 
 def make_loader(data: TrainData, cfg: DataConfig, generator: torch.Generator | None = None) -> DataLoader:
     """A fresh DataLoader over the sampler's current position (call again after set_epoch/load_state)."""
-    extra = {"prefetch_factor": cfg.prefetch_factor} if cfg.num_workers > 0 else {}
+    extra: dict[str, Any] = {"prefetch_factor": cfg.prefetch_factor} if cfg.num_workers > 0 else {}
+    if isinstance(data.dataset, WindowDataset):  # one dataset: whole batches built in one pass
+        return window_loader(
+            data.dataset,
+            data.sampler,
+            cfg.batch_size,
+            drop_last=True,
+            num_workers=cfg.num_workers,
+            generator=generator,
+            **extra,
+        )
     return DataLoader(
         data.dataset,
         batch_size=cfg.batch_size,
