@@ -43,7 +43,7 @@ def embedded_config() -> AggregatorConfig:
         depth=4,
         num_heads=4,
         register_attention_block_indices=(1,),
-        cached_layer_indices=(0, 1, 3),
+        cached_layer_indices=(0, 1, 2, 3),  # every layer: the dense head reads all four
         backbone=backbone,
     )
 
@@ -83,3 +83,33 @@ def weights_sha256(model: nn.Module) -> str:
     """sha256 of the state dict serialised as safetensors (deterministic bytes for the same tensors)."""
     state = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
     return hashlib.sha256(save(state)).hexdigest()
+
+
+def embedded_heads_config():
+    """Aggregator + camera head + dense head at the heads fixture's reduced size (vggt_omega_heads_parity_a):
+    the embedded aggregator, a 2-block camera trunk, a dense head on layers 0-3 with 8 fusion channels."""
+    from model.vggt_omega.heads import CameraHeadConfig, DenseHeadConfig, VGGTOmegaConfig
+
+    width = 2 * embedded_config().embed_dim
+    return VGGTOmegaConfig(
+        aggregator=embedded_config(),
+        camera_head=CameraHeadConfig(dim_in=width, trunk_depth=2, num_heads=16),
+        dense_head=DenseHeadConfig(
+            dim_in=width, features=8, out_channels=(8, 16, 32, 32), intermediate_layer_idx=(0, 1, 2, 3)
+        ),
+    )
+
+
+def build_embedded_with_heads(seed: int = EMBEDDED_SEED, device: str | torch.device = "cpu"):
+    """The embedded encoder with camera and dense heads, RANDOMLY INITIALISED (their depth and cameras are
+    not geometry): the aggregator is `build_embedded(seed)`'s exactly (the tokens the cache holds), the heads
+    use the same recipe from seeds seed + 1 and seed + 2. Eval mode, gradients off."""
+    from model.vggt_omega.heads import VGGTOmegaWithHeads
+
+    model = VGGTOmegaWithHeads(embedded_heads_config())
+    init_weights(model.aggregator, seed)
+    init_weights(model.camera_head, seed + 1)
+    init_weights(model.dense_head, seed + 2)
+    model.aggregator.reset_constants()
+    model.requires_grad_(False)
+    return model.eval().to(device)

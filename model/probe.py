@@ -1,0 +1,357 @@
+"""Geometry probe: VGGT-Omega's camera and depth heads on dataset frames -> depth / confidence PNGs, a coloured
+point cloud (PLY) and a COLMAP reconstruction per frame, and a contact sheet per episode.
+
+    python -m model.probe DATASET --out DIR [--checkpoint VGGT.safetensors | --encoder embedded]
+        [--episodes 0,3] [--frames 0,20,40 | --every 20] [--resolution 224] [--views agentview,eye_in_hand]
+
+All views of a timestep run through the model jointly (as `pipeline cache-vggt` does), so the first view's
+camera is the world frame of that timestep's points and cameras. Per episode (OUT/episode_<index>/):
+
+- `frame_<t>/<view>_depth.png` (16-bit, depth = value / 65535 * depth_max, `depth_max` in probe.json),
+  `<view>_depth_vis.png` (turbo colour map), `<view>_conf.png` (8-bit, confidence / its max), `<view>_image.png`
+  (the model's input);
+- `frame_<t>/points.ply` (binary PLY, coloured; written by pycolmap) and `frame_<t>/colmap/` (a COLMAP
+  reconstruction written by pycolmap: one PINHOLE camera and one posed image per view, the same points);
+- `contact_sheet.png`: one row per frame, for each view the image, depth and confidence side by side.
+
+`--encoder embedded` uses the embedded random-init VGGT-Omega with random-init heads: its depth and cameras are
+NOT geometry (they show that the probe runs). Points kept per frame: confidence >= its `--conf-quantile`
+quantile, then at most `--max-points` (a deterministic stride). The output folder is written to a temporary
+sibling and renamed into place, so a failed probe leaves nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import cv2
+import numpy as np
+import torch
+import tyro
+
+from common.exitcodes import BadInput
+
+ENCODERS = ("vggt-omega", "embedded")
+DEPTH_PNG_MAX = 65535
+
+
+@dataclasses.dataclass
+class ProbeOptions:
+    """Depth, confidence, cameras and points of VGGT-Omega's heads on dataset frames (PNG, PLY, COLMAP)."""
+
+    dataset: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="DATASET")]
+    """dataset directory written by `pipeline ingest`"""
+    out: str = "outputs/probe"
+    """output folder (refused if it exists, unless --overwrite)"""
+    encoder: Literal["vggt-omega", "embedded"] = "vggt-omega"
+    """vggt-omega: the official checkpoint of --checkpoint (camera_head.* and dense_head.* needed); embedded:
+    the embedded random-init model with random-init heads (NOT geometry)"""
+    checkpoint: str | None = None
+    """official VGGT-Omega weights (.safetensors or .pt)"""
+    model_config: str | None = None
+    """a fixture-style config.json for a checkpoint of another size (default: the 1B-512 model)"""
+    episodes: str = "0"
+    """episode indices, comma list"""
+    frames: str = ""
+    """frame indices, comma list ('' = every --every frames)"""
+    every: int = 20
+    """frame stride when --frames is empty"""
+    views: str = ""
+    """views, comma list, the first is the world frame ('' = the dataset's views in order)"""
+    resolution: int = 224
+    """model input resolution (token budget (resolution / 16)^2 per view)"""
+    conf_quantile: float = 0.5
+    """points kept: confidence at or above this quantile of the frame's"""
+    max_points: int = 50_000
+    """at most this many points per frame (PLY and COLMAP)"""
+    device: str = "cpu"
+    """torch device"""
+    overwrite: bool = False
+    """replace an existing output folder"""
+
+    def __post_init__(self) -> None:
+        if self.encoder == "vggt-omega" and not self.checkpoint:
+            raise ValueError("--encoder vggt-omega needs --checkpoint (or use --encoder embedded)")
+        if self.encoder == "embedded" and (self.checkpoint or self.model_config):
+            raise ValueError("--encoder embedded takes no --checkpoint / --model-config")
+        if self.resolution <= 0 or self.resolution % 16:
+            raise ValueError(f"--resolution must be a positive multiple of 16, got {self.resolution}")
+        if not 0.0 <= self.conf_quantile < 1.0:
+            raise ValueError(f"--conf-quantile must be in [0, 1), got {self.conf_quantile}")
+        if self.max_points < 1 or self.every < 1:
+            raise ValueError("--max-points and --every must be >= 1")
+
+
+def _int_list(text: str, what: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise BadInput(f"--{what}: expected a comma list of integers, got {text!r}") from None
+
+
+def load_model(args: ProbeOptions, device: torch.device):
+    """(model with heads, description for probe.json)."""
+    from model.vggt_omega.checkpoint import load_vggt_omega
+
+    if args.encoder == "embedded":
+        from model.vggt_omega.embedded import EMBEDDED_NOTE, EMBEDDED_SEED, build_embedded_with_heads
+
+        note = (
+            EMBEDDED_NOTE.format(seed=EMBEDDED_SEED)
+            + "; heads random-init too: depth and cameras are NOT geometry"
+        )
+        print(f"probe: {note}", file=sys.stderr)
+        return build_embedded_with_heads(EMBEDDED_SEED, device), {"encoder": "embedded", "note": note}
+    from model.vggt_omega.heads import VGGTOmegaConfig
+
+    config = None
+    if args.model_config:
+        try:
+            config = VGGTOmegaConfig.from_fixture_config(json.loads(Path(args.model_config).read_text()))
+        except (OSError, ValueError, KeyError) as e:
+            raise BadInput(f"{args.model_config}: not a usable model config ({e})") from None
+    assert args.checkpoint is not None
+    if not Path(args.checkpoint).is_file():
+        raise BadInput(f"--checkpoint {args.checkpoint}: no such file")
+    try:
+        model = load_vggt_omega(args.checkpoint, config, device)
+    except (ValueError, KeyError, RuntimeError) as e:  # missing head keys, wrong shapes: named by the loader
+        raise BadInput(f"{args.checkpoint}: {e}") from None
+    return model, {"encoder": "vggt-omega", "checkpoint": Path(args.checkpoint).name}
+
+
+def select_frames(args: ProbeOptions, lengths: np.ndarray) -> dict[int, list[int]]:
+    """episode -> frames; out-of-range episodes or frames stop with their values and the valid range."""
+    episodes = _int_list(args.episodes, "episodes")
+    if not episodes:
+        raise BadInput("--episodes: no episode given")
+    chosen = _int_list(args.frames, "frames")
+    plan = {}
+    for e in episodes:
+        if not 0 <= e < len(lengths):
+            raise BadInput(f"--episodes: episode {e} is out of range [0, {len(lengths)})")
+        length = int(lengths[e])
+        frames = chosen or list(range(0, length, args.every))
+        bad = [t for t in frames if not 0 <= t < length]
+        if bad:
+            raise BadInput(f"--frames: episode {e} has {length} frames [0, {length}); out of range: {bad}")
+        plan[e] = frames
+    return plan
+
+
+@torch.no_grad()
+def run_frame(
+    model, images: list[np.ndarray], resolution: int, device: torch.device
+) -> dict[str, np.ndarray]:
+    """S uint8 views of one timestep -> numpy float arrays: image [S, H, W, 3] in [0, 1], depth [S, H, W],
+    conf [S, H, W], extrinsics [S, 3, 4] (camera from world), intrinsics [S, 3, 3], points [S, H, W, 3]."""
+    from model.vggt_omega.geometry import depth_to_world_points, pose_encoding_to_camera
+    from model.vggt_omega.preprocess import preprocess_views
+
+    patch = model.config.aggregator.patch_size
+    batch = preprocess_views(images, resolution, patch)[None].to(device)  # [1, S, 3, H, W]
+    out = model(batch)
+    height, width = batch.shape[-2:]
+    extrinsics, intrinsics = pose_encoding_to_camera(out["pose_enc"][0].float(), (height, width))  # [S, 3, 4]
+    points = depth_to_world_points(out["depth"][0].float(), extrinsics, intrinsics)  # [S, H, W, 3]
+    return {
+        "image": batch[0].permute(0, 2, 3, 1).float().cpu().numpy(),
+        "depth": out["depth"][0, ..., 0].float().cpu().numpy(),
+        "conf": out["depth_conf"][0].float().cpu().numpy(),
+        "extrinsics": extrinsics.cpu().numpy(),
+        "intrinsics": intrinsics.cpu().numpy(),
+        "points": points.cpu().numpy(),
+    }
+
+
+def kept_points(
+    result: dict[str, np.ndarray], quantile: float, max_points: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(xyz [N, 3] float64, rgb [N, 3] uint8): finite points with confidence >= the frame's quantile, at most
+    max_points by a deterministic stride."""
+    conf = result["conf"].reshape(-1)
+    xyz = result["points"].reshape(-1, 3).astype(np.float64)
+    rgb = np.clip(np.rint(result["image"].reshape(-1, 3) * 255), 0, 255).astype(np.uint8)
+    keep = (conf >= np.quantile(conf, quantile)) & np.isfinite(xyz).all(axis=1)
+    index = np.flatnonzero(keep)
+    if len(index) > max_points:
+        index = index[np.linspace(0, len(index) - 1, max_points).round().astype(int)]
+    return xyz[index], rgb[index]
+
+
+def write_reconstruction(
+    folder: Path, views: list[str], result: dict[str, np.ndarray], xyz: np.ndarray, rgb: np.ndarray
+) -> None:
+    """folder/colmap (cameras, images, points3D; pycolmap's binary format) and folder/points.ply."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction()
+    height, width = result["depth"].shape[1:]
+    for i, view in enumerate(views):
+        K, E = result["intrinsics"][i].astype(np.float64), result["extrinsics"][i].astype(np.float64)
+        camera = pycolmap.Camera(
+            model="PINHOLE",
+            width=width,
+            height=height,
+            # VGGT unprojects pixel (row, col) at image coordinates (col, row); COLMAP puts pixel centres
+            # at +0.5, so the principal point moves by half a pixel for the same rays
+            params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5],
+            camera_id=i + 1,
+        )
+        rec.add_camera_with_trivial_rig(camera)
+        rotation = pycolmap.Rotation3d(_orthonormal(E[:, :3]))
+        image = pycolmap.Image(name=f"{view}_image.png", camera_id=i + 1, image_id=i + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(rotation, E[:, 3]))
+    for p, c in zip(xyz, rgb, strict=True):
+        rec.add_point3D(p, pycolmap.Track(), c)
+    (folder / "colmap").mkdir()
+    rec.write(str(folder / "colmap"))
+    rec.export_PLY(str(folder / "points.ply"))
+
+
+def _orthonormal(rotation: np.ndarray) -> np.ndarray:
+    """The nearest rotation (SVD), for pycolmap's quaternion conversion of a float32 round trip."""
+    u, _, vt = np.linalg.svd(rotation)
+    r = u @ vt
+    return r if np.linalg.det(r) > 0 else u @ np.diag([1.0, 1.0, -1.0]) @ vt
+
+
+VIS_PERCENTILE = (
+    98.0  # colour maps span [0, this percentile of the frame's values]: a few outliers do not blank them
+)
+
+
+def _colour(values: np.ndarray, top: float) -> np.ndarray:
+    """[H, W] -> uint8 RGB [H, W, 3], turbo colour map of values / top (clipped)."""
+    scaled = np.clip(values / max(top, 1e-12) * 255, 0, 255).astype(np.uint8)
+    return cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)[:, :, ::-1]
+
+
+def _vis_top(values: np.ndarray) -> float:
+    return float(np.nanpercentile(values, VIS_PERCENTILE))
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    """uint8 RGB [H, W, 3], or uint8 / uint16 [H, W] -> PNG."""
+    array = image[:, :, ::-1] if image.ndim == 3 else image
+    if not cv2.imwrite(str(path), np.ascontiguousarray(array)):
+        raise OSError(f"could not write {path}")
+
+
+def write_frame(folder: Path, views: list[str], result: dict[str, np.ndarray]) -> dict[str, Any]:
+    folder.mkdir(parents=True)
+    depth_max = float(np.nanmax(result["depth"]))
+    conf_max = float(np.nanmax(result["conf"]))
+    for i, view in enumerate(views):
+        depth, conf = result["depth"][i], result["conf"][i]
+        _write_png(
+            folder / f"{view}_image.png", np.clip(np.rint(result["image"][i] * 255), 0, 255).astype(np.uint8)
+        )
+        _write_png(folder / f"{view}_depth.png", np.rint(depth / depth_max * DEPTH_PNG_MAX).astype(np.uint16))
+        _write_png(folder / f"{view}_depth_vis.png", _colour(depth, _vis_top(result["depth"])))
+        _write_png(folder / f"{view}_conf.png", np.rint(conf / conf_max * 255).astype(np.uint8))
+    return {"depth_max": depth_max, "conf_max": conf_max}
+
+
+def contact_sheet(rows: list[tuple[int, dict[str, np.ndarray]]], views: list[str]) -> np.ndarray:
+    """One row per frame: for each view its image, depth and confidence (colour-mapped per frame)."""
+    tiles = []
+    for t, result in rows:
+        depth_top, conf_top = _vis_top(result["depth"]), _vis_top(result["conf"])
+        row = []
+        for i, view in enumerate(views):
+            image = np.clip(np.rint(result["image"][i] * 255), 0, 255).astype(np.uint8)
+            for label, tile in (
+                (f"t={t} {view}", image),
+                ("depth", _colour(result["depth"][i], depth_top)),
+                ("conf", _colour(result["conf"][i], conf_top)),
+            ):
+                tile = np.ascontiguousarray(tile)
+                cv2.putText(
+                    tile, label, (2, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA
+                )
+                row.append(tile)
+        tiles.append(np.concatenate(row, axis=1))
+    return np.concatenate(tiles, axis=0)
+
+
+def probe(args: ProbeOptions) -> dict[str, Any]:
+    from pipeline.dataset import ShardedDataset
+    from pipeline.schema import FormatError
+
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise BadInput(f"{out} exists (pass --overwrite to replace it)")
+    try:
+        ds = ShardedDataset(args.dataset)
+    except (FormatError, OSError) as e:
+        raise BadInput(f"{args.dataset}: {e}") from None
+    views = [v for v in args.views.split(",") if v] or ds.view_names
+    unknown = [v for v in views if v not in ds.view_names]
+    if unknown:
+        raise BadInput(f"--views: {unknown} not in the dataset's views {ds.view_names}")
+    plan = select_frames(args, ds.lengths)
+    device = torch.device(args.device)
+    model, encoder = load_model(args, device)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    summary: dict[str, Any] = {
+        **encoder,
+        "dataset": Path(args.dataset).name,
+        "views": views,
+        "world_frame": f"the camera of view {views[0]} at each frame",
+        "resolution": args.resolution,
+        "conf_quantile": args.conf_quantile,
+        "episodes": {},
+    }
+    try:
+        from tqdm import tqdm
+
+        total = sum(len(f) for f in plan.values())
+        bar = tqdm(total=total, desc="probe", unit="frame", disable=None)
+        for episode, frames in plan.items():
+            ep_dir = tmp / f"episode_{episode:06d}"
+            rows, entries = [], {}
+            for t in frames:
+                try:
+                    images = [ds.frame(episode, v, t) for v in views]
+                except FormatError as bad:  # names the shard, episode, view and frame
+                    raise BadInput(str(bad)) from None
+                result = run_frame(model, images, args.resolution, device)
+                folder = ep_dir / f"frame_{t:06d}"
+                entry = write_frame(folder, views, result)
+                xyz, rgb = kept_points(result, args.conf_quantile, args.max_points)
+                write_reconstruction(folder, views, result, xyz, rgb)
+                entries[str(t)] = {**entry, "points": int(len(xyz))}
+                rows.append((t, result))
+                bar.update(1)
+            _write_png(ep_dir / "contact_sheet.png", contact_sheet(rows, views))
+            summary["episodes"][str(episode)] = {"key": ds.episodes[episode]["key"], "frames": entries}
+        bar.close()
+        (tmp / "probe.json").write_text(json.dumps(summary, indent=1) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    print(f"probe: wrote {out} ({sum(len(f) for f in plan.values())} frames, {len(plan)} episode(s))")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> None:
+    from common.typed_cli import parse
+
+    probe(parse(ProbeOptions, sys.argv[1:] if argv is None else argv, prog="python -m model.probe"))
+
+
+if __name__ == "__main__":
+    from common.exitcodes import run_entry
+
+    sys.exit(run_entry(main))
