@@ -3,7 +3,8 @@
 For every episode of every dataset shard, all views of one timestep are aggregated jointly (the target
 view first, so it holds the first-frame camera/register tokens), and the target view's patch tokens and
 its 17 camera+register tokens at `--layer` are stored in `DIR/caches/<cache-id>/<shard>.tokens`.
-Under torchrun each rank takes shards i % WORLD_SIZE; a shard whose sidecar and checksum match is
+Under torchrun each rank takes shards i % WORLD_SIZE (with `--executor ray` one driver hands whole shards to
+encoder actors instead, pipeline.executors); a shard whose sidecar and checksum match is
 skipped on rerun (resumable after a kill); `cache.json` is written once every shard is complete: by rank 0
 after a gloo barrier when a torch.distributed group is (or can be) initialised, otherwise by whichever rank
 finds every sidecar present after its own shards (each writes identical bytes atomically).
@@ -22,7 +23,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 import torch
@@ -59,11 +60,15 @@ from pipeline.options import (
     CACHE_DTYPES,
     CACHE_RESOLUTION,
     CacheDtype,
+    Executor,
     content_options,
     not_content,
 )
 from pipeline.schema import CACHE_DIR, FormatError, dumps, load_json
 from pipeline.shards import sha256_file
+
+if TYPE_CHECKING:
+    from pipeline.executors import EncoderPool
 
 CACHE_DESCRIPTOR = "cache.json"
 ENCODER_NAME = "vggt-omega"
@@ -121,9 +126,25 @@ class CacheOptions:
     """hide progress bars"""
     dry_run: bool = not_content(False)
     """print the projected cache size and exit"""
+    executor: Executor = not_content("local")
+    """local: this process (under torchrun: this rank's shards i % WORLD_SIZE); ray: encoder actors on a Ray
+    cluster, fed whole shards, largest first (docs/cluster.md)"""
+    ray_address: str | None = not_content(None)
+    """--executor ray: the cluster to join (ray.init(address=...)); default: RAY_ADDRESS, else the latest
+    cluster started on this machine, else a new local one"""
+    ray_actors: ranged(int, 1, optional=True) = not_content(None)
+    """--executor ray: encoder actors, each loading the encoder once (num_gpus=1 on GPU, else num_cpus=1; None:
+    one per GPU of the cluster, or per CPU without GPUs)"""
 
     def __post_init__(self) -> None:
         check_ranges(self)
+        if self.executor != "ray" and (self.ray_address is not None or self.ray_actors is not None):
+            raise ValueError("--ray-address and --ray-actors need --executor ray")
+        if self.executor == "ray" and self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(
+                f"--device {self.device!r} with --executor ray: give auto, cpu or cuda (Ray gives each "
+                "actor its own GPU)"
+            )
 
     @property
     def progress(self) -> bool:
@@ -286,9 +307,16 @@ def shard_complete(cache_dir: Path, shard_file: str) -> bool:
     )
 
 
-def run_cache_vggt(args: CacheOptions, encoder: Encoder | None = None) -> dict[str, Any]:
+def run_cache_vggt(
+    args: CacheOptions, encoder: Encoder | None = None, pool: EncoderPool | None = None
+) -> dict[str, Any]:
     """Cache this rank's shards, then write `cache.json` when every shard is complete. `encoder` replaces
-    the VGGT-Omega model of `--checkpoint` (whose sha256 still names the cache)."""
+    the VGGT-Omega model of `--checkpoint` (whose sha256 still names the cache). With `--executor ray` the
+    shards are encoded by the actors of `pool` (pipeline.executors opens it and calls back here)."""
+    if args.executor == "ray" and pool is None:
+        from pipeline.executors import ray_cache_vggt
+
+        return ray_cache_vggt(args, encoder)
     ds = ShardedDataset(args.dataset)
     if ds.fs is not None:
         raise FormatError("cache-vggt writes beside the dataset: give a local dataset path")
@@ -299,6 +327,8 @@ def run_cache_vggt(args: CacheOptions, encoder: Encoder | None = None) -> dict[s
     )
     if device.type == "cuda" and device.index is None and "LOCAL_RANK" in os.environ:
         device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))  # one GPU per torchrun rank
+    if pool is not None:
+        device = pool.device  # the actors' device: cuda when the cluster has GPUs (auto), else cpu
     precision = args.precision if args.precision != "auto" else ("bf16" if device.type == "cuda" else "fp32")
     autocast = torch.bfloat16 if precision == "bf16" else None
     views = resolve_view_order(ds, args.target_view)
@@ -311,7 +341,9 @@ def run_cache_vggt(args: CacheOptions, encoder: Encoder | None = None) -> dict[s
         raise ValueError(
             "cache-vggt: --encoder embedded takes no --checkpoint (its weights are built from a seed)"
         )
-    if encoder is None:
+    if pool is not None:
+        encoder = pool.start(encoder, autocast)  # the actors load it; the driver gets its description
+    elif encoder is None:
         encoder = load_encoder(args, device, autocast)
     if encoder.note:
         print(f"[cache-vggt] {encoder.note}", file=sys.stderr, flush=True)
@@ -335,13 +367,13 @@ def run_cache_vggt(args: CacheOptions, encoder: Encoder | None = None) -> dict[s
         "options": content_options(args),  # the content fields of CacheOptions as given (the above: resolved)
     }
     cache_dir = Path(ds.path) / CACHE_DIR / cache_id(opts)
-    rank, world = distributed_rank()
+    rank, world = distributed_rank() if pool is None else (0, 1)  # Ray: one driver, whatever RANK/SLURM_* say
     group = process_group(world)
     new_parent = not cache_dir.parent.exists()  # caches/ itself: the lock file lives there while the run does
     try:
         with OutputLock.beside(cache_dir, f"cache {cache_dir}", "choose other cache options", rank, world):
             if not write_rank_shards(
-                encoder, ds, views, opts, cache_dir, rank, world, device, args.progress, group
+                encoder, ds, views, opts, cache_dir, rank, world, device, args.progress, group, pool
             ):
                 return {"complete": False, "cache_dir": str(cache_dir), "rank": rank}
     finally:
@@ -364,13 +396,14 @@ def write_rank_shards(
     device: torch.device,
     progress: bool,
     group: str | None,
+    pool: EncoderPool | None = None,
 ) -> bool:
     """This rank's shards, then `cache.json`: True when it exists. On a failure before any shard is
     complete, the directories this call created are removed again."""
     created = [d for d in (cache_dir.parent, cache_dir) if not d.exists()]
     cache_dir.mkdir(parents=True, exist_ok=True)
     try:
-        cache_shards(encoder, ds, views, opts, cache_dir, rank, world, device, progress)
+        cache_shards(encoder, ds, views, opts, cache_dir, rank, world, device, progress, pool)
     except BaseException:
         for d in reversed(created):  # leave nothing behind when no shard was completed
             if d.exists() and not any(d.iterdir()):
@@ -412,8 +445,10 @@ def cache_shards(
     world: int,
     device: torch.device,
     progress: bool,
+    pool: EncoderPool | None = None,
 ) -> None:
-    """Encode the shards i % world == rank that are not complete yet; each ends with its sidecar."""
+    """Encode the shards i % world == rank that are not complete yet; each ends with its sidecar (with
+    `pool`, every shard not complete yet, by the pool's actors)."""
     mine = [r for i, r in enumerate(ds.manifest["shards"]) if i % world == rank]
     todo = []
     for r in mine:
@@ -424,36 +459,57 @@ def cache_shards(
     by_shard: dict[str, list[int]] = {}
     for e in ds.episodes:
         by_shard.setdefault(e["shard"], []).append(e["episode_index"])
-    stride, dtype = opts["frame_stride"], opts["dtype"]
+    stride = opts["frame_stride"]
     total = sum(-(-int(ds.lengths[i]) // stride) for r in todo for i in by_shard[r["file"]])
     bar = tqdm(total=total, desc=f"cache-vggt rank {rank}", unit="frame", disable=not progress)
-    for r in todo:
-        name = Path(r["file"]).stem + ".tokens"
-        writer = TokenFileWriter(str(cache_dir / f".{name}{TMP_SUFFIX}"), dtype)
-        errors = []
-        try:
-            for ep in sorted(by_shard[r["file"]], key=lambda i: ds.episodes[i]["position"]):
-                patch, reg = encode_episode(encoder, ds, ep, views, opts, device, bar)
-                if not errors:
-                    errors.append(fidelity(torch.cat([reg, patch], dim=1)[:4], dtype))
-                writer.add_episode(ds.episodes[ep]["key"], int(ds.lengths[ep]), patch, reg)
-            writer.close()
-        except BaseException:
-            writer.abort()
-            raise
-        os.replace(writer.path, cache_dir / name)
-        meta = {
-            "file": name,
-            "shard": r["file"],
-            "sha256": sha256_file(cache_dir / name),
-            "bytes": (cache_dir / name).stat().st_size,
-            "fidelity": errors[0] if errors else None,
-            "patch_shape": list(patch.shape[1:]) if errors else None,
-            "rank": rank,
-            "world_size": world,
-        }
-        atomic_write_bytes(shard_sidecar(cache_dir, r["file"]), dumps(meta))
+    if pool is not None:  # Ray: the actors take the shards, largest first
+        pool.cache(todo, {r["file"]: by_shard[r["file"]] for r in todo}, views, opts, cache_dir, bar)
+    else:
+        for r in todo:
+            cache_shard(encoder, ds, views, opts, cache_dir, r, by_shard[r["file"]], rank, world, device, bar)
     bar.close()
+
+
+def cache_shard(
+    encoder: Encoder,
+    ds: ShardedDataset,
+    views: list[str],
+    opts: dict[str, Any],
+    cache_dir: Path,
+    row: dict[str, Any],
+    episodes: list[int],
+    rank: int,
+    world: int,
+    device: torch.device,
+    bar,
+) -> None:
+    """Encode one dataset shard (manifest `row`, its `episodes`) into `<shard>.tokens` (temporary name,
+    rename) and write its sidecar last: the per-shard function of every executor."""
+    name = Path(row["file"]).stem + ".tokens"
+    writer = TokenFileWriter(str(cache_dir / f".{name}{TMP_SUFFIX}"), opts["dtype"])
+    errors = []
+    try:
+        for ep in sorted(episodes, key=lambda i: ds.episodes[i]["position"]):
+            patch, reg = encode_episode(encoder, ds, ep, views, opts, device, bar)
+            if not errors:
+                errors.append(fidelity(torch.cat([reg, patch], dim=1)[:4], opts["dtype"]))
+            writer.add_episode(ds.episodes[ep]["key"], int(ds.lengths[ep]), patch, reg)
+        writer.close()
+    except BaseException:
+        writer.abort()
+        raise
+    os.replace(writer.path, cache_dir / name)
+    meta = {
+        "file": name,
+        "shard": row["file"],
+        "sha256": sha256_file(cache_dir / name),
+        "bytes": (cache_dir / name).stat().st_size,
+        "fidelity": errors[0] if errors else None,
+        "patch_shape": list(patch.shape[1:]) if errors else None,
+        "rank": rank,
+        "world_size": world,
+    }
+    atomic_write_bytes(shard_sidecar(cache_dir, row["file"]), dumps(meta))
 
 
 def write_descriptor(ds: ShardedDataset, opts: dict[str, Any], cache_dir: Path) -> bool:

@@ -20,6 +20,8 @@ CACHE_DTYPES = ("int8", "bf16", "fp16")  # int8: per-token float32 scale (pipeli
 CACHE_DTYPE = "bf16"
 CACHE_RESOLUTION = 512  # token budget side; the official checkpoint's training resolution
 CacheDtype = Literal["int8", "bf16", "fp16"]
+# where ingest / cache-vggt run their per-task function (pipeline.executors, docs/cluster.md)
+Executor = Literal["local", "ray"]
 
 
 def not_content(default: Any = dataclasses.MISSING) -> Any:
@@ -66,12 +68,28 @@ class IngestOptions:
     """hide progress bars"""
     dry_run: bool = not_content(False)
     """print the projected sizes and exit (if the source supports it)"""
+    executor: Executor = not_content("local")
+    """local: --workers processes on this machine (with RANK/WORLD_SIZE or SLURM_PROCID/SLURM_NTASKS set:
+    this rank's tasks i % WORLD_SIZE); ray: Ray tasks on a cluster, largest first, retried when a worker dies
+    (docs/cluster.md)"""
+    ray_address: str | None = not_content(None)
+    """--executor ray: the cluster to join (ray.init(address=...)); default: RAY_ADDRESS, else the latest
+    cluster started on this machine, else a new local one"""
+    ray_max_tasks: ranged(int, 1, optional=True) = not_content(None)
+    """--executor ray: at most N tasks submitted at once (None: no cap, the cluster's free CPUs decide)"""
 
     def __post_init__(self) -> None:
         check_ranges(self)
         self.srcs = tuple(self.srcs)
         if not self.srcs:
             raise ValueError("give at least one input (SRC...)")
+        if self.executor != "ray" and (self.ray_address is not None or self.ray_max_tasks is not None):
+            raise ValueError("--ray-address and --ray-max-tasks need --executor ray")
+        if self.executor == "ray" and self.workers != 1:
+            raise ValueError(
+                f"--workers {self.workers} sizes the local process pool; with --executor ray the cluster's "
+                "CPUs run the tasks (cap them with --ray-max-tasks)"
+            )
 
     @property
     def progress(self) -> bool:
