@@ -1,4 +1,4 @@
-"""The `pipeline` command: ingest, merge, inspect, verify, cache-vggt (see docs/cli.md)."""
+"""The `pipeline` command: ingest, merge, inspect, verify, cache-vggt, probe (see docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -33,6 +33,12 @@ def _cache_options() -> type:
     return CacheOptions
 
 
+def _probe_options() -> type:
+    from pipeline.probe import ProbeOptions
+
+    return ProbeOptions
+
+
 # verb -> (one-line help, options class loader); sources and the cache stage load only when chosen
 VERBS: dict[str, tuple[str, Callable[[], type]]] = {
     "ingest": ("convert recordings into a sharded dataset directory", lambda: IngestOptions),
@@ -40,6 +46,7 @@ VERBS: dict[str, tuple[str, Callable[[], type]]] = {
     "inspect": ("summarise a dataset directory", lambda: InspectOptions),
     "verify": ("check checksums, index consistency and readable windows", lambda: VerifyOptions),
     "cache-vggt": ("cache frozen VGGT-Omega tokens of the target view for every frame", _cache_options),
+    "probe": ("VGGT-Omega depth, cameras and points of chosen frames (PNG, PLY, COLMAP)", _probe_options),
 }
 
 
@@ -147,7 +154,16 @@ def cmd_cache_vggt(args: CacheOptions, source_name: None = None) -> int:
             f"{args.dtype} = {p['bytes_per_frame'] / 2**20:.2f} MiB/frame, {p['total_bytes'] / 2**30:.2f} GiB"
         )
         return OK
-    res = run_cache_vggt(args)
+    if args.executor == "ray":
+        from pipeline.executors import ExecutorError
+
+        try:
+            res = run_cache_vggt(args)
+        except ExecutorError as e:  # the cluster lost a worker more often than Ray retries; rerun resumes
+            print(f"error: {e}", file=sys.stderr)
+            return FAILED
+    else:
+        res = run_cache_vggt(args)
     if res["complete"]:
         f = res["fidelity"]
         print(
@@ -160,12 +176,20 @@ def cmd_cache_vggt(args: CacheOptions, source_name: None = None) -> int:
     return OK
 
 
+def cmd_probe(args: Any, source_name: None = None) -> int:
+    from pipeline.probe import probe
+
+    probe(args)
+    return OK
+
+
 COMMANDS = {
     "ingest": cmd_ingest,
     "merge": cmd_merge,
     "inspect": cmd_inspect,
     "verify": cmd_verify,
     "cache-vggt": cmd_cache_vggt,
+    "probe": cmd_probe,
 }
 
 

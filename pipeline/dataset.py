@@ -20,7 +20,7 @@ from pipeline.schema import (
     FormatError,
     load_json,
 )
-from pipeline.shards import ShardReader, decode_image
+from pipeline.shards import ShardReader, decode_depth, decode_image
 
 
 class ShardedDataset:
@@ -126,6 +126,19 @@ class ShardedDataset:
         except ValueError as e:
             ep, reader, _ = self._locate(episode_index)
             raise FormatError(f"{reader.path}: episode {ep['key']}: images.{view} frame {t}: {e}") from e
+
+    def depth(self, episode_index: int, view: str, t: int) -> np.ndarray:
+        """Ground-truth depth of one view at step t: float32 [H, W] metres, NaN where there is none (views
+        with `ViewSpec.depth`, e.g. `pipeline ingest robosuite --depth`)."""
+        v = self.spec.view(view)
+        ep, reader, arrs = self._locate(episode_index)
+        if view not in arrs.depth_offsets:
+            with_depth = [x.name for x in self.spec.views if x.depth]
+            raise FormatError(f"{self.root}: view {view} has no depth (views with depth: {with_depth})")
+        try:
+            return decode_depth(reader.depth_bytes(ep["position"], view, t), v.height, v.width)
+        except ValueError as e:
+            raise FormatError(f"{reader.path}: episode {ep['key']}: depth.{view} frame {t}: {e}") from e
 
     def frame_bytes(self, episode_index: int, view: str, t: int) -> bytes:
         ep, reader, _ = self._locate(episode_index)

@@ -1,7 +1,8 @@
 """The ingest driver: tasks -> whole-episode shards -> merged dataset directory.
 
 Work is planned as the source's deterministic task list. Task i belongs to rank i % WORLD_SIZE (RANK /
-WORLD_SIZE from torchrun, or SLURM_PROCID / SLURM_NTASKS) and runs in one of --workers processes. A task
+WORLD_SIZE from torchrun, or SLURM_PROCID / SLURM_NTASKS) and runs in one of --workers processes; with
+`--executor ray` one driver submits every task to a Ray cluster instead (pipeline.executors). A task
 writes its shards under temporary names, renames each into place when it is complete, and finally writes
 its sidecar `shards/<task>.task.json` (episodes, shard checksums, partial statistics). A task whose sidecar
 exists and whose shards match their checksums is complete and is skipped on rerun; anything else of that
@@ -180,8 +181,9 @@ def process_task(source_name: str, args: IngestOptions, task: Task, out: Path) -
                     continue
                 if writer is None:
                     tmp = shard_dir / f".{task.task_id}-{len(shards):03d}.gwms{TMP_SUFFIX}"
-                    writer = ShardWriter(tmp, [v.name for v in spec.views], encoding, quality)
-                writer.add_episode(item.key, item.images, item.state, item.action)
+                    depth_views = [v.name for v in spec.views if v.depth]
+                    writer = ShardWriter(tmp, [v.name for v in spec.views], encoding, quality, depth_views)
+                writer.add_episode(item.key, item.images, item.state, item.action, item.depth)
                 episodes.append(
                     {
                         "key": item.key,
@@ -267,7 +269,8 @@ def run_ingest(source_name: str, srcs: list[str], args: IngestOptions) -> dict[s
         "options": content_options(args),
         "tasks": [{"task_id": t.task_id, "paths": list(t.paths)} for t in tasks],
     }
-    rank, world = distributed_rank()
+    # Ray: one driver, whatever RANK/WORLD_SIZE or SLURM_* say (a second one on this output stops at the lock)
+    rank, world = distributed_rank() if args.executor == "local" else (0, 1)
     with OutputLock.beside(out, f"ingest output {out}", "choose another --out", rank, world):
         fresh = not out.exists() or not any(out.iterdir())  # this call creates the output directory
         if rank == 0 or not (out / PLAN_FILE).exists():
@@ -333,7 +336,11 @@ def _convert_and_merge(
     frames = 0
     workers = min(args.workers, len(todo))  # a worker without a task would only pay its start-up
     try:
-        if workers <= 1:
+        if args.executor == "ray":
+            from pipeline.executors import ray_ingest
+
+            frames = ray_ingest(source_name, args, todo, out, bar)
+        elif workers <= 1:
             for t in todo:
                 res = process_task(source_name, args, t, out)
                 frames += res["frames"]

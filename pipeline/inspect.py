@@ -131,4 +131,9 @@ def verify(
                 ds.frame(ep, v, t)
             except FormatError as err:
                 problems.append(str(err))
+        for v in (view.name for view in ds.spec.views if view.depth):
+            try:
+                ds.depth(ep, v, t)
+            except FormatError as err:
+                problems.append(str(err))
     return problems

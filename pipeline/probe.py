@@ -1,7 +1,7 @@
 """Geometry probe: VGGT-Omega's camera and depth heads on dataset frames -> depth / confidence PNGs, a coloured
 point cloud (PLY) and a COLMAP reconstruction per frame, and a contact sheet per episode.
 
-    python -m model.probe DATASET --out DIR [--checkpoint VGGT.safetensors | --encoder embedded]
+    pipeline probe DATASET --out DIR [--checkpoint VGGT.safetensors | --encoder embedded]
         [--episodes 0,3] [--frames 0,20,40 | --every 20] [--resolution 224] [--views agentview,eye_in_hand]
 
 All views of a timestep run through the model jointly (as `pipeline cache-vggt` does), so the first view's
@@ -13,6 +13,9 @@ camera is the world frame of that timestep's points and cameras. Per episode (OU
 - `frame_<t>/points.ply` (binary PLY, coloured; written by pycolmap) and `frame_<t>/colmap/` (a COLMAP
   reconstruction written by pycolmap: one PINHOLE camera and one posed image per view, the same points);
 - `contact_sheet.png`: one row per frame, for each view the image, depth and confidence side by side.
+
+Views whose dataset holds ground-truth depth (`pipeline ingest robosuite --depth`) get the heads' depth error
+per frame and in all (AbsRel and delta < 1.25 after median scale alignment; `depth_error` in probe.json).
 
 `--encoder embedded` uses the embedded random-init VGGT-Omega with random-init heads: its depth and cameras are
 NOT geometry (they show that the probe runs). Points kept per frame: confidence >= its `--conf-quantile`
@@ -36,6 +39,7 @@ import torch
 import tyro
 
 from common.exitcodes import BadInput
+from model.depth_probe import depth_errors
 
 ENCODERS = ("vggt-omega", "embedded")
 DEPTH_PNG_MAX = 65535
@@ -170,6 +174,22 @@ def run_frame(
     }
 
 
+def gt_in_model_frame(gt: np.ndarray, resolution: int, patch: int, shape: tuple[int, int]) -> np.ndarray:
+    """Ground-truth depth [H, W] of a raw view -> the model's input frame [h, w] = `shape`: the same centre
+    crop and resize as `preprocess_image` (nearest, so no depths are blended across edges) and the same
+    centred padding (NaN there)."""
+    from model.vggt_omega.preprocess import aspect_crop_box, balanced_target_shape
+
+    top, left, crop_h, crop_w = aspect_crop_box(*gt.shape)
+    target_h, target_w = balanced_target_shape(crop_h, crop_w, resolution, patch)
+    cropped = np.ascontiguousarray(gt[top : top + crop_h, left : left + crop_w], dtype=np.float32)
+    resized = cv2.resize(cropped, (target_w, target_h), interpolation=cv2.INTER_NEAREST)
+    out = np.full(shape, np.nan, dtype=np.float32)
+    pad_top, pad_left = (shape[0] - target_h) // 2, (shape[1] - target_w) // 2
+    out[pad_top : pad_top + target_h, pad_left : pad_left + target_w] = resized
+    return out
+
+
 def kept_points(
     result: dict[str, np.ndarray], quantile: float, max_points: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -281,6 +301,24 @@ def contact_sheet(rows: list[tuple[int, dict[str, np.ndarray]]], views: list[str
     return np.concatenate(tiles, axis=0)
 
 
+def summarise_errors(episodes: dict[str, Any]) -> dict[str, Any]:
+    """Per view: mean AbsRel and delta < 1.25 over the probed frames with ground truth ({} without any)."""
+    per_view: dict[str, list[dict[str, float]]] = {}
+    for episode in episodes.values():
+        for frame in episode["frames"].values():
+            for view, err in frame.get("depth_error", {}).items():
+                if err is not None:
+                    per_view.setdefault(view, []).append(err)
+    return {
+        view: {
+            "frames": len(errs),
+            "abs_rel": float(np.mean([e["abs_rel"] for e in errs])),
+            "delta_1.25": float(np.mean([e["delta_1.25"] for e in errs])),
+        }
+        for view, errs in per_view.items()
+    }
+
+
 def probe(args: ProbeOptions) -> dict[str, Any]:
     from pipeline.dataset import ShardedDataset
     from pipeline.schema import FormatError
@@ -299,6 +337,7 @@ def probe(args: ProbeOptions) -> dict[str, Any]:
     plan = select_frames(args, ds.lengths)
     device = torch.device(args.device)
     model, encoder = load_model(args, device)
+    patch = model.config.aggregator.patch_size
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     summary: dict[str, Any] = {
@@ -326,6 +365,15 @@ def probe(args: ProbeOptions) -> dict[str, Any]:
                 result = run_frame(model, images, args.resolution, device)
                 folder = ep_dir / f"frame_{t:06d}"
                 entry = write_frame(folder, views, result)
+                errors = {}
+                for i, v in enumerate(views):
+                    if ds.spec.view(v).depth:  # the simulator's depth, stored at ingest
+                        gt = gt_in_model_frame(
+                            ds.depth(episode, v, t), args.resolution, patch, result["depth"].shape[1:]
+                        )
+                        errors[v] = depth_errors(result["depth"][i], gt)
+                if errors:
+                    entry["depth_error"] = errors
                 xyz, rgb = kept_points(result, args.conf_quantile, args.max_points)
                 write_reconstruction(folder, views, result, xyz, rgb)
                 entries[str(t)] = {**entry, "points": int(len(xyz))}
@@ -334,6 +382,7 @@ def probe(args: ProbeOptions) -> dict[str, Any]:
             _write_png(ep_dir / "contact_sheet.png", contact_sheet(rows, views))
             summary["episodes"][str(episode)] = {"key": ds.episodes[episode]["key"], "frames": entries}
         bar.close()
+        summary["depth_error"] = summarise_errors(summary["episodes"])
         (tmp / "probe.json").write_text(json.dumps(summary, indent=1) + "\n")
         if out.exists():
             shutil.rmtree(out)
@@ -342,16 +391,20 @@ def probe(args: ProbeOptions) -> dict[str, Any]:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     print(f"probe: wrote {out} ({sum(len(f) for f in plan.values())} frames, {len(plan)} episode(s))")
+    for view, err in summary["depth_error"].items():
+        print(
+            f"probe: depth vs ground truth, {view}: AbsRel {err['abs_rel']:.3f}, delta<1.25 {err['delta_1.25']:.3f} "
+            f"(median-scaled, {err['frames']} frames; {encoder['encoder']} encoder)"
+        )
     return summary
 
 
-def main(argv: list[str] | None = None) -> None:
-    from common.typed_cli import parse
+def main(argv: list[str] | None = None) -> int:
+    """`pipeline probe ARGS` (the same as `python -m pipeline.probe ARGS`)."""
+    from pipeline.cli import main as pipeline_main
 
-    probe(parse(ProbeOptions, sys.argv[1:] if argv is None else argv, prog="python -m model.probe"))
+    return pipeline_main(["probe", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
-    from common.exitcodes import run_entry
-
-    sys.exit(run_entry(main))
+    sys.exit(main())

@@ -36,6 +36,7 @@ class ViewSpec:
     role: str  # "wrist" | "third_person"
     height: int
     width: int
+    depth: bool = False  # the shards also hold this view's ground-truth depth (docs/format.md "Depth")
 
     def __post_init__(self) -> None:
         if self.role not in VIEW_ROLES:
@@ -63,7 +64,11 @@ class DatasetSpec:
         raise KeyError(f"no view {name!r}; views are {[v.name for v in self.views]}")
 
     def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        out = dataclasses.asdict(self)
+        for view in out["views"]:  # written only when set: datasets without depth keep their bytes
+            if not view["depth"]:
+                del view["depth"]
+        return out
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> DatasetSpec:

@@ -44,6 +44,34 @@ def encode_image(img: np.ndarray, encoding: str, quality: int) -> bytes:
     return buf.tobytes()
 
 
+DEPTH_UNIT_M = 0.001  # depth PNGs hold uint16 millimetres; 0 = no depth (sky / beyond 65.534 m)
+DEPTH_MAX_MM = 65534
+
+
+def encode_depth(depth: np.ndarray) -> bytes:
+    """float [H, W] metres (NaN / inf / <= 0 = none) -> 16-bit PNG of millimetres (lossless, deterministic)."""
+    depth = np.asarray(depth, dtype=np.float64)
+    mm = np.where(np.isfinite(depth) & (depth > 0), np.rint(depth / DEPTH_UNIT_M), 0)
+    mm = np.where(mm > DEPTH_MAX_MM, 0, mm).astype(np.uint16)
+    ok, buf = cv2.imencode(".png", mm)
+    if not ok:
+        raise ValueError("OpenCV failed to encode a depth frame")
+    return buf.tobytes()
+
+
+def decode_depth(data: bytes, height: int, width: int) -> np.ndarray:
+    """16-bit PNG of millimetres -> float32 [H, W] metres, NaN where there is no depth."""
+    mm = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if mm is None or mm.dtype != np.uint16 or mm.shape != (height, width):
+        got = "undecodable" if mm is None else f"{mm.dtype} {mm.shape}"
+        raise ValueError(f"depth frame is {got}, expected a uint16 {height}x{width} PNG")
+    metres = mm.astype(np.float32) / np.float32(
+        1 / DEPTH_UNIT_M
+    )  # correctly rounded: 501 mm -> float32(0.501)
+    metres[mm == 0] = np.nan
+    return metres
+
+
 def decode_jpeg(data: bytes, out: np.ndarray | None = None) -> np.ndarray:
     """JPEG bytes -> uint8 RGB [H, W, 3], strictly: libjpeg's warnings ("Corrupt JPEG data: ...", premature
     end of data), which OpenCV and Pillow only print and decode through, raise ValueError here. libjpeg-turbo
@@ -80,9 +108,17 @@ class ShardWriter:
     The caller renames the temporary file into place (see pipeline.ingest), after which it is final.
     """
 
-    def __init__(self, tmp_path: Path, views: list[str], encoding: str, quality: int):
+    def __init__(
+        self,
+        tmp_path: Path,
+        views: list[str],
+        encoding: str,
+        quality: int,
+        depth_views: list[str] | None = None,
+    ):
         self.path = Path(tmp_path)
         self.views, self.encoding, self.quality = views, encoding, quality
+        self.depth_views = list(depth_views or [])
         self.f = open(self.path, "wb")
         self.f.write(MAGIC)
         self.pos = len(MAGIC)
@@ -93,29 +129,50 @@ class ShardWriter:
     def nbytes(self) -> int:
         return self.pos
 
-    def add_episode(self, key: str, images: dict[str, Any], state: np.ndarray, action: np.ndarray) -> None:
+    def add_episode(
+        self,
+        key: str,
+        images: dict[str, Any],
+        state: np.ndarray,
+        action: np.ndarray,
+        depth: dict[str, np.ndarray] | None = None,
+    ) -> None:
+        """`depth`: view -> float [T, H, W] metres, for exactly the writer's `depth_views`."""
         length = int(action.shape[0])
         arrays: dict[str, np.ndarray] = {
             "observation.state": np.ascontiguousarray(state, dtype=np.float32),  # [T, Ds]
             "action": np.ascontiguousarray(action, dtype=np.float32),  # [T, Da]
         }
         for view in self.views:
-            frames = images[view]
-            offsets = np.empty(length + 1, dtype=np.uint64)  # absolute file offsets, [T + 1]
-            for t in range(length):
-                frame = frames[t]
-                data = (
-                    frame
-                    if isinstance(frame, bytes | bytearray)
-                    else encode_image(frame, self.encoding, self.quality)
-                )
-                offsets[t] = self.pos
-                self.f.write(data)
-                self.pos += len(data)
-            offsets[length] = self.pos
-            arrays[f"frames.{view}"] = offsets
+            arrays[f"frames.{view}"] = self._frames(
+                images[view],
+                length,
+                lambda f: (
+                    f if isinstance(f, bytes | bytearray) else encode_image(f, self.encoding, self.quality)
+                ),
+            )
+        depth = depth or {}
+        if sorted(depth) != sorted(self.depth_views):
+            raise ValueError(
+                f"episode {key}: depth for views {sorted(depth)}, the dataset has {self.depth_views}"
+            )
+        for view in self.depth_views:
+            if len(depth[view]) != length:
+                raise ValueError(f"episode {key}: {len(depth[view])} depth frames of {view}, {length} steps")
+            arrays[f"depth.{view}"] = self._frames(depth[view], length, encode_depth)
         self._arrays.append((len(self.episodes), arrays))
         self.episodes.append({"key": key, "length": length})
+
+    def _frames(self, frames, length: int, encode) -> np.ndarray:
+        """Write `length` encoded frames; -> their absolute file offsets uint64 [T + 1]."""
+        offsets = np.empty(length + 1, dtype=np.uint64)
+        for t in range(length):
+            data = encode(frames[t])
+            offsets[t] = self.pos
+            self.f.write(data)
+            self.pos += len(data)
+        offsets[length] = self.pos
+        return offsets
 
     def close(self) -> dict[str, Any]:
         """Write the array block and the footer; returns the footer."""
@@ -132,6 +189,9 @@ class ShardWriter:
             "image_encoding": self.encoding,
             "views": self.views,
             "episodes": self.episodes,
+            **(
+                {"depth_views": self.depth_views} if self.depth_views else {}
+            ),  # absent: no depth (same bytes)
         }
         data = dumps(footer)
         self.f.write(data)
@@ -152,6 +212,7 @@ class EpisodeArrays:
     state: np.ndarray  # [T, Ds] float32
     action: np.ndarray  # [T, Da] float32
     frame_offsets: dict[str, np.ndarray]  # view -> uint64 [T + 1]
+    depth_offsets: dict[str, np.ndarray]  # view -> uint64 [T + 1], the views with ground-truth depth
 
 
 class ShardReader:
@@ -215,12 +276,18 @@ class ShardReader:
                     state=arrs["observation.state"],
                     action=arrs["action"],
                     frame_offsets={v: arrs[f"frames.{v}"] for v in footer["views"]},
+                    depth_offsets={v: arrs[f"depth.{v}"] for v in footer.get("depth_views", [])},
                 )
             )
         return footer, episodes
 
     def frame_bytes(self, position: int, view: str, t: int) -> bytes:
         offsets = self.episodes[position].frame_offsets[view]
+        start, end = int(offsets[t]), int(offsets[t + 1])
+        return self._read(start, end - start)
+
+    def depth_bytes(self, position: int, view: str, t: int) -> bytes:
+        offsets = self.episodes[position].depth_offsets[view]
         start, end = int(offsets[t]), int(offsets[t + 1])
         return self._read(start, end - start)
 

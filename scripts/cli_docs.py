@@ -30,6 +30,7 @@ def entries() -> list[tuple[str, type, str, object]]:
     from pipeline.cache import CacheOptions
     from pipeline.cli import MergeOptions
     from pipeline.options import IngestOptions, InspectOptions, VerifyOptions
+    from pipeline.probe import ProbeOptions
     from pipeline.sources import SOURCES, get_source_class
     from sim_eval.collect import CollectOptions
     from sim_eval.run import EvalOptions
@@ -68,6 +69,7 @@ def entries() -> list[tuple[str, type, str, object]]:
         ("python -m train.plot RUN... [--out PNG]", PlotOptions, "command", None),
         ("python -m model.summary CONFIG", SummaryOptions, "command", None),
         ("python -m model.vggt_omega.parity FIXTURE_DIR", ParityOptions, "command", None),
+        ("pipeline probe DATASET --out DIR", ProbeOptions, "command", None),
     ]
     return out
 

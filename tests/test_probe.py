@@ -1,4 +1,4 @@
-"""`python -m model.probe`: VGGT-Omega's heads on dataset frames -> depth / confidence PNGs, PLY and a COLMAP
+"""`pipeline probe`: VGGT-Omega's heads on dataset frames -> depth / confidence PNGs, PLY and a COLMAP
 reconstruction (read back with pycolmap), a contact sheet; the embedded heads model; bad input."""
 
 from __future__ import annotations
@@ -27,10 +27,9 @@ def dataset(tmp_path_factory):
 
 
 def _probe(dataset, out, *extra):
-    from common.exitcodes import run_entry
-    from model.probe import main
+    from pipeline.cli import main
 
-    return run_entry(main, [str(dataset), "--out", str(out), "--resolution", "32", *map(str, extra)])
+    return main(["probe", str(dataset), "--out", str(out), "--resolution", "32", *map(str, extra)])
 
 
 def _fixture_args():

@@ -60,6 +60,8 @@ class Episode:
 
     images[view]: either uint8 [T, H, W, 3] (RGB, upright) or a list of T already-encoded JPEG byte
     strings (passed through without re-encoding; the writer checks that they decode when verifying).
+    depth[view]: ground-truth depth in metres, float [T, H, W] upright like the images (NaN = none), for the
+    views whose `ViewSpec.depth` is set.
     state: float32 [T, Ds]; action: float32 [T, Da] (action[t] is the action taken from observation t).
     """
 
@@ -71,6 +73,7 @@ class Episode:
     instructions: list[str]  # first one is the training task string
     success: bool = True
     metadata: dict[str, Any] = field(default_factory=dict)  # JSON-serialisable extras (extrinsics, ...)
+    depth: dict[str, np.ndarray] | None = None  # view -> float [T, H, W] metres, the spec's depth views
 
     @property
     def length(self) -> int:
@@ -143,4 +146,16 @@ def check_episode(ep: Episode, spec: DatasetSpec) -> None:
                 e,
                 f"images.{view.name}",
                 f"expected uint8 [T, {view.height}, {view.width}, 3], got {frames.dtype} {list(frames.shape)}",
+            )
+        depth = (ep.depth or {}).get(view.name)
+        if view.depth and depth is None:
+            raise BadEpisode(f, e, f"depth.{view.name}", "ground-truth depth missing (the dataset has it)")
+        if not view.depth and depth is not None:
+            raise BadEpisode(f, e, f"depth.{view.name}", "depth given for a view the spec declares without")
+        if depth is not None and np.shape(depth) != (T, view.height, view.width):
+            raise BadEpisode(
+                f,
+                e,
+                f"depth.{view.name}",
+                f"expected [T={T}, {view.height}, {view.width}], got {list(np.shape(depth))}",
             )

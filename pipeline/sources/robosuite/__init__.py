@@ -76,6 +76,9 @@ class RobosuiteIngestOptions(IngestOptions):
     """rendered size: N (square) or HxW"""
     limit_steps: ranged(int, 1, optional=True) = None
     """replay only the first N steps of every demo (quick trials, tests)"""
+    depth: bool = False
+    """also render every camera's ground-truth depth (metres along the optical axis, MuJoCo's depth buffer
+    through robosuite's get_real_depth_map) and store it as the view's depth feature (docs/format.md)"""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -91,6 +94,7 @@ class RobosuiteOptions:
     height: int  # rendered image height (px)
     width: int  # rendered image width (px)
     limit_steps: int | None  # replay only the first N steps of every demo (None: all)
+    depth: bool = False  # also render ground-truth depth of every camera
 
     def __post_init__(self) -> None:
         if self.limit_steps is not None and self.limit_steps <= 0:
@@ -105,6 +109,7 @@ class RobosuiteOptions:
             height,
             width,
             None if limit is None else int(limit),
+            bool(args.depth),
         )
 
 
@@ -307,6 +312,7 @@ class RobosuiteSource(Source):
             "height": self.render.height,
             "width": self.render.width,
             "limit_steps": self.render.limit_steps,
+            **({"depth": True} if self.render.depth else {}),  # absent when off: earlier plans stay valid
         }
         # One task per demo: replay is render-bound, so demos of one file run in parallel workers. A file
         # whose header cannot be read stays one task, so that its error surfaces (or is skipped) there.
@@ -343,7 +349,13 @@ class RobosuiteSource(Source):
                 raise BadEpisode(path, "-", "actions", "no demo has a [T, Da] actions dataset")
         env = self.env_for(path, header)
         views = tuple(
-            ViewSpec(name=c.view, role=c.role, height=self.render.height, width=self.render.width)
+            ViewSpec(
+                name=c.view,
+                role=c.role,
+                height=self.render.height,
+                width=self.render.width,
+                depth=self.render.depth,
+            )
             for c in self.render.cameras
         )
         robots = env_info.get("robots")
@@ -361,6 +373,15 @@ class RobosuiteSource(Source):
                 "state": "per robot: eef pos (3, world, m), eef quat xyzw (4), gripper qpos, arm joint pos (rad)",
                 "action": "the file's actions[k], taken from the observation of states[k]",
                 "limit_steps": self.render.limit_steps,
+                **(
+                    {
+                        "depth": "ground truth rendered with the images: MuJoCo's depth buffer converted to metres "
+                        "along the optical axis by robosuite.utils.camera_utils.get_real_depth_map, flipped upright "
+                        "like the images; stored as uint16 millimetres (docs/format.md)"
+                    }
+                    if self.render.depth
+                    else {}
+                ),
             },
         )
 
@@ -420,12 +441,22 @@ class RobosuiteSource(Source):
         cameras = self.render.cameras
         height, width_px = self.render.height, self.render.width
         images = {c.view: np.empty((num_steps, height, width_px, 3), dtype=np.uint8) for c in cameras}
+        depth = (
+            {c.view: np.empty((num_steps, height, width_px), dtype=np.float32) for c in cameras}
+            if self.render.depth
+            else None
+        )
         state_vec = []
         for k in range(num_steps):
             rr.set_state(env, states[k])
             state_vec.append(rr.state_vector(env))
             for c in cameras:
-                images[c.view][k] = rr.render_upright(env, c.camera, height, width_px)  # (H, W, 3)
+                if depth is None:
+                    images[c.view][k] = rr.render_upright(env, c.camera, height, width_px)  # (H, W, 3)
+                else:  # one render pass for both
+                    images[c.view][k], depth[c.view][k] = rr.render_upright_with_depth(
+                        env, c.camera, height, width_px
+                    )
         rr.set_state(env, states[-1])
         success = bool(env._check_success())
         return Episode(
@@ -436,6 +467,7 @@ class RobosuiteSource(Source):
             action=actions[:num_steps].astype(np.float32),  # (T, Da)
             instructions=[header.instruction],
             success=success,
+            depth=depth,
             metadata={
                 "demo": demo,
                 "env_name": header.env_info["env_name"],

@@ -215,6 +215,20 @@ def render_upright(env, camera: str, height: int, width: int) -> np.ndarray:
     return np.ascontiguousarray(orient(raw, "upright"))  # (H, W, 3) rows top-to-bottom
 
 
+def render_upright_with_depth(env, camera: str, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """(uint8 [H, W, 3] upright RGB, float32 [H, W] upright depth in metres along the optical axis) of `camera`
+    at the current sim state, from one render pass (MuJoCo's normalised depth buffer converted by robosuite's
+    `get_real_depth_map` with the model's near / far planes)."""
+    from robosuite.utils.camera_utils import get_real_depth_map
+
+    rgb, buffer = env.sim.render(camera_name=camera, height=height, width=width, depth=True)  # bottom-up
+    metres = get_real_depth_map(env.sim, buffer)  # (H, W)
+    return (
+        np.ascontiguousarray(orient(rgb, "upright")),
+        np.ascontiguousarray(orient(metres[..., None], "upright")[..., 0], dtype=np.float32),
+    )
+
+
 def action_names(env_info: dict[str, Any], action_dim: int, num_robots: int) -> tuple[str, ...]:
     """Names of the recorded action dims; named for OSC_POSE / OSC_POSITION arms with a 1-D gripper."""
     ctype = (env_info.get("controller_configs") or {}).get("type")
