@@ -22,6 +22,7 @@ Each section below is written by one script in `benchmarks/` (rerun it to refres
     uv run python benchmarks/bench_loader.py      # windows/s vs LeRobotDataset (v3, mp4)
     uv run python benchmarks/bench_ingest.py      # ingest frames/s vs LeRobot's dataset writer
     uv run python benchmarks/bench_container.py   # flat file vs Arrow IPC vs Zarr v3 (docs/container_choice.md)
+    uv run python benchmarks/bench_ray.py         # Ray executor vs the local pool, scheduling overhead per task
 
 Every script measures this project and its peer side by side in one run on the same synthetic episodes
 (`benchmarks/episodes.py`: smooth moving scenes, two 128 px views); machines are shared and noisy, so

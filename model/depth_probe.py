@@ -15,7 +15,8 @@ AbsRel / delta < 1.25 after median scaling (`depth_errors`, which `pipeline prob
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -120,3 +121,26 @@ def decode(decoder: DepthDecoder, tokens: Tensor, batch_size: int = 256) -> np.n
     """tokens [N, P, D] -> depth float32 [N, H', W'] (numpy)."""
     parts: Iterable[Tensor] = (decoder(tokens[i : i + batch_size]) for i in range(0, len(tokens), batch_size))
     return torch.cat(list(parts)).numpy().astype(np.float32)
+
+
+@torch.no_grad()
+def world_model_predictions(model: Any, batch: Mapping[str, Any]) -> dict[str, Tensor]:
+    """The three token sets the probe decodes, for a batch of training windows with the cache attached
+    (a `model.gwm_vla.GWMVLA` in eval mode): 'pred' p_hat_{t+1..t+T} [B, T, P, D] (the world model from the
+    latent actions and p_t.., r_t.., teacher-forced exactly as L_wm), 'real' p_{t+1..t+T}, 'copy' p_{t..t+T-1}
+    (the copy-last-frame baseline of each next step) and 'valid' bool [B, T] (both steps real)."""
+    from model.world_model import valid_steps
+
+    latent, _ = model.encode(batch)  # [B, T, K, H]
+    wm = model.world_model_targets(batch)
+    if wm is None:
+        raise KeyError("the batch has no world-model cache keys (wm.patch_tokens, ...): attach the cache")
+    patches, registers = wm["patch_tokens"], wm["register_tokens"]  # [B, T+1, P, D], [B, T, 17, D]
+    steps = latent.shape[1]
+    pred = model.world_model(latent, registers, patches[:, :steps])  # [B, T, P, D]
+    return {
+        "pred": pred.float(),
+        "real": patches[:, 1:].float(),
+        "copy": patches[:, :steps].float(),
+        "valid": valid_steps(wm["is_pad"].bool()),
+    }

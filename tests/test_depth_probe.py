@@ -51,3 +51,33 @@ def test_downsampling_ignores_missing_pixels():
     got = downsample_depth(depth, (1, 2))
     np.testing.assert_array_equal(got, np.float32([[2.0, 4.0]]))
     assert np.isnan(downsample_depth(np.full((2, 2), np.nan), (1, 1))).all()
+
+
+def test_world_model_predictions_are_what_l_wm_scores():
+    """The probe's 'pred' / 'real' tokens are the composed model's own L_wm pair: their error, reduced as the
+    paper's loss (written out here), equals the loss_wm the model reports for the same batch."""
+    from test_model_gwm_vla import T, make_batch, make_model
+
+    from model.depth_probe import world_model_predictions
+
+    model = make_model(wm_loss_weight=0.1).eval()
+    batch = make_batch(batch=3, seed=5)
+    batch["wm.is_pad"][2, T] = True  # sample 2's last step is padding
+    got = world_model_predictions(model, batch)
+    assert torch.equal(got["real"], batch["wm.patch_tokens"][:, 1:]) and torch.equal(
+        got["copy"], batch["wm.patch_tokens"][:, :T]
+    )
+    assert got["valid"][2].tolist() == [True] * (T - 1) + [False] and got["valid"][:2].all()
+    per_sample = [
+        np.mean(
+            [
+                (got["pred"][b, t] - got["real"][b, t]).abs().mean().item()
+                for t in range(T)
+                if got["valid"][b, t]
+            ]
+        )
+        for b in range(3)
+    ]
+    torch.manual_seed(0)
+    _, metrics = model(batch)
+    assert metrics["loss_wm"].item() == pytest.approx(float(np.mean(per_sample)), rel=1e-5)

@@ -392,3 +392,29 @@ def test_main_job_ingests_the_state_it_was_measured_with(tmp_path, monkeypatch):
         json.dumps({"options": {"state_keys": keys}, "counts": {"episodes": 40}})
     )
     assert main_job.prepare_data(args, out, main_job.Stages(out)) == (out / "dataset", cache)
+
+
+def test_collected_demos_replay_with_ground_truth_depth(collected, cached, tmp_path):
+    """`pipeline ingest robosuite --depth` re-renders the collection (its env_args, its bare BDDL file name, its
+    MuJoCo states): the images equal the collected ones up to rendering noise, and the depth is the
+    simulator's (what benchmarks/bench_geometry_probe.py builds on)."""
+    from pipeline.cli import main
+    from pipeline.dataset import ShardedDataset
+
+    out = tmp_path / "replayed"
+    cameras = "agentview:third_person:agentview,robot0_eye_in_hand:wrist:eye_in_hand"
+    argv = ["ingest", "robosuite", str(collected["out"]), "--out", str(out), "--cameras", cameras]
+    assert main([*argv, "--resolution", str(RES), "--limit-steps", "3", "--depth", "--no-progress"]) == 0
+    replayed, recorded = ShardedDataset(str(out)), ShardedDataset(str(cached[0]))
+    assert replayed.spec.view("eye_in_hand").depth and replayed.spec.view("agentview").depth
+    by_file = {Path(e["key"].split(":")[0]).name: i for i, e in enumerate(recorded.episodes)}
+    for i, e in enumerate(replayed.episodes):
+        j = by_file[Path(e["key"].split(":")[0]).name]
+        assert e["task"] == recorded.episodes[j]["task"]
+        for view in ("agentview", "eye_in_hand"):
+            for t in range(3):
+                a = replayed.frame(i, view, t).astype(float)
+                b = recorded.frame(j, view, t).astype(float)
+                assert np.abs(a - b).mean() < 6, (view, t)  # same scene, same orientation (flipped: ~70)
+                depth = replayed.depth(i, view, t)
+                assert np.isfinite(depth).all() and depth.min() > 0.01 and depth.max() < 20

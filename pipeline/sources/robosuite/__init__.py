@@ -193,8 +193,14 @@ def _read_header(path: str, f: h5py.File) -> FileHeader:
         raise BadEpisode(path, "-", "data", "group missing (not a robosuite demo file)")
     data = f["data"]
     env_info = _json_attr(path, data.attrs, "env_info")
+    if env_info is None:  # LIBERO's processed layout (and sim_eval/collect.py's) keeps env_args instead
+        env_args = _json_attr(path, data.attrs, "env_args")
+        if env_args is not None and "env_name" in env_args:
+            kwargs = env_args.get("env_kwargs") or {}
+            kept = {k: kwargs[k] for k in ("robots", "controller_configs", "control_freq") if k in kwargs}
+            env_info = {"env_name": env_args["env_name"], **kept}
     if env_info is None:
-        raise BadEpisode(path, "-", "data.attrs.env_info", "attribute missing")
+        raise BadEpisode(path, "-", "data.attrs.env_info", "attribute missing (nor LIBERO's env_args)")
     if "env_name" not in env_info:
         env_info = {**env_info, "env_name": _attr_str(data.attrs, "env")}
     demos = sorted_demo_names(data.keys())

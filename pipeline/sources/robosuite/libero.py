@@ -65,7 +65,11 @@ def resolve_bddl(problem: LiberoProblem, bddl_root: Path) -> Path | None:
         if candidate.is_file():
             return candidate
     given = Path(problem.bddl_file_name)
-    return given if given.is_file() else None
+    if given.is_file():
+        return given
+    # a bare file name (LIBERO's processed files, sim_eval/collect.py): the one task file of that name
+    matches = sorted(bddl_root.rglob(given.name)) if len(parts) == 1 else []
+    return matches[0] if len(matches) == 1 else None
 
 
 def edit_model_xml(xml: str, assets_dir: Path | None = None) -> str:
