@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from benchmarks.harness import load_average, machine_lines, md_table, write_section  # noqa: E402
+from benchmarks.harness import load_average, machine_lines, md_table, write_dated_section  # noqa: E402
 from common.typed_cli import parse  # noqa: E402
 
 CAMERAS = "agentview:third_person:agentview,robot0_eye_in_hand:wrist:eye_in_hand"  # the main job's views
@@ -282,8 +282,9 @@ def main(argv: list[str] | None = None) -> dict:
                 "better).",
             ]
         )
-        key = "geometry_probe_" + stamp.replace(" ", "_").replace(":", "")
-        write_section(key, f"Geometry probe: depth read from the world model's predictions ({stamp})", body)
+        write_dated_section(
+            "geometry_probe", "Geometry probe: depth read from the world model's predictions", body, stamp
+        )
     return result
 
 

@@ -30,7 +30,7 @@ from harness import (
     md_table,
     median,
     version,
-    write_section,
+    write_dated_section,
 )
 
 from common.typed_cli import check_ranges, parse, ranged
@@ -191,9 +191,7 @@ def report(
     )
     print("\n" + body)
     if not args.no_doc:
-        key = "ingest_" + stamp.replace(" ", "_").replace(":", "")
-        write_section(key, f"Ingest: frames/s vs LeRobot's dataset writer ({stamp})", body)
-        print(f"\nadded section {key} to docs/benchmarks.md")
+        write_dated_section("ingest", "Ingest: frames/s vs LeRobot's dataset writer", body, stamp)
 
 
 if __name__ == "__main__":

@@ -49,7 +49,7 @@ from harness import (
     md_table,
     median,
     version,
-    write_section,
+    write_dated_section,
 )
 from torch.utils.data import DataLoader, RandomSampler
 
@@ -527,9 +527,7 @@ def report(
     )
     print("\n" + body)
     if not args.no_doc:
-        key = "loader_" + stamp.replace(" ", "_").replace(":", "")
-        write_section(key, f"Loader: windows/s vs LeRobotDataset ({stamp})", body)
-        print(f"\nadded section {key} to docs/benchmarks.md")
+        write_dated_section("loader", "Loader: windows/s vs LeRobotDataset", body, stamp)
 
 
 if __name__ == "__main__":

@@ -44,7 +44,7 @@ from harness import (
     md_table,
     median,
     version,
-    write_section,
+    write_dated_section,
 )
 
 from common.typed_cli import check_ranges, parse, ranged
@@ -274,9 +274,7 @@ def report(
     )
     print("\n" + body)
     if not args.no_doc:
-        key = "ray_" + stamp.replace(" ", "_").replace(":", "")
-        write_section(key, f"Ray executor: ingest scaling and scheduling overhead ({stamp})", body)
-        print(f"\nadded section {key} to docs/benchmarks.md")
+        write_dated_section("ray", "Ray executor: ingest scaling and scheduling overhead", body, stamp)
 
 
 if __name__ == "__main__":

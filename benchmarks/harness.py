@@ -134,3 +134,12 @@ def write_section(key: str, title: str, body: str, doc: Path = BENCH_DOC) -> Non
 
 def fmt(x: float, digits: int = 0) -> str:
     return f"{x:,.{digits}f}"
+
+
+def write_dated_section(prefix: str, title: str, body: str, stamp: str) -> str:
+    """A new section `<prefix>_<stamp>` titled "<title> (<stamp>)": every run keeps its own section, so no
+    earlier result is replaced by a later one. Returns the section key."""
+    key = f"{prefix}_" + stamp.replace(" ", "_").replace(":", "")
+    write_section(key, f"{title} ({stamp})", body)
+    print(f"\nadded section {key} to docs/benchmarks.md")
+    return key

@@ -97,3 +97,12 @@ def write_libero_file(
                 "state": np.concatenate([ee_pos, ee_ori, grip, joints], 1).astype(np.float32),
             }
     return truth
+
+
+def ingested_two_demos(root: Path, size: int) -> Path:
+    """A dataset directory (2 demos of 9 and 7 steps, two views at `size` px) ingested under `root`."""
+    from pipeline.cli import main
+
+    write_libero_file(root / "src" / "a_demo.hdf5", num_demos=2, lengths=[9, 7], size=size)
+    assert main(["ingest", "libero", str(root / "src"), "--out", str(root / "ds"), "--no-progress"]) == 0
+    return root / "ds"

@@ -12,14 +12,9 @@ from torch.utils.data import DataLoader
 
 @pytest.fixture(scope="module")
 def dataset_dir(tmp_path_factory):
-    from libero_fixtures import write_libero_file
+    from libero_fixtures import ingested_two_demos
 
-    from pipeline.cli import main
-
-    root = tmp_path_factory.mktemp("batched")
-    write_libero_file(root / "src" / "a_demo.hdf5", num_demos=2, lengths=[9, 7], size=24)
-    assert main(["ingest", "libero", str(root / "src"), "--out", str(root / "ds"), "--no-progress"]) == 0
-    return root / "ds"
+    return ingested_two_demos(tmp_path_factory.mktemp("batched"), size=24)
 
 
 def _equal(a: dict, b: dict) -> None:

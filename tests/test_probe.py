@@ -16,14 +16,9 @@ ARTIFACTS = Path(__file__).parent / "artifacts" / "vggt_omega_heads_parity_a"
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from libero_fixtures import write_libero_file
+    from libero_fixtures import ingested_two_demos
 
-    from pipeline.cli import main
-
-    root = tmp_path_factory.mktemp("probe")
-    write_libero_file(root / "src" / "a_demo.hdf5", num_demos=2, lengths=[9, 7], size=32)
-    assert main(["ingest", "libero", str(root / "src"), "--out", str(root / "ds"), "--no-progress"]) == 0
-    return root / "ds"
+    return ingested_two_demos(tmp_path_factory.mktemp("probe"), size=32)
 
 
 def _probe(dataset, out, *extra):
