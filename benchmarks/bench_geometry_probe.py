@@ -279,7 +279,14 @@ def main(argv: list[str] | None = None) -> dict:
                 f"{overall['real']['abs_rel']:.3f} (gap {overall['pred']['abs_rel'] - overall['real']['abs_rel']:+.3f}) "
                 f"and copy-last {overall['copy']['abs_rel']:.3f} "
                 f"(world model − copy-last {overall['pred']['abs_rel'] - overall['copy']['abs_rel']:+.3f}; lower is "
-                "better).",
+                "better): "
+                + (
+                    "the predicted tokens carry LESS decodable depth than repeating the last frame"
+                    if overall["pred"]["abs_rel"] > overall["copy"]["abs_rel"]
+                    else "the predicted tokens carry more decodable depth than repeating the last frame"
+                )
+                + " (one policy, one decoder seed, the held-out episodes above; with the embedded random-init "
+                "encoder this measures the probe on random features, not VGGT-Omega's geometry).",
             ]
         )
         write_dated_section(

@@ -80,8 +80,11 @@ BARRIER_TIMEOUT = datetime.timedelta(hours=24)  # a barrier waits for the slowes
 class Encoder:
     """A frozen per-timestep encoder as the cache stage calls it."""
 
-    encode: Callable[[Tensor, int], tuple[Tensor, Tensor]]  # (images [B, S, 3, H, W] in [0, 1], layer)
-    # -> (patch tokens [B, P, D], camera+register tokens [B, 17, D]) of view 0 (the target view)
+    encode: Callable[
+        [Tensor, Any], tuple[Tensor, Tensor]
+    ]  # (images [B, S, 3, H, W] in [0, 1], layer or layers)
+    # -> (patch tokens [B, P, D], camera+register tokens [B, 17, D]) of view 0 (the target view); n layers:
+    # [B, n P, D], [B, n 17, D], layer-major (model.vggt_omega.encode.encode_timesteps)
     depth: int  # number of layers: --layer must lie in [0, depth)
     patch_size: int = 16  # pixels per patch side: the patch grid is (H / p) x (W / p), pooled by --pool
     name: str = ENCODER_NAME  # first part of the cache id
@@ -108,6 +111,9 @@ class CacheOptions:
     """view name, or a role (wrist / third_person)"""
     layer: Annotated[int | None, tyro.conf.arg(help_behavior_hint="(default: the last)")] = None
     """aggregator layer index"""
+    layers: tuple[int, ...] | None = None
+    """several aggregator layers in one cache, one forward pass (e.g. the dense head's 4 11 17 23 and the last,
+    23); stored layer-major, the training reader uses the last listed; exclusive with --layer"""
     resolution: ranged(int, 16) = CACHE_RESOLUTION
     """token budget side: (R/16)^2 patches"""
     frame_stride: POSITIVE_INT = 1
@@ -138,6 +144,12 @@ class CacheOptions:
 
     def __post_init__(self) -> None:
         check_ranges(self)
+        if self.layers is not None:
+            self.__dict__["layers"] = tuple(int(x) for x in self.layers)  # frozen: set the normalised tuple
+            if self.layer is not None:
+                raise ValueError("give --layer or --layers, not both")
+            if not self.layers or len(set(self.layers)) != len(self.layers):
+                raise ValueError(f"--layers {list(self.layers)}: give distinct layer indices")
         if self.executor != "ray" and (self.ray_address is not None or self.ray_actors is not None):
             raise ValueError("--ray-address and --ray-actors need --executor ray")
         if self.executor == "ray" and self.device not in ("auto", "cpu", "cuda"):
@@ -188,10 +200,12 @@ def projected_size(ds: ShardedDataset, args: CacheOptions, token_dim: int | None
     view = ds.spec.view(resolve_view_order(ds, args.target_view)[0])
     layout = frame_layout(view.height, view.width, args.resolution, args.pool)
     frames = int(sum(-(-int(n) // args.frame_stride) for n in ds.lengths))
-    per_frame = bytes_per_frame(layout["tokens_per_frame"], token_dim, args.dtype)
+    num_layers = len(args.layers) if args.layers else 1
+    per_frame = num_layers * bytes_per_frame(layout["tokens_per_frame"], token_dim, args.dtype)
     return {
         "frames": frames,
         **layout,
+        "layers": num_layers,
         "token_dim": token_dim,
         "bytes_per_frame": per_frame,
         "total_bytes": frames * per_frame,
@@ -215,7 +229,8 @@ def resolve_view_order(ds: ShardedDataset, target: str) -> list[str]:
 
 def cache_id(opts: dict[str, Any]) -> str:
     return (
-        f"{opts['encoder']}-{opts['checkpoint_sha256'][:12]}-L{opts['layer']}-r{opts['resolution']}-"
+        f"{opts['encoder']}-{opts['checkpoint_sha256'][:12]}-L{'+'.join(map(str, opts.get('layers') or [opts['layer']]))}"
+        f"-r{opts['resolution']}-"
         f"{opts['target_view']}-pool{opts['pool']}-s{opts['frame_stride']}-{opts['dtype']}"
     )
 
@@ -239,7 +254,7 @@ def load_encoder(args: CacheOptions, device: torch.device, autocast: torch.dtype
 
         embedded = build_embedded(EMBEDDED_SEED, device)
 
-        def encode_embedded(images: Tensor, layer: int) -> tuple[Tensor, Tensor]:
+        def encode_embedded(images: Tensor, layer: Any) -> tuple[Tensor, Tensor]:
             return encode_timesteps(embedded, images, layer, 0, autocast)  # [B, P, D], [B, 17, D]
 
         return Encoder(
@@ -255,7 +270,7 @@ def load_encoder(args: CacheOptions, device: torch.device, autocast: torch.dtype
         config = AggregatorConfig.from_fixture_config(load_json(args.config))
     model = load_aggregator(args.checkpoint, config, device=device)
 
-    def encode(images: Tensor, layer: int) -> tuple[Tensor, Tensor]:
+    def encode(images: Tensor, layer: Any) -> tuple[Tensor, Tensor]:
         return encode_timesteps(model, images, layer, 0, autocast)  # [B, P, D], [B, 17, D]
 
     return Encoder(encode, model.config.depth, model.config.patch_size)
@@ -286,9 +301,15 @@ def encode_episode(
                 for t in batch
             ]
         ).to(device)  # [B, S, 3, H, W]
-        patch, reg = encoder.encode(images, opts["layer"])  # [B, P, D], [B, 17, D]
+        layers = opts.get("layers") or [opts["layer"]]
+        patch, reg = encoder.encode(
+            images, layers if "layers" in opts else opts["layer"]
+        )  # [B, nP, D], [B, n17, D]
         grid_h, grid_w = images.shape[-2] // encoder.patch_size, images.shape[-1] // encoder.patch_size
-        patch, _, _ = pool_patches(patch.float(), grid_h, grid_w, opts["pool"])
+        per_layer = patch.float().unflatten(1, (len(layers), -1))  # [B, n, P, D]: pooled layer by layer
+        patch = torch.cat(
+            [pool_patches(per_layer[:, i], grid_h, grid_w, opts["pool"])[0] for i in range(len(layers))], 1
+        )
         patches.append(patch.cpu())
         registers.append(reg.float().cpu())
         bar.update(len(batch))
@@ -347,14 +368,20 @@ def run_cache_vggt(
         encoder = load_encoder(args, device, autocast)
     if encoder.note:
         print(f"[cache-vggt] {encoder.note}", file=sys.stderr, flush=True)
-    layer = encoder.depth - 1 if args.layer is None else args.layer
-    if not 0 <= layer < encoder.depth:
-        raise ValueError(f"--layer {layer} outside [0, {encoder.depth})")
+    layers = list(args.layers) if args.layers is not None else None
+    layer = layers[-1] if layers else (encoder.depth - 1 if args.layer is None else args.layer)
+    for i in layers or [layer]:
+        if not 0 <= i < encoder.depth:
+            raise ValueError(f"--{'layers' if layers else 'layer'} {i} outside [0, {encoder.depth})")
+    content = content_options(args)
+    if layers is None:  # single-layer caches keep the descriptor they had before --layers existed
+        content.pop("layers", None)
     opts = {
         "encoder": encoder.name,
         "encoder_note": encoder.note,
         "checkpoint_sha256": encoder.weights_sha256 or sha256_file(args.checkpoint),
         "layer": layer,
+        **({"layers": layers} if layers else {}),
         "resolution": args.resolution,
         "target_view": views[0],
         "view_order": views,
@@ -364,7 +391,7 @@ def run_cache_vggt(
         "batch_timesteps": args.batch_timesteps,
         "precision": precision,
         "dataset_fingerprint": dataset_fingerprint(ds),
-        "options": content_options(args),  # the content fields of CacheOptions as given (the above: resolved)
+        "options": content,  # the content fields of CacheOptions as given (the above: resolved)
     }
     cache_dir = Path(ds.path) / CACHE_DIR / cache_id(opts)
     rank, world = distributed_rank() if pool is None else (0, 1)  # Ray: one driver, whatever RANK/SLURM_* say
@@ -524,7 +551,7 @@ def write_descriptor(ds: ShardedDataset, opts: dict[str, Any], cache_dir: Path) 
         "schema_version": SCHEMA_VERSION,
         "cache_id": cache_dir.name,
         **opts,
-        "num_patch_tokens": patch_shape[0],
+        "num_patch_tokens": patch_shape[0] // len(opts.get("layers") or [opts["layer"]]),  # per layer
         "num_register_tokens": NUM_REGISTER_TOKENS,
         "token_dim": patch_shape[1],
         "episodes": len(ds.episodes),
@@ -567,6 +594,8 @@ class TokenCache:
             )
         self.dtype, self.stride = d["dtype"], d["frame_stride"]
         self.layer = d["layer"]  # the trainer checks it against model.vggt_layer
+        self.layers = list(d.get("layers") or [d["layer"]])  # a multi-layer cache stores these, layer-major
+        self.num_patch_tokens = int(d["num_patch_tokens"])  # per layer
         self.episode_lengths = dataset.lengths.copy()  # of the dataset this cache was verified against
         where = join(path, CACHE_DESCRIPTOR)
         self._files = {}
@@ -600,14 +629,48 @@ class TokenCache:
         wanted = np.arange(k0, k0 + horizon + 1)  # [T+1]
         is_pad = wanted >= num
         count = int(min(num, k0 + horizon + 1) - k0)
-        patch = self._array(reader, ep["position"], "patch", k0, count)  # [n, P, D]
-        reg = self._array(reader, ep["position"], "registers", k0, count)  # [n, 17, D]
+        patch = self._layer(self._array(reader, ep["position"], "patch", k0, count), self.layer)  # [n, P, D]
+        reg = self._layer(
+            self._array(reader, ep["position"], "registers", k0, count), self.layer
+        )  # [n, 17, D]
         idx = torch.from_numpy(np.minimum(wanted, num - 1) - k0)
         return {
             "wm.patch_tokens": patch[idx],  # [T+1, P, D]
             "wm.register_tokens": reg[idx[:horizon]],  # [T, 17, D]
             "wm.is_pad": torch.from_numpy(is_pad),  # [T+1]
         }
+
+    def _layer(self, tokens: torch.Tensor, layer: int) -> torch.Tensor:
+        """[n, L x N, D] stored tokens -> [n, N, D] of one layer (a single-layer cache: unchanged)."""
+        if len(self.layers) == 1:
+            return tokens
+        width = tokens.shape[1] // len(self.layers)
+        at = self.layers.index(layer)
+        return tokens[:, at * width : (at + 1) * width]
+
+    def read_layers(
+        self, episode_index: int, frame_index: int, layers: list[int] | None = None
+    ) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
+        """Cached frame `frame_index` (a multiple of the stride) of an episode: layer -> (patch tokens [P, D],
+        camera+register tokens [17, D]) for `layers` (default: all stored). A layer the cache lacks raises
+        FormatError naming what it holds."""
+        layers = self.layers if layers is None else layers
+        missing = [i for i in layers if i not in self.layers]
+        if missing:
+            raise FormatError(
+                f"{self.path}: the cache holds layers {self.layers}; layers {missing} are missing"
+            )
+        ep = self.dataset.episodes[episode_index]
+        if frame_index % self.stride or not 0 <= frame_index < int(self.dataset.lengths[episode_index]):
+            raise FormatError(
+                f"{self.path}: frame {frame_index} of episode {episode_index} is not cached (stride {self.stride}, "
+                f"{int(self.dataset.lengths[episode_index])} frames)"
+            )
+        reader = self._reader(ep["shard"])
+        k = frame_index // self.stride
+        patch = self._array(reader, ep["position"], "patch", k, 1)
+        reg = self._array(reader, ep["position"], "registers", k, 1)
+        return {i: (self._layer(patch, i)[0], self._layer(reg, i)[0]) for i in layers}
 
 
 def open_cache(path: str, dataset: ShardedDataset | str | None = None) -> TokenCache:

@@ -149,7 +149,7 @@ def cmd_cache_vggt(args: CacheOptions, source_name: None = None) -> int:
     if args.dry_run:
         p = projected_size(ShardedDataset(args.dataset), args)
         print(
-            f"projected cache: {p['frames']} frames x {p['tokens_per_frame']} tokens "
+            f"projected cache: {p['frames']} frames x {p['layers']} layer(s) x {p['tokens_per_frame']} tokens "
             f"({p['patch_tokens']} patches at {p['input_shape'][0]}x{p['input_shape'][1]} + 17) x {p['token_dim']} "
             f"{args.dtype} = {p['bytes_per_frame'] / 2**20:.2f} MiB/frame, {p['total_bytes'] / 2**30:.2f} GiB"
         )
