@@ -58,6 +58,10 @@ class ProbeOptions:
     the embedded random-init model with random-init heads (NOT geometry)"""
     checkpoint: str | None = None
     """official VGGT-Omega weights (.safetensors or .pt)"""
+    cache: str | None = None
+    """run the dense head on this multi-layer cache (`cache-vggt --layers` with the dense head's layers, pool 1)
+    instead of the images: depth and confidence of the cache's target view only (no cameras: the camera head
+    attends across all views, which a target-view cache does not hold), so no PLY / COLMAP"""
     model_config: str | None = None
     """a fixture-style config.json for a checkpoint of another size (default: the 1B-512 model)"""
     episodes: str = "0"
@@ -147,6 +151,71 @@ def select_frames(args: ProbeOptions, lengths: np.ndarray) -> dict[int, list[int
             raise BadInput(f"--frames: episode {e} has {length} frames [0, {length}); out of range: {bad}")
         plan[e] = frames
     return plan
+
+
+def open_head_cache(args: ProbeOptions, ds, model, encoder: dict[str, Any]):
+    """The cache of --cache checked against the heads: same encoder weights, pool 1, the dense head's layers
+    present (missing ones named)."""
+    from pipeline.cache import open_cache
+    from pipeline.schema import FormatError
+    from pipeline.shards import sha256_file
+
+    assert args.cache is not None
+    path = args.cache if "/" in args.cache else str(Path(args.dataset) / "caches" / args.cache)
+    try:
+        cache = open_cache(path, ds)
+    except (FormatError, OSError) as e:
+        raise BadInput(f"--cache {args.cache}: {e}") from None
+    d = cache.descriptor
+    if args.encoder == "embedded":
+        from model.vggt_omega.embedded import weights_sha256
+
+        sha = weights_sha256(model.aggregator)
+    else:
+        assert args.checkpoint is not None
+        sha = sha256_file(Path(args.checkpoint))
+    if d["checkpoint_sha256"] != sha:
+        raise BadInput(
+            f"{path}: built with encoder weights {d['checkpoint_sha256'][:12]}, the probe's are {sha[:12]}"
+        )
+    if d["pool"] != 1:
+        raise BadInput(
+            f"{path}: pooled patch tokens (pool {d['pool']}); the dense head needs the full grid (pool 1)"
+        )
+    needed = list(model.config.dense_head.intermediate_layer_idx)
+    missing = [i for i in needed if i not in cache.layers]
+    if missing:
+        raise BadInput(
+            f"{path}: holds layers {cache.layers}; the dense head reads layers {needed}: {missing} missing "
+            f"(cache-vggt --layers {' '.join(map(str, needed))})"
+        )
+    return cache
+
+
+@torch.no_grad()
+def run_cached_frame(model, cache, ds, episode: int, t: int, device: torch.device) -> dict[str, np.ndarray]:
+    """The dense head on the cached target-view tokens of one frame -> image [1, H, W, 3], depth, conf
+    [1, H, W] (as run_frame, without cameras or points)."""
+    from model.vggt_omega.preprocess import preprocess_views
+    from pipeline.schema import FormatError
+
+    d = cache.descriptor
+    try:
+        stored = cache.read_layers(episode, t)
+        image = preprocess_views(
+            [ds.frame(episode, d["target_view"], t)], d["resolution"], 16
+        )  # [1, 3, H, W]
+    except FormatError as bad:
+        raise BadInput(str(bad)) from None
+    layers: list[torch.Tensor | None] = [None] * model.config.aggregator.depth
+    for i, (patch, reg) in stored.items():
+        layers[i] = torch.cat([reg, patch])[None, None].float().to(device)  # [1, 1, 17 + P, 2D]
+    depth, conf = model.dense_head(layers, tuple(image.shape[-2:]), reg.shape[0])
+    return {
+        "image": image.permute(0, 2, 3, 1).numpy(),
+        "depth": depth[0, ..., 0].float().cpu().numpy(),
+        "conf": conf[0].float().cpu().numpy(),
+    }
 
 
 @torch.no_grad()
@@ -338,14 +407,20 @@ def probe(args: ProbeOptions) -> dict[str, Any]:
     device = torch.device(args.device)
     model, encoder = load_model(args, device)
     patch = model.config.aggregator.patch_size
+    cache = None
+    resolution = args.resolution
+    if args.cache is not None:
+        cache = open_head_cache(args, ds, model, encoder)
+        views, resolution = [cache.descriptor["target_view"]], int(cache.descriptor["resolution"])
+        encoder = {**encoder, "from_cache": Path(cache.path).name, "layers": cache.layers}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     summary: dict[str, Any] = {
         **encoder,
         "dataset": Path(args.dataset).name,
         "views": views,
-        "world_frame": f"the camera of view {views[0]} at each frame",
-        "resolution": args.resolution,
+        "world_frame": None if cache else f"the camera of view {views[0]} at each frame",
+        "resolution": resolution,
         "conf_quantile": args.conf_quantile,
         "episodes": {},
     }
@@ -358,25 +433,30 @@ def probe(args: ProbeOptions) -> dict[str, Any]:
             ep_dir = tmp / f"episode_{episode:06d}"
             rows, entries = [], {}
             for t in frames:
-                try:
-                    images = [ds.frame(episode, v, t) for v in views]
-                except FormatError as bad:  # names the shard, episode, view and frame
-                    raise BadInput(str(bad)) from None
-                result = run_frame(model, images, args.resolution, device)
+                if cache is not None:
+                    result = run_cached_frame(model, cache, ds, episode, t, device)
+                else:
+                    try:
+                        images = [ds.frame(episode, v, t) for v in views]
+                    except FormatError as bad:  # names the shard, episode, view and frame
+                        raise BadInput(str(bad)) from None
+                    result = run_frame(model, images, resolution, device)
                 folder = ep_dir / f"frame_{t:06d}"
                 entry = write_frame(folder, views, result)
                 errors = {}
                 for i, v in enumerate(views):
                     if ds.spec.view(v).depth:  # the simulator's depth, stored at ingest
                         gt = gt_in_model_frame(
-                            ds.depth(episode, v, t), args.resolution, patch, result["depth"].shape[1:]
+                            ds.depth(episode, v, t), resolution, patch, result["depth"].shape[1:]
                         )
                         errors[v] = depth_errors(result["depth"][i], gt)
                 if errors:
                     entry["depth_error"] = errors
-                xyz, rgb = kept_points(result, args.conf_quantile, args.max_points)
-                write_reconstruction(folder, views, result, xyz, rgb)
-                entries[str(t)] = {**entry, "points": int(len(xyz))}
+                if cache is None:  # cameras and points need every view through the model
+                    xyz, rgb = kept_points(result, args.conf_quantile, args.max_points)
+                    write_reconstruction(folder, views, result, xyz, rgb)
+                    entry["points"] = int(len(xyz))
+                entries[str(t)] = entry
                 rows.append((t, result))
                 bar.update(1)
             _write_png(ep_dir / "contact_sheet.png", contact_sheet(rows, views))

@@ -83,3 +83,45 @@ def test_dry_run_counts_every_layer_and_bad_options_stop(caches, capsys):
     assert "--layer or --layers" in capsys.readouterr().err
     assert main([*base[:-1], "--layers", "1", "9"]) == 2
     assert "9 outside [0, 4)" in capsys.readouterr().err
+
+
+def test_probe_runs_the_dense_head_on_a_multi_layer_cache(caches, tmp_path, capsys):
+    """`pipeline probe --cache`: the dense head on the cached target-view layers gives the depth of the probe
+    that runs the images through the whole model (the dense head decodes every view on its own)."""
+    import cv2
+    import numpy as np
+
+    from pipeline.cli import main
+
+    ds, made = caches
+    base = ["cache-vggt", str(ds), "--encoder", "embedded", "--resolution", "32", "--no-progress"]
+    before = set((ds / "caches").iterdir())
+    assert main([*base, "--layers", "0", "1", "2", "3", "--dtype", "fp16"]) == 0
+    (heads_cache,) = set((ds / "caches").iterdir()) - before
+    probe = [
+        "probe",
+        str(ds),
+        "--encoder",
+        "embedded",
+        "--resolution",
+        "32",
+        "--episodes",
+        "1",
+        "--frames",
+        "0,4",
+    ]
+    assert main([*probe, "--out", str(tmp_path / "cached"), "--cache", heads_cache.name]) == 0
+    assert main([*probe, "--out", str(tmp_path / "images"), "--views", "eye_in_hand,agentview"]) == 0
+    for t in (0, 4):
+        depths = []
+        for name in ("cached", "images"):
+            meta = __import__("json").loads((tmp_path / name / "probe.json").read_text())
+            frame = tmp_path / name / "episode_000001" / f"frame_{t:06d}"
+            png = cv2.imread(str(frame / "eye_in_hand_depth.png"), cv2.IMREAD_UNCHANGED)
+            depths.append(png / 65535 * meta["episodes"]["1"]["frames"][str(t)]["depth_max"])
+        np.testing.assert_allclose(depths[0], depths[1], rtol=2e-2, atol=1e-3 * depths[1].max())
+    assert not list((tmp_path / "cached" / "episode_000001" / "frame_000000").glob("*.ply"))  # no cameras
+    code = main(
+        [*probe, "--out", str(tmp_path / "bad"), "--cache", made["multi"].name]
+    )  # layers 1 and 3 only
+    assert code == 2 and "[0, 2] missing" in capsys.readouterr().err and not (tmp_path / "bad").exists()
