@@ -334,6 +334,11 @@ def main() -> None:
                 )
             for b in working:
                 cases[f"lerobot-{b} w{w}"] = lambda b=b, w=w: lerobot_case(b, w)
+        if torch.cuda.is_available() and 0 in args.workers_list:  # nvJPEG through torchvision, main process
+            on_gpu = WindowDataset(str(work / "ours"), horizon=args.horizon, decode_device="cuda")
+            cases["ours-cuda w0"] = lambda: loader_rate(on_gpu, args, 0, 0, batched=True)
+        else:
+            print("JPEG decoding on the device (decode_device='cuda', nvJPEG): skipped, no CUDA device here")
         print(
             f"timing windows/s ({args.trials} interleaved trials x {args.seconds:g} s per case, batch {args.batch_size}):"
         )
@@ -450,6 +455,21 @@ def report(
         headline.append(
             f"{w} workers: ours (decode_threads {top}) / LeRobot ({best}) = **{med[f'ours w{w} t{top}'] / ref:.1f}x**, "
             f"ours at {med[f'ours w{w} t{top}'] / bound:.0%} of the JPEG-decode bound for {procs} process(es)"
+        )
+    if "ours-cuda w0" in rates:
+        key = "ours-cuda w0"
+        ref0 = med[f"lerobot-{max(backends, key=lambda b: med[f'lerobot-{b} w0'])} w0"]
+        rows.append(
+            [
+                f"ours, window_loader, 0 workers, JPEG decoded on {torch.cuda.get_device_name()} (nvJPEG)",
+                spread(rates[key]),
+                f"{med[key] / ref0:.1f}x",
+                "-",
+            ]
+        )
+    else:
+        rows.append(
+            ["ours, JPEG decoded on the device (decode_device='cuda')", "skipped: no CUDA device", "-", "-"]
         )
     rows += [
         [f"LeRobotDataset video_backend={b}", "not timed: " + err.replace("|", "/"), "-", "-"]

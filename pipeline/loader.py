@@ -18,6 +18,7 @@ import torch
 from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler, get_worker_info
 
 from pipeline.dataset import ShardedDataset
+from pipeline.schema import FormatError
 
 
 class WindowCache(Protocol):
@@ -49,8 +50,12 @@ class WindowDataset(Dataset):
         cache: WindowCache | str | dict[str, WindowCache | str] | None = None,
         episodes: list[int] | None = None,
         decode_threads: int = 1,
+        decode_device: str = "cpu",
     ):
-        """`decode_threads` > 1 decodes the images of a batch (`__getitems__`) on that many threads."""
+        """`decode_threads` > 1 decodes the images of a batch (`__getitems__`, `batch`) on that many threads.
+        `decode_device` "cuda[:N]": `batch` decodes the JPEGs of a batch on that GPU (nvJPEG through
+        torchvision.io.decode_jpeg, batched) and returns the images there; main process only (num_workers 0:
+        CUDA does not survive a fork). "cpu": simplejpeg into the batch buffer (strict: a corrupt JPEG raises)."""
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         self.data = root if isinstance(root, ShardedDataset) else ShardedDataset(root)
@@ -58,6 +63,12 @@ class WindowDataset(Dataset):
         if decode_threads < 1:
             raise ValueError(f"decode_threads must be >= 1, got {decode_threads}")
         self.decode_threads = decode_threads
+        if decode_device != "cpu":
+            if not torch.device(decode_device).type == "cuda":
+                raise ValueError(f"decode_device must be 'cpu' or a CUDA device, got {decode_device!r}")
+            if not torch.cuda.is_available():
+                raise ValueError(f"decode_device={decode_device!r}, but no CUDA device is available here")
+        self.decode_device = decode_device
         self._pool: ThreadPoolExecutor | None = None
         self._pool_pid: int | None = None
         self.views = list(views) if views is not None else self.data.view_names
@@ -111,7 +122,8 @@ class WindowDataset(Dataset):
         state0, action0 = self.data.arrays(located[0][0])
         cached = [self._cached(ep, t) for ep, t in located]
         blocks: dict[str, tuple[torch.dtype, tuple[int, ...]]] = {}
-        for v in self.views:
+        on_device = self.decode_device != "cpu"
+        for v in self.views if not on_device else ():  # device-decoded images are not in the buffer
             spec = self.data.spec.view(v)
             blocks[f"observation.images.{v}"] = (torch.uint8, (spec.height, spec.width, 3))
         blocks["observation.state"] = (_torch_dtype(state0.dtype), tuple(state0.shape[1:]))
@@ -140,17 +152,20 @@ class WindowDataset(Dataset):
                 views[key][i].copy_(value)
         arrays["episode_index"][:] = [ep for ep, _ in located]
         arrays["frame_index"][:] = [t for _, t in located]
-        # the bytes on this thread (shard file handles are not thread-safe), the decoding on the pool
-        jobs = [
-            (ep, v, t, self.data.frame_bytes(ep, v, t), arrays[f"observation.images.{v}"][i])
-            for i, (ep, t) in enumerate(located)
-            for v in self.views
-        ]
-        if self.decode_threads > 1 and len(jobs) > 1:
-            list(self._decode_pool().map(lambda job: self.data.decode_frame(*job), jobs))
+        if on_device:
+            views.update(self._decode_on_device(located))
         else:
-            for job in jobs:
-                self.data.decode_frame(*job)
+            # the bytes on this thread (shard file handles are not thread-safe), the decoding on the pool
+            jobs = [
+                (ep, v, t, self.data.frame_bytes(ep, v, t), arrays[f"observation.images.{v}"][i])
+                for i, (ep, t) in enumerate(located)
+                for v in self.views
+            ]
+            if self.decode_threads > 1 and len(jobs) > 1:
+                list(self._decode_pool().map(lambda job: self.data.decode_frame(*job), jobs))
+            else:
+                for job in jobs:
+                    self.data.decode_frame(*job)
         out: dict[str, Any] = {}
         for key in (
             *(f"observation.images.{v}" for v in self.views),
@@ -162,6 +177,33 @@ class WindowDataset(Dataset):
         out["task"] = tasks
         out["episode_index"], out["frame_index"] = views["episode_index"], views["frame_index"]
         out.update((key, views[key]) for key in cached[0])
+        return out
+
+    def _decode_on_device(self, located: list[tuple[int, int]]) -> dict[str, torch.Tensor]:
+        """observation.images.<view> -> uint8 [B, H, W, 3] on `decode_device`, every JPEG of the batch decoded
+        in one torchvision.io.decode_jpeg call (nvJPEG on CUDA)."""
+        from torchvision.io import decode_jpeg
+
+        if get_worker_info() is not None:
+            raise RuntimeError("decode_device='cuda' decodes in the main process: use num_workers=0")
+        if self.data.encoding != "jpeg":
+            raise ValueError(
+                f"decode_device={self.decode_device!r} needs JPEG frames, the dataset has {self.data.encoding}"
+            )
+        keys = [(ep, v, t) for ep, t in located for v in self.views]
+        data = [torch.frombuffer(bytearray(self.data.frame_bytes(*k)), dtype=torch.uint8) for k in keys]
+        decoded = decode_jpeg(data, device=self.decode_device)  # list of [3, H, W]
+        out = {}
+        for j, v in enumerate(self.views):
+            frames = decoded[j :: len(self.views)]  # this view's images, batch order
+            spec = self.data.spec.view(v)
+            for k, img in zip(keys[j :: len(self.views)], frames, strict=True):
+                if tuple(img.shape) != (3, spec.height, spec.width):
+                    raise FormatError(
+                        f"{self.data.root}: episode {k[0]} images.{v} frame {k[2]}: decoded {tuple(img.shape)}, "
+                        f"expected (3, {spec.height}, {spec.width})"
+                    )
+            out[f"observation.images.{v}"] = torch.stack(frames).permute(0, 2, 3, 1)  # [B, H, W, 3]
         return out
 
     def _decode_pool(self) -> ThreadPoolExecutor:

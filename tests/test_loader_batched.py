@@ -124,3 +124,26 @@ def test_window_loader_with_workers_equals_the_plain_dataloader(dataset_dir):
         assert [len(b["task"]) for b in got] == ([4, 4, 2] if not drop_last else [4, 4])
         for b, batch in enumerate(got):
             _equal(batch, default_collate([ds[i] for i in order[4 * b : 4 * b + 4]]))
+
+
+def test_device_decoding_is_refused_without_cuda_and_equals_cpu_with_it(dataset_dir):
+    from pipeline.loader import WindowDataset
+
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device is available"):
+            WindowDataset(str(dataset_dir), horizon=4, decode_device="cuda")
+        with pytest.raises(ValueError, match="'cpu' or a CUDA device"):
+            WindowDataset(str(dataset_dir), horizon=4, decode_device="meta")
+        pytest.skip("no CUDA device: the nvJPEG path itself runs on GPU machines only")
+    gpu = WindowDataset(str(dataset_dir), horizon=4, decode_device="cuda")
+    cpu = WindowDataset(str(dataset_dir), horizon=4)
+    indices = [15, 0, 8, 3]
+    got, ref = gpu.batch(indices), cpu.batch(indices)
+    assert list(got) == list(ref)
+    for key, value in ref.items():
+        if key.startswith("observation.images."):
+            assert got[key].device.type == "cuda" and got[key].dtype == torch.uint8
+            diff = (got[key].cpu().int() - value.int()).abs()
+            assert diff.float().mean() < 1.0 and diff.max() <= 16, key  # nvJPEG's IDCT/upsampling differ
+        elif isinstance(value, torch.Tensor):
+            assert torch.equal(got[key], value), key

@@ -234,8 +234,10 @@ def build_data(
                 horizon=model_cfg.horizon,
                 views=list(model_cfg.views) if model_cfg.views else None,
                 cache=caches[i] if caches else None,
+                decode_threads=cfg.decode_threads,
+                decode_device=cfg.decode_device,
             )
-        except (FormatError, FileNotFoundError, KeyError) as e:
+        except (FormatError, FileNotFoundError, KeyError, ValueError) as e:
             raise DataError(f"data.roots[{i}]: {root} is not a readable dataset directory ({e})") from e
         by_role = (caches[i] if isinstance(caches[i], dict) else {None: caches[i]}) if caches else {}
         if fit and i == 0:

@@ -32,6 +32,8 @@ class DataConfig:
     batch_size: int = 4  # per-rank micro-batch (global = batch_size * world_size * grad_accum)
     num_workers: int = 0  # DataLoader worker processes per rank
     prefetch_factor: int = 2  # batches prefetched per worker (num_workers > 0)
+    decode_threads: int = 1  # JPEG-decoding threads per loader process (pays on many-core nodes)
+    decode_device: str = "cpu"  # "cuda": decode JPEGs on the GPU (nvJPEG via torchvision; num_workers 0)
     seed: int = 0  # data-order seed: the order is a function of (seed, epoch) only
 
     def __post_init__(self) -> None:
@@ -45,6 +47,12 @@ class DataConfig:
             raise ValueError(
                 f"data.third_person_caches has {len(self.third_person_caches)} entries for "
                 f"{len(self.caches)} data.caches (one per root)"
+            )
+        if self.decode_threads < 1:
+            raise ValueError(f"data.decode_threads={self.decode_threads} must be >= 1")
+        if self.decode_device != "cpu" and self.num_workers > 0:
+            raise ValueError(
+                f"data.decode_device={self.decode_device!r} decodes in the main process: set data.num_workers=0"
             )
         if self.batch_size < 1 or self.num_workers < 0:
             raise ValueError(
