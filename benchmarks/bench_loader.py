@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import itertools
 import os
 import shutil
 import sys
@@ -334,6 +335,12 @@ def main() -> None:
                 )
             for b in working:
                 cases[f"lerobot-{b} w{w}"] = lambda b=b, w=w: lerobot_case(b, w)
+        # the decode bounds take their turn among the interleaved cases, so load drifts hit them alike
+        draws = itertools.count()  # each trial decodes other random windows
+        for bare in (True, False):
+            cases[f"decode bare={bare}"] = lambda bare=bare: jpeg_decode_rate(
+                ours[1], 2000, seed=next(draws), bare=bare
+            )
         if torch.cuda.is_available() and 0 in args.workers_list:  # nvJPEG through torchvision, main process
             on_gpu = WindowDataset(str(work / "ours"), horizon=args.horizon, decode_device="cuda")
             cases["ours-cuda w0"] = lambda: loader_rate(on_gpu, args, 0, 0, batched=True)
@@ -358,10 +365,7 @@ def main() -> None:
         ) * len(VIEWS)
         window_bytes = jpeg_bytes + 4 * STATE_DIM + 4 * ACTION_DIM * args.horizon
         bandwidth = memcpy_gbps()
-        decode = {
-            bare: [jpeg_decode_rate(ours[1], 400, seed=s, bare=bare) for s in range(args.trials)]
-            for bare in (True, False)
-        }
+        decode = {bare: rates.pop(f"decode bare={bare}") for bare in (True, False)}
         report(
             args,
             rates,

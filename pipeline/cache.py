@@ -61,6 +61,7 @@ from pipeline.options import (
     CACHE_RESOLUTION,
     CacheDtype,
     Executor,
+    added_later,
     content_options,
     not_content,
 )
@@ -111,7 +112,7 @@ class CacheOptions:
     """view name, or a role (wrist / third_person)"""
     layer: Annotated[int | None, tyro.conf.arg(help_behavior_hint="(default: the last)")] = None
     """aggregator layer index"""
-    layers: tuple[int, ...] | None = None
+    layers: tuple[int, ...] | None = added_later(None)
     """several aggregator layers in one cache, one forward pass (e.g. the dense head's 4 11 17 23 and the last,
     23); stored layer-major, the training reader uses the last listed; exclusive with --layer"""
     resolution: ranged(int, 16) = CACHE_RESOLUTION
@@ -373,9 +374,7 @@ def run_cache_vggt(
     for i in layers or [layer]:
         if not 0 <= i < encoder.depth:
             raise ValueError(f"--{'layers' if layers else 'layer'} {i} outside [0, {encoder.depth})")
-    content = content_options(args)
-    if layers is None:  # single-layer caches keep the descriptor they had before --layers existed
-        content.pop("layers", None)
+    content = content_options(args)  # without --layers: the descriptor single-layer caches always had
     opts = {
         "encoder": encoder.name,
         "encoder_note": encoder.note,

@@ -30,12 +30,20 @@ def not_content(default: Any = dataclasses.MISSING) -> Any:
     return dataclasses.field(default=default, metadata={"content": False})
 
 
+def added_later(default: Any) -> Any:
+    """A content option added after outputs were written without it: at its default it is left out of
+    `content_options`, so those outputs (plans, descriptors) stay valid and byte-identical."""
+    return dataclasses.field(default=default, metadata={"omit_at_default": True})
+
+
 def content_options(opts: Any) -> dict[str, Any]:
     """{field: value} of the fields that change what is written (JSON scalars; other values as repr)."""
     out = {}
     for f in dataclasses.fields(opts):
         if f.metadata.get("content", True) and f.init:
             v = getattr(opts, f.name)
+            if f.metadata.get("omit_at_default") and v == f.default:
+                continue
             out[f.name] = v if isinstance(v, str | int | float | bool | type(None)) else repr(v)
     return dict(sorted(out.items()))
 

@@ -103,7 +103,9 @@ def test_ingest_stores_the_replay_depth(lift_with_depth):
     plain = ShardedDataset(str(lift_with_depth / "plain"))  # without --depth: no depth key anywhere
     descriptor = json.loads((lift_with_depth / "plain" / "dataset.json").read_text())
     assert all("depth" not in v for v in descriptor["spec"]["views"])  # the spec of a dataset without depth
-    assert descriptor["options"]["depth"] is False
+    assert (
+        "depth" not in descriptor["options"]
+    )  # an option added later: at its default, earlier plans stay valid
     from pipeline.schema import FormatError
 
     with pytest.raises(FormatError, match="agentview has no depth"):

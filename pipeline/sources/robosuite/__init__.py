@@ -41,7 +41,7 @@ import h5py
 import numpy as np
 
 from common.typed_cli import ranged
-from pipeline.options import IngestOptions
+from pipeline.options import IngestOptions, added_later
 from pipeline.schema import DatasetSpec, ViewSpec
 from pipeline.sources.base import BadEpisode, Episode, Source, Task
 from pipeline.sources.robosuite import libero as rl
@@ -76,7 +76,7 @@ class RobosuiteIngestOptions(IngestOptions):
     """rendered size: N (square) or HxW"""
     limit_steps: ranged(int, 1, optional=True) = None
     """replay only the first N steps of every demo (quick trials, tests)"""
-    depth: bool = False
+    depth: bool = added_later(False)
     """also render every camera's ground-truth depth (metres along the optical axis, MuJoCo's depth buffer
     through robosuite's get_real_depth_map) and store it as the view's depth feature (docs/format.md)"""
 
