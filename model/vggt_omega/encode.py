@@ -52,4 +52,5 @@ def encode_timesteps(
         view = tokens[:, target_view]  # [B, 17+P, 2D]
         patches.append(view[:, start:])
         registers.append(view[:, :start])
-    return torch.cat(patches, 1).contiguous(), torch.cat(registers, 1).contiguous()  # [B, nP, 2D], [B, n17, 2D]
+    # [B, n P, 2D], [B, n 17, 2D]
+    return torch.cat(patches, 1).contiguous(), torch.cat(registers, 1).contiguous()
