@@ -309,6 +309,7 @@ def render_docs() -> None:
                 if res.get("complete", True)
                 else " — **incomplete** (interrupted; rerun the command to finish)"
             ),
+            *([f"- note: {res['note']}"] if res.get("note") else []),
             "- noop on the same init states: "
             + (f"{res['noop']['successes']}/{res['noop']['episodes']}" if res["noop"] else "not run yet"),
             "- final losses (mean of the trainer's last log line): "
