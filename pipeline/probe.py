@@ -153,7 +153,7 @@ def select_frames(args: ProbeOptions, lengths: np.ndarray) -> dict[int, list[int
     return plan
 
 
-def open_head_cache(args: ProbeOptions, ds, model, encoder: dict[str, Any]):
+def open_head_cache(args: ProbeOptions, ds, model):
     """The cache of --cache checked against the heads: same encoder weights, pool 1, the dense head's layers
     present (missing ones named)."""
     from pipeline.cache import open_cache
@@ -410,7 +410,7 @@ def probe(args: ProbeOptions) -> dict[str, Any]:
     cache = None
     resolution = args.resolution
     if args.cache is not None:
-        cache = open_head_cache(args, ds, model, encoder)
+        cache = open_head_cache(args, ds, model)
         views, resolution = [cache.descriptor["target_view"]], int(cache.descriptor["resolution"])
         encoder = {**encoder, "from_cache": Path(cache.path).name, "layers": cache.layers}
     out.parent.mkdir(parents=True, exist_ok=True)
