@@ -55,6 +55,8 @@ class LearningBenchOptions:
     """tasks trained together ('' = skip the multi-task run)"""
     multitask_steps: int | None = None
     """steps of the multi-task run (default: --steps)"""
+    multitask_trials: str | None = None
+    """official init states per task of the multi-task run (default: --trials)"""
     episodes: int = 40
     """demos per task"""
     trials: str = "50"
@@ -80,7 +82,12 @@ def parse_args(argv: list[str] | None = None) -> LearningBenchOptions:
 
 
 def job_args(
-    args: LearningBenchOptions, tasks: str, steps: int, lam: float = 0.1, seed: int = 0
+    args: LearningBenchOptions,
+    tasks: str,
+    steps: int,
+    lam: float = 0.1,
+    seed: int = 0,
+    trials: str | None = None,
 ) -> main_job.MainJobOptions:
     return main_job.parse_args(
         [
@@ -91,7 +98,7 @@ def job_args(
             "--steps",
             str(steps),
             "--trials",
-            args.trials,
+            trials or args.trials,
             "--workers",
             str(args.workers),
             "--nproc",
@@ -209,7 +216,7 @@ def main(argv: list[str] | None = None) -> dict:
         configs.append(
             Config(
                 f"tasks{args.multitask.replace(',', '-')}_lambda0.1_seed0",
-                job_args(args, args.multitask, steps),
+                job_args(args, args.multitask, steps, trials=args.multitask_trials),
                 out / f"data_tasks{args.multitask.replace(',', '-')}",
                 [steps],
             )
@@ -301,8 +308,9 @@ def render_docs() -> None:
             "",
             *res["machine"],
             f"- settings: {s['episodes']} demos per task (new initial states), recipe `main_job`, "
-            f"{s['nproc']} training processes, evaluation on official init states `--trials {s['trials']}`, "
-            f"{s['workers']} env workers, {s['steps']} training steps; stages "
+            f"{s['nproc']} training processes, evaluation on official init states `--trials {s['trials']}`"
+            + (f" (multi-task run: {s['multitask_trials']} per task)" if s.get("multitask_trials") else "")
+            + f", {s['workers']} env workers, {s['steps']} training steps; stages "
             f"{sum(res['stage_seconds'].values()) / 3600:.1f} h in all"
             + (
                 ""

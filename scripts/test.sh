@@ -9,4 +9,6 @@ export MUJOCO_GL="${MUJOCO_GL:-egl}"
 uv run --locked ruff check .
 uv run --locked ruff format --check .
 uv run --locked mypy
-exec uv run --locked pytest -q "$@"
+# pytest-xdist: test files spread over TEST_WORKERS processes (default 2; one file's tests and module fixtures
+# stay in one process). Measured here: 1.6x on a 260 s subset on 2 cores. `-n 0` among the arguments runs serially.
+exec uv run --locked pytest -q -n "${TEST_WORKERS:-2}" --dist loadfile "$@"

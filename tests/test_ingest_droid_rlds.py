@@ -292,3 +292,19 @@ def test_bad_crc_and_truncation(tmp_path):
     assert "truncated" in bad[0].message
     with pytest.raises(BadEpisode, match="truncated"):
         droid_rlds.count_records(str(p3))
+
+
+def test_the_rlds_reader_does_not_import_torch():
+    """Every ingest worker imports the source: `tfrecord/__init__` would import torch (seconds per worker) for
+    a module that needs only the Example protobuf. A later `import tfrecord` reuses the same module."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; import pipeline.ingest, pipeline.sources.droid.rlds as r;"
+        "assert 'torch' not in sys.modules, 'torch imported';"
+        "import tfrecord; from tfrecord import example_pb2;"
+        "assert example_pb2 is r.example_pb2; print('ok')"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr[-2000:]

@@ -8,14 +8,17 @@ TFDS writes float64 tensors as float32 float_list), bools as int64_list, images 
 texts as a bytes_list of T strings, episode metadata under `episode_metadata/*`. Both CRCs are checked.
 The Example is parsed with the protobuf module the `tfrecord` package ships; a bytes_list of length 1 is
 kept a list (the `tfrecord` reader's convenience API returns bare bytes then, which would turn a one-step
-episode's JPEG into a byte sequence).
+episode's JPEG into a byte sequence). That module is loaded by itself, without the package's `__init__`,
+which imports torch (`tfrecord.torch`): seconds per ingest worker, for a module that needs only protobuf.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import io
 import json
 import struct
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -23,7 +26,6 @@ from typing import Any
 import crc32c
 import numpy as np
 from google.protobuf.message import DecodeError
-from tfrecord import example_pb2
 
 from pipeline.shards import decode_jpeg
 from pipeline.sources.base import BadEpisode, Episode
@@ -40,6 +42,31 @@ from pipeline.sources.droid.common import (
     resize_frames,
     state_parts,
 )
+
+
+def _load_example_pb2() -> Any:
+    """`tfrecord.example_pb2` without running `tfrecord/__init__` (which imports torch). The module is
+    registered under its own name, so a later `import tfrecord` reuses it (one protobuf registration)."""
+    name = "tfrecord.example_pb2"
+    if name in sys.modules:
+        return sys.modules[name]
+    package = importlib.util.find_spec("tfrecord")  # locates the package without importing it
+    if package is None or not package.submodule_search_locations:
+        raise ImportError("the `tfrecord` package is not installed (it provides the Example protobuf)")
+    location = Path(next(iter(package.submodule_search_locations))) / "example_pb2.py"
+    spec = importlib.util.spec_from_file_location(name, location)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[name]
+        raise
+    return module
+
+
+example_pb2 = _load_example_pb2()
 
 _MASK_DELTA = 0xA282EAD8
 JPEG_SOI = b"\xff\xd8"
