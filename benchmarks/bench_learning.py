@@ -264,7 +264,8 @@ def main(argv: list[str] | None = None) -> dict:
         no_render=True,
     )
     noop.update(successes=summary["successes"], episodes=summary["episodes"])
-    for cfg in configs:
+    # the curve seed by seed, every lambda at each seed: an interrupted curve still compares the lambdas
+    for cfg in sorted(configs, key=lambda c: c.job.seed):  # stable: lambdas keep their order within a seed
         for step in cfg.eval_at[:-1]:
             eval_point(args, cfg, step, stages)
             record(complete=False)
