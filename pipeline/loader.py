@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 import os
+import uuid
+import weakref
 from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Protocol
@@ -111,28 +113,18 @@ class WindowDataset(Dataset):
             item[key] = torch.from_numpy(img if img.flags.writeable else img.copy())
         return items
 
-    def batch(self, indices: list[int]) -> dict[str, Any]:
+    def batch(self, indices: list[int], buffer: torch.Tensor | None = None) -> dict[str, Any]:
         """`collate_windows(self.__getitems__(indices))` built in one pass: the same keys, order, values and
         dtypes, every tensor a view of one byte buffer, the images decoded straight into it (no per-window
-        items, tensors or stacking)."""
+        items, tensors or stacking). `buffer` (uint8, >= `batch_nbytes(len(indices))` bytes): build the batch
+        in it instead of a new buffer."""
         if not len(indices):
             raise ValueError("batch needs at least one index")
         n, T = len(indices), self.horizon
         located = [self.locate(int(i)) for i in indices]
-        state0, action0 = self.data.arrays(located[0][0])
         cached = [self._cached(ep, t) for ep, t in located]
-        blocks: dict[str, tuple[torch.dtype, tuple[int, ...]]] = {}
         on_device = self.decode_device != "cpu"
-        for v in self.views if not on_device else ():  # device-decoded images are not in the buffer
-            spec = self.data.spec.view(v)
-            blocks[f"observation.images.{v}"] = (torch.uint8, (spec.height, spec.width, 3))
-        blocks["observation.state"] = (_torch_dtype(state0.dtype), tuple(state0.shape[1:]))
-        blocks["action"] = (_torch_dtype(action0.dtype), (T, *action0.shape[1:]))
-        blocks["action_is_pad"] = (torch.bool, (T,))
-        blocks["episode_index"] = blocks["frame_index"] = (torch.int64, ())
-        for key, value in cached[0].items():
-            blocks[key] = (value.dtype, tuple(value.shape))
-        views = batch_blocks(blocks, n)
+        views = batch_blocks(self._blocks(located[0][0], cached[0]), n, buffer)
         arrays = {k: b.numpy() for k, b in views.items() if not k.startswith("wm.")}
         state_out, action_out, pad_out = (
             arrays["observation.state"],
@@ -178,6 +170,28 @@ class WindowDataset(Dataset):
         out["episode_index"], out["frame_index"] = views["episode_index"], views["frame_index"]
         out.update((key, views[key]) for key in cached[0])
         return out
+
+    def _blocks(
+        self, episode: int, cached: dict[str, torch.Tensor]
+    ) -> dict[str, tuple[torch.dtype, tuple[int, ...]]]:
+        """key -> (dtype, window shape) of every tensor of a batch, in the batch's order (`batch_blocks`)."""
+        state, action = self.data.arrays(episode)
+        blocks: dict[str, tuple[torch.dtype, tuple[int, ...]]] = {}
+        for v in self.views if self.decode_device == "cpu" else ():  # device-decoded images are not in it
+            spec = self.data.spec.view(v)
+            blocks[f"observation.images.{v}"] = (torch.uint8, (spec.height, spec.width, 3))
+        blocks["observation.state"] = (_torch_dtype(state.dtype), tuple(state.shape[1:]))
+        blocks["action"] = (_torch_dtype(action.dtype), (self.horizon, *action.shape[1:]))
+        blocks["action_is_pad"] = (torch.bool, (self.horizon,))
+        blocks["episode_index"] = blocks["frame_index"] = (torch.int64, ())
+        for key, value in cached.items():
+            blocks[key] = (value.dtype, tuple(value.shape))
+        return blocks
+
+    def batch_nbytes(self, n: int) -> int:
+        """Bytes of the buffer of a batch of `n` windows (`batch`)."""
+        episode, t = self.locate(0)
+        return blocks_nbytes(self._blocks(episode, self._cached(episode, t)), n)
 
     def _decode_on_device(self, located: list[tuple[int, int]]) -> dict[str, torch.Tensor]:
         """observation.images.<view> -> uint8 [B, H, W, 3] on `decode_device`, every JPEG of the batch decoded
@@ -343,18 +357,35 @@ def _torch_dtype(dtype: np.dtype) -> torch.dtype:
 ALIGN = 64  # bytes; every key's block in the batch buffer starts on this boundary
 
 
-def batch_blocks(
+def _block_offsets(
     blocks: dict[str, tuple[torch.dtype, tuple[int, ...]]], batch: int
-) -> dict[str, torch.Tensor]:
-    """key -> (dtype, item shape) -> key -> [batch, *shape] tensor, every one a typed view of ONE byte buffer
-    (in shared memory inside a DataLoader worker), each block aligned to ALIGN bytes."""
+) -> tuple[dict[str, int], int]:
+    """key -> byte offset of its block in the batch buffer, and the buffer's size."""
     layout, total = {}, 0
     for key, (dtype, shape) in blocks.items():
         layout[key] = total
         total += -(-batch * math.prod(shape) * dtype.itemsize // ALIGN) * ALIGN
-    buffer = torch.empty(total, dtype=torch.uint8)  # [bytes] one storage for the whole batch
-    if get_worker_info() is not None:
-        buffer.share_memory_()
+    return layout, total
+
+
+def blocks_nbytes(blocks: dict[str, tuple[torch.dtype, tuple[int, ...]]], batch: int) -> int:
+    """Bytes of the buffer `batch_blocks(blocks, batch)` lays out."""
+    return _block_offsets(blocks, batch)[1]
+
+
+def batch_blocks(
+    blocks: dict[str, tuple[torch.dtype, tuple[int, ...]]], batch: int, buffer: torch.Tensor | None = None
+) -> dict[str, torch.Tensor]:
+    """key -> (dtype, item shape) -> key -> [batch, *shape] tensor, every one a typed view of ONE byte buffer
+    (`buffer` when given, else a new one, in shared memory inside a DataLoader worker), each block aligned to
+    ALIGN bytes."""
+    layout, total = _block_offsets(blocks, batch)
+    if buffer is None:
+        buffer = torch.empty(total, dtype=torch.uint8)  # [bytes] one storage for the whole batch
+        if get_worker_info() is not None:
+            buffer.share_memory_()
+    elif buffer.dtype != torch.uint8 or buffer.numel() < total or buffer.data_ptr() % ALIGN:
+        raise ValueError(f"batch buffer: need uint8, >= {total} bytes, {ALIGN}-byte aligned")
     out = {}
     for key, (dtype, shape) in blocks.items():
         nbytes = batch * math.prod(shape) * dtype.itemsize
@@ -393,24 +424,155 @@ def collate_windows(items: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+class BatchRing:
+    """Shared-memory slots through which a DataLoader's workers hand whole batches to the main process.
+
+    torch's own hand-off gives every batch a new shared-memory segment: the worker creates and maps it, passes
+    its file descriptor over a socket, the main process maps it and later unmaps it. That costs ~0.9 ms per
+    batch of the main process on this project's 2-core machine (more than decoding the batch's 16 JPEGs), and
+    at 2 workers the main process's share of the cores is what the workers lose. Here each worker owns `slots`
+    slots of one segment created once per iterator: it builds a batch in its next free slot
+    (`WindowDataset.batch(buffer=...)`) and sends only the slot's number and the batch's layout; the main
+    process copies the batch out as it receives it (one memcpy; the batch it gets owns its memory, as with
+    torch's hand-off) and frees the slot. One counting semaphore per worker holds its free slots; the worker
+    frees a slot in the order it filled them, because the main process receives a worker's batches in order.
+    """
+
+    def __init__(self, workers: int, slots: int, slot_bytes: int, context: Any):
+        if workers < 1 or slots < 1 or slot_bytes < 1:
+            raise ValueError(
+                f"BatchRing needs workers, slots, slot_bytes >= 1, got {workers}, {slots}, {slot_bytes}"
+            )
+        self.key = uuid.uuid4().hex
+        self.workers, self.slots = workers, slots
+        self.slot_bytes = -(-slot_bytes // ALIGN) * ALIGN
+        self.memory = torch.empty(
+            workers * slots * self.slot_bytes + ALIGN, dtype=torch.uint8
+        ).share_memory_()
+        self._base = -self.memory.data_ptr() % ALIGN  # first ALIGN-aligned byte of the segment
+        self.free = [context.Semaphore(slots) for _ in range(workers)]
+        self._next = [0] * workers  # the slot a worker fills next (each worker advances its own copy)
+
+    def slot(self, worker: int, slot: int) -> torch.Tensor:
+        start = self._base + (worker * self.slots + slot) * self.slot_bytes
+        return self.memory[start : start + self.slot_bytes]
+
+    def put(self, worker: int, build: Any) -> Any:
+        """In a worker: `build(buffer)` -> the batch, built in this worker's next free slot; returns what the
+        worker hands over (a `_SlotBatch`, which unpickles in the main process as the batch)."""
+        parent = os.getppid()
+        while not self.free[worker].acquire(timeout=1.0):  # every slot still waits for the main process
+            if os.getppid() != parent:
+                raise RuntimeError("DataLoader worker: the main process is gone")
+        slot = self._next[worker]
+        self._next[worker] = (slot + 1) % self.slots
+        try:
+            buffer = self.slot(worker, slot)
+            batch = build(buffer)
+            return _SlotBatch(self.key, worker, slot, buffer.data_ptr(), batch)
+        except BaseException:
+            self.free[worker].release()
+            raise
+
+    def receive(self, worker: int, slot: int, nbytes: int) -> torch.Tensor:
+        """In the main process: the first `nbytes` of a slot, copied out; the slot is free again."""
+        out = torch.empty(nbytes, dtype=torch.uint8)
+        out.copy_(self.slot(worker, slot)[:nbytes])
+        self.free[worker].release()
+        return out
+
+
+_RINGS: dict[str, BatchRing] = {}  # key -> ring of a live WindowLoader iterator (main process)
+
+
+class _SlotBatch:
+    """A batch built in a BatchRing slot; pickles as (ring, slot, layout), unpickles as the batch itself."""
+
+    def __init__(self, key: str, worker: int, slot: int, base: int, batch: dict[str, Any]):
+        self.key, self.worker, self.slot, self.base, self.batch = key, worker, slot, base, batch
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        layout: dict[str, Any] = {}
+        nbytes = 0
+        for key, value in self.batch.items():
+            if isinstance(value, torch.Tensor):
+                offset = value.data_ptr() - self.base
+                layout[key] = ("tensor", offset, value.dtype, tuple(value.shape))
+                nbytes = max(nbytes, offset + value.numel() * value.element_size())
+            else:
+                layout[key] = ("value", value)
+        return _receive_batch, (self.key, self.worker, self.slot, nbytes, layout)
+
+
+def _receive_batch(key: str, worker: int, slot: int, nbytes: int, layout: dict[str, Any]) -> dict[str, Any]:
+    ring = _RINGS.get(key)
+    if ring is None:
+        raise RuntimeError(f"a batch of DataLoader ring {key} arrived after its iterator was closed")
+    buffer = ring.receive(worker, slot, nbytes)
+    out: dict[str, Any] = {}
+    for name, entry in layout.items():
+        if entry[0] == "value":
+            out[name] = entry[1]
+        else:
+            _, offset, dtype, shape = entry
+            size = math.prod(shape) * dtype.itemsize
+            out[name] = buffer[offset : offset + size].view(dtype).view(shape)
+    return out
+
+
 class BatchedWindows(Dataset):
     """`WindowDataset` indexed by a whole batch of window indices: `ds[indices]` = `windows.batch(indices)`.
     Use with `DataLoader(BatchedWindows(w), sampler=BatchSampler(sampler, B, drop_last), batch_size=None,
-    collate_fn=identity)`: the worker builds the collated batch in one pass, no per-window items."""
+    collate_fn=identity)`: the worker builds the collated batch in one pass, no per-window items. Inside the
+    workers of a `WindowLoader`, batches go through its `BatchRing`."""
 
     def __init__(self, windows: WindowDataset):
         self.windows = windows
+        self.ring: BatchRing | None = None  # set by WindowLoader for the workers it starts
+        self.ring_batch = 0  # windows a ring slot holds
 
     def __len__(self) -> int:
         return len(self.windows)
 
-    def __getitem__(self, indices: list[int]) -> dict[str, Any]:
-        return self.windows.batch(indices)
+    def __getitem__(self, indices: list[int]) -> Any:
+        info = get_worker_info()
+        if self.ring is None or info is None:
+            return self.windows.batch(indices)
+        if len(indices) > self.ring_batch:  # larger than its slots were sized for
+            return self.windows.batch(indices)
+        return self.ring.put(info.id, lambda buffer: self.windows.batch(indices, buffer))
 
 
 def identity(batch: Any) -> Any:
     """collate_fn of a DataLoader over `BatchedWindows` (the batch is already collated; picklable for spawn)."""
     return batch
+
+
+class WindowLoader(DataLoader):
+    """The DataLoader `window_loader` returns: with workers, each iterator hands batches over a `BatchRing` of
+    `prefetch_factor` slots per worker (the batches torch lets a worker have in flight), sized for a full
+    batch; the ring lives as long as the iterator."""
+
+    def _get_iterator(self) -> Any:
+        dataset = self.dataset
+        if self.num_workers == 0 or not isinstance(dataset, BatchedWindows):
+            return super()._get_iterator()
+        batch_size = int(getattr(self.sampler, "batch_size", 1))
+        context = self.multiprocessing_context or torch.multiprocessing
+        ring = BatchRing(
+            self.num_workers, self.prefetch_factor or 2, dataset.windows.batch_nbytes(batch_size), context
+        )
+        _RINGS[ring.key] = ring
+        dataset.ring, dataset.ring_batch = ring, batch_size  # the workers get it as they start
+        try:
+            iterator = super()._get_iterator()
+        except BaseException:
+            _RINGS.pop(ring.key, None)
+            raise
+        finally:
+            dataset.ring = None
+        weakref.finalize(iterator, _RINGS.pop, ring.key, None)
+        return iterator
 
 
 def window_loader(
@@ -421,10 +583,10 @@ def window_loader(
     **kwargs: Any,
 ) -> DataLoader:
     """A DataLoader of collated window batches in `sampler`'s order: each worker (or the main process) builds
-    a whole batch with `WindowDataset.batch`. `kwargs` go to DataLoader (num_workers, prefetch_factor,
-    generator, ...); the batches equal `DataLoader(windows, batch_size, sampler=sampler,
-    collate_fn=collate_windows)`'s."""
-    return DataLoader(
+    a whole batch with `WindowDataset.batch` (workers hand it over through a `BatchRing`). `kwargs` go to
+    DataLoader (num_workers, prefetch_factor, generator, ...); the batches equal `DataLoader(windows,
+    batch_size, sampler=sampler, collate_fn=collate_windows)`'s."""
+    return WindowLoader(
         BatchedWindows(windows),
         sampler=BatchSampler(sampler, batch_size, drop_last),
         batch_size=None,

@@ -147,3 +147,66 @@ def test_device_decoding_is_refused_without_cuda_and_equals_cpu_with_it(dataset_
             assert diff.float().mean() < 1.0 and diff.max() <= 16, key  # nvJPEG's IDCT/upsampling differ
         elif isinstance(value, torch.Tensor):
             assert torch.equal(got[key], value), key
+
+
+@pytest.mark.parametrize("context", [None, "spawn"])
+def test_window_loader_workers_hand_batches_over_the_ring_and_each_batch_owns_its_memory(
+    dataset_dir, context
+):
+    """With workers, window_loader's batches come through a BatchRing (one slot per batch in flight, refilled
+    by the worker as soon as the main process copied it out): many batches through a 1-slot ring, all held at
+    once, still equal the windows (a batch that aliased its slot would show a later batch's images); two epochs
+    of persistent workers; the ring is gone with its iterator."""
+    import gc
+
+    from torch.utils.data import default_collate
+
+    from pipeline import loader as loader_mod
+    from pipeline.loader import WindowDataset, window_loader
+
+    ds = WindowDataset(str(dataset_dir), horizon=4, cache=_Cache())
+    order = [(7 * i + 3) % len(ds) for i in range(36)]
+    kw = {"multiprocessing_context": context, "persistent_workers": True} if context else {}
+    loader = window_loader(ds, order, 3, num_workers=2, prefetch_factor=1, **kw)
+    for _epoch in range(2 if context else 1):
+        got = list(loader)
+        assert len(got) == 12
+        for b, batch in enumerate(got):
+            _equal(batch, default_collate([ds[i] for i in order[3 * b : 3 * b + 3]]))
+            # torch's own hand-off would give a shared-memory storage; the ring's batch is a private copy
+            assert not batch["observation.images.agentview"].untyped_storage().is_shared()
+            storages = {v.untyped_storage().data_ptr() for v in batch.values() if isinstance(v, torch.Tensor)}
+            assert len(storages) == 1
+    del loader, got
+    gc.collect()
+    assert loader_mod._RINGS == {}
+
+
+def test_ring_batches_larger_than_its_slots_and_worker_errors(dataset_dir):
+    """A WindowLoader whose sampler yields index lists of any size (its slots are sized for one window): the
+    larger batches take torch's own hand-off, every batch still equals the windows; a bad index in a worker
+    raises in the main process."""
+    from torch.utils.data import default_collate
+
+    from pipeline.loader import BatchedWindows, WindowDataset, WindowLoader, identity
+
+    ds = WindowDataset(str(dataset_dir), horizon=4)
+    lists = [[3, 1, 4], [1], [5, 9, 2, 6], [5], [3]]
+    loader = WindowLoader(
+        BatchedWindows(ds), sampler=lists, batch_size=None, collate_fn=identity, num_workers=2
+    )
+    got = list(loader)
+    for batch, indices in zip(got, lists, strict=True):
+        _equal(batch, default_collate([ds[i] for i in indices]))
+    assert [got[i]["observation.images.agentview"].untyped_storage().is_shared() for i in range(5)] == [
+        True,
+        False,
+        True,
+        False,
+        False,
+    ]
+    bad = WindowLoader(
+        BatchedWindows(ds), sampler=[[0], [len(ds)]], batch_size=None, collate_fn=identity, num_workers=1
+    )
+    with pytest.raises(IndexError, match="out of range"):
+        list(bad)

@@ -71,6 +71,18 @@ def test_resume_gives_the_uninterrupted_loss_sequence(ds, tmp_path, with_cache):
             assert key in rec and rec[key] == rec[key]
 
 
+def test_data_workers_give_the_same_losses_across_a_resume(ds, tmp_path):
+    """data.num_workers=2 (whole batches built in the workers, handed over through the loader's BatchRing):
+    bitwise the loss sequence of in-process loading, also when the run stops and resumes half-way."""
+    run(standin_config(ds, tmp_path / "w0", "--steps=6"), standin_factory())
+    workers = ["--steps=6", "--data.num_workers=2", "--data.prefetch_factor=1"]
+    run(standin_config(ds, tmp_path / "w2", *workers, "--max_steps_per_run=3"), standin_factory())
+    second = run(standin_config(ds, tmp_path / "w2", *workers), standin_factory())
+    assert (second["start_step"], second["step"]) == (3, 6)
+    assert len(losses(tmp_path / "w0")) == 6
+    assert losses(tmp_path / "w2") == losses(tmp_path / "w0")
+
+
 def test_keep_last_k_and_latest_pointer(ds, tmp_path):
     cfg = standin_config(
         ds, tmp_path / "run", "--steps=7", "--checkpoint.interval=2", "--checkpoint.keep_last=2"
