@@ -13,9 +13,12 @@ are merged (in plan order) into the dataset files; `dataset.json` is written las
 from __future__ import annotations
 
 import os
+import queue
 import re
 import shutil
-from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+import threading
+from collections import deque
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
 from pathlib import Path
@@ -333,7 +336,15 @@ def _convert_and_merge(
         unit="task",
         disable=not args.progress,
     )
-    frames = 0
+    frames, in_driver = 0, 0
+
+    def finished(summary: dict[str, Any]) -> None:
+        nonlocal frames, in_driver
+        frames += summary["frames"]
+        in_driver += summary["in_driver"]
+        bar.update(1)
+        bar.set_postfix(frames=frames)
+
     workers = min(args.workers, len(todo))  # a worker without a task would only pay its start-up
     try:
         if args.executor == "ray":
@@ -342,31 +353,86 @@ def _convert_and_merge(
             frames = ray_ingest(source_name, args, todo, out, bar)
         elif workers <= 1:
             for t in todo:
-                res = process_task(source_name, args, t, out)
-                frames += res["frames"]
-                bar.update(1)
-                bar.set_postfix(frames=frames)
+                finished({**process_task(source_name, args, t, out), "in_driver": 1})
         else:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(source_name)) as pool:
-                futures = [pool.submit(process_task, source_name, args, t, out) for t in todo]
-                pending = set(futures)
-                while pending:
-                    done, pending = wait(pending, return_when=FIRST_EXCEPTION)
-                    for f in done:
-                        if f.exception() is not None:
-                            for p in pending:
-                                p.cancel()
-                            raise f.exception()
-                        frames += f.result()["frames"]
-                        bar.update(1)
-                        bar.set_postfix(frames=frames)
+            _pool_with_driver(source_name, args, todo, out, workers, finished)
     except BrokenProcessPool as e:
         raise IngestError(f"an ingest worker died ({e}); rerun the same command to resume") from e
     finally:
         bar.close()
+    done = {"tasks_in_driver": in_driver}  # of this call's tasks, those the driver ran itself
     if all(task_complete(out, t.task_id, verify=False) for t in tasks):
-        return merge_dataset(out)
-    return {"merged": False, "rank": rank, "world_size": world, "tasks_done": len(mine)}
+        return {**merge_dataset(out), **done}
+    return {"merged": False, "rank": rank, "world_size": world, "tasks_done": len(mine), **done}
+
+
+def _pool_with_driver(
+    source_name: str, args: IngestOptions, todo: list[Task], out: Path, workers: int, finished: Any
+) -> None:
+    """`todo` on a pool of `workers` processes, and on the driver while the pool starts.
+
+    A pool worker's start-up (the forkserver's imports, then the fork) can take longer than a small input's
+    whole conversion; until the pool has finished its first task the driver converts tasks itself, taking them
+    from the other end of the list, so `--workers N` is never much slower than `--workers 1`. A feeder thread
+    owns the pool and keeps every worker busy (one task queued ahead); `finished(summary)` runs on this thread.
+    The first error (a task's, or a dead worker's BrokenProcessPool) stops both and is raised once the running
+    tasks end."""
+    tasks = deque(todo)
+    lock = threading.Lock()
+    pool_up, stop = threading.Event(), threading.Event()
+    results: queue.Queue[tuple[str, Any]] = queue.Queue()
+
+    def take(front: bool) -> Task | None:
+        with lock:
+            if stop.is_set() or not tasks:
+                return None
+            return tasks.popleft() if front else tasks.pop()
+
+    def feed() -> None:
+        try:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(source_name)) as pool:
+                running: set[Any] = set()
+                try:
+                    while True:
+                        while len(running) <= workers and (t := take(front=True)) is not None:
+                            try:
+                                running.add(pool.submit(process_task, source_name, args, t, out))
+                            except (OSError, EOFError) as e:  # the forkserver died while starting a worker
+                                raise BrokenProcessPool(f"could not start a worker: {e!r}") from e
+                        if not running:
+                            break
+                        done, running = wait(running, return_when=FIRST_COMPLETED)
+                        for f in done:
+                            results.put(("done", {**f.result(), "in_driver": 0}))
+                            pool_up.set()
+                except BaseException:
+                    stop.set()  # at once: neither the pool nor the driver starts another task
+                    raise
+        except BaseException as e:  # handed to the driver thread, which raises it
+            results.put(("error", e))
+        finally:
+            results.put(("end", None))
+
+    def handle(kind: str, value: Any) -> bool:
+        if kind == "error":
+            raise value
+        if kind == "done":
+            finished(value)
+        return kind == "end"
+
+    feeder = threading.Thread(target=feed, name="ingest-pool-feeder", daemon=True)
+    feeder.start()
+    try:
+        while not pool_up.is_set() and (t := take(front=False)) is not None:
+            finished({**process_task(source_name, args, t, out), "in_driver": 1})
+            while not results.empty():
+                if handle(*results.get_nowait()):
+                    return
+        while not handle(*results.get()):
+            pass
+    finally:
+        stop.set()  # no new task for the pool; the running ones end before the error is raised
+        feeder.join()
 
 
 def merge_dataset(out: Path) -> dict[str, Any]:

@@ -104,6 +104,29 @@ def test_bad_episode_fails_then_skips(tmp_path, capsys, how):
     assert verify(ds, progress=False) == []
 
 
+@pytest.mark.parametrize("bad_name", ["a_pick_up_the_bowl_demo.hdf5", "z_pick_up_the_bowl_demo.hdf5"])
+def test_bad_episode_with_workers_fails_wherever_its_task_runs(tmp_path, capsys, bad_name):
+    """--workers 2: the bad file first in the plan (a pool worker takes it) or last (the driver takes it while
+    the pool starts): the same clear error and exit code, no partial output, and a rerun with --skip-bad
+    finishes."""
+    src = tmp_path / "src"
+    for i in range(4):
+        write_libero_file(src / f"m{i}_put_the_black_bowl_on_the_plate_demo.hdf5", num_demos=1, seed=i)
+    write_libero_file(src / bad_name, num_demos=3, seed=9)
+    corrupt(src / bad_name, "demo_1", "nan_action")
+    out = tmp_path / "out"
+    rc = main(["ingest", "libero", str(src), "--out", str(out), "--workers", "2", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert str(src / bad_name) in err and "demo_1" in err and "'action'" in err, err
+    no_partial_output(out)
+    skip = tmp_path / "skip"
+    rc = main(
+        ["ingest", "libero", str(src), "--out", str(skip), "--workers", "2", "--skip-bad", "--no-progress"]
+    )
+    assert rc == 0 and len(ShardedDataset(str(skip)).episodes) == 6
+
+
 @pytest.mark.parametrize("kind", ["truncated", "not_hdf5", "no_data_group"])
 def test_bad_file(tmp_path, capsys, kind):
     src = tmp_path / "src"

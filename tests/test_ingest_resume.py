@@ -55,9 +55,10 @@ def test_kill_worker_then_resume_gives_same_bytes(tmp_path):
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
         done = list((out / "shards").glob("*.task.json")) if (out / "shards").exists() else []
-        kids = children(proc.pid)
+        # the pool's workers are forks of the forkserver, the driver's child
+        kids = [w for server in children(proc.pid) for w in children(server)]
         # Kill a worker once at least one task is complete and others are in flight.
-        if done and len(done) < 8 and len(kids) >= 2:
+        if done and len(done) < 8 and kids:
             killed = kids[-1]
             os.kill(killed, signal.SIGKILL)
             break
@@ -110,4 +111,29 @@ def test_ranks_write_disjoint_shards_and_merge(tmp_path, monkeypatch):
     monkeypatch.delenv("RANK")
     monkeypatch.delenv("WORLD_SIZE")
     assert main(["merge", str(out)]) == 0
+    assert tree_bytes(out) == tree_bytes(ref)
+
+
+def test_the_driver_converts_tasks_while_the_pool_starts(tmp_path):
+    """--workers 2: until the pool has finished a task, the driver converts tasks itself from the other end of
+    the plan, so worker start-up (the forkserver's imports: longer than these six tiny tasks) never leaves the
+    input waiting; the dataset is byte-identical to --workers 1's."""
+    from pipeline.cli import ingest_options
+    from pipeline.ingest import run_ingest
+
+    src = tmp_path / "src"
+    make_inputs(src, files=6, demos=1, length=5, size=16)
+    ref = tmp_path / "ref"
+    one = run_ingest(
+        "libero", [str(src)], ingest_options("libero", [str(src), "--out", str(ref), "--no-progress"])
+    )
+    assert one["tasks_in_driver"] == 6 and one["episodes"] == 6
+    out = tmp_path / "out"
+    two = run_ingest(
+        "libero",
+        [str(src)],
+        ingest_options("libero", [str(src), "--out", str(out), "--workers", "2", "--no-progress"]),
+    )
+    assert 1 <= two["tasks_in_driver"] <= 6
+    assert two["episodes"] == 6
     assert tree_bytes(out) == tree_bytes(ref)
