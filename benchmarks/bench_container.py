@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from containers import CONTAINERS, EncodedEpisode
 from episodes import VIEWS, make_episodes
-from harness import REPO, fmt, machine_lines, md_table, median, version, write_section
+from harness import REPO, fmt, machine_lines, md_table, median, version, write_dated_section
 
 from common.typed_cli import parse
 
@@ -276,10 +276,11 @@ def report(args, results: dict, episodes: list[EncodedEpisode], decode: float) -
         "## Why a flat file + JSON footer (measurements)\n\n"
         "Measured by `benchmarks/bench_container.py`; rerun it to refresh this section.\n\n" + body + "\n"
     )
-    write_section(
+    write_dated_section(
         "container",
         "Container: flat file vs Arrow IPC vs Zarr v3",
         setup + "\n\n" + table + "\n\nDiscussion and conclusion: docs/container_choice.md.",
+        time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     )
     print(f"\nwrote {CHOICE_DOC.relative_to(REPO)} and docs/benchmarks.md (section container)")
 

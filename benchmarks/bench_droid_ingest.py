@@ -29,7 +29,16 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
-from harness import REPO, fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
+from harness import (
+    REPO,
+    fmt,
+    interleaved_trials,
+    machine_lines,
+    md_table,
+    median,
+    version,
+    write_dated_section,
+)
 
 from common.typed_cli import parse
 
@@ -345,10 +354,10 @@ def report(
     )
     print("\n" + body)
     if not args.no_doc:
-        write_section(
-            "droid_ingest", "DROID RLDS ingest: frames/s per worker, passthrough vs re-encode", body
+        stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+        write_dated_section(
+            "droid_ingest", "DROID RLDS ingest: frames/s per worker, passthrough vs re-encode", body, stamp
         )
-        print("\nwrote docs/benchmarks.md (section droid_ingest)")
 
 
 if __name__ == "__main__":

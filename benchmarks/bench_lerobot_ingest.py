@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from harness import fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
+from harness import fmt, interleaved_trials, machine_lines, md_table, median, version, write_dated_section
 
 from common.typed_cli import POSITIVE_INT, parse
 
@@ -177,7 +177,8 @@ def main() -> None:
     )
     print(body)
     if not args.no_doc:
-        write_section("lerobot_ingest", "LeRobot (SO-101) ingest: frames/s per worker", body)
+        stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+        write_dated_section("lerobot_ingest", "LeRobot (SO-101) ingest: frames/s per worker", body, stamp)
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from harness import fmt, machine_lines, md_table, median, write_section
+from harness import fmt, machine_lines, md_table, median, write_dated_section
 
 from common.typed_cli import parse
 
@@ -412,7 +412,8 @@ def main() -> None:
     body += gpu
     print(body)
     if args.write:
-        write_section("model", "GWM-VLA model (tiny config, world-model attention)", body)
+        stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+        write_dated_section("model", "GWM-VLA model (tiny config, world-model attention)", body, stamp)
 
 
 def attention_ratios(attn: dict) -> str:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 from episodes import render_view
-from harness import fmt, interleaved_trials, machine_lines, md_table, median, version, write_section
+from harness import fmt, interleaved_trials, machine_lines, md_table, median, version, write_dated_section
 
 from common.typed_cli import parse
 
@@ -232,8 +232,8 @@ def report(args, results: dict[str, list[float]], frames: int, per_camera: int, 
     )
     print("\n" + body)
     if not args.no_doc:
-        write_section("rosbag", "Ingest: ROS bags, frames/s vs decoding alone", body)
-        print("\nwrote docs/benchmarks.md (section rosbag)")
+        stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+        write_dated_section("rosbag", "Ingest: ROS bags, frames/s vs decoding alone", body, stamp)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from harness import REPO, fmt, load_average, machine_lines, md_table, median, version, write_section
+from harness import REPO, fmt, load_average, machine_lines, md_table, median, version, write_dated_section
 
 from common.typed_cli import parse
 
@@ -311,7 +311,10 @@ def main() -> None:
     )
     print(body)
     if args.write:
-        write_section("sim_eval", "LIBERO harness (sim_eval): scripted expert, workers, step time", body)
+        stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+        write_dated_section(
+            "sim_eval", "LIBERO harness (sim_eval): scripted expert, workers, step time", body, stamp
+        )
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 import torch
-from harness import REPO, fmt, machine_lines, md_table, median, write_section
+from harness import REPO, fmt, machine_lines, md_table, median, write_dated_section
 
 from common.typed_cli import parse
 
@@ -283,7 +283,8 @@ def write_report(args, results: dict) -> None:
     )
     print(body)
     if args.write:
-        write_section("train", "Training step (debug recipe, 1 vs 2 processes)", body)
+        stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+        write_dated_section("train", "Training step (debug recipe, 1 vs 2 processes)", body, stamp)
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from episodes import make_episodes
-from harness import REPO, fmt, machine_lines, md_table, median, write_section
+from harness import REPO, fmt, machine_lines, md_table, median, write_dated_section
 from torch import nn
 
 from common.typed_cli import parse
@@ -343,7 +343,8 @@ def main() -> None:
     body += md_table(["budget", "pool", "tokens"] + [f"{d} MiB" for d in DTYPES], full_model_bytes())
     print(body)
     if args.write:
-        write_section("vggt", "VGGT-Omega encoder and cache", body)
+        stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+        write_dated_section("vggt", "VGGT-Omega encoder and cache", body, stamp)
 
 
 if __name__ == "__main__":
