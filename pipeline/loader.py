@@ -444,6 +444,7 @@ class BatchRing:
                 f"BatchRing needs workers, slots, slot_bytes >= 1, got {workers}, {slots}, {slot_bytes}"
             )
         self.key = uuid.uuid4().hex
+        self.owner = os.getpid()  # the main process (the workers' parent)
         self.workers, self.slots = workers, slots
         self.slot_bytes = -(-slot_bytes // ALIGN) * ALIGN
         self.memory = torch.empty(
@@ -460,9 +461,8 @@ class BatchRing:
     def put(self, worker: int, build: Any) -> Any:
         """In a worker: `build(buffer)` -> the batch, built in this worker's next free slot; returns what the
         worker hands over (a `_SlotBatch`, which unpickles in the main process as the batch)."""
-        parent = os.getppid()
         while not self.free[worker].acquire(timeout=1.0):  # every slot still waits for the main process
-            if os.getppid() != parent:
+            if os.getppid() != self.owner:
                 raise RuntimeError("DataLoader worker: the main process is gone")
         slot = self._next[worker]
         self._next[worker] = (slot + 1) % self.slots
