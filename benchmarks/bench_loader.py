@@ -10,8 +10,8 @@ and pyav. Its DataLoader workers start with `spawn` (LeRobot's trainer default) 
 is cleared before each loader is built (forked workers would inherit live decoders and crash).
 
 Settings: 0 and 2 DataLoader workers (`--workers-list`), ours also with `decode_threads` 2 (the batch's JPEGs
-decoded on threads). >= 5 interleaved trials of `--seconds` each; min / median / max of every case; the load
-average before and after. Ceilings: bare `cv2.imdecode` of both views in one process, and memcpy. Each run adds
+decoded on threads), and with workers also through a plain DataLoader (torch's own hand-off, no BatchRing).
+>= 5 interleaved trials of `--seconds` each; min / median / max of every case; the load average before and after. Ceilings: bare `cv2.imdecode` of both views in one process, and memcpy. Each run adds
 its own section to docs/benchmarks.md (earlier runs stay).
 
     uv run python benchmarks/bench_loader.py [--content real --size 96 --trials 5 --seconds 4]
@@ -52,11 +52,11 @@ from harness import (
     version,
     write_dated_section,
 )
-from torch.utils.data import DataLoader, RandomSampler
+from torch.utils.data import BatchSampler, DataLoader, RandomSampler
 
 from common.ffmpeg_libs import reexec_with_ffmpeg_libs
 from common.typed_cli import check_ranges, parse, ranged
-from pipeline.loader import collate_windows, window_loader
+from pipeline.loader import BatchedWindows, collate_windows, identity, window_loader
 
 
 @dataclasses.dataclass
@@ -176,18 +176,34 @@ def clear_lerobot_decoders() -> None:
 
 
 def loader_rate(
-    dataset, args: LoaderBenchOptions, workers: int, seed: int, collate_fn=None, batched: bool = False
+    dataset,
+    args: LoaderBenchOptions,
+    workers: int,
+    seed: int,
+    collate_fn=None,
+    batched: bool = False,
+    torch_handoff: bool = False,
 ) -> float:
     """Windows/s through a DataLoader, random order, timed after a warm-up of 2 batches per worker.
 
     Each side uses its own library's batching: ours either `pipeline.loader.window_loader` (`batched`: the
     trainer's path, whole batches built by `WindowDataset.batch`) or per-window items batched by
-    `collate_windows`; LeRobot torch's default collate (what its training script uses)."""
+    `collate_windows`; LeRobot torch's default collate (what its training script uses). `torch_handoff`: the
+    trainer's whole batches through a plain DataLoader, so workers hand them over the way torch does (a new
+    shared-memory segment per batch) instead of window_loader's BatchRing."""
     clear_lerobot_decoders()
     sampler = RandomSampler(
         dataset, replacement=True, num_samples=10**7, generator=torch.Generator().manual_seed(seed)
     )
-    if batched:
+    if batched and torch_handoff:
+        loader = DataLoader(
+            BatchedWindows(dataset),
+            sampler=BatchSampler(sampler, args.batch_size, drop_last=True),
+            batch_size=None,
+            collate_fn=identity,
+            num_workers=workers,
+        )
+    elif batched:
         loader = window_loader(dataset, sampler, args.batch_size, drop_last=True, num_workers=workers)
     else:
         loader = DataLoader(
@@ -333,6 +349,10 @@ def main() -> None:
                 cases[f"ours-items w{w} t{t}"] = lambda w=w, t=t: loader_rate(
                     ours[t], args, w, 0, collate_windows
                 )
+            if w > 0:
+                cases[f"ours-torch w{w}"] = lambda w=w: loader_rate(
+                    ours[1], args, w, 0, batched=True, torch_handoff=True
+                )
             for b in working:
                 cases[f"lerobot-{b} w{w}"] = lambda b=b, w=w: lerobot_case(b, w)
         # the decode bounds take their turn among the interleaved cases, so load drifts hit them alike
@@ -445,6 +465,10 @@ def report(
             ),
         ]:
             rows.append([label, spread(rates[key]), f"{med[key] / ref:.1f}x", f"{med[key] / bound:.0%}"])
+        if w > 0:
+            key = f"ours-torch w{w}"
+            label = f"ours, whole batches with torch's own worker hand-off (no BatchRing), {w} workers, decode_threads 1"
+            rows.append([label, spread(rates[key]), f"{med[key] / ref:.1f}x", f"{med[key] / bound:.0%}"])
         for b in backends:
             key = f"lerobot-{b} w{w}"
             rows.append(
@@ -459,6 +483,12 @@ def report(
         headline.append(
             f"{w} workers: ours (decode_threads {top}) / LeRobot ({best}) = **{med[f'ours w{w} t{top}'] / ref:.1f}x**, "
             f"ours at {med[f'ours w{w} t{top}'] / bound:.0%} of the JPEG-decode bound for {procs} process(es)"
+            + (
+                f" (BatchRing / torch's own hand-off: {med[f'ours w{w} t1'] / med[f'ours-torch w{w}']:.2f}x at "
+                "decode_threads 1)"
+                if w > 0
+                else ""
+            )
         )
     if "ours-cuda w0" in rates:
         key = "ours-cuda w0"
@@ -532,7 +562,8 @@ def report(
                 f"- window: T={args.horizon} action chunk (`delta_timestamps` on LeRobot's side), state, both views at t; "
                 f"random order, torch DataLoader batch {args.batch_size} (ours through `pipeline.loader.window_loader`, "
                 "the trainer's path: each batch built whole by `WindowDataset.batch`, images decoded into the batch "
-                "buffer; and per-window items batched by `collate_windows`; LeRobot with torch's default collate); LeRobot with "
+                "buffer, workers hand batches over through its BatchRing; the same batches with torch's own hand-off; "
+                "and per-window items batched by `collate_windows`; LeRobot with torch's default collate); LeRobot with "
                 "`return_uint8=True`, its decoder cache cleared before each loader, forked workers"
             ),
             (

@@ -477,7 +477,9 @@ class BatchRing:
     def receive(self, worker: int, slot: int, nbytes: int) -> torch.Tensor:
         """In the main process: the first `nbytes` of a slot, copied out; the slot is free again."""
         out = torch.empty(nbytes, dtype=torch.uint8)
-        out.copy_(self.slot(worker, slot)[:nbytes])
+        # numpy's copy is one memcpy on this thread; torch's copy_ would split it over the intra-op threads,
+        # which the trainer's main process keeps for the model
+        np.copyto(out.numpy(), self.slot(worker, slot)[:nbytes].numpy())
         self.free[worker].release()
         return out
 
