@@ -308,6 +308,7 @@ def report(
         proj_rows.append([labels[mode], fmt(per_worker, 0)] + [hours(per_worker * n) for n in cores])
     proj = md_table(["mode", "frames/s per worker (2 workers)"] + [f"{n} cores" for n in cores], proj_rows)
     scale = {m: rates[f"steady-{m}-w2"] / rates[f"steady-{m}-w1"] for m in MODES}
+    e2e = {m: rates[f"e2e-{m}-w2"] / rates[f"e2e-{m}-w1"] for m in MODES}
     speed = {n: rates[f"steady-passthrough-w{n}"] / rates[f"steady-decode-w{n}"] for n in (1, 2)}
     body = "\n".join(
         [
@@ -337,10 +338,10 @@ def report(
                 f"Scaling 1 -> 2 workers (steady): passthrough {scale['passthrough']:.2f}x, decode + re-encode "
                 f"{scale['decode']:.2f}x, on 2 logical cores shared with other jobs (when the load average is above 2, "
                 "the second worker competes for a busy core, so this understates what free cores give and the "
-                "per-worker rate at 2 workers used below is a pessimistic CPU share). The end-to-end column is far "
-                "lower at 2 workers because each spawned worker imports torch (`from tfrecord import example_pb2` "
-                "runs `tfrecord/__init__`, which imports `tfrecord.torch`), seconds per worker on this loaded machine; "
-                "over DROID's 2048 shards that start-up is amortised."
+                "per-worker rate at 2 workers used below is a pessimistic CPU share). End-to-end, 2 workers / 1: "
+                f"passthrough {e2e['passthrough']:.2f}x, decode + re-encode {e2e['decode']:.2f}x: the pool's "
+                "start-up (the forkserver's imports) is paid once per command, and the driver converts tasks "
+                "itself until the pool has finished its first; over DROID's 2048 shards it is amortised."
             ),
             "",
             (
