@@ -238,6 +238,13 @@ def _corrupt_episode(tmp_path, name, mutate):
             "steps/observation/wrist_image_left",
             "not JPEG",
         ),
+        (  # JPEG's start marker, then no readable header
+            lambda f: f.__setitem__(
+                "steps/observation/wrist_image_left", ([b"\xff\xd8" + b"\x00" * 30] * 4, "byte")
+            ),
+            "steps/observation/wrist_image_left",
+            "unreadable JPEG",
+        ),
         (
             lambda f: f.__setitem__(
                 "steps/observation/gripper_position", (np.array([0.1, np.nan, 0.2, 0.3]), "float")
