@@ -469,7 +469,13 @@ class BatchRing:
         try:
             buffer = self.slot(worker, slot)
             batch = build(buffer)
-            return _SlotBatch(self.key, worker, slot, buffer.data_ptr(), batch)
+            lo, hi = buffer.data_ptr(), buffer.data_ptr() + buffer.numel()
+            for key, value in batch.items():  # the layout sent is offsets into the slot
+                if isinstance(value, torch.Tensor) and not (
+                    lo <= value.data_ptr() and value.data_ptr() + value.numel() * value.element_size() <= hi
+                ):
+                    raise RuntimeError(f"BatchRing: batch tensor {key!r} is not in its slot")
+            return _SlotBatch(self.key, worker, slot, lo, batch)
         except BaseException:
             self.free[worker].release()
             raise

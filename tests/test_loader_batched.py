@@ -210,3 +210,17 @@ def test_ring_batches_larger_than_its_slots_and_worker_errors(dataset_dir):
     )
     with pytest.raises(IndexError, match="out of range"):
         list(bad)
+
+
+def test_ring_refuses_a_batch_outside_its_slot_and_frees_the_slot():
+    """The layout a worker sends is offsets into its slot: a batch tensor elsewhere is an error, and the slot
+    is free again afterwards (with one slot, a leaked one would make the next put wait)."""
+    import multiprocessing
+
+    from pipeline.loader import BatchRing
+
+    ring = BatchRing(1, 1, 256, multiprocessing.get_context("fork"))
+    with pytest.raises(RuntimeError, match="'x' is not in its slot"):
+        ring.put(0, lambda buffer: {"x": torch.zeros(4)})
+    got = ring.put(0, lambda buffer: {"x": buffer[:8].view(torch.int64), "task": ["t"]})
+    assert got.slot == 0 and got.batch["task"] == ["t"]
