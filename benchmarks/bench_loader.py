@@ -10,7 +10,8 @@ and pyav. Its DataLoader workers start with `spawn` (LeRobot's trainer default) 
 is cleared before each loader is built (forked workers would inherit live decoders and crash).
 
 Settings: 0 and 2 DataLoader workers (`--workers-list`), ours also with `decode_threads` 2 (the batch's JPEGs
-decoded on threads), and with workers also through a plain DataLoader (torch's own hand-off, no BatchRing).
+decoded on threads), and with workers also with prefetch_factor 4 (4 ring slots per worker) and through a plain
+DataLoader (torch's own hand-off, no BatchRing).
 >= 5 interleaved trials of `--seconds` each; min / median / max of every case; the load average before and after. Ceilings: bare `cv2.imdecode` of both views in one process, and memcpy. Each run adds
 its own section to docs/benchmarks.md (earlier runs stay).
 
@@ -183,6 +184,7 @@ def loader_rate(
     collate_fn=None,
     batched: bool = False,
     torch_handoff: bool = False,
+    prefetch_factor: int | None = None,
 ) -> float:
     """Windows/s through a DataLoader, random order, timed after a warm-up of 2 batches per worker.
 
@@ -190,7 +192,8 @@ def loader_rate(
     trainer's path, whole batches built by `WindowDataset.batch`) or per-window items batched by
     `collate_windows`; LeRobot torch's default collate (what its training script uses). `torch_handoff`: the
     trainer's whole batches through a plain DataLoader, so workers hand them over the way torch does (a new
-    shared-memory segment per batch) instead of window_loader's BatchRing."""
+    shared-memory segment per batch) instead of window_loader's BatchRing. `prefetch_factor`: DataLoader's
+    (default 2; the ring has that many slots per worker)."""
     clear_lerobot_decoders()
     sampler = RandomSampler(
         dataset, replacement=True, num_samples=10**7, generator=torch.Generator().manual_seed(seed)
@@ -204,7 +207,10 @@ def loader_rate(
             num_workers=workers,
         )
     elif batched:
-        loader = window_loader(dataset, sampler, args.batch_size, drop_last=True, num_workers=workers)
+        extra = {"prefetch_factor": prefetch_factor} if prefetch_factor else {}
+        loader = window_loader(
+            dataset, sampler, args.batch_size, drop_last=True, num_workers=workers, **extra
+        )
     else:
         loader = DataLoader(
             dataset, batch_size=args.batch_size, sampler=sampler, num_workers=workers, collate_fn=collate_fn
@@ -350,6 +356,9 @@ def main() -> None:
                     ours[t], args, w, 0, collate_windows
                 )
             if w > 0:
+                cases[f"ours-pf4 w{w}"] = lambda w=w: loader_rate(
+                    ours[1], args, w, 0, batched=True, prefetch_factor=4
+                )
                 cases[f"ours-torch w{w}"] = lambda w=w: loader_rate(
                     ours[1], args, w, 0, batched=True, torch_handoff=True
                 )
@@ -466,6 +475,11 @@ def report(
         ]:
             rows.append([label, spread(rates[key]), f"{med[key] / ref:.1f}x", f"{med[key] / bound:.0%}"])
         if w > 0:
+            key = f"ours-pf4 w{w}"
+            label = (
+                f"ours, window_loader (the trainer's path), {w} workers, decode_threads 1, prefetch_factor 4"
+            )
+            rows.append([label, spread(rates[key]), f"{med[key] / ref:.1f}x", f"{med[key] / bound:.0%}"])
             key = f"ours-torch w{w}"
             label = f"ours, whole batches with torch's own worker hand-off (no BatchRing), {w} workers, decode_threads 1"
             rows.append([label, spread(rates[key]), f"{med[key] / ref:.1f}x", f"{med[key] / bound:.0%}"])
@@ -485,7 +499,7 @@ def report(
             f"ours at {med[f'ours w{w} t{top}'] / bound:.0%} of the JPEG-decode bound for {procs} process(es)"
             + (
                 f" (BatchRing / torch's own hand-off: {med[f'ours w{w} t1'] / med[f'ours-torch w{w}']:.2f}x at "
-                "decode_threads 1)"
+                f"decode_threads 1; with prefetch_factor 4: {med[f'ours-pf4 w{w}'] / bound:.0%} of the bound)"
                 if w > 0
                 else ""
             )
