@@ -57,7 +57,7 @@ from torch.utils.data import BatchSampler, DataLoader, RandomSampler
 
 from common.ffmpeg_libs import reexec_with_ffmpeg_libs
 from common.typed_cli import check_ranges, parse, ranged
-from pipeline.loader import BatchedWindows, collate_windows, identity, window_loader
+from pipeline.loader import BatchedWindows, collate_windows, identity, mixture_loader, window_loader
 
 
 @dataclasses.dataclass
@@ -190,7 +190,7 @@ def loader_rate(
 
     Each side uses its own library's batching: ours either `pipeline.loader.window_loader` (`batched`: the
     trainer's path, whole batches built by `WindowDataset.batch`) or per-window items batched by
-    `collate_windows`; LeRobot torch's default collate (what its training script uses). `torch_handoff`: the
+    `collate_windows` (through `mixture_loader`, the trainer's path for several datasets); LeRobot torch's default collate (what its training script uses). `torch_handoff`: the
     trainer's whole batches through a plain DataLoader, so workers hand them over the way torch does (a new
     shared-memory segment per batch) instead of window_loader's BatchRing. `prefetch_factor`: DataLoader's
     (default 2; the ring has that many slots per worker)."""
@@ -211,6 +211,8 @@ def loader_rate(
         loader = window_loader(
             dataset, sampler, args.batch_size, drop_last=True, num_workers=workers, **extra
         )
+    elif collate_fn is collate_windows:  # the trainer's path for a mixture of datasets
+        loader = mixture_loader(dataset, sampler, args.batch_size, drop_last=True, num_workers=workers)
     else:
         loader = DataLoader(
             dataset, batch_size=args.batch_size, sampler=sampler, num_workers=workers, collate_fn=collate_fn
@@ -468,7 +470,7 @@ def report(
             *(
                 (
                     f"ours-items w{w} t{t}",
-                    f"ours, per-window items + collate_windows, {w} workers, decode_threads {t}",
+                    f"ours, per-window items + collate_windows (mixture_loader), {w} workers, decode_threads {t}",
                 )
                 for t in (1, 2)
             ),
@@ -577,7 +579,7 @@ def report(
                 f"random order, torch DataLoader batch {args.batch_size} (ours through `pipeline.loader.window_loader`, "
                 "the trainer's path: each batch built whole by `WindowDataset.batch`, images decoded into the batch "
                 "buffer, workers hand batches over through its BatchRing; the same batches with torch's own hand-off; "
-                "and per-window items batched by `collate_windows`; LeRobot with torch's default collate); LeRobot with "
+                "and per-window items batched by `collate_windows` through `mixture_loader` (the trainer's path for several datasets; with workers also through a BatchRing); LeRobot with torch's default collate); LeRobot with "
                 "`return_uint8=True`, its decoder cache cleared before each loader, forked workers"
             ),
             (

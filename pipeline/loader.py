@@ -17,7 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
-from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler, get_worker_info
+from torch.utils.data import BatchSampler, ConcatDataset, DataLoader, Dataset, Sampler, get_worker_info
 
 from pipeline.dataset import ShardedDataset
 from pipeline.schema import FormatError
@@ -393,25 +393,33 @@ def batch_blocks(
     return out
 
 
-def collate_windows(items: list[dict[str, Any]]) -> dict[str, Any]:
-    """Batch windows like `default_collate` (same keys, shapes [B, ...] and dtypes; ints as int64 tensors,
-    strings as lists), but with every tensor a contiguous typed view of ONE byte buffer.
-
-    A DataLoader worker hands a batch to the main process through one shared-memory segment per storage;
-    with the default collate that is one per key (7+ per window batch), which costs more than decoding the
-    images. Here it is one per batch. (`WindowDataset.batch` builds the same batch without the items.)
-    """
-    if not items:
-        raise ValueError("collate_windows needs at least one item")
-    first = items[0]
-    # key -> (dtype, item shape) of its block; ints become an int64 [B] block, other values stay lists
+def _item_blocks(item: dict[str, Any]) -> dict[str, tuple[torch.dtype, tuple[int, ...]]]:
+    """key -> (dtype, item shape) of its block in `collate_windows`'s buffer; ints become an int64 [B] block,
+    other values (strings) stay lists."""
     blocks: dict[str, tuple[torch.dtype, tuple[int, ...]]] = {}
-    for key, value in first.items():
+    for key, value in item.items():
         if isinstance(value, torch.Tensor):
             blocks[key] = (value.dtype, tuple(value.shape))
         elif isinstance(value, int | np.integer) and not isinstance(value, bool):
             blocks[key] = (torch.int64, ())
-    views = batch_blocks(blocks, len(items))
+    return blocks
+
+
+def collate_windows(items: list[dict[str, Any]], buffer: torch.Tensor | None = None) -> dict[str, Any]:
+    """Batch windows like `default_collate` (same keys, shapes [B, ...] and dtypes; ints as int64 tensors,
+    strings as lists), but with every tensor a contiguous typed view of ONE byte buffer (`buffer` when given,
+    see `batch_blocks`).
+
+    A DataLoader worker hands a batch to the main process through one shared-memory segment per storage;
+    with the default collate that is one per key (7+ per window batch), which costs more than decoding the
+    images. Here it is one per batch (none through a `WindowLoader`'s BatchRing). (`WindowDataset.batch` builds
+    the same batch without the items.)
+    """
+    if not items:
+        raise ValueError("collate_windows needs at least one item")
+    first = items[0]
+    blocks = _item_blocks(first)
+    views = batch_blocks(blocks, len(items), buffer)
     out: dict[str, Any] = {}
     for key in first:
         values = [it[key] for it in items]
@@ -556,29 +564,55 @@ def identity(batch: Any) -> Any:
     return batch
 
 
+class RingCollate:
+    """collate_fn of a `WindowLoader` over per-window items (a mixture of datasets): `collate_windows`, built in
+    the worker's BatchRing slot when the loader has workers."""
+
+    def __init__(self) -> None:
+        self.ring: BatchRing | None = None  # set by WindowLoader for the workers it starts
+        self.ring_batch = 0
+
+    def __call__(self, items: list[dict[str, Any]]) -> Any:
+        info = get_worker_info()
+        if self.ring is None or info is None or len(items) > self.ring_batch:
+            return collate_windows(items)
+        return self.ring.put(info.id, lambda buffer: collate_windows(items, buffer))
+
+
 class WindowLoader(DataLoader):
-    """The DataLoader `window_loader` returns: with workers, each iterator hands batches over a `BatchRing` of
-    `prefetch_factor` slots per worker (the batches torch lets a worker have in flight), sized for a full
-    batch; the ring lives as long as the iterator."""
+    """The DataLoader of `window_loader` and `mixture_loader`: with workers, each iterator hands batches over a
+    `BatchRing` of `prefetch_factor` slots per worker (the batches torch lets a worker have in flight), sized
+    for a full batch; the ring lives as long as the iterator."""
+
+    def _ring_user(self) -> tuple[BatchedWindows | RingCollate, int, int] | None:
+        """What builds batches in the ring, windows per batch, bytes per batch (None: no ring)."""
+        if isinstance(self.dataset, BatchedWindows):
+            batch = int(getattr(self.sampler, "batch_size", 1))
+            return self.dataset, batch, self.dataset.windows.batch_nbytes(batch)
+        if isinstance(self.collate_fn, RingCollate) and self.batch_size:
+            parts: list[Any] = (
+                list(self.dataset.datasets) if isinstance(self.dataset, ConcatDataset) else [self.dataset]
+            )
+            nbytes = max(blocks_nbytes(_item_blocks(d[0]), self.batch_size) for d in parts if len(d))
+            return self.collate_fn, self.batch_size, nbytes
+        return None
 
     def _get_iterator(self) -> Any:
-        dataset = self.dataset
-        if self.num_workers == 0 or not isinstance(dataset, BatchedWindows):
+        user = self._ring_user() if self.num_workers > 0 else None
+        if user is None:
             return super()._get_iterator()
-        batch_size = int(getattr(self.sampler, "batch_size", 1))
+        builder, batch, nbytes = user
         context = self.multiprocessing_context or torch.multiprocessing
-        ring = BatchRing(
-            self.num_workers, self.prefetch_factor or 2, dataset.windows.batch_nbytes(batch_size), context
-        )
+        ring = BatchRing(self.num_workers, self.prefetch_factor or 2, nbytes, context)
         _RINGS[ring.key] = ring
-        dataset.ring, dataset.ring_batch = ring, batch_size  # the workers get it as they start
+        builder.ring, builder.ring_batch = ring, batch  # the workers get it as they start
         try:
             iterator = super()._get_iterator()
         except BaseException:
             _RINGS.pop(ring.key, None)
             raise
         finally:
-            dataset.ring = None
+            builder.ring = None
         weakref.finalize(iterator, _RINGS.pop, ring.key, None)
         return iterator
 
@@ -599,5 +633,25 @@ def window_loader(
         sampler=BatchSampler(sampler, batch_size, drop_last),
         batch_size=None,
         collate_fn=identity,
+        **kwargs,
+    )
+
+
+def mixture_loader(
+    dataset: Dataset,
+    sampler: Sampler[int] | Iterable[int],
+    batch_size: int,
+    drop_last: bool = True,
+    **kwargs: Any,
+) -> DataLoader:
+    """A DataLoader of `collate_windows` batches of per-window items (e.g. a ConcatDataset of WindowDatasets,
+    the trainer's mixture of datasets) in `sampler`'s order; with workers, batches come through a `BatchRing`.
+    The batches equal `DataLoader(dataset, batch_size, sampler=sampler, collate_fn=collate_windows)`'s."""
+    return WindowLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        drop_last=drop_last,
+        collate_fn=RingCollate(),
         **kwargs,
     )

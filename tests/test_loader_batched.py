@@ -224,3 +224,24 @@ def test_ring_refuses_a_batch_outside_its_slot_and_frees_the_slot():
         ring.put(0, lambda buffer: {"x": torch.zeros(4)})
     got = ring.put(0, lambda buffer: {"x": buffer[:8].view(torch.int64), "task": ["t"]})
     assert got.slot == 0 and got.batch["task"] == ["t"]
+
+
+def test_mixture_loader_workers_hand_collated_items_over_the_ring(dataset_dir):
+    """A mixture of datasets (ConcatDataset, per-window items): with 2 workers and one ring slot each, every
+    batch, all held at once, equals collate_windows of its windows and is a private copy (not torch's
+    shared-memory hand-off)."""
+    from torch.utils.data import ConcatDataset
+
+    from pipeline.loader import WindowDataset, collate_windows, mixture_loader
+
+    parts = [
+        WindowDataset(str(dataset_dir), horizon=4, cache=_Cache()),
+        WindowDataset(str(dataset_dir), horizon=4, cache=_Cache(), episodes=[1]),
+    ]
+    mix = ConcatDataset(parts)
+    order = [(5 * i + 2) % len(mix) for i in range(30)]
+    got = list(mixture_loader(mix, order, 3, num_workers=2, prefetch_factor=1))
+    assert len(got) == 10
+    for b, batch in enumerate(got):
+        _equal(batch, collate_windows([mix[i] for i in order[3 * b : 3 * b + 3]]))
+        assert not batch["observation.images.agentview"].untyped_storage().is_shared()

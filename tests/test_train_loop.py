@@ -83,6 +83,20 @@ def test_data_workers_give_the_same_losses_across_a_resume(ds, tmp_path):
     assert losses(tmp_path / "w2") == losses(tmp_path / "w0")
 
 
+def test_a_mixture_of_datasets_with_data_workers_gives_the_same_losses(ds, tmp_path):
+    """Two roots (the trainer's mixture path, per-window items collated in the workers' ring slots): bitwise
+    the loss sequence of in-process loading."""
+    from test_train_support import make_dataset
+
+    other = make_dataset(tmp_path / "other", lengths=(6, 8))
+    mix = ["--data.roots", str(ds), str(other), "--steps=4"]
+    run(standin_config(ds, tmp_path / "w0", *mix), standin_factory())
+    workers = [*mix, "--data.num_workers=2", "--data.prefetch_factor=1"]
+    run(standin_config(ds, tmp_path / "w2", *workers), standin_factory())
+    assert len(losses(tmp_path / "w0")) == 4
+    assert losses(tmp_path / "w2") == losses(tmp_path / "w0")
+
+
 def test_keep_last_k_and_latest_pointer(ds, tmp_path):
     cfg = standin_config(
         ds, tmp_path / "run", "--steps=7", "--checkpoint.interval=2", "--checkpoint.keep_last=2"

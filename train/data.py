@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch.utils.data import ConcatDataset, DataLoader
 
-from pipeline.loader import TrainingCache, WindowDataset, WindowSampler, collate_windows, window_loader
+from pipeline.loader import TrainingCache, WindowDataset, WindowSampler, mixture_loader, window_loader
 from pipeline.schema import FormatError
 from train.recipes import DataConfig
 
@@ -303,13 +303,12 @@ def make_loader(data: TrainData, cfg: DataConfig, generator: torch.Generator | N
             generator=generator,
             **extra,
         )
-    return DataLoader(
+    return mixture_loader(  # several datasets: per-window items, collated in one buffer
         data.dataset,
-        batch_size=cfg.batch_size,
-        sampler=data.sampler,
-        num_workers=cfg.num_workers,
+        data.sampler,
+        cfg.batch_size,
         drop_last=True,
+        num_workers=cfg.num_workers,
         generator=generator,
-        collate_fn=collate_windows,
         **extra,
     )
