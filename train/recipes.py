@@ -31,7 +31,7 @@ class DataConfig:
     require_cache: bool = False  # refuse to start without caches (paper recipes: L_wm must be on)
     batch_size: int = 4  # per-rank micro-batch (global = batch_size * world_size * grad_accum)
     num_workers: int = 0  # DataLoader worker processes per rank
-    prefetch_factor: int = 2  # batches prefetched per worker (num_workers > 0); also its shared-memory batch slots
+    prefetch_factor: int = 2  # batches prefetched per worker (num_workers > 0) = its shared batch slots
     decode_threads: int = 1  # JPEG-decoding threads per loader process (pays on many-core nodes)
     decode_device: str = "cpu"  # "cuda": decode JPEGs on the GPU (nvJPEG via torchvision; num_workers 0)
     seed: int = 0  # data-order seed: the order is a function of (seed, epoch) only
