@@ -453,7 +453,7 @@ class BatchRing:
             )
         self.key = uuid.uuid4().hex
         self.owner = os.getpid()  # the main process (the workers' parent)
-        self.workers, self.slots = workers, slots
+        self.slots = slots
         self.slot_bytes = -(-slot_bytes // ALIGN) * ALIGN
         self.memory = torch.empty(
             workers * slots * self.slot_bytes + ALIGN, dtype=torch.uint8
@@ -476,14 +476,7 @@ class BatchRing:
         self._next[worker] = (slot + 1) % self.slots
         try:
             buffer = self.slot(worker, slot)
-            batch = build(buffer)
-            lo, hi = buffer.data_ptr(), buffer.data_ptr() + buffer.numel()
-            for key, value in batch.items():  # the layout sent is offsets into the slot
-                if isinstance(value, torch.Tensor) and not (
-                    lo <= value.data_ptr() and value.data_ptr() + value.numel() * value.element_size() <= hi
-                ):
-                    raise RuntimeError(f"BatchRing: batch tensor {key!r} is not in its slot")
-            return _SlotBatch(self.key, worker, slot, lo, batch)
+            return _SlotBatch(self.key, worker, slot, buffer, build(buffer))
         except BaseException:
             self.free[worker].release()
             raise
@@ -504,20 +497,25 @@ _RINGS: dict[str, BatchRing] = {}  # key -> ring of a live WindowLoader iterator
 class _SlotBatch:
     """A batch built in a BatchRing slot; pickles as (ring, slot, layout), unpickles as the batch itself."""
 
-    def __init__(self, key: str, worker: int, slot: int, base: int, batch: dict[str, Any]):
-        self.key, self.worker, self.slot, self.base, self.batch = key, worker, slot, base, batch
+    def __init__(self, key: str, worker: int, slot: int, buffer: torch.Tensor, batch: dict[str, Any]):
+        self.key, self.worker, self.slot, self.batch = key, worker, slot, batch
+        self.layout: dict[
+            str, Any
+        ] = {}  # key -> ("tensor", byte offset in the slot, dtype, shape) | ("value", v)
+        self.nbytes = 0  # bytes of the slot the batch uses
+        base = buffer.data_ptr()
+        for name, value in batch.items():
+            if not isinstance(value, torch.Tensor):
+                self.layout[name] = ("value", value)
+                continue
+            offset, size = value.data_ptr() - base, value.numel() * value.element_size()
+            if offset < 0 or offset + size > buffer.numel():  # the layout sent is offsets into the slot
+                raise RuntimeError(f"BatchRing: batch tensor {name!r} is not in its slot")
+            self.layout[name] = ("tensor", offset, value.dtype, tuple(value.shape))
+            self.nbytes = max(self.nbytes, offset + size)
 
     def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
-        layout: dict[str, Any] = {}
-        nbytes = 0
-        for key, value in self.batch.items():
-            if isinstance(value, torch.Tensor):
-                offset = value.data_ptr() - self.base
-                layout[key] = ("tensor", offset, value.dtype, tuple(value.shape))
-                nbytes = max(nbytes, offset + value.numel() * value.element_size())
-            else:
-                layout[key] = ("value", value)
-        return _receive_batch, (self.key, self.worker, self.slot, nbytes, layout)
+        return _receive_batch, (self.key, self.worker, self.slot, self.nbytes, self.layout)
 
 
 def _receive_batch(key: str, worker: int, slot: int, nbytes: int, layout: dict[str, Any]) -> dict[str, Any]:
@@ -536,27 +534,37 @@ def _receive_batch(key: str, worker: int, slot: int, nbytes: int, layout: dict[s
     return out
 
 
-class BatchedWindows(Dataset):
+class _RingBuilder:
+    """What builds batches in a WindowLoader's BatchRing (the loader sets `ring` for the workers it starts)."""
+
+    def __init__(self) -> None:
+        self.ring: BatchRing | None = None
+        self.ring_batch = 0  # windows a ring slot holds
+
+    def _built(self, n: int, build: Any) -> Any:
+        """`build(buffer)` -> a batch of `n` windows: in this worker's next ring slot inside a ring's worker, else
+        `build(None)` (the main process, no ring, or larger than a slot: torch's own hand-off)."""
+        info = get_worker_info()
+        if self.ring is None or info is None or n > self.ring_batch:
+            return build(None)
+        return self.ring.put(info.id, build)
+
+
+class BatchedWindows(Dataset, _RingBuilder):
     """`WindowDataset` indexed by a whole batch of window indices: `ds[indices]` = `windows.batch(indices)`.
     Use with `DataLoader(BatchedWindows(w), sampler=BatchSampler(sampler, B, drop_last), batch_size=None,
     collate_fn=identity)`: the worker builds the collated batch in one pass, no per-window items. Inside the
     workers of a `WindowLoader`, batches go through its `BatchRing`."""
 
     def __init__(self, windows: WindowDataset):
+        _RingBuilder.__init__(self)
         self.windows = windows
-        self.ring: BatchRing | None = None  # set by WindowLoader for the workers it starts
-        self.ring_batch = 0  # windows a ring slot holds
 
     def __len__(self) -> int:
         return len(self.windows)
 
     def __getitem__(self, indices: list[int]) -> Any:
-        info = get_worker_info()
-        if self.ring is None or info is None:
-            return self.windows.batch(indices)
-        if len(indices) > self.ring_batch:  # larger than its slots were sized for
-            return self.windows.batch(indices)
-        return self.ring.put(info.id, lambda buffer: self.windows.batch(indices, buffer))
+        return self._built(len(indices), lambda buffer: self.windows.batch(indices, buffer))
 
 
 def identity(batch: Any) -> Any:
@@ -564,19 +572,12 @@ def identity(batch: Any) -> Any:
     return batch
 
 
-class RingCollate:
+class RingCollate(_RingBuilder):
     """collate_fn of a `WindowLoader` over per-window items (a mixture of datasets): `collate_windows`, built in
     the worker's BatchRing slot when the loader has workers."""
 
-    def __init__(self) -> None:
-        self.ring: BatchRing | None = None  # set by WindowLoader for the workers it starts
-        self.ring_batch = 0
-
     def __call__(self, items: list[dict[str, Any]]) -> Any:
-        info = get_worker_info()
-        if self.ring is None or info is None or len(items) > self.ring_batch:
-            return collate_windows(items)
-        return self.ring.put(info.id, lambda buffer: collate_windows(items, buffer))
+        return self._built(len(items), lambda buffer: collate_windows(items, buffer))
 
 
 class WindowLoader(DataLoader):
@@ -584,7 +585,7 @@ class WindowLoader(DataLoader):
     `BatchRing` of `prefetch_factor` slots per worker (the batches torch lets a worker have in flight), sized
     for a full batch; the ring lives as long as the iterator."""
 
-    def _ring_user(self) -> tuple[BatchedWindows | RingCollate, int, int] | None:
+    def _ring_user(self) -> tuple[_RingBuilder, int, int] | None:
         """What builds batches in the ring, windows per batch, bytes per batch (None: no ring)."""
         if isinstance(self.dataset, BatchedWindows):
             batch = int(getattr(self.sampler, "batch_size", 1))
