@@ -245,3 +245,15 @@ def test_mixture_loader_workers_hand_collated_items_over_the_ring(dataset_dir):
     for b, batch in enumerate(got):
         _equal(batch, collate_windows([mix[i] for i in order[3 * b : 3 * b + 3]]))
         assert not batch["observation.images.agentview"].untyped_storage().is_shared()
+
+
+def test_ring_refuses_a_batch_tensor_that_runs_past_its_slot():
+    """A tensor that starts in the slot but ends in the next one would be sent cut short: refused."""
+    import multiprocessing
+
+    from pipeline.loader import BatchRing
+
+    ring = BatchRing(1, 2, 256, multiprocessing.get_context("fork"))
+    start = ring.slot(0, 0).data_ptr() - ring.memory.data_ptr()
+    with pytest.raises(RuntimeError, match="'x' is not in its slot"):
+        ring.put(0, lambda buffer: {"x": ring.memory[start + 250 : start + 262]})
