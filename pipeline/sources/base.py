@@ -55,6 +55,18 @@ class Task:
 
 
 @dataclass
+class Camera:
+    """One view's camera, per frame (docs/format.md "Cameras").
+
+    intrinsics: float64 [T, 4] = fx, fy, cx, cy in pixels at the stored (upright) image resolution.
+    extrinsics: float64 [T, 4, 4] camera-to-world, OpenCV convention (x right, y down, z forward).
+    """
+
+    intrinsics: np.ndarray
+    extrinsics: np.ndarray
+
+
+@dataclass
 class Episode:
     """One episode, ready to be written.
 
@@ -74,6 +86,10 @@ class Episode:
     success: bool = True
     metadata: dict[str, Any] = field(default_factory=dict)  # JSON-serialisable extras (extrinsics, ...)
     depth: dict[str, np.ndarray] | None = None  # view -> float [T, H, W] metres, the spec's depth views
+    # frame t's time in integer nanoseconds (docs/format.md "Frame times"), where the source has one: bags the
+    # grid time, LeRobot its `timestamp`, fixed-rate sources round(t * 1e9 / fps)
+    timestamps_ns: np.ndarray | None = None  # int64 [T]
+    cameras: dict[str, Camera] | None = None  # view -> per-frame intrinsics / extrinsics, where known
 
     @property
     def length(self) -> int:
