@@ -32,6 +32,7 @@ import torch  # noqa: E402
 
 from benchmarks.harness import load_average, machine_lines, md_table, write_dated_section  # noqa: E402
 from common.typed_cli import parse  # noqa: E402
+from pipeline.fsutil import atomic_write_bytes, sha256_file  # noqa: E402
 
 CAMERAS = "agentview:third_person:agentview,robot0_eye_in_hand:wrist:eye_in_hand"  # the main job's views
 CACHE_RESOLUTION = 64  # the main job's --cache-resolution
@@ -57,6 +58,10 @@ class GeometryProbeOptions:
     """training steps of the depth decoder"""
     checkpoint: str | None = None
     """VGGT-Omega weights for the cache (default: the embedded random-init encoder, as the main job)"""
+    config: str | None = None
+    """with --checkpoint: passed to `pipeline cache-vggt --config` (a reduced model's config.json)"""
+    result_json: str | None = None
+    """also write the result (the printed JSON) to this file (benchmarks/bench_robustness.py reads it)"""
     no_doc: bool = False
     """print only; do not add a section to docs/benchmarks.md"""
 
@@ -109,11 +114,21 @@ def prepare(args: GeometryProbeOptions, resolution: int) -> tuple[Path, Path, di
     ]
     cache_cmd += ["--dtype", "bf16", "--no-progress"]
     cache_cmd += ["--checkpoint", args.checkpoint] if args.checkpoint else ["--encoder", "embedded"]
+    cache_cmd += ["--config", args.config] if args.checkpoint and args.config else []
     run(cache_cmd)  # resumes: a complete cache is kept
     seconds["cache"] = round(time.perf_counter() - start, 1)
-    prefix = "vggt-omega-" if args.checkpoint else "vggt-omega-embedded-"
+    # the cache of this run's encoder (caches of other encoders may lie beside it: --out shared by encoders)
+    sha = sha256_file(args.checkpoint) if args.checkpoint else None
     caches = sorted(
-        p for p in (dataset / "caches").iterdir() if (p / "cache.json").exists() and p.name.startswith(prefix)
+        p
+        for p in (dataset / "caches").iterdir()
+        if (p / "cache.json").exists()
+        and (
+            json.loads((p / "cache.json").read_text()).get("checkpoint_sha256") == sha
+            if sha
+            else p.name.startswith("vggt-omega-embedded-")
+        )
+        and f"-r{CACHE_RESOLUTION}-" in p.name
     )
     return dataset, caches[0], seconds
 
@@ -236,6 +251,8 @@ def main(argv: list[str] | None = None) -> dict:
         "encoder": cache.get("encoder_note") or cache.get("encoder"),
     }
     print(json.dumps(result, indent=1))
+    if args.result_json:
+        atomic_write_bytes(Path(args.result_json), (json.dumps(result, indent=1) + "\n").encode())
     if not args.no_doc:
         stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
         encoder = (
