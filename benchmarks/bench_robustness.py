@@ -261,7 +261,7 @@ class Bench:
             **({"note": args.note} if args.note else {}),
         }
         now = _now()
-        self.invocation = {
+        self.invocation: dict[str, Any] = {
             "started": now,
             "load_start": load_average(),
             "saved": now,
@@ -439,6 +439,8 @@ def _now() -> str:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     out = Path(args.out)
+    if args.render_only and not (out / "bench_id.txt").exists():
+        raise BadInput(f"--render-only: {out} holds no benchmark run (no bench_id.txt)")
     out.mkdir(parents=True, exist_ok=True)
     with OutputLock(out / LOCK_FILE, f"benchmark output {out}", "choose another --out"):
         bench = Bench(args)

@@ -176,9 +176,7 @@ def timing_lines(result: dict[str, Any]) -> list[str]:
     chunks = [c for r in result["policies"].values() for c in r["chunks"].values()]
     trains = [r["train"]["seconds"] for r in result["policies"].values() if r.get("train", {}).get("seconds")]
     lines = [f"- stage wall time in all: {sum(seconds.values()) / 3600:.2f} h"]
-    data = {
-        k: v for k, v in seconds.items() if k in ("collect", "ingest", "verify", "cache", "cache trained")
-    }
+    data = {k: seconds[k] for k in ("collect", "ingest", "verify", "cache", "cache trained") if k in seconds}
     if data:
         lines.append("- data stages (s): " + ", ".join(f"{k} {v:.0f}" for k, v in data.items()))
     if trains:

@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -126,7 +126,7 @@ class PolicySpec:
         return f"{self.encoder}_lambda{self.lam:g}_seed{self.seed}"
 
 
-def plan_policies(lambdas: Sequence[float], seeds: dict[str, Sequence[int]]) -> list[PolicySpec]:
+def plan_policies(lambdas: Sequence[float], seeds: Mapping[str, Sequence[int]]) -> list[PolicySpec]:
     """Seed-major (every cell's first seed, then every cell's second, ...): an interrupted run compares the
     cells on as many seeds as it reached."""
     out = []
