@@ -1,4 +1,4 @@
-"""The `pipeline` command: ingest, merge, inspect, verify, cache-vggt, probe (see docs/cli.md)."""
+"""The `pipeline` command: ingest, merge, inspect, verify, export, cache-vggt, probe (see docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from common.exitcodes import BAD_INPUT, BUSY, FAILED, OK, BadInput
 from common.typed_cli import CliError, parse
 from pipeline.fsutil import OutputLockError
 from pipeline.ingest import IngestError
-from pipeline.options import DatasetDir, IngestOptions, InspectOptions, VerifyOptions
+from pipeline.options import DatasetDir, IngestOptions, InspectOptions, LeRobotExportOptions, VerifyOptions
 from pipeline.schema import FormatError
 from pipeline.sources import SOURCES, get_source_class
 from pipeline.sources.base import BadEpisode
@@ -39,15 +39,24 @@ def _probe_options() -> type:
     return ProbeOptions
 
 
-# verb -> (one-line help, options class loader); sources and the cache stage load only when chosen
+# verb -> (one-line help, options class loader); sources and the cache stage load only when chosen (ingest and
+# export take their options from the source / format named after the verb)
 VERBS: dict[str, tuple[str, Callable[[], type]]] = {
     "ingest": ("convert recordings into a sharded dataset directory", lambda: IngestOptions),
     "merge": ("merge the per-task results of a partitioned (multi-rank) ingest", lambda: MergeOptions),
     "inspect": ("summarise a dataset directory", lambda: InspectOptions),
     "verify": ("check checksums, index consistency and readable windows", lambda: VerifyOptions),
+    "export": (
+        "write a dataset directory in another format (export lerobot: a LeRobot v3.0 dataset)",
+        lambda: LeRobotExportOptions,
+    ),
     "cache-vggt": ("cache frozen VGGT-Omega tokens of the target view for every frame", _cache_options),
     "probe": ("VGGT-Omega depth, cameras and points of chosen frames (PNG, PLY, COLMAP)", _probe_options),
 }
+
+
+# export <format> -> its options
+EXPORTS: dict[str, type] = {"lerobot": LeRobotExportOptions}
 
 
 def usage() -> str:
@@ -55,6 +64,7 @@ def usage() -> str:
     lines += ["GWM-VLA data pipeline. Commands:", ""]
     lines += [f"  {verb:<12}{text}" for verb, (text, _) in VERBS.items()]
     lines += ["", f"  ingest <source>: sources {', '.join(SOURCES)}"]
+    lines += [f"  export <format>: formats {', '.join(EXPORTS)}"]
     return "\n".join(lines)
 
 
@@ -69,6 +79,15 @@ def parse_command(argv: list[str]) -> tuple[str, str | None, Any]:
             f"error: unknown command {verb!r}; choose one of {', '.join(VERBS)}\n\n{usage()}", file=sys.stderr
         )
         raise SystemExit(BAD_INPUT)
+    if verb == "export":
+        if not rest or rest[0] not in EXPORTS:
+            hint = "" if not rest or rest[0] in ("-h", "--help") else f"unknown format {rest[0]!r}; "
+            print(
+                f"{'error: ' if hint else ''}{hint}usage: pipeline export <{'|'.join(EXPORTS)}> DATASET --out DIR",
+                file=sys.stderr,
+            )
+            raise SystemExit(BAD_INPUT if hint or not rest else OK)
+        return verb, rest[0], parse(EXPORTS[rest[0]], rest[1:], prog=f"pipeline export {rest[0]}")
     if verb != "ingest":
         return verb, None, parse(VERBS[verb][1](), rest, prog=f"pipeline {verb}")
     if not rest or rest[0] not in SOURCES:
@@ -142,6 +161,18 @@ def cmd_verify(args: VerifyOptions, source_name: None = None) -> int:
     return OK
 
 
+def cmd_export(args: LeRobotExportOptions, fmt: str) -> int:
+    from pipeline.export_lerobot import run_export
+
+    res = run_export(args)
+    done = "wrote" if res["written"] else "up to date:"
+    print(
+        f"{done} {res['out']}: LeRobot v3.0, {res['episodes']} episodes, {res['frames']} frames; load it with "
+        f"LeRobotDataset({res['repo_id']!r}, root={res['out']!r})"
+    )
+    return OK
+
+
 def cmd_cache_vggt(args: CacheOptions, source_name: None = None) -> int:
     from pipeline.cache import projected_size, run_cache_vggt
     from pipeline.dataset import ShardedDataset
@@ -188,6 +219,7 @@ COMMANDS = {
     "merge": cmd_merge,
     "inspect": cmd_inspect,
     "verify": cmd_verify,
+    "export": cmd_export,
     "cache-vggt": cmd_cache_vggt,
     "probe": cmd_probe,
 }

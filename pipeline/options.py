@@ -138,3 +138,52 @@ class VerifyOptions(DatasetDir):
     @property
     def progress(self) -> bool:
         return not self.no_progress
+
+
+@dataclasses.dataclass
+class LeRobotExportOptions:
+    """Write a dataset directory as a LeRobot v3.0 dataset through lerobot's own writer (docs/format.md,
+    "Export to LeRobot")."""
+
+    dataset: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="DATASET")]
+    """dataset directory written by `pipeline ingest` (checked like `pipeline verify` before anything is
+    written)"""
+    out: str = not_content()
+    """the LeRobot dataset root to write; it must not exist (or hold this export, finished or not: the rerun
+    resumes)"""
+    repo_id: str | None = not_content(None)
+    """the id to load and push it under (LeRobotDataset(repo_id, root=OUT), lerobot-train --dataset.repo_id);
+    LeRobot's files do not record it; default local/<OUT's name>"""
+    video: bool = not_content(False)
+    """store every view as video (the default, encoded by lerobot's encoder with --vcodec)"""
+    images: bool = False
+    """store every view as PNG images inside the Parquet files instead of video (keeps any frame times)"""
+    vcodec: str | None = None
+    """video codec handed to lerobot's encoder (RGBEncoderConfig.vcodec: libsvtav1, h264, hevc, auto, ...);
+    default lerobot's own (libsvtav1 in 0.6.1), with its other settings (crf 30, GOP 2, yuv420p)"""
+    timestamps: Literal["frames", "grid"] = "frames"
+    """per-frame `timestamp`: frames = the dataset's frame times from each episode's first frame (t / fps
+    where it has none; with video they must lie within 1e-4 s of t / fps, where LeRobot's reader looks for the
+    frames); grid = t / fps, as lerobot's add_frame writes it"""
+    no_cameras: bool = False
+    """leave the views' camera intrinsics / extrinsics out (by default exported where the dataset has them)"""
+    episodes_per_part: POSITIVE_INT = 64
+    """consecutive episodes per part: each part is a LeRobot dataset of its own, written by one worker and
+    kept on a rerun; the parts are merged by lerobot's aggregate_datasets"""
+    workers: POSITIVE_INT = not_content(1)
+    """worker processes (each writes whole parts)"""
+    overwrite: bool = not_content(False)
+    """replace an earlier export to OUT made from another dataset or with other options"""
+    no_progress: bool = not_content(False)
+    """hide progress bars"""
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        if self.video and self.images:
+            raise ValueError("--video and --images exclude each other (video is the default)")
+        if self.images and self.vcodec is not None:
+            raise ValueError("--vcodec sets the video encoder; --images stores no video")
+
+    @property
+    def progress(self) -> bool:
+        return not self.no_progress

@@ -1,0 +1,275 @@
+"""`pipeline export lerobot`: a dataset directory -> a LeRobot v3.0 dataset written by lerobot's own writer, read
+back with `LeRobotDataset` itself.
+
+Round trips: an SO-101-shaped v3 dataset written by lerobot's writer (tests/_lerobot_fixtures.py) -> `pipeline
+ingest lerobot` -> `pipeline export lerobot` -> `LeRobotDataset`, and a DROID RLDS shard (tests/_droid_fixtures.py)
+-> `pipeline ingest droid` -> export -> `LeRobotDataset`: the same episodes, lengths, state, action and task
+bitwise, the frames exactly with `--images` (PNG) and within AV1's loss with video (lerobot's default encoder,
+libsvtav1 crf 30: measured 30.9 dB minimum / 33.7 dB median PSNR against the shard frames on the SO-101 patterns,
+2026-12-21; the tests ask for 28 dB). Parts, workers, resume after kill -9, refusals, and `lerobot-train` (ACT)
+training on an export.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _droid_fixtures import droid_path, pattern_frame, psnr, rlds_episode, write_rlds
+from _lerobot_fixtures import FPS, LENGTHS, NAMES, TASKS, H, W, write_so101
+
+from pipeline.cli import main
+from pipeline.dataset import ShardedDataset
+from pipeline.export_lerobot import MARKER, work_dir
+
+VIDEO_PSNR = 28.0  # dB against the shard frames (measured minimum 30.9, see the module doc)
+
+
+def lerobot(root: Path, repo_id: str = "local/export"):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset(repo_id, root=root, return_uint8=True, video_backend="pyav")
+
+
+def image(item: dict, key: str) -> np.ndarray:
+    """uint8 [H, W, 3] of an item's image (video frames come back uint8, PNG images float in [0, 1])."""
+    x = item[key]
+    if x.is_floating_point():
+        x = (x * 255).round().byte()
+    return x.numpy().transpose(1, 2, 0)  # [3, H, W] -> [H, W, 3]
+
+
+def tree_digest(root: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        h.update(str(p.relative_to(root)).encode())
+        if p.is_file():
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def so101(tmp_path_factory):
+    """(original LeRobot root, its truth, our dataset ingested from it, its default export)."""
+    work = tmp_path_factory.mktemp("export")
+    root = work / "so101_pick"
+    truth = write_so101(root)
+    data = work / "ds"
+    assert main(["ingest", "lerobot", str(root), "--out", str(data), "--no-progress"]) == 0
+    exported = work / "lr"
+    assert main(["export", "lerobot", str(data), "--out", str(exported), "--no-progress"]) == 0
+    return root, truth, data, exported
+
+
+def check_round_trip(original, exported, data: ShardedDataset, video: bool) -> None:
+    """Items of the export equal the original's (indices, state, action, task, timestamp) and the shard frames
+    (exactly, or within VIDEO_PSNR for video)."""
+    assert len(exported) == len(original) and exported.meta.total_episodes == original.meta.total_episodes
+    assert list(exported.meta.episodes["length"]) == list(original.meta.episodes["length"])
+    worst = np.inf
+    for i in range(len(original)):
+        a, b = exported[i], original[i]
+        for key in ("episode_index", "frame_index", "observation.state", "action", "timestamp"):
+            assert a[key].dtype == b[key].dtype and bool((a[key] == b[key]).all()), (i, key, a[key], b[key])
+        assert a["task"] == b["task"]
+        e, t = int(a["episode_index"]), int(a["frame_index"])
+        for view in data.view_names:
+            got, shard = image(a, f"observation.images.{view}"), data.frame(e, view, t)
+            if video:
+                worst = min(worst, psnr(got, shard))
+            else:
+                np.testing.assert_array_equal(got, shard, err_msg=f"item {i} {view}")
+    assert not video or worst > VIDEO_PSNR, worst
+
+
+def test_so101_round_trip_video_and_images(so101, tmp_path, run_cli):
+    root, truth, data_dir, exported = so101
+    original, data = lerobot(root, "test/so101"), ShardedDataset(str(data_dir))
+    out = lerobot(exported)
+    check_round_trip(original, out, data, video=True)
+    info = json.loads((exported / "meta" / "info.json").read_text())
+    assert (
+        info["codebase_version"] == "v3.0" and info["fps"] == FPS and info["robot_type"] == "so101_follower"
+    )
+    assert info["features"]["observation.state"]["names"] == info["features"]["action"]["names"] == NAMES
+    assert info["features"]["observation.images.front"]["dtype"] == "video"
+    assert info["features"]["observation.images.front"]["info"]["video.codec"] == "av1"  # lerobot's default
+    assert [out[int(i)]["task"] for i in out.meta.episodes["dataset_from_index"]] == list(TASKS)
+    # every exported frame is the one of its own step (closer to its pattern than to the neighbours')
+    for i in range(len(out)):
+        e, t = int(out[i]["episode_index"]), int(out[i]["frame_index"])
+        got = image(out[i], "observation.images.front")
+        for n in (t - 1, t + 1):
+            if 0 <= n < LENGTHS[e]:
+                assert psnr(got, pattern_frame(e * 40 + t, H, W)) > psnr(got, pattern_frame(e * 40 + n, H, W))
+    # meta/stats.json by lerobot's stats code, checked against numpy over the recorded values
+    stats = json.loads((exported / "meta" / "stats.json").read_text())
+    state = np.concatenate([ep["state"] for ep in truth])
+    np.testing.assert_array_equal(stats["observation.state"]["min"], state.min(0))
+    np.testing.assert_array_equal(stats["observation.state"]["max"], state.max(0))
+    np.testing.assert_allclose(
+        stats["observation.state"]["mean"], state.astype(np.float64).mean(0), rtol=1e-6
+    )
+    assert stats["action"]["count"] == [sum(LENGTHS)]
+    assert json.loads((exported / MARKER).read_text())["options"]["images"] is False
+
+    images = tmp_path / "lr_images"
+    assert run_cli("export", "lerobot", data_dir, "--out", images, "--images", "--no-progress") == 0
+    check_round_trip(original, lerobot(images), data, video=False)
+    assert not list(images.rglob("*.mp4"))
+
+
+def test_droid_rlds_round_trip(tmp_path, run_cli):
+    rng = np.random.default_rng(3)
+    eps = [
+        rlds_episode(rng, 5, file_path=droid_path("ILIAD", "success", "2023-07-12", "a"), seed=1),
+        rlds_episode(rng, 4, file_path=droid_path("ILIAD", "failure", "2023-07-12", "b"), seed=2),
+        rlds_episode(
+            rng, 6, file_path=droid_path("AUTOLab", "success", "2023-08-01", "c"), lang=("", "", ""), seed=3
+        ),
+    ]
+    src = tmp_path / "droid" / "1.0.1"
+    write_rlds(src / "droid-train.tfrecord-00000-of-00001", eps)
+    data_dir, out = tmp_path / "ds", tmp_path / "lr"
+    assert run_cli("ingest", "droid", src, "--out", data_dir, "--no-progress") == 0
+    assert run_cli("export", "lerobot", data_dir, "--out", out, "--repo-id", "me/droid", "--no-progress") == 0
+    data, lr = ShardedDataset(str(data_dir)), lerobot(out, "me/droid")
+    kept = [eps[0], eps[2]]  # failures are not ingested by default
+    assert lr.meta.total_episodes == 2 and list(lr.meta.episodes["length"]) == [5, 6]
+    assert lr.meta.features["observation.state"]["names"] == list(data.spec.state_names)
+    worst = np.inf
+    for i in range(len(lr)):
+        item = lr[i]
+        e, t = int(item["episode_index"]), int(item["frame_index"])
+        raw = kept[e]["raw"]
+        state = np.concatenate([raw["observation/joint_position"], raw["observation/gripper_position"]], 1)
+        action = np.concatenate([raw["action_dict/joint_velocity"], raw["action_dict/gripper_position"]], 1)
+        np.testing.assert_array_equal(item["observation.state"].numpy(), state[t].astype(np.float32))
+        np.testing.assert_array_equal(item["action"].numpy(), action[t].astype(np.float32))
+        assert item["task"] == ("pick the cup" if e == 0 else "")
+        assert abs(float(item["timestamp"]) - t / 15) < 1e-6
+        for view in data.view_names:
+            worst = min(worst, psnr(image(item, f"observation.images.{view}"), data.frame(e, view, t)))
+    assert worst > VIDEO_PSNR, worst
+
+
+def test_parts_workers_and_kill_resume_give_the_same_bytes(so101, tmp_path, run_cli):
+    _, _, data_dir, single = so101
+    parts = tmp_path / "parts"
+    args = ["--episodes-per-part", "1", "--no-progress"]
+    assert run_cli("export", "lerobot", data_dir, "--out", parts, *args) == 0
+    a, b = lerobot(parts), lerobot(single)  # 3 parts merged by lerobot's aggregate_datasets vs one part
+    assert len(a) == len(b)
+    for i in range(len(a)):  # each episode is encoded alone either way: the same frames
+        for key in (
+            "observation.state",
+            "action",
+            "timestamp",
+            "observation.images.front",
+            "observation.images.wrist",
+        ):
+            assert bool((a[i][key] == b[i][key]).all()), (i, key)
+        assert a[i]["task"] == b[i]["task"]
+    reference = tree_digest(parts)
+
+    pool = tmp_path / "pool"
+    assert run_cli("export", "lerobot", data_dir, "--out", pool, "--workers", "2", *args) == 0
+    assert tree_digest(pool) == reference
+
+    # kill -9 once the first part is complete, then rerun the same command
+    killed = tmp_path / "killed"
+    argv = ["export", "lerobot", str(data_dir), "--out", str(killed), *args]
+    child = get_context("fork").Process(target=main, args=(argv,))
+    child.start()
+    first = work_dir(killed) / "parts" / "part-00000.json"
+    deadline = time.time() + 120
+    while not first.exists() and child.is_alive() and time.time() < deadline:
+        time.sleep(0.005)
+    os.kill(child.pid, signal.SIGKILL)
+    child.join()
+    assert first.exists() and not killed.exists(), "the export finished before it could be killed"
+    assert main(argv) == 0
+    assert tree_digest(killed) == reference
+    assert not work_dir(killed).exists() and not (tmp_path / ".killed.lock").exists()
+
+    # a finished export is not redone; another plan for the same OUT needs --overwrite
+    assert main(argv) == 0 and tree_digest(killed) == reference
+    assert run_cli("export", "lerobot", data_dir, "--out", killed, "--images", "--no-progress") == 2
+    assert tree_digest(killed) == reference
+    assert (
+        run_cli("export", "lerobot", data_dir, "--out", killed, "--images", "--no-progress", "--overwrite")
+        == 0
+    )
+    assert list(killed.rglob("*.mp4")) == []
+
+
+def test_bad_dataset_is_refused_before_anything_is_written(so101, tmp_path, run_cli, capsys):
+    _, _, data_dir, _ = so101
+
+    bad = tmp_path / "bad"
+    shutil.copytree(data_dir, bad)
+    before = sorted(p.name for p in tmp_path.iterdir())
+
+    def refused(data: Path, *extra: str) -> str:
+        assert run_cli("export", "lerobot", data, "--out", tmp_path / "out", "--no-progress", *extra) == 2
+        assert sorted(p.name for p in tmp_path.iterdir()) == before, "files left behind"
+        return capsys.readouterr().err
+
+    shard = sorted((bad / "shards").glob("*.gwms"))[0]
+    good = shard.read_bytes()
+    shard.write_bytes(good[:100] + bytes([good[100] ^ 0xFF]) + good[101:])  # a byte inside the first JPEG
+    assert shard.name in refused(bad)
+    shard.write_bytes(good)
+
+    desc = json.loads((bad / "dataset.json").read_text())
+    desc["spec"]["fps"] = 29.97
+    (bad / "dataset.json").write_text(json.dumps(desc))
+    err = refused(bad)
+    assert "spec.fps" in err and "29.97" in err
+
+    assert "--vcodec" in refused(data_dir, "--vcodec", "no_such_codec")
+    assert "--vcodec" in refused(data_dir, "--images", "--vcodec", "h264")
+
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert run_cli("export", "lerobot", data_dir, "--out", foreign, "--no-progress", "--overwrite") == 2
+    assert MARKER in capsys.readouterr().err and (foreign / "notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_lerobot_train_trains_act_on_an_export(so101, tmp_path):
+    """LeRobot's own trainer (`lerobot-train`, a tiny ACT, CPU, offline) reads the export and saves a checkpoint."""
+    _, _, _, exported = so101
+    cmd = [
+        str(Path(sys.executable).with_name("lerobot-train")),
+        "--dataset.repo_id=local/lr", f"--dataset.root={exported}", "--dataset.video_backend=pyav",
+        "--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false",
+        "--policy.pretrained_backbone_weights=null", "--policy.use_vae=false", "--policy.dim_model=32",
+        "--policy.n_heads=2", "--policy.dim_feedforward=64", "--policy.n_encoder_layers=1",
+        "--policy.chunk_size=4", "--policy.n_action_steps=4",
+        "--steps=2", "--batch_size=2", "--num_workers=0", "--log_freq=1", "--save_freq=2",
+        "--wandb.enable=false", f"--output_dir={tmp_path / 'train'}",
+    ]  # fmt: skip
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    log = proc.stdout + proc.stderr
+    assert "dataset.num_episodes=3" in log and "dataset.num_frames=28" in log
+    losses = [float(x) for x in re.findall(r"\bloss:([-+.\deE]+)", log)]
+    assert len(losses) == 2 and np.isfinite(losses).all(), losses
+    assert (
+        tmp_path / "train" / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors"
+    ).is_file()
