@@ -128,7 +128,7 @@ def cmd_verify(args: VerifyOptions, source_name: None = None) -> int:
     from pipeline.dataset import ShardedDataset
     from pipeline.inspect import verify
 
-    ds = ShardedDataset(args.dir)
+    ds = ShardedDataset(args.dir, check_index=False)  # the index problems become FAIL lines
     problems = verify(ds, windows=args.windows, progress=args.progress, all_frames=args.all_frames)
     if problems:
         for p in problems:

@@ -1,16 +1,23 @@
 """Read access to a dataset directory (local path or fsspec URL): descriptor, manifest, episode index,
-statistics, and frames/arrays of any episode through the shard readers."""
+statistics, and frames/arrays/cameras/frame times of any episode through the shard readers.
+
+Opening checks the episode index against the shard footers (every row's shard, position, key and length), so a
+dataset whose episodes.jsonl disagrees with its shards is refused at open with a FormatError naming the file,
+the episode and the key, not at the first read that runs past a shorter episode. That reads each shard's
+footer once (its tail and footer: two ranged reads, on a few threads for remote filesystems).
+"""
 
 from __future__ import annotations
 
 import json
+from concurrent.futures import ThreadPoolExecutor
 from functools import cached_property
 from typing import Any
 
 import numpy as np
 
 from pipeline import SCHEMA_VERSION
-from pipeline.fsutil import SHARD_NAME, join, member, open_fs
+from pipeline.fsutil import SHARD_NAME, RangedFile, join, member, open_fs
 from pipeline.schema import (
     DESCRIPTOR_FILE,
     EPISODES_FILE,
@@ -20,13 +27,18 @@ from pipeline.schema import (
     FormatError,
     load_json,
 )
-from pipeline.shards import ShardReader, decode_depth, decode_image
+from pipeline.shards import ShardReader, decode_depth, decode_image, read_footer
+from pipeline.sources.base import Camera
+
+FOOTER_THREADS = 16  # footers read at once when a dataset opens (remote filesystems: one request each)
 
 
 class ShardedDataset:
     """A complete dataset directory. Shard readers open lazily (one per shard, per process)."""
 
-    def __init__(self, root: str):
+    def __init__(self, root: str, check_index: bool = True):
+        """`check_index=False` skips the index-vs-footers check at open (`pipeline verify` runs it itself and
+        reports every problem instead of the first)."""
         self.root = str(root)
         self.fs, self.path = open_fs(root)
         self.descriptor = load_json(join(self.path, DESCRIPTOR_FILE), self.fs)
@@ -43,6 +55,73 @@ class ShardedDataset:
         self._check_names()
         self.lengths = np.array([e["length"] for e in self.episodes], dtype=np.int64)
         self._readers: dict[str, ShardReader] = {}
+        if check_index:
+            problems = self.index_problems(self.read_footers())
+            if problems:
+                raise FormatError(problems[0])
+
+    def read_footers(self) -> dict[str, dict[str, Any] | FormatError]:
+        """shard name -> its checked footer (pipeline.shards.read_footer), or the FormatError that refused it,
+        for every shard the index names."""
+
+        def load(shard: str) -> dict[str, Any] | FormatError:
+            path = join(self.path, shard)
+            file = RangedFile(path, self.fs)
+            try:
+                return read_footer(file, path)[0]
+            except FormatError as e:
+                return e
+            finally:
+                file.close()
+
+        shards = list(dict.fromkeys(str(e["shard"]) for e in self.episodes))
+        if not shards:
+            return {}
+        with ThreadPoolExecutor(min(FOOTER_THREADS, len(shards))) as pool:
+            return dict(zip(shards, pool.map(load, shards), strict=True))
+
+    def index_problems(self, footers: dict[str, dict[str, Any] | FormatError]) -> list[str]:
+        """Every disagreement between episodes.jsonl and the shard footers (a refused footer counts once)."""
+        path = join(self.path, EPISODES_FILE)
+        problems = [str(f) for f in footers.values() if isinstance(f, FormatError)]
+        declared = {
+            "depth_views": [v.name for v in self.spec.views if v.depth],
+            "intrinsics_views": [v.name for v in self.spec.views if v.intrinsics],
+            "extrinsics_views": [v.name for v in self.spec.views if v.extrinsics],
+            "timestamps": self.spec.timestamps,
+        }
+        for shard, footer in footers.items():
+            if not isinstance(footer, dict):
+                continue
+            for key, want in declared.items():
+                have = footer.get(key, False if key == "timestamps" else [])
+                if (sorted(have) if isinstance(have, list) else have) != (
+                    sorted(want) if isinstance(want, list) else want
+                ):
+                    problems.append(
+                        f"{join(self.path, shard)}: footer key {key!r}: {have!r}, but "
+                        f"{join(self.path, DESCRIPTOR_FILE)} declares {want!r}"
+                    )
+        for ep in self.episodes:
+            held_by = footers.get(ep["shard"])
+            if not isinstance(held_by, dict):
+                continue
+            where = f"{path} line {ep['episode_index'] + 1} (episode {ep['episode_index']})"
+            held = held_by["episodes"]
+            position = ep.get("position")
+            if not (isinstance(position, int) and 0 <= position < len(held)):
+                problems.append(
+                    f"{where}: key 'position': {position!r}, but {ep['shard']} holds {len(held)} episodes"
+                )
+                continue
+            meta = held[position]
+            for key in ("key", "length"):
+                if ep.get(key) != meta[key]:
+                    problems.append(
+                        f"{where}: key {key!r}: {ep.get(key)!r}, but {ep['shard']} episode {position} has "
+                        f"{meta[key]!r}"
+                    )
+        return problems
 
     def _load_episodes(self) -> list[dict[str, Any]]:
         path = join(self.path, EPISODES_FILE)
@@ -143,3 +222,18 @@ class ShardedDataset:
     def frame_bytes(self, episode_index: int, view: str, t: int) -> bytes:
         ep, reader, _ = self._locate(episode_index)
         return reader.frame_bytes(ep["position"], view, t)
+
+    def timestamps(self, episode_index: int) -> np.ndarray | None:
+        """Every frame's time of one episode, int64 [T] nanoseconds (docs/format.md "Frame times"; a read-only
+        view), or None when the dataset has no frame times (`spec.timestamps`)."""
+        _, _, arrs = self._locate(episode_index)
+        return arrs.timestamps
+
+    def camera(self, episode_index: int, view: str) -> Camera | None:
+        """One view's per-frame camera over a whole episode (docs/format.md "Cameras"): intrinsics float64
+        [T, 4] = fx, fy, cx, cy of the stored image, extrinsics float64 [T, 4, 4] camera-to-world (OpenCV
+        axes), read-only views; a part the dataset lacks is None, and None when the view has no camera.
+        KeyError for a view the dataset does not have."""
+        self.spec.view(view)
+        _, _, arrs = self._locate(episode_index)
+        return arrs.cameras.get(view)

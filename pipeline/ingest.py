@@ -50,7 +50,7 @@ from pipeline.schema import (
 )
 from pipeline.shards import ShardWriter, sha256_file
 from pipeline.sources import get_source_class
-from pipeline.sources.base import BadEpisode, Episode, Task, check_episode
+from pipeline.sources.base import BadEpisode, Episode, Task, check_episode, declare_features
 
 PLAN_FILE = "plan.json"
 FORMAT_NAME = "gwm-vla-shards"
@@ -174,19 +174,38 @@ def process_task(source_name: str, args: IngestOptions, task: Task, out: Path) -
                 if isinstance(item, BadEpisode):
                     bad(item)
                     continue
+                # the task's first good episode declares its optional features (frame times, cameras)
+                item_spec = spec if episodes else declare_features(spec, item)
                 try:
-                    check_episode(item, spec)
+                    check_episode(item, item_spec)
                     for v in spec.views:
                         if not isinstance(item.images[v.name], np.ndarray):
                             _check_jpeg_bytes(item, v.name, item.images[v.name])
                 except BadEpisode as err:
                     bad(err)
                     continue
+                spec = item_spec
                 if writer is None:
                     tmp = shard_dir / f".{task.task_id}-{len(shards):03d}.gwms{TMP_SUFFIX}"
-                    depth_views = [v.name for v in spec.views if v.depth]
-                    writer = ShardWriter(tmp, [v.name for v in spec.views], encoding, quality, depth_views)
-                writer.add_episode(item.key, item.images, item.state, item.action, item.depth)
+                    writer = ShardWriter(
+                        tmp,
+                        [v.name for v in spec.views],
+                        encoding,
+                        quality,
+                        depth_views=[v.name for v in spec.views if v.depth],
+                        intrinsics_views=[v.name for v in spec.views if v.intrinsics],
+                        extrinsics_views=[v.name for v in spec.views if v.extrinsics],
+                        timestamps=spec.timestamps,
+                    )
+                writer.add_episode(
+                    item.key,
+                    item.images,
+                    item.state,
+                    item.action,
+                    item.depth,
+                    item.timestamps_ns,
+                    item.cameras,
+                )
                 episodes.append(
                     {
                         "key": item.key,

@@ -14,6 +14,7 @@ from typing import Any
 
 VIEW_ROLES = ("wrist", "third_person")
 IMAGE_ENCODINGS = ("jpeg", "raw")
+OPTIONAL_VIEW_FEATURES = ("depth", "intrinsics", "extrinsics")  # ViewSpec flags written only when true
 
 DESCRIPTOR_FILE = "dataset.json"
 MANIFEST_FILE = "manifest.json"
@@ -37,6 +38,9 @@ class ViewSpec:
     height: int
     width: int
     depth: bool = False  # the shards also hold this view's ground-truth depth (docs/format.md "Depth")
+    # the shards also hold this view's per-frame camera (docs/format.md "Cameras"): fx, fy, cx, cy / pose
+    intrinsics: bool = False
+    extrinsics: bool = False
 
     def __post_init__(self) -> None:
         if self.role not in VIEW_ROLES:
@@ -56,6 +60,7 @@ class DatasetSpec:
     state_names: tuple[str, ...]
     action_names: tuple[str, ...]
     notes: dict[str, Any] = field(default_factory=dict)  # conversions applied (flip, pairing, ...)
+    timestamps: bool = False  # the shards also hold every frame's time (docs/format.md "Frame times")
 
     def view(self, name: str) -> ViewSpec:
         for v in self.views:
@@ -65,9 +70,13 @@ class DatasetSpec:
 
     def to_json(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
-        for view in out["views"]:  # written only when set: datasets without depth keep their bytes
-            if not view["depth"]:
-                del view["depth"]
+        # the optional features are written only when set: datasets without them keep their bytes
+        for view in out["views"]:
+            for feature in OPTIONAL_VIEW_FEATURES:
+                if not view[feature]:
+                    del view[feature]
+        if not out["timestamps"]:
+            del out["timestamps"]
         return out
 
     @classmethod
@@ -80,6 +89,7 @@ class DatasetSpec:
             state_names=tuple(d["state_names"]),
             action_names=tuple(d["action_names"]),
             notes=dict(d.get("notes", {})),
+            timestamps=bool(d.get("timestamps", False)),
         )
 
 

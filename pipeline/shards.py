@@ -4,18 +4,25 @@ A shard is one file holding whole episodes:
 
     [magic 8 B "GWMSHRD1"]
     [frame bytes: every image of every episode, view-major within an episode, concatenated]
-    [array block: per episode, the state and action arrays and one uint64 offset table per view]
+    [array block: per episode, the state and action arrays, one uint64 offset table per view, and the
+     optional per-frame features (frame times, cameras)]
     [footer: canonical JSON (layout of everything above)]
     [footer length: uint64 little-endian][magic 8 B]
 
 The footer and the array block are small (kilobytes per episode); a reader loads both once per shard and
 then serves any frame with one ranged read, so a training window costs one read per view (O(1) seeks,
 independent of episode length and shard size). Written streaming to a temporary name, then renamed.
+
+Footers are untrusted input: `read_footer` checks every array's name, dtype (the writer's own, ARRAY_DTYPES),
+shape and extent against the file before anything is read through it, and the reader checks that the frame
+offset tables are monotone inside the frame region; a violation is a FormatError naming the shard, the
+episode and the key.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import struct
 from dataclasses import dataclass
@@ -29,9 +36,25 @@ import simplejpeg
 from pipeline import SCHEMA_VERSION
 from pipeline.fsutil import RangedFile, sha256_file  # noqa: F401  (sha256_file re-exported)
 from pipeline.schema import FormatError, dumps
+from pipeline.sources.base import Camera
 
 MAGIC = b"GWMSHRD1"
 TAIL = struct.Struct("<Q8s")  # footer length, magic
+TIMESTAMPS = "timestamp_ns"  # the array of frame times, int64 [T]
+# the dtypes the writer uses, by array name (a prefix ends with "."); anything else in a footer is refused
+ARRAY_DTYPES = {
+    "observation.state": "<f4",
+    "action": "<f4",
+    "frames.": "<u8",
+    "depth.": "<u8",
+    TIMESTAMPS: "<i8",
+    "camera.": "<f8",
+}
+
+
+def camera_key(view: str, part: str) -> str:
+    """Array name of a view's per-frame camera part ("intrinsics" | "extrinsics")."""
+    return f"camera.{view}.{part}"
 
 
 def encode_image(img: np.ndarray, encoding: str, quality: int) -> bytes:
@@ -115,10 +138,20 @@ class ShardWriter:
         encoding: str,
         quality: int,
         depth_views: list[str] | None = None,
+        intrinsics_views: list[str] | None = None,
+        extrinsics_views: list[str] | None = None,
+        timestamps: bool = False,
     ):
+        """`depth_views`, `intrinsics_views`, `extrinsics_views`, `timestamps`: the optional features every
+        episode of the shard carries (none by default: the bytes of a shard without them are unchanged)."""
         self.path = Path(tmp_path)
         self.views, self.encoding, self.quality = views, encoding, quality
         self.depth_views = list(depth_views or [])
+        self.camera_views = {
+            "intrinsics": list(intrinsics_views or []),
+            "extrinsics": list(extrinsics_views or []),
+        }
+        self.timestamps = bool(timestamps)
         self.f = open(self.path, "wb")
         self.f.write(MAGIC)
         self.pos = len(MAGIC)
@@ -136,8 +169,12 @@ class ShardWriter:
         state: np.ndarray,
         action: np.ndarray,
         depth: dict[str, np.ndarray] | None = None,
+        timestamps_ns: np.ndarray | None = None,
+        cameras: dict[str, Camera] | None = None,
     ) -> None:
-        """`depth`: view -> float [T, H, W] metres, for exactly the writer's `depth_views`."""
+        """`depth`: view -> float [T, H, W] metres, for exactly the writer's `depth_views`; `timestamps_ns`
+        int64 [T] when the writer has `timestamps`; `cameras`: view -> Camera with the parts of the writer's
+        `intrinsics_views` / `extrinsics_views` (validated by check_episode before they get here)."""
         length = int(action.shape[0])
         arrays: dict[str, np.ndarray] = {
             "observation.state": np.ascontiguousarray(state, dtype=np.float32),  # [T, Ds]
@@ -160,6 +197,24 @@ class ShardWriter:
             if len(depth[view]) != length:
                 raise ValueError(f"episode {key}: {len(depth[view])} depth frames of {view}, {length} steps")
             arrays[f"depth.{view}"] = self._frames(depth[view], length, encode_depth)
+        if self.timestamps != (timestamps_ns is not None):
+            raise ValueError(
+                f"episode {key}: frame times given: {timestamps_ns is not None}, "
+                f"the shard has them: {self.timestamps}"
+            )
+        if timestamps_ns is not None:
+            arrays[TIMESTAMPS] = np.ascontiguousarray(timestamps_ns, dtype=np.int64)  # [T]
+        cameras = cameras or {}
+        for part, views in self.camera_views.items():
+            given = sorted(v for v, cam in cameras.items() if getattr(cam, part) is not None)
+            if given != sorted(views):
+                raise ValueError(
+                    f"episode {key}: {part} for views {given}, the shard has them for {sorted(views)}"
+                )
+            for view in views:  # intrinsics [T, 4], extrinsics [T, 4, 4]
+                arrays[camera_key(view, part)] = np.ascontiguousarray(
+                    getattr(cameras[view], part), dtype=np.float64
+                )
         self._arrays.append((len(self.episodes), arrays))
         self.episodes.append({"key": key, "length": length})
 
@@ -189,9 +244,10 @@ class ShardWriter:
             "image_encoding": self.encoding,
             "views": self.views,
             "episodes": self.episodes,
-            **(
-                {"depth_views": self.depth_views} if self.depth_views else {}
-            ),  # absent: no depth (same bytes)
+            # the optional features are listed only when present, so a shard without them keeps its bytes
+            **({"depth_views": self.depth_views} if self.depth_views else {}),
+            **{f"{part}_views": views for part, views in self.camera_views.items() if views},
+            **({"timestamps": True} if self.timestamps else {}),
         }
         data = dumps(footer)
         self.f.write(data)
@@ -207,12 +263,126 @@ class ShardWriter:
         self.path.unlink(missing_ok=True)
 
 
+def _int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _views_list(path: str, footer: dict[str, Any], key: str, views: list[str]) -> list[str]:
+    value = footer.get(key, [])
+    if not isinstance(value, list) or not all(isinstance(v, str) and v in views for v in value):
+        raise FormatError(f"{path}: footer key {key!r}: {value!r} is not a list of the shard's views {views}")
+    return value
+
+
+def _array_dtype(name: str) -> str | None:
+    """The dtype the writer uses for array `name` (None: not a name the writer makes)."""
+    if name in ARRAY_DTYPES:
+        return ARRAY_DTYPES[name]
+    prefix = name.split(".", 1)[0] + "."
+    return ARRAY_DTYPES.get(prefix) if "." in name else None
+
+
+def read_footer(file: RangedFile, path: str) -> tuple[dict[str, Any], int]:
+    """(footer, its first byte) of a shard, checked against the file before anything is read through it:
+    the tail and magic, every episode's `key` / `length`, and every array's name, dtype (ARRAY_DTYPES),
+    shape (the writer's shape for its name and length) and extent (inside the array region: after the magic,
+    before the footer). Raises FormatError naming `path`, the episode and the key."""
+    size = file.size()
+    if size < len(MAGIC) + TAIL.size:
+        raise FormatError(f"{path}: too small to be a shard ({size} bytes)")
+    if file.read(0, len(MAGIC)) != MAGIC:
+        raise FormatError(f"{path}: bad magic (not a GWM-VLA shard)")
+    footer_len, magic = TAIL.unpack(file.read(size - TAIL.size, TAIL.size))
+    if magic != MAGIC or footer_len > size - TAIL.size - len(MAGIC):
+        raise FormatError(f"{path}: bad tail (truncated or not a shard)")
+    footer_start = size - TAIL.size - footer_len
+    try:
+        footer = json.loads(file.read(footer_start, footer_len))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise FormatError(f"{path}: corrupt footer ({e})") from e
+    if not isinstance(footer, dict):
+        raise FormatError(f"{path}: footer is a JSON {type(footer).__name__}, not an object")
+    if footer.get("schema_version") != SCHEMA_VERSION:
+        raise FormatError(f"{path}: schema_version {footer.get('schema_version')} != {SCHEMA_VERSION}")
+    views = footer.get("views")
+    if not isinstance(views, list) or not all(isinstance(v, str) for v in views):
+        raise FormatError(f"{path}: footer key 'views': {views!r} is not a list of view names")
+    episodes = footer.get("episodes")
+    if not isinstance(episodes, list):
+        raise FormatError(f"{path}: footer key 'episodes' is not a list")
+    depth_views = _views_list(path, footer, "depth_views", views)
+    camera_views = {
+        part: _views_list(path, footer, f"{part}_views", views) for part in ("intrinsics", "extrinsics")
+    }
+    timestamps = footer.get("timestamps", False)
+    if not isinstance(timestamps, bool):
+        raise FormatError(f"{path}: footer key 'timestamps': {timestamps!r} is not true or false")
+    for i, ep in enumerate(episodes):
+        where = f"{path}: episode {i}"
+        if not isinstance(ep, dict) or not isinstance(ep.get("key"), str):
+            raise FormatError(f"{where}: not an object with a string 'key'")
+        where = f"{path}: episode {i} ({ep['key']})"
+        length = ep.get("length")
+        if not _int(length) or length < 0:
+            raise FormatError(f"{where}: key 'length': {length!r} is not a non-negative integer")
+        arrays = ep.get("arrays")
+        if not isinstance(arrays, dict):
+            raise FormatError(f"{where}: key 'arrays' is not an object")
+        expected: dict[str, list[int | None]] = {
+            "observation.state": [length, None],
+            "action": [length, None],
+        }
+        expected |= {f"frames.{v}": [length + 1] for v in views}
+        expected |= {f"depth.{v}": [length + 1] for v in depth_views}
+        expected |= {camera_key(v, "intrinsics"): [length, 4] for v in camera_views["intrinsics"]}
+        expected |= {camera_key(v, "extrinsics"): [length, 4, 4] for v in camera_views["extrinsics"]}
+        if timestamps:
+            expected[TIMESTAMPS] = [length]
+        missing = sorted(set(expected) - set(arrays))
+        if missing:
+            raise FormatError(f"{where}: arrays.{missing[0]}: missing (the footer declares it)")
+        for name, a in arrays.items():
+            _check_array(f"{where}: arrays.{name}", name, a, expected.get(name), footer_start)
+    return footer, footer_start
+
+
+def _check_array(where: str, name: str, a: Any, shape: list[int | None] | None, footer_start: int) -> None:
+    """One footer array entry {offset, dtype, shape}: the writer's dtype for its name, the expected shape (None
+    entries: any size), and bytes inside [after the magic, footer start). An array this reader does not know
+    (a later feature) passes with any of the writer's dtypes and is ignored."""
+    if not isinstance(a, dict):
+        raise FormatError(f"{where}: not an object with offset, dtype and shape")
+    dtype, want = a.get("dtype"), _array_dtype(name)
+    allowed = {want} if want is not None else set(ARRAY_DTYPES.values())  # an unknown array: any writer dtype
+    if dtype not in allowed:
+        raise FormatError(f"{where}: dtype {dtype!r} is not one the writer uses here ({sorted(allowed)})")
+    dims, offset = a.get("shape"), a.get("offset")
+    if not isinstance(dims, list) or not all(_int(d) and d >= 0 for d in dims):
+        raise FormatError(f"{where}: shape {dims!r} is not a list of non-negative integers")
+    if shape is not None and (
+        len(dims) != len(shape) or any(w is not None and d != w for d, w in zip(dims, shape, strict=True))
+    ):
+        raise FormatError(
+            f"{where}: shape {dims} != {['*' if w is None else w for w in shape]} (the episode's)"
+        )
+    if not _int(offset):
+        raise FormatError(f"{where}: offset {offset!r} is not an integer")
+    nbytes = math.prod(dims) * np.dtype(dtype).itemsize
+    if offset < len(MAGIC) or offset + nbytes > footer_start:
+        raise FormatError(
+            f"{where}: {nbytes} bytes at offset {offset} run outside the array region "
+            f"[{len(MAGIC)}, {footer_start}) of the file"
+        )
+
+
 @dataclass
 class EpisodeArrays:
     state: np.ndarray  # [T, Ds] float32
     action: np.ndarray  # [T, Da] float32
     frame_offsets: dict[str, np.ndarray]  # view -> uint64 [T + 1]
     depth_offsets: dict[str, np.ndarray]  # view -> uint64 [T + 1], the views with ground-truth depth
+    timestamps: np.ndarray | None  # int64 [T] frame times (ns), when the shard has them
+    cameras: dict[str, Camera]  # view -> per-frame camera, the views the shard has one for
 
 
 class ShardReader:
@@ -239,47 +409,64 @@ class ShardReader:
         self._read = self.file.read
 
     def _load(self) -> tuple[dict[str, Any], list[EpisodeArrays]]:
-        size = self.file.size()
-        if size < len(MAGIC) + TAIL.size:
-            raise FormatError(f"{self.path}: too small to be a shard ({size} bytes)")
-        if self._read(0, len(MAGIC)) != MAGIC:
-            raise FormatError(f"{self.path}: bad magic (not a GWM-VLA shard)")
-        footer_len, magic = TAIL.unpack(self._read(size - TAIL.size, TAIL.size))
-        if magic != MAGIC or footer_len > size:
-            raise FormatError(f"{self.path}: bad tail (truncated or not a shard)")
-        footer_start = size - TAIL.size - footer_len
-        try:
-            footer = json.loads(self._read(footer_start, footer_len))
-        except json.JSONDecodeError as e:
-            raise FormatError(f"{self.path}: corrupt footer ({e})") from e
-        if footer.get("schema_version") != SCHEMA_VERSION:
-            raise FormatError(
-                f"{self.path}: schema_version {footer.get('schema_version')} != {SCHEMA_VERSION}"
-            )
+        footer, footer_start = read_footer(self.file, self.path)
         # The array block is contiguous: from the first array offset to the footer.
         layouts = [ep["arrays"] for ep in footer["episodes"]]
-        if not layouts:
+        offsets = [a["offset"] for lay in layouts for a in lay.values()]
+        if not offsets:
             return footer, []
-        block_start = min(a["offset"] for lay in layouts for a in lay.values())
+        block_start = min(offsets)
         block = self._read(block_start, footer_start - block_start)
+        views, depth_views = footer["views"], footer.get("depth_views", [])
+        camera_views = {part: footer.get(f"{part}_views", []) for part in ("intrinsics", "extrinsics")}
         episodes = []
-        for lay in layouts:
+        for i, lay in enumerate(layouts):
             arrs = {}
             for name, a in lay.items():
-                dtype = np.dtype(a["dtype"])
-                count = int(np.prod(a["shape"]))
                 arrs[name] = np.frombuffer(
-                    block, dtype=dtype, count=count, offset=a["offset"] - block_start
+                    block,
+                    dtype=np.dtype(a["dtype"]),
+                    count=math.prod(a["shape"]),
+                    offset=a["offset"] - block_start,
                 ).reshape(a["shape"])
+            for name in [*(f"frames.{v}" for v in views), *(f"depth.{v}" for v in depth_views)]:
+                self._check_offsets(
+                    f"episode {i} ({footer['episodes'][i]['key']}): arrays.{name}", arrs[name], block_start
+                )
+            cameras = {
+                v: Camera(
+                    intrinsics=arrs.get(camera_key(v, "intrinsics")),
+                    extrinsics=arrs.get(camera_key(v, "extrinsics")),
+                )
+                for v in views
+                if v in camera_views["intrinsics"] or v in camera_views["extrinsics"]
+            }
             episodes.append(
                 EpisodeArrays(
                     state=arrs["observation.state"],
                     action=arrs["action"],
-                    frame_offsets={v: arrs[f"frames.{v}"] for v in footer["views"]},
-                    depth_offsets={v: arrs[f"depth.{v}"] for v in footer.get("depth_views", [])},
+                    frame_offsets={v: arrs[f"frames.{v}"] for v in views},
+                    depth_offsets={v: arrs[f"depth.{v}"] for v in depth_views},
+                    timestamps=arrs.get(TIMESTAMPS),
+                    cameras=cameras,
                 )
             )
         return footer, episodes
+
+    def _check_offsets(self, where: str, offsets: np.ndarray, frames_end: int) -> None:
+        """A frame offset table [T + 1] runs forward inside the frame region [after the magic, array block)."""
+        if offsets.size and (int(offsets[0]) < len(MAGIC) or int(offsets[-1]) > frames_end):
+            raise FormatError(
+                f"{self.path}: {where}: offsets {int(offsets[0])}..{int(offsets[-1])} leave the frame region "
+                f"[{len(MAGIC)}, {frames_end})"
+            )
+        back = np.flatnonzero(offsets[1:] < offsets[:-1])
+        if back.size:
+            t = int(back[0])
+            raise FormatError(
+                f"{self.path}: {where}: not monotone: frame {t + 1} starts at {int(offsets[t + 1])}, "
+                f"before frame {t} at {int(offsets[t])}"
+            )
 
     def frame_bytes(self, position: int, view: str, t: int) -> bytes:
         offsets = self.episodes[position].frame_offsets[view]

@@ -8,6 +8,7 @@ shards, and merges the per-task results into the dataset directory. Sources neve
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
@@ -17,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from common.exitcodes import BadInput
+from pipeline.cameras import extrinsics_problem, intrinsics_problem, timestamps_problem
 from pipeline.options import IngestOptions
 from pipeline.schema import DatasetSpec
 
@@ -56,14 +58,16 @@ class Task:
 
 @dataclass
 class Camera:
-    """One view's camera, per frame (docs/format.md "Cameras").
+    """One view's camera, per frame (docs/format.md "Cameras"; pipeline/cameras.py).
 
     intrinsics: float64 [T, 4] = fx, fy, cx, cy in pixels at the stored (upright) image resolution.
     extrinsics: float64 [T, 4, 4] camera-to-world, OpenCV convention (x right, y down, z forward).
+    A source that knows only one of them (raw DROID recordings carry poses, no intrinsics) leaves the other
+    None; a Camera with neither is refused.
     """
 
-    intrinsics: np.ndarray
-    extrinsics: np.ndarray
+    intrinsics: np.ndarray | None
+    extrinsics: np.ndarray | None
 
 
 @dataclass
@@ -175,3 +179,63 @@ def check_episode(ep: Episode, spec: DatasetSpec) -> None:
                 f"depth.{view.name}",
                 f"expected [T={T}, {view.height}, {view.width}], got {list(np.shape(depth))}",
             )
+    _check_cameras(ep, spec, T)
+    _check_declared(f, e, "timestamps_ns", spec.timestamps, ep.timestamps_ns is not None, "frame times")
+    if ep.timestamps_ns is not None:
+        problem = timestamps_problem(ep.timestamps_ns, T)
+        if problem:
+            raise BadEpisode(f, e, "timestamps_ns", problem)
+
+
+def declare_features(spec: DatasetSpec, ep: Episode) -> DatasetSpec:
+    """`spec` with the optional per-frame features that `ep` carries declared (frame times, each view's
+    intrinsics / extrinsics), besides those the source declared itself. The ingest driver declares them from
+    a task's first episode; `check_episode` then holds every episode of the task to that spec."""
+    cameras = ep.cameras or {}
+
+    def view(v):
+        cam = cameras.get(v.name)
+        return dataclasses.replace(
+            v,
+            intrinsics=v.intrinsics or (cam is not None and cam.intrinsics is not None),
+            extrinsics=v.extrinsics or (cam is not None and cam.extrinsics is not None),
+        )
+
+    return dataclasses.replace(
+        spec,
+        views=tuple(view(v) for v in spec.views),
+        timestamps=spec.timestamps or ep.timestamps_ns is not None,
+    )
+
+
+def _check_declared(f: str, e: str, key: str, declared: bool, given: bool, what: str) -> None:
+    if declared and not given:
+        raise BadEpisode(f, e, key, f"{what} missing (the dataset has them)")
+    if given and not declared:
+        raise BadEpisode(f, e, key, f"{what} given, the dataset declares none (every episode needs the same)")
+
+
+def _check_cameras(ep: Episode, spec: DatasetSpec, T: int) -> None:
+    f, e = ep.source_file, ep.key
+    cameras = ep.cameras or {}
+    names = {v.name for v in spec.views}
+    for name in cameras:
+        if name not in names:
+            raise BadEpisode(
+                f, e, f"cameras.{name}", f"camera of a view the dataset lacks (views {sorted(names)})"
+            )
+    for view in spec.views:
+        cam = cameras.get(view.name)
+        if cam is not None and cam.intrinsics is None and cam.extrinsics is None:
+            raise BadEpisode(f, e, f"cameras.{view.name}", "a camera with neither intrinsics nor extrinsics")
+        for part, declared, check in (
+            ("intrinsics", view.intrinsics, intrinsics_problem),
+            ("extrinsics", view.extrinsics, extrinsics_problem),
+        ):
+            value = None if cam is None else getattr(cam, part)
+            key = f"cameras.{view.name}.{part}"
+            _check_declared(f, e, key, declared, value is not None, part)
+            if value is not None:
+                problem = check(value, T)
+                if problem:
+                    raise BadEpisode(f, e, key, problem)

@@ -16,6 +16,9 @@ quaternion (4, xyzw, robosuite's convention), gripper joint positions (2 for the
 joint positions (7 for Panda, rad). Action: the file's `actions[k]` as float32 (7-D OSC_POSE deltas +
 gripper for robosuite's Lift demos). fps: `env_info["control_freq"]` (robosuite's default 20 when absent).
 success: `env._check_success()` at the last recorded state (of the whole demo, even with --limit-steps).
+Cameras: every rendered camera's intrinsics and camera-to-world pose at each step (MuJoCo's `cam_fovy`,
+`cam_xpos`, `cam_xmat` converted to OpenCV axes for the upright image; the wrist camera moves with the hand);
+frame times at the control rate, round(k * 1e9 / fps) ns for step k (docs/format.md "Cameras", "Frame times").
 
 Scope: the env must be one of robosuite's registered single-arm environments, or a LIBERO problem: raw
 LIBERO demos (data attrs `bddl_file_name` / `bddl_file_content`, env_name a LIBERO problem class) are
@@ -41,9 +44,10 @@ import h5py
 import numpy as np
 
 from common.typed_cli import ranged
+from pipeline.cameras import fixed_rate_timestamps, mujoco_camera
 from pipeline.options import IngestOptions, added_later
 from pipeline.schema import DatasetSpec, ViewSpec
-from pipeline.sources.base import BadEpisode, Episode, Source, Task
+from pipeline.sources.base import BadEpisode, Camera, Episode, Source, Task
 from pipeline.sources.robosuite import libero as rl
 from pipeline.sources.robosuite import replay as rr  # sets MUJOCO_GL=egl when unset, before robosuite loads
 
@@ -361,6 +365,8 @@ class RobosuiteSource(Source):
                 height=self.render.height,
                 width=self.render.width,
                 depth=self.render.depth,
+                intrinsics=True,
+                extrinsics=True,
             )
             for c in self.render.cameras
         )
@@ -388,7 +394,11 @@ class RobosuiteSource(Source):
                     if self.render.depth
                     else {}
                 ),
+                "camera_poses": "MuJoCo's cam_fovy / cam_xpos / cam_xmat at each replayed state, converted to "
+                "OpenCV axes and the intrinsics of the upright image (pipeline.cameras.mujoco_camera)",
+                "frame_times": "control rate: round(k * 1e9 / fps) ns for recorded step k",
             },
+            timestamps=True,
         )
 
     def episodes(self, task: Task) -> Iterator[Episode | BadEpisode]:
@@ -453,10 +463,12 @@ class RobosuiteSource(Source):
             else None
         )
         state_vec = []
+        poses: dict[str, list[tuple[float, np.ndarray, np.ndarray]]] = {c.view: [] for c in cameras}
         for k in range(num_steps):
             rr.set_state(env, states[k])
             state_vec.append(rr.state_vector(env))
             for c in cameras:
+                poses[c.view].append(rr.camera_pose(env, c.camera))  # the pose this step's render uses
                 if depth is None:
                     images[c.view][k] = rr.render_upright(env, c.camera, height, width_px)  # (H, W, 3)
                 else:  # one render pass for both
@@ -465,6 +477,11 @@ class RobosuiteSource(Source):
                     )
         rr.set_state(env, states[-1])
         success = bool(env._check_success())
+        stored_cameras = {}
+        for c in cameras:
+            fovy, xpos, xmat = zip(*poses[c.view], strict=True)
+            intrinsics, extrinsics = mujoco_camera(fovy[0], np.stack(xpos), np.stack(xmat), height, width_px)
+            stored_cameras[c.view] = Camera(intrinsics=intrinsics, extrinsics=extrinsics)
         return Episode(
             key=key,
             source_file=path,
@@ -474,6 +491,8 @@ class RobosuiteSource(Source):
             instructions=[header.instruction],
             success=success,
             depth=depth,
+            timestamps_ns=fixed_rate_timestamps(np.arange(num_steps), rr.control_freq(header.env_info)),
+            cameras=stored_cameras,
             metadata={
                 "demo": demo,
                 "env_name": header.env_info["env_name"],

@@ -8,7 +8,9 @@ states one by one (`set_state_from_flattened` + `forward`), exactly as robosuite
 
 Images: `MjSim.render` returns rows bottom-to-top (OpenGL). We call it directly (not through robosuite's
 camera observables, so `robosuite.macros.IMAGE_CONVENTION` plays no part) and flip the rows once
-(`img[::-1]`, no left-right mirror), which gives upright images.
+(`img[::-1]`, no left-right mirror), which gives upright images. Cameras: the pose MuJoCo renders from
+(`camera_pose`), converted to the stored convention (OpenCV axes, intrinsics of the upright image) by
+`pipeline.cameras.mujoco_camera`.
 
 Rendering backend: MuJoCo reads MUJOCO_GL when robosuite is first imported; this module sets it to "egl"
 when unset (headless, works with Mesa llvmpipe on CPU). Where EGL is unavailable, set
@@ -226,6 +228,19 @@ def render_upright_with_depth(env, camera: str, height: int, width: int) -> tupl
     return (
         np.ascontiguousarray(orient(rgb, "upright")),
         np.ascontiguousarray(orient(metres[..., None], "upright")[..., 0], dtype=np.float32),
+    )
+
+
+def camera_pose(env, camera: str) -> tuple[float, np.ndarray, np.ndarray]:
+    """(vertical field of view in degrees, world position [3], world rotation [3, 3] with the camera's axes
+    as columns, MuJoCo convention) of `camera` at the current sim state: what the next render uses
+    (`data.cam_xpos` / `data.cam_xmat`, computed by the last forward pass)."""
+    model, data = env.sim.model, env.sim.data
+    cam_id = model.camera_name2id(camera)
+    return (
+        float(model.cam_fovy[cam_id]),
+        np.array(data.cam_xpos[cam_id], dtype=np.float64),  # (3,)
+        np.array(data.cam_xmat[cam_id], dtype=np.float64).reshape(3, 3),  # (3, 3)
     )
 
 
