@@ -8,7 +8,7 @@ Features (docs/format.md, "Export to LeRobot"):
 - `observation.state`, `action`: float32 with the dataset's names; `task`: the episode's task string;
 - `timestamp`: the dataset's frame times from each episode's first frame (t / fps where it has none);
 - `observation.cameras.<view>.intrinsics` float32 [4] (fx, fy, cx, cy) and `.extrinsics` float32 [16]
-  (camera-to-world 4x4, OpenCV axes, row-major), for every view whose episodes all have cameras.
+  (camera-to-world 4x4, OpenCV axes, row-major), for each part of a camera the view declares.
 
 The episodes are split into parts of `--episodes-per-part` consecutive episodes; `--workers` processes write
 one part each at a time, every part a complete LeRobot dataset under the work directory `.<OUT>.export/` beside
@@ -17,7 +17,8 @@ sha256). When every part is complete, lerobot's `aggregate_datasets` merges them
 it is), and the result is renamed to OUT with `meta/gwm_export.json` (what was exported, and how). A killed
 export resumes on rerun: complete parts are kept, everything else is redone; the same command gives the same
 bytes. The dataset is checked before anything is written: `pipeline verify`'s checks (checksums, index,
-random windows), then every episode's frame times and cameras.
+every episode's arrays, frame times and cameras, random windows), then what LeRobot needs (an integer fps,
+a codec that encodes, with video frame times on its 1 / fps grid).
 """
 
 from __future__ import annotations
@@ -55,12 +56,12 @@ FORMAT = "lerobot-v3.0"
 
 @dataclass(frozen=True)
 class Layout:
-    """What every part writes: LeRobot features, fps, robot type, the views with cameras."""
+    """What every part writes: LeRobot features, fps, robot type, the camera parts exported."""
 
     features: dict[str, dict[str, Any]]
     fps: int
     robot_type: str
-    camera_views: tuple[str, ...]
+    cameras: tuple[tuple[str, str], ...]  # (view, "intrinsics" | "extrinsics") exported
 
 
 def quiet_encoders() -> None:
@@ -92,28 +93,18 @@ def _where(ds: ShardedDataset, e: int) -> tuple[str, str]:
 
 def frame_times(ds: ShardedDataset, e: int, fps: int, opts: LeRobotExportOptions) -> np.ndarray | None:
     """float64 [T] seconds from the episode's first frame for the `timestamp` column, or None where lerobot's
-    own t / fps is written (`--timestamps grid`, or a dataset without frame times). Refuses times that do not
-    increase, and, with video, times farther than LeRobot's tolerance from t / fps: its reader finds video
-    frames at those times in a constant-rate video."""
-    if opts.timestamps == "grid":
-        return None
-    ns = ds.timestamps(e)
+    own t / fps is written (`--timestamps grid`, or a dataset without frame times). With video, times farther
+    than LeRobot's tolerance from t / fps are refused: its reader looks for the video frame at the row's
+    timestamp in a constant-rate video (the times themselves are checked by `pipeline verify`)."""
+    ns = None if opts.timestamps == "grid" else ds.timestamps(e)
     if ns is None:
         return None
-    file, key = _where(ds, e)
-    T = int(ds.lengths[e])
-    ns = np.asarray(ns)
-    if ns.shape != (T,) or ns.dtype != np.int64:
-        raise BadEpisode(file, key, "timestamps", f"expected int64 [{T}] ns, got {ns.dtype} {list(ns.shape)}")
-    steps = np.diff(ns)
-    if (steps <= 0).any():
-        t = int(np.argmax(steps <= 0)) + 1
-        raise BadEpisode(file, key, "timestamps", f"frame {t} is not later than frame {t - 1} ({ns[t]} ns)")
-    seconds = (ns - ns[0]) / 1e9
+    seconds = (ns - ns[0]) / 1e9  # int64 differences are exact
     if not opts.images:
-        off = np.abs(seconds - np.arange(T) / fps)
+        off = np.abs(seconds - np.arange(len(ns)) / fps)
         if off.max() > TOLERANCE_S:
             t = int(np.argmax(off))
+            file, key = _where(ds, e)
             raise BadEpisode(
                 file,
                 key,
@@ -126,31 +117,24 @@ def frame_times(ds: ShardedDataset, e: int, fps: int, opts: LeRobotExportOptions
     return seconds
 
 
-def camera_arrays(ds: ShardedDataset, e: int, view: str) -> tuple[np.ndarray, np.ndarray]:
-    """(intrinsics float32 [T, 4], extrinsics float32 [T, 16] row-major) of a view that has cameras."""
-    file, key = _where(ds, e)
+def camera_arrays(ds: ShardedDataset, e: int, layout: Layout) -> dict[str, np.ndarray]:
+    """{feature key: float32 [T, 4] intrinsics or [T, 16] extrinsics (row-major)} of episode e's exported
+    cameras (the parts its views declare; `pipeline verify` has checked them)."""
+    out = {}
     T = int(ds.lengths[e])
-    cam = ds.camera(e, view)
-    if cam is None:
-        raise BadEpisode(
-            file, key, f"cameras.{view}", "no camera for this view while other episodes have one; pass "
-            "--no-cameras to export without cameras"
-        )  # fmt: skip
-    intr, extr = np.asarray(cam.intrinsics), np.asarray(cam.extrinsics)
-    for name, arr, shape in (("intrinsics", intr, (T, 4)), ("extrinsics", extr, (T, 4, 4))):
-        if arr.shape != shape:
-            raise BadEpisode(
-                file, key, f"cameras.{view}.{name}", f"expected {list(shape)}, got {list(arr.shape)}"
-            )
-        if not np.isfinite(arr).all():
-            t = int(np.argwhere(~np.isfinite(arr))[0][0])
-            raise BadEpisode(file, key, f"cameras.{view}.{name}", f"non-finite value at frame {t}")
-    return intr.astype(np.float32), extr.reshape(T, 16).astype(np.float32)
+    for view, part in layout.cameras:
+        cam = ds.camera(e, view)
+        value = None if cam is None else getattr(cam, part)
+        if value is None:
+            file, key = _where(ds, e)
+            raise BadEpisode(file, key, f"cameras.{view}.{part}", "missing (the dataset declares it)")
+        out[f"{CAMERA_PREFIX}{view}.{part}"] = np.asarray(value, np.float32).reshape(T, -1)
+    return out
 
 
 def check_dataset(ds: ShardedDataset, opts: LeRobotExportOptions) -> Layout:
-    """`pipeline verify`'s checks, then what LeRobot needs (integer fps, a codec that encodes, frame times,
-    cameras); returns the layout every part writes. Raises BadEpisode / BadInput (exit 2)."""
+    """`pipeline verify`'s checks, then what LeRobot needs (an encoder for --vcodec, an integer fps, frame
+    times it can read videos at); returns the layout every part writes. Raises BadEpisode / BadInput (exit 2)."""
     from pipeline.inspect import verify
 
     if not opts.images:
@@ -164,17 +148,11 @@ def check_dataset(ds: ShardedDataset, opts: LeRobotExportOptions) -> Layout:
             join(ds.root, DESCRIPTOR_FILE), "-", "spec.fps", f"{spec.fps}: LeRobot v3 stores an integer fps"
         )
     fps = int(spec.fps)
-    camera_views: tuple[str, ...] = ()
-    if not opts.no_cameras:
-        camera_views = tuple(
-            v for v in ds.view_names if any(ds.camera(e, v) is not None for e in range(len(ds.episodes)))
-        )
-    for e in tqdm(
-        range(len(ds.episodes)), desc="check frame times, cameras", unit="episode", disable=not opts.progress
-    ):
-        frame_times(ds, e, fps, opts)
-        for view in camera_views:
-            camera_arrays(ds, e, view)
+    if spec.timestamps and opts.timestamps == "frames" and not opts.images:
+        for e in tqdm(
+            range(len(ds.episodes)), desc="check frame times", unit="episode", disable=not opts.progress
+        ):
+            frame_times(ds, e, fps, opts)
     kind = "image" if opts.images else "video"
     features: dict[str, dict[str, Any]] = {}
     for v in spec.views:
@@ -183,28 +161,19 @@ def check_dataset(ds: ShardedDataset, opts: LeRobotExportOptions) -> Layout:
             "shape": (v.height, v.width, 3),
             "names": ["height", "width", "channels"],
         }
-    features["observation.state"] = {
-        "dtype": "float32",
-        "shape": (len(spec.state_names),),
-        "names": list(spec.state_names),
-    }
-    features["action"] = {
-        "dtype": "float32",
-        "shape": (len(spec.action_names),),
-        "names": list(spec.action_names),
-    }
-    for v in camera_views:
-        features[f"{CAMERA_PREFIX}{v}.intrinsics"] = {
-            "dtype": "float32",
-            "shape": (4,),
-            "names": INTRINSICS_NAMES,
-        }
-        features[f"{CAMERA_PREFIX}{v}.extrinsics"] = {
-            "dtype": "float32",
-            "shape": (16,),
-            "names": EXTRINSICS_NAMES,
-        }
-    return Layout(features, fps, spec.robot_type, camera_views)
+    for key, dims in (("observation.state", spec.state_names), ("action", spec.action_names)):
+        features[key] = {"dtype": "float32", "shape": (len(dims),), "names": list(dims)}
+    cameras = []
+    for v in [] if opts.no_cameras else spec.views:
+        for part, names in (("intrinsics", INTRINSICS_NAMES), ("extrinsics", EXTRINSICS_NAMES)):
+            if getattr(v, part):
+                cameras.append((v.name, part))
+                features[f"{CAMERA_PREFIX}{v.name}.{part}"] = {
+                    "dtype": "float32",
+                    "shape": (len(names),),
+                    "names": names,
+                }
+    return Layout(features, fps, spec.robot_type, tuple(cameras))
 
 
 def _encoder(opts: LeRobotExportOptions):
@@ -293,15 +262,14 @@ def export_part(
             state, action = ds.arrays(e)  # [T, Ds], [T, Da] float32
             T = len(action)
             seconds = frame_times(ds, e, layout.fps, opts)
-            cameras = {v: camera_arrays(ds, e, v) for v in layout.camera_views}
+            cameras = camera_arrays(ds, e, layout)  # {feature key: [T, 4] / [T, 16]}
             task = ds.episodes[e]["task"]
             for t in range(T):
                 frame: dict[str, Any] = {IMAGE_PREFIX + v: ds.frame(e, v, t) for v in ds.view_names}
                 frame["observation.state"] = state[t]
                 frame["action"] = action[t]
-                for v, (intr, extr) in cameras.items():
-                    frame[f"{CAMERA_PREFIX}{v}.intrinsics"] = intr[t]
-                    frame[f"{CAMERA_PREFIX}{v}.extrinsics"] = extr[t]
+                for key, values in cameras.items():
+                    frame[key] = values[t]
                 frame["task"] = task
                 out.add_frame(frame)
             if seconds is not None:

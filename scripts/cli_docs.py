@@ -29,7 +29,7 @@ def entries() -> list[tuple[str, type, str, object]]:
     from model.vggt_omega.parity import ParityOptions
     from pipeline.cache import CacheOptions
     from pipeline.cli import MergeOptions
-    from pipeline.options import IngestOptions, InspectOptions, VerifyOptions
+    from pipeline.options import IngestOptions, InspectOptions, LeRobotExportOptions, VerifyOptions
     from pipeline.probe import ProbeOptions
     from pipeline.sources import SOURCES, get_source_class
     from sim_eval.collect import CollectOptions
@@ -54,6 +54,7 @@ def entries() -> list[tuple[str, type, str, object]]:
         ("pipeline merge DIR", MergeOptions, "command", None),
         ("pipeline inspect DIR", InspectOptions, "command", None),
         ("pipeline verify DIR", VerifyOptions, "command", None),
+        ("pipeline export lerobot DATASET --out DIR", LeRobotExportOptions, "command", None),
         ("pipeline cache-vggt DATASET", CacheOptions, "command", None),
         ("python sim_eval/collect.py", CollectOptions, "command", None),
         ("python sim_eval/run.py", EvalOptions, "command", None),

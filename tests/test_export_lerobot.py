@@ -32,6 +32,8 @@ from _lerobot_fixtures import FPS, LENGTHS, NAMES, TASKS, H, W, write_so101
 from pipeline.cli import main
 from pipeline.dataset import ShardedDataset
 from pipeline.export_lerobot import MARKER, work_dir
+from pipeline.schema import DatasetSpec, ViewSpec
+from pipeline.sources.base import Camera, Episode, Source, Task
 
 VIDEO_PSNR = 28.0  # dB against the shard frames (measured minimum 30.9, see the module doc)
 
@@ -164,6 +166,133 @@ def test_droid_rlds_round_trip(tmp_path, run_cli):
     assert worst > VIDEO_PSNR, worst
 
 
+class RecordingSource(Source):
+    """The recording format of the camera test: one .npz per episode (frames of two 32x48 views, state,
+    action, frame times, the front camera's intrinsics and both cameras' poses), read into episodes that
+    the ingest driver validates and writes like any source's."""
+
+    name = "npz-recording"
+
+    def tasks(self, srcs: list[str]) -> list[Task]:
+        return [Task(Path(s).stem, (s,)) for s in srcs]
+
+    def spec(self, task: Task) -> DatasetSpec:
+        views = (ViewSpec("front", "third_person", 32, 48), ViewSpec("wrist", "wrist", 32, 48))
+        return DatasetSpec("npz-recording", 10.0, "test_arm", views, ("s0", "s1"), ("a0", "a1"))
+
+    def episodes(self, task: Task):
+        z = np.load(task.paths[0])
+        cameras = {"front": Camera(z["intrinsics"], z["front_pose"]), "wrist": Camera(None, z["wrist_pose"])}
+        yield Episode(
+            task.task_id, task.paths[0], {v: z[v] for v in ("front", "wrist")}, z["state"], z["action"],
+            ["stack the cups"], timestamps_ns=z["times"], cameras=cameras,
+        )  # fmt: skip
+
+
+def write_recording(path: Path, T: int, jitter_ns: int, seed: int) -> dict[str, np.ndarray]:
+    """An episode at 10 fps whose frame times wander up to `jitter_ns` off the grid; moving cameras."""
+    rng = np.random.default_rng(seed)
+    angle = np.linspace(0, 0.5, T)  # [T] the cameras turn about z and slide along x
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, 0, 0], pose[:, 0, 1], pose[:, 1, 0], pose[:, 1, 1] = (
+        np.cos(angle),
+        -np.sin(angle),
+        np.sin(angle),
+        np.cos(angle),
+    )
+    pose[:, :3, 3] = np.stack([angle, np.full(T, 0.2), np.full(T, 1.1)], 1)
+    wrist = pose.copy()
+    wrist[:, 2, 3] -= rng.uniform(0.1, 0.3, T)
+    rec = {
+        "front": np.stack([pattern_frame(seed * 50 + t, 32, 48) for t in range(T)]),
+        "wrist": np.stack([pattern_frame(seed * 50 + t + 9, 32, 48) for t in range(T)]),
+        "state": rng.normal(size=(T, 2)).astype(np.float32),
+        "action": rng.normal(size=(T, 2)).astype(np.float32),  # a [1] feature reads back as a scalar
+        "times": 1_700_000_000_000_000_000
+        + np.arange(T) * 100_000_000
+        + rng.integers(-jitter_ns, jitter_ns + 1, T),
+        "intrinsics": np.tile([40.0, 41.0, 23.5, 15.5], (T, 1)) + rng.uniform(0, 1e-3, (T, 1)),
+        "front_pose": pose,
+        "wrist_pose": wrist,
+    }
+    np.savez(path, **rec)
+    return rec
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory):
+    """Datasets ingested from npz recordings with cameras and frame times: `one` holds an episode 20 us off the
+    1 / fps grid (within LeRobot's 1e-4 s), `both` also one 5 ms off; with the recordings' arrays."""
+    from pipeline import sources
+
+    tmp = tmp_path_factory.mktemp("recordings")
+    near = write_recording(tmp / "near.npz", 7, 20_000, seed=1)
+    far = write_recording(tmp / "far.npz", 6, 5_000_000, seed=2)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(sources.SOURCES, "npz-recording", "test_export_lerobot:RecordingSource")
+        for name, inputs in (("one", ["near.npz"]), ("both", ["near.npz", "far.npz"])):
+            argv = ["ingest", "npz-recording", *(str(tmp / f) for f in inputs), "--out", str(tmp / name)]
+            assert main([*argv, "--image-encoding", "raw", "--no-progress"]) == 0
+    return tmp / "one", tmp / "both", near, far
+
+
+def test_cameras_and_frame_times(recordings, tmp_path, run_cli, capsys):
+    """Camera parts a view declares become float32 features equal to the stored float64 values cast; frame
+    times become `timestamp` (from the episode's first frame); with video, times off LeRobot's 1 / fps grid are
+    refused, `--images` keeps them and `--timestamps grid` writes t / fps."""
+    one, both, near, far = recordings
+
+    def check(out: Path, recs: list[dict], times: str, exact: bool = False) -> None:
+        lr = lerobot(out)
+        info = json.loads((out / "meta" / "info.json").read_text())["features"]
+        assert info["observation.cameras.front.intrinsics"]["names"] == ["fx", "fy", "cx", "cy"]
+        assert info["observation.cameras.wrist.extrinsics"]["shape"] == [16]
+        assert "observation.cameras.wrist.intrinsics" not in info  # the wrist view declares no intrinsics
+        for i in range(len(lr)):
+            item = lr[i]
+            e, t = int(item["episode_index"]), int(item["frame_index"])
+            rec = recs[e]
+            got = {
+                k: item[f"observation.cameras.{k}"].numpy()
+                for k in ("front.intrinsics", "front.extrinsics", "wrist.extrinsics")
+            }
+            np.testing.assert_array_equal(got["front.intrinsics"], rec["intrinsics"][t].astype(np.float32))
+            np.testing.assert_array_equal(
+                got["front.extrinsics"], rec["front_pose"][t].astype(np.float32).reshape(16)
+            )
+            np.testing.assert_array_equal(
+                got["wrist.extrinsics"].reshape(4, 4), rec["wrist_pose"][t].astype(np.float32)
+            )
+            want = (rec["times"][t] - rec["times"][0]) / 1e9 if times == "frames" else t / 10
+            assert item["timestamp"].numpy() == np.float32(want), (i, item["timestamp"], want)
+            frame = image(item, "observation.images.wrist")
+            if exact:  # raw shards -> PNG: the recorded pixels
+                np.testing.assert_array_equal(frame, rec["wrist"][t])
+            else:  # the frame of step t, read at its timestamp: 22-30 dB on these 32x48 patterns, <= 11 dB to others
+                own = psnr(frame, rec["wrist"][t])
+                others = [psnr(frame, f) for j, f in enumerate(rec["wrist"]) if j != t]
+                assert own > 20 and own > max(others) + 10, (i, own, others)
+
+    video = tmp_path / "video"
+    assert run_cli("export", "lerobot", one, "--out", video, "--no-progress") == 0
+    check(video, [near], "frames")  # frames found at the exported times (within the reader's tolerance)
+
+    assert run_cli("export", "lerobot", both, "--out", tmp_path / "refused", "--no-progress") == 2
+    err = capsys.readouterr().err
+    assert "far" in err and "'timestamps'" in err and "--images" in err and "--timestamps grid" in err
+    assert not (tmp_path / "refused").exists() and not work_dir(tmp_path / "refused").exists()
+
+    images = tmp_path / "images"
+    assert run_cli("export", "lerobot", both, "--out", images, "--images", "--no-progress") == 0
+    check(images, [near, far], "frames", exact=True)
+    grid = tmp_path / "grid"
+    assert run_cli("export", "lerobot", both, "--out", grid, "--timestamps", "grid", "--no-progress") == 0
+    check(grid, [near, far], "grid")
+    bare = tmp_path / "bare"
+    assert run_cli("export", "lerobot", one, "--out", bare, "--no-cameras", "--no-progress") == 0
+    assert not [k for k in lerobot(bare).meta.features if k.startswith("observation.cameras.")]
+
+
 def test_parts_workers_and_kill_resume_give_the_same_bytes(so101, tmp_path, run_cli):
     _, _, data_dir, single = so101
     parts = tmp_path / "parts"
@@ -250,9 +379,12 @@ def test_bad_dataset_is_refused_before_anything_is_written(so101, tmp_path, run_
     assert sorted(p.name for p in tmp_path.iterdir()) == before
 
 
-def test_lerobot_train_trains_act_on_an_export(so101, tmp_path):
-    """LeRobot's own trainer (`lerobot-train`, a tiny ACT, CPU, offline) reads the export and saves a checkpoint."""
-    _, _, _, exported = so101
+def test_lerobot_train_trains_act_on_an_export(recordings, tmp_path):
+    """LeRobot's own trainer (`lerobot-train`, a tiny ACT, CPU, offline) trains on an export with camera
+    features and frame-time timestamps (video frames read at those times) and saves a checkpoint."""
+    one, _, near, _ = recordings
+    exported = tmp_path / "lr"
+    assert main(["export", "lerobot", str(one), "--out", str(exported), "--no-progress"]) == 0
     cmd = [
         str(Path(sys.executable).with_name("lerobot-train")),
         "--dataset.repo_id=local/lr", f"--dataset.root={exported}", "--dataset.video_backend=pyav",
@@ -267,7 +399,7 @@ def test_lerobot_train_trains_act_on_an_export(so101, tmp_path):
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     log = proc.stdout + proc.stderr
-    assert "dataset.num_episodes=3" in log and "dataset.num_frames=28" in log
+    assert "dataset.num_episodes=1" in log and f"dataset.num_frames={len(near['action'])}" in log
     losses = [float(x) for x in re.findall(r"\bloss:([-+.\deE]+)", log)]
     assert len(losses) == 2 and np.isfinite(losses).all(), losses
     assert (
