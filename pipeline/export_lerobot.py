@@ -73,6 +73,22 @@ def quiet_encoders() -> None:
     av.logging.set_libav_level(av.logging.WARNING)
 
 
+@contextlib.contextmanager
+def no_map_bars():
+    """Without Hugging Face datasets' "Map" bars: lerobot's save_episode builds each episode's table through
+    datasets, one bar per episode under the export's own bar (restored afterwards)."""
+    import datasets
+    from datasets.utils.logging import is_progress_bar_enabled
+
+    was = is_progress_bar_enabled()
+    datasets.disable_progress_bars()
+    try:
+        yield
+    finally:
+        if was:
+            datasets.enable_progress_bars()
+
+
 def work_dir(out: Path) -> Path:
     return out.parent / f".{out.name}.export"
 
@@ -242,7 +258,7 @@ def export_part(
     quiet_encoders()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    ds = ShardedDataset(dataset)
+    ds = ShardedDataset(dataset, check_index=False)  # the driver's verify checked it (a part opens it again)
     parts = work / PARTS_DIR
     tmp, final = parts / f".{part_name(index)}.tmp", parts / part_name(index)
     shutil.rmtree(tmp, ignore_errors=True)
@@ -256,40 +272,53 @@ def export_part(
         video_backend="pyav",  # the decoder it would read back with: no torchcodec probe while writing
         rgb_encoder=None if opts.images else _encoder(opts),
     )
-    frames = 0
     try:
-        for e in range(episodes[0], episodes[1] + 1):
-            state, action = ds.arrays(e)  # [T, Ds], [T, Da] float32
-            T = len(action)
-            seconds = frame_times(ds, e, layout.fps, opts)
-            cameras = camera_arrays(ds, e, layout)  # {feature key: [T, 4] / [T, 16]}
-            task = ds.episodes[e]["task"]
-            for t in range(T):
-                frame: dict[str, Any] = {IMAGE_PREFIX + v: ds.frame(e, v, t) for v in ds.view_names}
-                frame["observation.state"] = state[t]
-                frame["action"] = action[t]
-                for key, values in cameras.items():
-                    frame[key] = values[t]
-                frame["task"] = task
-                out.add_frame(frame)
-            if seconds is not None:
-                # add_frame fills `timestamp` with t / fps and takes no other; the frame times replace them in
-                # the episode buffer save_episode writes (docs/design_notes.md, "LeRobot export")
-                out.writer.episode_buffer["timestamp"] = [float(s) for s in seconds]
-            out.save_episode(parallel_encoding=False)  # SVT-AV1 threads itself; --workers add processes
-            frames += T
-            if on_episode is not None:
-                on_episode(T)
+        with no_map_bars():
+            _write_episodes(ds, out, opts, layout, episodes, on_episode)
         out.finalize()
     except BaseException:
         with contextlib.suppress(Exception):
             out.finalize()  # stops lerobot's writer threads before its files go
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    frames = int(ds.lengths[episodes[0] : episodes[1] + 1].sum())
     os.replace(tmp, final)
     side = {"part": index, "episodes": list(episodes), "frames": frames, "files": _part_files(final)}
     atomic_write_bytes(parts / f"{part_name(index)}.json", dumps(side))
     return {"part": index, "episodes": episodes[1] - episodes[0] + 1, "frames": frames}
+
+
+def _write_episodes(
+    ds: ShardedDataset,
+    out: Any,
+    opts: LeRobotExportOptions,
+    layout: Layout,
+    episodes: tuple[int, int],
+    on_episode: Callable[[int], None] | None,
+) -> None:
+    """add_frame every frame of episodes [first, last] into lerobot's writer `out` (a LeRobotDataset in write
+    mode), save_episode after each episode."""
+    for e in range(episodes[0], episodes[1] + 1):
+        state, action = ds.arrays(e)  # [T, Ds], [T, Da] float32
+        T = len(action)
+        seconds = frame_times(ds, e, layout.fps, opts)
+        cameras = camera_arrays(ds, e, layout)  # {feature key: [T, 4] / [T, 16]}
+        task = ds.episodes[e]["task"]
+        for t in range(T):
+            frame: dict[str, Any] = {IMAGE_PREFIX + v: ds.frame(e, v, t) for v in ds.view_names}
+            frame["observation.state"] = state[t]
+            frame["action"] = action[t]
+            for key, values in cameras.items():
+                frame[key] = values[t]
+            frame["task"] = task
+            out.add_frame(frame)
+        if seconds is not None:
+            # add_frame fills `timestamp` with t / fps and takes no other; the frame times replace them in the
+            # episode buffer save_episode writes (docs/design_notes.md, "LeRobot export")
+            out.writer.episode_buffer["timestamp"] = [float(s) for s in seconds]
+        out.save_episode(parallel_encoding=False)  # SVT-AV1 threads itself; --workers add processes
+        if on_episode is not None:
+            on_episode(T)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -360,7 +389,7 @@ def run_export(opts: LeRobotExportOptions) -> dict[str, Any]:
     """Check the dataset, write the parts that are not complete, merge them into OUT. Returns a summary."""
     _offline()
     quiet_encoders()
-    ds = ShardedDataset(opts.dataset)
+    ds = ShardedDataset(opts.dataset, check_index=False)  # check_dataset's verify lists every index problem
     out = Path(opts.out)
     work = work_dir(out)
     with OutputLock.beside(out, f"LeRobot export {out}", "choose another --out"):
