@@ -5,8 +5,9 @@ Round trips: an SO-101-shaped v3 dataset written by lerobot's writer (tests/_ler
 ingest lerobot` -> `pipeline export lerobot` -> `LeRobotDataset`, and a DROID RLDS shard (tests/_droid_fixtures.py)
 -> `pipeline ingest droid` -> export -> `LeRobotDataset`: the same episodes, lengths, state, action and task
 bitwise, the frames exactly with `--images` (PNG) and within AV1's loss with video (lerobot's default encoder,
-libsvtav1 crf 30: measured 30.9 dB minimum / 33.7 dB median PSNR against the shard frames on the SO-101 patterns,
-2026-12-21; the tests ask for 28 dB). Parts, workers, resume after kill -9, refusals, and `lerobot-train` (ACT)
+libsvtav1 crf 30; PSNR against the shard frames, measured 2026-12-21: 30.9 dB minimum / 33.7 median on the
+SO-101 64x96 patterns, 28.1 / 29.7 on DROID's 24x32 ones; the tests ask for 28 and 26 dB). Cameras and frame
+times (a recording source with both), parts, workers, resume after kill -9, refusals, and `lerobot-train` (ACT)
 training on an export.
 """
 
@@ -35,7 +36,8 @@ from pipeline.export_lerobot import MARKER, work_dir
 from pipeline.schema import DatasetSpec, ViewSpec
 from pipeline.sources.base import Camera, Episode, Source, Task
 
-VIDEO_PSNR = 28.0  # dB against the shard frames (measured minimum 30.9, see the module doc)
+VIDEO_PSNR = 28.0  # dB against the shard frames, 64x96 (measured minimum 30.9, see the module doc)
+DROID_PSNR = 26.0  # the same at DROID's fixture size 24x32 (measured minimum 28.1)
 
 
 def lerobot(root: Path, repo_id: str = "local/export"):
@@ -163,7 +165,7 @@ def test_droid_rlds_round_trip(tmp_path, run_cli):
         assert abs(float(item["timestamp"]) - t / 15) < 1e-6
         for view in data.view_names:
             worst = min(worst, psnr(image(item, f"observation.images.{view}"), data.frame(e, view, t)))
-    assert worst > VIDEO_PSNR, worst
+    assert worst > DROID_PSNR, worst
 
 
 class RecordingSource(Source):
