@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import sys
 from collections.abc import Callable
@@ -193,6 +194,9 @@ COMMANDS = {
 }
 
 
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)  # one line naming the path, not a traceback
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
@@ -207,6 +211,16 @@ def main(argv: list[str] | None = None) -> int:
     except OutputLockError as e:
         print(f"error: {e}", file=sys.stderr)
         return BUSY
+    except OSError as e:
+        if e.errno not in DISK_FULL:
+            raise
+        # a write's OSError often has no file name: name the command's output
+        where = e.filename or getattr(args, "out", None) or getattr(args, "dir", None) or "output"
+        print(
+            f"error: {where}: {e.strerror or e} (free space and rerun: finished work is kept)",
+            file=sys.stderr,
+        )
+        return FAILED
 
 
 if __name__ == "__main__":
