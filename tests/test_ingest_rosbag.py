@@ -49,17 +49,18 @@ def stamps(rec, topic, mode="header"):
     return [m.receive if mode == "receive" or t.msgtype in HEADERLESS else m.stamp for m in t.messages]
 
 
-def latest(times, t):
-    """Index of the last stamp <= t (-1 when none), by a plain scan."""
+def latest(times, t, lo=0, hi=None):
+    """Index of the last stamp <= t among times[lo:hi] (-1 when none), by a plain scan."""
     best = -1
-    for i, s in enumerate(times):
-        if s <= t and (best < 0 or s >= times[best]):
+    for i in range(lo, len(times) if hi is None else hi):
+        if times[i] <= t and (best < 0 or times[i] >= times[best]):
             best = i
     return best
 
 
-def expected_episode(rec, topic_map, start=None, stop=None, grid=None, mode="header"):
-    """Hand-computed sync: grid frames, kept frames, per-feature message indices and drop counts."""
+def expected_episode(rec, topic_map, start=None, stop=None, mode="header"):
+    """Hand-computed sync: grid frames (over the overlap of the synchronised topics inside [start, stop)),
+    kept frames, per-feature message indices, stamps and drop counts."""
     default = topic_map.get("max_age_s", 0.1)
     feats = [
         (f"images.{c['view']}", topic, c.get("max_age_s", default), 0)
@@ -72,15 +73,25 @@ def expected_episode(rec, topic_map, start=None, stop=None, grid=None, mode="hea
     feats += [(f"action:{p['topic']}", p["topic"], p.get("max_age_s", default), 0) for p in action]
     if not action:
         feats += [("action:next_state", p["topic"], p.get("max_age_s", default), 1) for p in state]
-    if grid is None:
-        every = [s for _, topic, _, _ in feats for s in stamps(rec, topic, mode)]
-        start = min(every) if start is None else start
-        stop = max(every) + 1 if stop is None else stop
+    lo_t = -(2**62) if start is None else start
+    hi_t = 2**62 if stop is None else stop
+    inside = {}  # topic -> (first, last) message positions inside [start, stop) of the stamp-sorted list
+    for _, topic, _, _ in feats:
+        times = stamps(rec, topic, mode)
+        idx = [i for i, s in enumerate(times) if lo_t <= s < hi_t]
+        inside[topic] = (min(idx, key=lambda i: (times[i], i)), max(idx, key=lambda i: (times[i], i)))
+    first = max(stamps(rec, t, mode)[inside[t][0]] for _, t, _, shift in feats if shift == 0)
+    last = min(stamps(rec, t, mode)[inside[t][1]] for _, t, _, shift in feats if shift == 0)
+    if "reference" in topic_map:  # one frame per reference stamp inside the segment and the overlap
+        ref = stamps(rec, topic_map["reference"], mode)
+        grid = sorted({s for s in ref if lo_t <= s < hi_t and first <= s <= last})
+    else:
         grid, k = [], 0
-        while start + round(k * NS / topic_map["fps"]) < stop:
-            grid.append(start + round(k * NS / topic_map["fps"]))
+        while first + round(k * NS / topic_map["fps"]) <= last:
+            grid.append(first + round(k * NS / topic_map["fps"]))
             k += 1
     kept, index, dropped = [], {f[0]: [] for f in feats}, {f[0]: 0 for f in feats}
+    chosen_stamps, ages, dropped_frames = {f[0]: [] for f in feats}, {f[0]: [] for f in feats}, []
     for g in range(len(grid)):
         chosen, ok = {}, True
         for name, topic, age, shift in feats:
@@ -90,16 +101,35 @@ def expected_episode(rec, topic_map, start=None, stop=None, grid=None, mode="hea
                 ok = False
                 continue
             t = grid[g + shift]
-            i = latest(times, t)
+            i = latest(times, t, *_bounds(times, lo_t, hi_t))
             if i < 0 or t - times[i] > round(age * NS):
                 dropped[name] += 1
                 ok = False
-            chosen[name] = i
+            chosen[name] = (i, t)
         if ok:
             kept.append(grid[g])
-            for name in chosen:
-                index[name].append(chosen[name])
-    return {"grid": grid, "kept": kept, "index": index, "dropped": dropped}
+            for name, (i, t) in chosen.items():
+                index[name].append(i)
+                topic = next(tp for n, tp, _, _ in feats if n == name)
+                chosen_stamps[name].append(stamps(rec, topic, mode)[i])
+                ages[name].append(t - stamps(rec, topic, mode)[i])
+        else:
+            dropped_frames.append(g)
+    return {
+        "grid": grid,
+        "kept": kept,
+        "index": index,
+        "dropped": dropped,
+        "dropped_frames": dropped_frames,
+        "stamp_ns": chosen_stamps,
+        "age_ns": ages,
+    }
+
+
+def _bounds(times, lo_t, hi_t):
+    """Positions [lo, hi) of the messages inside [lo_t, hi_t) (the fixtures' stamps are sorted in order)."""
+    idx = [i for i, s in enumerate(times) if lo_t <= s < hi_t]
+    return (idx[0], idx[-1] + 1) if idx else (0, 0)
 
 
 def run_source(paths, topic_map_path, **over):
@@ -118,7 +148,13 @@ def check_against_truth(ep, rec, want):
     assert ep.metadata["report"]["grid_frames"] == len(want["grid"])
     assert ep.metadata["report"]["kept"] == len(want["kept"]) == ep.length
     assert ep.metadata["report"]["dropped"] == want["dropped"]
+    assert ep.metadata["report"]["dropped_frames"] == want["dropped_frames"]
     assert ep.metadata["first_frame_ns"] == want["kept"][0]
+    assert ep.timestamps_ns.dtype == np.int64 and ep.timestamps_ns.tolist() == want["kept"]
+    for name, feature in ep.metadata["report"]["features"].items():
+        assert (feature["stamp_ns"], feature["age_ns"]) == (want["stamp_ns"][name], want["age_ns"][name]), (
+            name
+        )
     js = rec["/joint_states"].messages
     cols = [JOINTS_IN_BAG.index(j) for j in ("shoulder", "elbow", "wrist")]
     want_state = np.array([js[i].value[cols] for i in want["index"]["state:/joint_states"]], np.float32)
@@ -176,7 +212,9 @@ def test_receive_stamps(recording, tmp_path):
     assert isinstance(good[0].images["wrist"], np.ndarray) and specs[0].notes["images"] == "decoded RGB"
     assert specs[0].notes["stamp"] == "receive"
     want = expected_episode(recording, TOPIC_MAP, mode="receive")
-    assert want["kept"] != expected_episode(recording, TOPIC_MAP)["kept"]
+    assert (
+        want["stamp_ns"]["images.front"] != expected_episode(recording, TOPIC_MAP)["stamp_ns"]["images.front"]
+    )
     check_against_truth(good[0], recording, want)
 
 
@@ -199,10 +237,15 @@ def test_reference_topic_next_state_and_split_topic(recording, tmp_path):
     assert specs[0].notes["action"] == "next_state" and specs[0].action_names == specs[0].state_names
     cols = [JOINTS_IN_BAG.index(j) for j in ("shoulder", "elbow", "wrist")]
     js = rec["/joint_states"].messages
-    bounds = [(split_at[0], split_at[1]), (split_at[1], max(front) + 1)]
+    every = [
+        s
+        for t in ("/cam/front/image_raw", "/cam/wrist/image_raw/compressed", "/joint_states")
+        for s in stamps(rec, t)
+    ]
+    bounds = [(split_at[0], split_at[1]), (split_at[1], max(every) + 1)]  # the last: to the last stamp
     for ep, (lo, hi) in zip(good, bounds, strict=True):
-        grid = [t for t in front if lo <= t < hi]
-        want = expected_episode(rec, tmap, grid=grid)
+        want = expected_episode(rec, tmap, start=lo, stop=hi)
+        assert ep.metadata["report"]["grid_frames"] == len(want["grid"])
         assert ep.metadata["report"]["dropped"] == want["dropped"]
         assert want["dropped"]["action:next_state"] >= 1  # the last frame has no next state
         np.testing.assert_array_equal(

@@ -1,17 +1,24 @@
-"""ROS bags (REFERENCE.md §5): ROS 1 `.bag`, ROS 2 bag folders (metadata.yaml) and bare `.db3` / `.mcap`
-files, one task per bag, mapped to dataset features by a topic map (`--topics FILE|so101`, topic_map.py).
+"""ROS bags: ROS 1 `.bag`, ROS 2 bag folders (metadata.yaml) and bare `.db3` / `.mcap` files, one task per
+bag, mapped to dataset features by a topic map (`--topics FILE|so101`, topic_map.py).
 
 Conversions (recorded in the dataset descriptor's `spec.notes`):
-- reading: readers.py (rosbags' AnyReader; the mcap library for a bare .mcap in non-ROS encodings);
-  message types from the bag's own definitions, then `--typestore` and `--msg-dir` for the ones it lacks.
-- time: each message's header stamp (`--stamp header`, default; messages without a header use the bag's
-  receive time) or the receive time (`--stamp receive`).
+- reading: readers.py (rosbags' readers; the mcap library for a bare .mcap in non-ROS encodings);
+  message types from the bag's own definitions for the mapped topics, then `--typestore` and `--msg-dir`
+  for the ones it lacks; unmapped channels whose definitions do not parse are skipped and listed.
+- time: per topic its header stamp (default `--stamp header`; messages without a header use the bag's
+  receive time) or the receive time (`--stamp receive`, or `stamp:` on a camera / part of the map).
 - episodes: one per bag, or one per message of the map's `split_topic`, or split at silences longer than
   `split_gap_s` (sync.segments).
-- frames: a fixed-rate grid (the map's `fps`, or one frame per message of its `reference` topic); every
-  feature is its latest message at or before the frame time within its `max_age_s`; frames missing a
-  feature are dropped and counted in `Episode.metadata["report"]` (ingest_report.json "episodes"). The
-  spec's fps is the grid rate: `fps`, or the reference topic's median rate rounded to 0.01 Hz.
+- frames: a fixed-rate grid (the map's `fps`, or one frame per message of its `reference` topic) over the
+  overlap of the synchronised topics (from the latest first stamp to the earliest last stamp, sync.py);
+  every feature is sampled by its `select` (latest at or before, default; nearest; interpolate for state /
+  action parts) within its `max_age_s`; frames missing a feature are dropped. Each kept frame's grid time
+  is `Episode.timestamps_ns`; `Episode.metadata["report"]` (ingest_report.json "episodes") has the grid,
+  the dropped grid indices and per feature the chosen messages' stamps and ages. The spec's fps is the grid
+  rate: `fps`, or the reference topic's median rate rounded to 0.01 Hz.
+- cameras: a camera with `camera_info` (and the map's `tf`) gets `Episode.cameras[view]`: intrinsics from
+  its CameraInfo, extrinsics camera-to-world from tf / tf_static, both at the chosen image's stamp
+  (cameras.py); frames without them are dropped like those missing a feature.
 - images: decode.py (rgb8 / bgr8 / mono8 Image, jpeg / png CompressedImage -> RGB uint8), then
   `--image-size HxW` (area resize) or native. A camera whose frames are all JPEG CompressedImages passes
   them into the shards unchanged (after a strict decode check) when the size is native and
@@ -37,26 +44,32 @@ import tyro
 from common.exitcodes import BadInput
 from pipeline.options import IngestOptions
 from pipeline.schema import DatasetSpec, ViewSpec
-from pipeline.shards import decode_jpeg
-from pipeline.sources.base import BadEpisode, Episode, Source, Task
-from pipeline.sources.images import parse_image_size, resize_frames
-from pipeline.sources.rosbag.decode import (
-    IMAGE_TYPES,
-    STRING,
-    DecodeError,
-    decode_image,
-    jpeg_bytes,
-    vector_names,
-    vector_reader,
+from pipeline.sources.base import BadEpisode, Camera, Episode, Source, Task
+from pipeline.sources.images import parse_image_size
+from pipeline.sources.rosbag.cameras import (
+    CAMERA_INFO,
+    TF_TYPES,
+    CameraError,
+    TfTree,
+    transform_stamp,
+    view_intrinsics,
+    view_poses,
 )
+from pipeline.sources.rosbag.decode import IMAGE_TYPES, DecodeError, vector_names
+from pipeline.sources.rosbag.frames import decode_frame, episode_instructions, frames, vector
 from pipeline.sources.rosbag.readers import load_msg_dir, read_bag
 from pipeline.sources.rosbag.recording import Recording, bag_task_ids, build_recording, find_bags
 from pipeline.sources.rosbag.sync import (
     NS,
     Feature,
+    Sample,
+    SyncError,
     fps_grid,
     median_rate,
+    overlap,
     reference_grid,
+    sample,
+    segment_bounds,
     segments,
     synchronise,
 )
@@ -84,7 +97,8 @@ class RosbagIngestOptions(IngestOptions):
     instruction: str | None = None
     """task instruction of every episode (after the texts of the map's instruction topic, if any)"""
     stamp: Literal["header", "receive"] = "header"
-    """message time: header.stamp (messages without a header: the receive time) or the bag's receive time"""
+    """message time of every topic whose map entry sets no `stamp:`: header.stamp (messages without a header:
+    the receive time) or the bag's receive time"""
     typestore: str | None = None
     """rosbags type store for message types the bag does not define (ROS 2 sqlite3 bags before Iron define
     none): ros2_humble, ros2_jazzy, ros1_noetic, ..."""
@@ -128,8 +142,11 @@ class RosbagSource(Source):
         if self._loaded is None or self._loaded[0] != task.task_id:
             self._loaded = None
             path = task.paths[0]
-            contents = read_bag(path, self.map.topics(), self.args.typestore, self.msg_types)
-            self._loaded = (task.task_id, build_recording(contents, self.args.stamp))
+            contents = read_bag(
+                path, self.map.topics(), self.args.typestore, self.msg_types, tuple(self.map.tf_topics())
+            )
+            modes = self.map.stamp_modes(self.args.stamp)
+            self._loaded = (task.task_id, build_recording(contents, modes, self.args.stamp))
         return self._loaded[1]
 
     # ---- spec -------------------------------------------------------------------------------------------
@@ -143,10 +160,17 @@ class RosbagSource(Source):
                 raise BadEpisode(
                     rec.path, "-", cam.topic, f"type {stream.msgtype} is not one of {list(IMAGE_TYPES)}"
                 )
+            if cam.camera_info and self._nonempty(rec, cam.camera_info).msgtype != CAMERA_INFO:
+                raise BadEpisode(
+                    rec.path,
+                    "-",
+                    cam.camera_info,
+                    f"type {rec.streams[cam.camera_info].msgtype} is not {CAMERA_INFO}",
+                )
             if self.image_size is not None:
                 height, width = self.image_size
             else:
-                height, width = self._decode(rec, cam.topic, 0, "-").shape[:2]
+                height, width = decode_frame(rec, cam.topic, 0, "-").shape[:2]
             views.append(ViewSpec(cam.view, cam.role, int(height), int(width)))
         state_names = self._names(rec, self.map.state, "state")
         action_names = self._names(rec, self.map.action, "action") if self.map.action else state_names
@@ -157,22 +181,34 @@ class RosbagSource(Source):
             views=tuple(views),
             state_names=state_names,
             action_names=action_names,
-            notes={
-                "topic_map": self.map.to_json(),
-                "grid": f"fps {self.map.fps}"
-                if self.map.fps
-                else f"reference {self.map.reference} (median rate)",
-                "sync": "latest message at or before each frame time within its max_age_s; frames missing a "
-                "feature are dropped (ingest_report.json episodes)",
-                "stamp": self.args.stamp,
-                "action": "next_state" if not self.map.action else "topic",
-                "image_size": self.args.image_size,
-                "images": "JPEG CompressedImage passthrough, others decoded RGB"
-                if self._passthrough
-                else "decoded RGB",
-                "units": "as recorded",
-            },
+            notes=self._notes(),
         )
+
+    def _notes(self) -> dict[str, Any]:
+        m = self.map
+        selection = {f"images.{c.view}": f"{c.select} within {c.max_age_s:g} s" for c in m.cameras}
+        selection |= {f"state:{p.topic}": f"{p.select} within {p.max_age_s:g} s" for p in m.state}
+        selection |= {f"action:{p.topic}": f"{p.select} within {p.max_age_s:g} s" for p in m.action}
+        notes: dict[str, Any] = {
+            "topic_map": m.to_json(),
+            "grid": (f"fps {m.fps}" if m.fps else f"reference {m.reference} (median rate)")
+            + " over the overlap of the synchronised topics (latest first stamp to earliest last stamp)",
+            "sync": selection,
+            "stamp": self.args.stamp,
+            "action": "next_state" if not m.action else "topic",
+            "image_size": self.args.image_size,
+            "images": "JPEG CompressedImage passthrough, others decoded RGB"
+            if self._passthrough
+            else "decoded RGB",
+            "units": "as recorded",
+        }
+        if m.tf is not None:
+            notes["cameras"] = (
+                f"intrinsics from camera_info K at the stored size, extrinsics camera-to-world (OpenCV axes: "
+                f"ROS optical frames) in {m.tf.world_frame} from {m.tf.topic} + {m.tf.static_topic}, at the "
+                "chosen image's stamp"
+            )
+        return notes
 
     def _nonempty(self, rec: Recording, topic: str):
         stream = rec.streams[topic]
@@ -206,85 +242,125 @@ class RosbagSource(Source):
     def episodes(self, task: Task) -> Iterator[Episode | BadEpisode]:
         rec = self._recording(task)
         try:
+            tree = self._tf_tree(rec)
             for i, (start, stop) in enumerate(self._segments(rec)):
                 try:
-                    yield self._episode(rec, i, start, stop)
+                    yield self._episode(rec, tree, i, start, stop)
                 except BadEpisode as err:
                     yield err
         finally:
             self._loaded = None
 
     def _segments(self, rec: Recording) -> list[tuple[int, int]]:
-        feature_topics = [c.topic for c in self.map.cameras] + [
-            p.topic for p in (*self.map.state, *self.map.action)
-        ]
         split = None
         if self.map.split_topic:
             split = rec.streams[self.map.split_topic].times
             if split.size == 0:
                 raise BadEpisode(rec.path, "-", self.map.split_topic, "split_topic has no messages")
-        return segments([rec.streams[t].times for t in feature_topics], split, self.map.split_gap_s)
+        return segments([rec.streams[t].times for t in self._feature_topics()], split, self.map.split_gap_s)
 
-    def _features(self, rec: Recording) -> list[Feature]:
-        out = [
-            Feature(f"images.{c.view}", rec.streams[c.topic].times, _ns(c.max_age_s))
-            for c in self.map.cameras
-        ]
-        out += [
-            Feature(f"state:{p.topic}", rec.streams[p.topic].times, _ns(p.max_age_s)) for p in self.map.state
-        ]
-        out += [
-            Feature(f"action:{p.topic}", rec.streams[p.topic].times, _ns(p.max_age_s))
-            for p in self.map.action
-        ]
-        if not self.map.action:  # the next frame's state
-            for p in self.map.state:
-                out.append(
-                    Feature(self._next_state(p), rec.streams[p.topic].times, _ns(p.max_age_s), shift=1)
+    def _feature_topics(self) -> list[str]:
+        return [c.topic for c in self.map.cameras] + [p.topic for p in (*self.map.state, *self.map.action)]
+
+    def _tf_tree(self, rec: Recording) -> TfTree | None:
+        """The bag's tf tree when the map asks for camera poses (a file-level error when it is unusable)."""
+        tf = self.map.tf
+        if tf is None or not any(c.camera_info for c in self.map.cameras):
+            return None
+        present = [t for t in (tf.topic, tf.static_topic) if t in rec.streams]
+        if not present:
+            raise BadEpisode(rec.path, "-", tf.topic, f"the bag has neither {tf.topic} nor {tf.static_topic}")
+        for topic in present:
+            if rec.streams[topic].msgtype not in TF_TYPES:
+                raise BadEpisode(
+                    rec.path, "-", topic, f"type {rec.streams[topic].msgtype} is not one of {list(TF_TYPES)}"
                 )
-        return out
+        msgs = {t: rec.streams[t].msgs if t in rec.streams else [] for t in (tf.topic, tf.static_topic)}
+        try:
+            return TfTree(msgs[tf.static_topic], msgs[tf.topic], transform_stamp)
+        except CameraError as e:
+            raise BadEpisode(rec.path, "-", " + ".join(present), str(e)) from None
+
+    def _features(self, rec: Recording, start: int, stop: int) -> tuple[list[Feature], dict[str, str]]:
+        """The synchronised features of one segment, and feature name -> topic."""
+        entries = [(f"images.{c.view}", c.topic, c.max_age_s, c.select, 0) for c in self.map.cameras]
+        entries += [(f"state:{p.topic}", p.topic, p.max_age_s, p.select, 0) for p in self.map.state]
+        entries += [(f"action:{p.topic}", p.topic, p.max_age_s, p.select, 0) for p in self.map.action]
+        if not self.map.action:  # the next frame's state
+            entries += [(self._next_state(p), p.topic, p.max_age_s, p.select, 1) for p in self.map.state]
+        features = []
+        for name, topic, age, select, shift in entries:
+            stream = rec.streams[topic]
+            lo, hi = segment_bounds(stream.times, start, stop)
+            features.append(Feature(name, stream.times, _ns(age), select, shift, lo, hi, stream.time))
+        return features, {name: topic for name, topic, *_ in entries}
 
     def _next_state(self, part: VectorPart) -> str:
         """Report key of a state part sampled at the next frame (the action when no action topic is mapped)."""
         return "action:next_state" if len(self.map.state) == 1 else f"action:next_state:{part.topic}"
 
-    def _episode(self, rec: Recording, i: int, start: int, stop: int) -> Episode:
-        key = f"{Path(rec.path).parent.name}/{Path(rec.path).name}:{i}"
-        if stop - start > MAX_EPISODE_S * NS:
-            raise BadEpisode(
-                rec.path,
-                key,
+    def _grid(self, rec: Recording, features: list[Feature], topics: dict[str, str], start: int, stop: int):
+        """The episode's grid over the overlap of its synchronised topics, and its description."""
+        first, last = overlap(features, topics)
+        if last - first > MAX_EPISODE_S * NS:
+            raise SyncError(
                 "stamps",
-                f"the episode spans {(stop - start) / NS:.0f} s of stamps; inconsistent header stamps? "
+                f"the episode spans {(last - first) / NS:.0f} s of stamps; inconsistent header stamps? "
                 "(try --stamp receive, or split_gap_s in the topic map)",
             )
+        info: dict[str, Any] = {"start_ns": first, "end_ns": last}
         if self.map.reference:
-            grid = reference_grid(rec.streams[self.map.reference].times, start, stop)
-        else:
-            grid = fps_grid(start, stop, self.map.fps)
-        features = self._features(rec)
-        res = synchronise(grid, features)
+            times = rec.streams[self.map.reference].times
+            lo, hi = segment_bounds(times, start, stop)
+            info["reference"] = self.map.reference
+            return reference_grid(times[lo:hi], first, last), info
+        info["fps"] = self.map.fps
+        return fps_grid(first, last, self.map.fps), info
+
+    def _episode(self, rec: Recording, tree: TfTree | None, i: int, start: int, stop: int) -> Episode:
+        key = f"{Path(rec.path).parent.name}/{Path(rec.path).name}:{i}"
+        features, topics = self._features(rec, start, stop)
+        try:
+            grid, grid_info = self._grid(rec, features, topics, start, stop)
+        except SyncError as e:
+            raise BadEpisode(rec.path, key, e.key, str(e)) from None
+        samples = {f.name: sample(grid, f) for f in features}
+        poses, checks = self._poses(rec, tree, grid, samples, key)
+        res = synchronise(grid, features, samples, checks, grid_info)
         if res.report["kept"] == 0:
-            spans = ", ".join(f"{f.name} {_span(f.times)}" for f in features if f.shift == 0)
             raise BadEpisode(
                 rec.path,
                 key,
                 "sync",
-                f"no frame of {len(grid)} has every feature within its max_age_s (the topics never overlap "
-                f"in time); dropped per feature {res.report['dropped']}; stamps (s): {spans}",
+                f"no frame of {len(grid)} has every feature within its max_age_s; dropped per feature "
+                f"{res.report['dropped']}",
             )
-        images = {
-            c.view: self._frames(rec, c.topic, res.index[f"images.{c.view}"], key) for c in self.map.cameras
-        }
-        state = self._vector(rec, self.map.state, res.index, "state", key)
+        images, native = {}, {}
+        for c in self.map.cameras:
+            index = res.samples[f"images.{c.view}"].index
+            images[c.view], native[c.view] = frames(
+                rec, c.topic, index, key, self.image_size, self._passthrough
+            )
+        state = vector(
+            rec, self.map.state, {p.topic: res.samples[f"state:{p.topic}"] for p in self.map.state}, key
+        )
         if self.map.action:
-            action = self._vector(rec, self.map.action, res.index, "action", key)
+            chosen = {p.topic: res.samples[f"action:{p.topic}"] for p in self.map.action}
+            action = vector(rec, self.map.action, chosen, key)
         else:
-            shifted = {f"state:{p.topic}": res.index[self._next_state(p)] for p in self.map.state}
-            action = self._vector(rec, self.map.state, shifted, "state", key)
-        instructions = self._instructions(rec, int(res.frame_times[0]), int(res.frame_times[-1]))
+            chosen = {p.topic: res.samples[self._next_state(p)] for p in self.map.state}
+            action = vector(rec, self.map.state, chosen, key)
+        cameras = self._cameras(rec, poses, res.kept, native, images, key)
+        instructions = episode_instructions(
+            rec,
+            self.map.instruction,
+            self.args.instruction,
+            int(res.frame_times[0]),
+            int(res.frame_times[-1]),
+        )
+        report = res.report | ({"skipped_channels": rec.skipped_channels} if rec.skipped_channels else {})
         metadata: dict[str, Any] = {
-            "report": res.report,
+            "report": report,
             "bag": Path(rec.path).name,
             "reader": rec.reader,
             "episode": i,
@@ -301,100 +377,65 @@ class RosbagSource(Source):
             instructions=instructions,
             success=True,
             metadata=metadata,
+            timestamps_ns=res.frame_times.astype(np.int64),
+            cameras=cameras,
         )
 
-    def _decode(self, rec: Recording, topic: str, j: int, key: str) -> np.ndarray:
-        stream = rec.streams[topic]
-        try:
-            return decode_image(stream.msgtype, stream.msgs[j])
-        except DecodeError as e:
-            raise BadEpisode(rec.path, key, topic, f"message {j} (stamp {stream.times[j]} ns): {e}") from None
+    # ---- cameras ----------------------------------------------------------------------------------------
 
-    def _frames(self, rec: Recording, topic: str, index: np.ndarray, key: str) -> np.ndarray | list[bytes]:
-        stream = rec.streams[topic]
-        if self._passthrough:
-            unique = np.unique(index).tolist()
-            jpegs = {j: jpeg_bytes(stream.msgtype, stream.msgs[j]) for j in unique}
-            if all(b is not None for b in jpegs.values()):
-                self._check_jpegs(rec, topic, jpegs, key)
-                return [jpegs[j] for j in index.tolist()]
-        decoded: dict[int, np.ndarray] = {}
-        frames = []
-        for j in index.tolist():
-            if j not in decoded:
-                img = self._decode(rec, topic, j, key)
-                if self.image_size is not None:
-                    img = resize_frames(img[None], self.image_size)[0]
-                decoded[j] = img
-            frames.append(decoded[j])
-        first = frames[0].shape
-        for j, f in zip(index.tolist(), frames, strict=True):
-            if f.shape != first:
-                raise BadEpisode(
-                    rec.path,
-                    key,
-                    topic,
-                    f"message {j} is {f.shape[0]}x{f.shape[1]}, earlier frames {first[0]}x{first[1]}; "
-                    "give --image-size HxW",
-                )
-        return np.stack(frames)  # (T, H, W, 3) uint8
-
-    def _check_jpegs(self, rec: Recording, topic: str, jpegs: dict[int, bytes], key: str) -> None:
-        """Every passed-through JPEG decodes strictly and has the size of the topic's first message (the
-        spec's view size)."""
-        size = self._decode(rec, topic, 0, key).shape
-        for j, data in jpegs.items():
+    def _poses(
+        self, rec: Recording, tree: TfTree | None, grid: np.ndarray, samples: dict[str, Sample], key: str
+    ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """Per camera with camera_info: its camera_info and pose at every grid frame's chosen image, and the
+        validity masks `intrinsics.<view>` / `extrinsics.<view>` that drop the frames without them."""
+        poses, checks = {}, {}
+        if tree is None or self.map.tf is None:
+            return poses, checks
+        for c in self.map.cameras:
+            if not c.camera_info:
+                continue
+            image = rec.streams[c.topic]
             try:
-                shape = decode_jpeg(data).shape  # (H, W, 3)
-            except ValueError as e:
-                raise BadEpisode(rec.path, key, topic, f"message {j}: {e}") from None
-            if shape != size:
-                raise BadEpisode(
-                    rec.path,
-                    key,
-                    topic,
-                    f"message {j} is {shape[0]}x{shape[1]}, the topic's first {size[0]}x{size[1]}; "
-                    "give --image-size HxW",
+                p = view_poses(
+                    image.times,
+                    image.msgs,
+                    samples[f"images.{c.view}"].index,
+                    rec.streams[c.camera_info].times,
+                    tree,
+                    self.map.tf.world_frame,
+                    c.frame,
+                    _ns(self.map.tf.max_age_s),
                 )
+            except CameraError as e:
+                raise BadEpisode(rec.path, key, f"cameras.{c.view}", str(e)) from None
+            poses[c.view] = p
+            checks[f"intrinsics.{c.view}"], checks[f"extrinsics.{c.view}"] = p.has_info, p.has_pose
+        return poses, checks
 
-    def _vector(
-        self, rec: Recording, parts: tuple[VectorPart, ...], index: dict[str, np.ndarray], kind: str, key: str
-    ) -> np.ndarray:
-        columns = []
-        for part in parts:
-            stream = rec.streams[part.topic]
+    def _cameras(
+        self,
+        rec: Recording,
+        poses: dict[str, Any],
+        kept: np.ndarray,
+        native: dict[str, list[tuple[int, int]]],
+        images: dict[str, Any],
+        key: str,
+    ) -> dict[str, Camera] | None:
+        out = {}
+        for c in self.map.cameras:
+            if c.view not in poses:
+                continue
+            p = poses[c.view]
+            stored = self.image_size or native[c.view][0]
             try:
-                read = vector_reader(part, stream.msgtype, stream.msgs[0])
-                dim = len(read(stream.msgs[0]))
-                rows = {}
-                for j in np.unique(index[f"{kind}:{part.topic}"]).tolist():
-                    rows[j] = read(stream.msgs[j])
-                    if len(rows[j]) != dim:
-                        raise DecodeError(f"message {j} gives {len(rows[j])} values, the first gave {dim}")
-            except DecodeError as e:
-                raise BadEpisode(rec.path, key, part.topic, str(e)) from None
-            columns.append(np.stack([rows[j] for j in index[f"{kind}:{part.topic}"].tolist()]))
-        return np.concatenate(columns, axis=1).astype(np.float32)  # (T, D)
-
-    def _instructions(self, rec: Recording, first_ns: int, last_ns: int) -> list[str]:
-        texts: list[str] = []
-        if self.map.instruction:
-            stream = rec.streams[self.map.instruction]
-            if stream.msgtype != STRING:
-                raise BadEpisode(
-                    rec.path, "-", self.map.instruction, f"type {stream.msgtype} is not {STRING}"
+                k = view_intrinsics(
+                    rec.streams[c.camera_info].msgs, p.info_index[kept], native[c.view], stored
                 )
-            lo = max(int(np.searchsorted(stream.times, first_ns, side="right")) - 1, 0)
-            hi = int(np.searchsorted(stream.times, last_ns, side="right"))
-            texts = [str(m.data).strip() for m in stream.msgs[lo:hi]]
-        if self.args.instruction:
-            texts.append(self.args.instruction.strip())
-        return list(dict.fromkeys(t for t in texts if t))
+            except CameraError as e:
+                raise BadEpisode(rec.path, key, c.camera_info, str(e)) from None
+            out[c.view] = Camera(intrinsics=k, extrinsics=p.extrinsics[kept])
+        return out or None
 
 
 def _ns(seconds: float) -> int:
     return int(round(seconds * NS))
-
-
-def _span(times: np.ndarray) -> str:
-    return f"[{times[0] / NS:.3f}, {times[-1] / NS:.3f}]" if times.size else "[no messages]"

@@ -24,6 +24,7 @@ class Stream:
     msgtype: str
     times: np.ndarray  # int64 [M] stamps in ns, sorted
     msgs: list[Any]
+    time: str = "header"  # the time source of `times`: header (receive for messages without one) or receive
 
 
 @dataclasses.dataclass
@@ -31,6 +32,7 @@ class Recording:
     path: str
     reader: str  # "rosbags" or "mcap"
     streams: dict[str, Stream]
+    skipped_channels: dict[str, str] = dataclasses.field(default_factory=dict)  # unmapped, untyped topics
 
 
 def find_bags(srcs: list[str]) -> list[Path]:
@@ -67,19 +69,21 @@ def bag_task_ids(bags: list[Path]) -> list[str]:
     return ids
 
 
-def build_recording(contents: BagContents, stamp_mode: str) -> Recording:
-    """Stamp every message (header or receive time) and sort each topic by stamp."""
+def build_recording(contents: BagContents, modes: dict[str, str], default: str) -> Recording:
+    """Stamp every message (its topic's time source in `modes`, else `default`: header or receive) and
+    sort each topic by stamp."""
     streams = {}
     for topic, items in contents.messages.items():
         stamps = []
+        mode = modes.get(topic, default)
         for i, (receive_ns, msg) in enumerate(items):
             try:
-                stamps.append(stamp_ns(msg, receive_ns, stamp_mode))
+                stamps.append(stamp_ns(msg, receive_ns, mode))
             except DecodeError as e:
                 raise BadEpisode(contents.path, "-", topic, f"message {i}: {e}") from None
         times = np.asarray(stamps, dtype=np.int64)
         order = np.argsort(times, kind="stable")
         streams[topic] = Stream(
-            topic, contents.topic_types[topic], times[order], [items[i][1] for i in order]
+            topic, contents.topic_types[topic], times[order], [items[i][1] for i in order], mode
         )
-    return Recording(contents.path, contents.reader, streams)
+    return Recording(contents.path, contents.reader, streams, contents.skipped_channels)
