@@ -51,6 +51,7 @@ from pipeline.sources.rosbag.cameras import (
     TF_TYPES,
     CameraError,
     TfTree,
+    ViewPoses,
     transform_stamp,
     view_intrinsics,
     view_poses,
@@ -92,8 +93,8 @@ class RosbagIngestOptions(IngestOptions):
     topics: Annotated[str, tyro.conf.arg(metavar="MAP", help_behavior_hint="(required)")] = dataclasses.field(
         kw_only=True
     )
-    """topic map: a YAML/JSON file (cameras, state, action, frame grid, episode split; docs/format.md) or
-    'so101' (the built-in SO-101 preset)"""
+    """topic map: a YAML/JSON file (cameras with camera_info / tf, state, action, frame grid, per-topic
+    selection and time source, episode split; docs/format.md) or 'so101' (the built-in SO-101 preset)"""
     instruction: str | None = None
     """task instruction of every episode (after the texts of the map's instruction topic, if any)"""
     stamp: Literal["header", "receive"] = "header"
@@ -219,11 +220,11 @@ class RosbagSource(Source):
     def _fps(self, rec: Recording) -> float:
         if self.map.fps is not None:
             return self.map.fps
-        times = self._nonempty(rec, self.map.reference).times
+        reference = str(self.map.reference)  # the map has a reference when it has no fps
         try:
-            return round(median_rate(times), FPS_DECIMALS)
+            return round(median_rate(self._nonempty(rec, reference).times), FPS_DECIMALS)
         except ValueError as e:
-            raise BadEpisode(rec.path, "-", self.map.reference, f"reference topic {e}") from None
+            raise BadEpisode(rec.path, "-", reference, f"reference topic {e}") from None
 
     def _names(self, rec: Recording, parts: tuple[VectorPart, ...], key: str) -> tuple[str, ...]:
         names: list[str] = []
@@ -314,8 +315,9 @@ class RosbagSource(Source):
             lo, hi = segment_bounds(times, start, stop)
             info["reference"] = self.map.reference
             return reference_grid(times[lo:hi], first, last), info
-        info["fps"] = self.map.fps
-        return fps_grid(first, last, self.map.fps), info
+        fps = float(self.map.fps or 0)  # the map has fps when it has no reference
+        info["fps"] = fps
+        return fps_grid(first, last, fps), info
 
     def _episode(self, rec: Recording, tree: TfTree | None, i: int, start: int, stop: int) -> Episode:
         key = f"{Path(rec.path).parent.name}/{Path(rec.path).name}:{i}"
@@ -325,7 +327,7 @@ class RosbagSource(Source):
         except SyncError as e:
             raise BadEpisode(rec.path, key, e.key, str(e)) from None
         samples = {f.name: sample(grid, f) for f in features}
-        poses, checks = self._poses(rec, tree, grid, samples, key)
+        poses, checks = self._poses(rec, tree, samples, key)
         res = synchronise(grid, features, samples, checks, grid_info)
         if res.report["kept"] == 0:
             raise BadEpisode(
@@ -350,7 +352,7 @@ class RosbagSource(Source):
         else:
             chosen = {p.topic: res.samples[self._next_state(p)] for p in self.map.state}
             action = vector(rec, self.map.state, chosen, key)
-        cameras = self._cameras(rec, poses, res.kept, native, images, key)
+        cameras = self._cameras(rec, poses, res.kept, native, key)
         instructions = episode_instructions(
             rec,
             self.map.instruction,
@@ -384,11 +386,12 @@ class RosbagSource(Source):
     # ---- cameras ----------------------------------------------------------------------------------------
 
     def _poses(
-        self, rec: Recording, tree: TfTree | None, grid: np.ndarray, samples: dict[str, Sample], key: str
-    ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        self, rec: Recording, tree: TfTree | None, samples: dict[str, Sample], key: str
+    ) -> tuple[dict[str, ViewPoses], dict[str, np.ndarray]]:
         """Per camera with camera_info: its camera_info and pose at every grid frame's chosen image, and the
         validity masks `intrinsics.<view>` / `extrinsics.<view>` that drop the frames without them."""
-        poses, checks = {}, {}
+        poses: dict[str, ViewPoses] = {}
+        checks: dict[str, np.ndarray] = {}
         if tree is None or self.map.tf is None:
             return poses, checks
         for c in self.map.cameras:
@@ -415,24 +418,23 @@ class RosbagSource(Source):
     def _cameras(
         self,
         rec: Recording,
-        poses: dict[str, Any],
+        poses: dict[str, ViewPoses],
         kept: np.ndarray,
         native: dict[str, list[tuple[int, int]]],
-        images: dict[str, Any],
         key: str,
     ) -> dict[str, Camera] | None:
+        """Episode.cameras: per camera with camera_info, its intrinsics (at the stored size) and extrinsics at
+        the kept frames."""
         out = {}
         for c in self.map.cameras:
             if c.view not in poses:
                 continue
-            p = poses[c.view]
+            p, info = poses[c.view], rec.streams[str(c.camera_info)]
             stored = self.image_size or native[c.view][0]
             try:
-                k = view_intrinsics(
-                    rec.streams[c.camera_info].msgs, p.info_index[kept], native[c.view], stored
-                )
+                k = view_intrinsics(info.msgs, p.info_index[kept], native[c.view], stored)
             except CameraError as e:
-                raise BadEpisode(rec.path, key, c.camera_info, str(e)) from None
+                raise BadEpisode(rec.path, key, info.topic, str(e)) from None
             out[c.view] = Camera(intrinsics=k, extrinsics=p.extrinsics[kept])
         return out or None
 

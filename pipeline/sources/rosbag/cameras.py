@@ -200,6 +200,9 @@ class TfTree:
     @staticmethod
     def _edge_at(edge: _Edge, times: np.ndarray, max_age_ns: int) -> tuple[np.ndarray, np.ndarray]:
         n = len(times)
+        i0: np.ndarray
+        i1: np.ndarray
+        w: np.ndarray
         if edge.static:
             i0 = i1 = np.zeros(n, dtype=np.int64)
             w, ok = np.zeros(n), np.ones(n, dtype=bool)

@@ -151,8 +151,9 @@ def vector_reader(part: VectorPart, msgtype: str, first: Any) -> Callable[[Any],
     """A function message -> float64 [D] for one state/action part (module doc)."""
     if msgtype == JOINT_STATE and part.fields is None:
         return lambda msg: _joints(msg, part.joints, part.field)
-    if part.fields is not None:
-        return lambda msg: np.concatenate([_numeric(msg, f) for f in part.fields])
+    fields = part.fields
+    if fields is not None:
+        return lambda msg: np.concatenate([_numeric(msg, f) for f in fields])
     if msgtype in MULTI_ARRAYS:
         return lambda msg: np.asarray(msg.data, dtype=np.float64).reshape(-1)
     raise DecodeError(

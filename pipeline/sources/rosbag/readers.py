@@ -248,6 +248,8 @@ def _read_mcap(path: str, topics: list[str], optional: tuple[str, ...]) -> BagCo
         with open(path, "rb") as f:
             reader = make_reader(f)
             summary = reader.get_summary()
+            if summary is None:
+                raise BadEpisode(path, "-", "-", "the MCAP file has no summary section (written unindexed?)")
             schemas, channels = summary.schemas, summary.channels
             topic_types = {
                 ch.topic: normalise_type(schemas[ch.schema_id].name) if ch.schema_id in schemas else "?"

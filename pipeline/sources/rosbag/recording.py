@@ -60,7 +60,8 @@ def find_bags(srcs: list[str]) -> list[Path]:
 
 def bag_task_ids(bags: list[Path]) -> list[str]:
     """Stable, filename-safe, unique ids '<parent>__<name>' (+ '__<n>' on collisions)."""
-    ids, seen = [], {}
+    ids: list[str] = []
+    seen: dict[str, int] = {}
     for b in bags:
         base = safe_id(f"{b.parent.name}__{b.name}")[:150]
         n = seen.get(base, 0)

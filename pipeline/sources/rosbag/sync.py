@@ -146,7 +146,7 @@ def sample(grid: np.ndarray, f: Feature) -> Sample:
     has_before = has_time & (before >= 0)
     has_after = has_time & (after < seg.size)
     t_before, t_after = _stamps_at(seg, before, has_before), _stamps_at(seg, after, has_after)
-    weight = np.zeros(n)
+    weight: np.ndarray = np.zeros(n)
     if f.select == "latest":
         index, other = before, before
         distance = np.where(has_before, query - t_before, -1)
