@@ -156,15 +156,18 @@ def expected(rec, tmap, default_mode="header"):
 
 
 def camera_ok(rec, tmap, topic, i, mode):
-    """A camera_info at or before the chosen image (in the camera's time source), and its pose: static for the
-    front camera, the moving wrist link's /tf messages bracketing the image's time within tf max_age_s."""
+    """A camera_info at or before the chosen image (in the camera's time source), when the camera has one,
+    and its pose, when the map has tf: static for the front camera, the moving wrist link's /tf messages
+    bracketing the image's time within tf max_age_s."""
     if i < 0:
         return False
     c = tmap["cameras"][topic]
     image_time = times_of(rec, topic, c.get("stamp", mode))[i]
-    if not any(s <= image_time for s in times_of(rec, c["camera_info"], c.get("stamp", mode))):
+    if "camera_info" in c and not any(
+        s <= image_time for s in times_of(rec, c["camera_info"], c.get("stamp", mode))
+    ):
         return False
-    if c["view"] == "front":
+    if "tf" not in tmap or c["view"] == "front":
         return True
     tf_age = round(tmap["tf"].get("max_age_s", tmap["max_age_s"]) * NS)
     return pick([m.stamp for m in rec["/tf"].messages], image_time, "interpolate", tf_age)[3]
@@ -360,41 +363,55 @@ def test_service_event_channels_are_skipped_and_listed(rig, tmp_path, capsys):
     assert not (out / "dataset.json").exists()
 
 
-def _with(tmap, path, value):
-    tmap = copy.deepcopy(tmap)
-    node = tmap
-    for k in path[:-1]:
-        node = node[k]
-    node[path[-1]] = value
-    return tmap
+def _set(path, value):
+    """A change of the map: the value at a key path (None: the key removed)."""
+
+    def change(tmap):
+        for k in path[:-1]:
+            tmap = tmap[k]
+        if value is None:
+            del tmap[path[-1]]
+        else:
+            tmap[path[-1]] = value
+
+    return change
 
 
 WRIST = SO101_TOPICS["wrist"]
 BAD_MAPS = {
-    "fps_1e9": (("fps",), 1e9, ["'fps'", "[0.01, 1000]", "1000000000.0"]),
-    "fps_tiny": (("fps",), 1e-9, ["'fps'", "[0.01, 1000]"]),
-    "fps_inf": (("fps",), float("inf"), ["'fps'", "inf"]),
-    "max_age_nan": (("max_age_s",), float("nan"), ["'max_age_s'", "nan"]),
-    "max_age_year": (("cameras", WRIST, "max_age_s"), 3.2e7, [f"'cameras.{WRIST}.max_age_s'", "(0, 3600]"]),
-    "tf_age_negative": (("tf", "max_age_s"), -1, ["'tf.max_age_s'"]),
-    "split_gap_huge": (("split_gap_s",), 1e12, ["'split_gap_s'", "(0, 86400]"]),
-    "interpolate_camera": (("cameras", WRIST, "select"), "interpolate", ["select", "not images"]),
-    "select_typo": (("state", "select"), "closest", ["'state.select'", "'closest'"]),
-    "stamp_typo": (("action", "stamp"), "bag", ["'action.stamp'", "receive"]),
-    "camera_info_without_tf": (
-        ("tf",),
-        None,
-        [f"cameras.{SO101_TOPICS['front']}.camera_info", "tf: {world_frame"],
+    "fps_1e9": ([_set(("fps",), 1e9)], ["'fps'", "[0.01, 1000]", "1000000000.0"]),
+    "fps_tiny": ([_set(("fps",), 1e-9)], ["'fps'", "[0.01, 1000]"]),
+    "fps_inf": ([_set(("fps",), float("inf"))], ["'fps'", "inf"]),
+    "max_age_nan": ([_set(("max_age_s",), float("nan"))], ["'max_age_s'", "nan"]),
+    "max_age_year": (
+        [_set(("cameras", WRIST, "max_age_s"), 3.2e7)],
+        [f"'cameras.{WRIST}.max_age_s'", "(0, 3600]"],
+    ),
+    "tf_age_negative": ([_set(("tf", "max_age_s"), -1)], ["'tf.max_age_s'"]),
+    "split_gap_huge": ([_set(("split_gap_s",), 1e12)], ["'split_gap_s'", "(0, 86400]"]),
+    "interpolate_camera": ([_set(("cameras", WRIST, "select"), "interpolate")], ["select", "not images"]),
+    "select_typo": ([_set(("state", "select"), "closest")], ["'state.select'", "'closest'"]),
+    "stamp_typo": ([_set(("action", "stamp"), "bag")], ["'action.stamp'", "receive"]),
+    "frame_without_tf": (
+        [_set(("cameras", WRIST, "frame"), "wrist_link"), _set(("tf",), None)],
+        [f"cameras.{WRIST}.frame", "give tf: {world_frame"],
+    ),
+    "two_time_sources": (
+        [
+            _set(("action",), {"topic": SO101_TOPICS["state"], "stamp": "receive"}),
+            _set(("state", "stamp"), "header"),
+        ],
+        ["action:/joint_states.stamp", "also mapped by state:/joint_states"],
     ),
 }
 
 
 @pytest.mark.parametrize("case", list(BAD_MAPS))
 def test_topic_map_values_are_bounded(case, rig, tmp_path, capsys):
-    path, value, needles = BAD_MAPS[case]
-    tmap = _with(SO101_MAP, path, value)
-    if value is None:
-        del _walk(tmap, path[:-1])[path[-1]]
+    changes, needles = BAD_MAPS[case]
+    tmap = copy.deepcopy(SO101_MAP)
+    for change in changes:
+        change(tmap)
     bag = write_ros1(tmp_path / "so101.bag", rig)
     out = tmp_path / "out"
     assert ingest(bag, "--topics", write_topic_map(tmp_path / "map.yaml", tmap), "--out", out) == 2
@@ -403,12 +420,6 @@ def test_topic_map_values_are_bounded(case, rig, tmp_path, capsys):
     for needle in needles:
         assert needle in err, (needle, err)
     assert not out.exists() or not any(out.rglob("*.gwms"))
-
-
-def _walk(tmap, path):
-    for k in path:
-        tmap = tmap[k]
-    return tmap
 
 
 def test_a_grid_too_long_for_memory_is_refused(tmp_path, capsys):
@@ -531,3 +542,81 @@ def test_a_full_disk_is_one_line_and_leaves_nothing_partial(stage, rig, tmp_path
     monkeypatch.undo()
     assert ingest(bag, "--topics", tmp_path / "map.yaml", "--out", out) == 0  # the rerun completes
     assert (out / "dataset.json").exists()
+
+
+@pytest.mark.parametrize("alone", ["intrinsics", "extrinsics"])
+def test_intrinsics_or_extrinsics_alone(alone, rig, tmp_path):
+    """camera_info without tf: intrinsics only; tf without camera_info: every camera's extrinsics only."""
+    tmap = copy.deepcopy(SO101_MAP)
+    if alone == "intrinsics":
+        del tmap["tf"]
+    else:
+        for c in tmap["cameras"].values():
+            del c["camera_info"]
+    bag = write_ros2(tmp_path / "bag", rig, "sqlite3")
+    _, (ep,) = run(bag, write_topic_map(tmp_path / "map.yaml", tmap))
+    want = expected(rig, tmap)
+    check_sync(ep, rig, want)
+    n = len(want["kept"])
+    front, wrist = ep.cameras["front"], ep.cameras["wrist"]
+    if alone == "intrinsics":
+        assert front.extrinsics is None and wrist.extrinsics is None
+        np.testing.assert_array_equal(wrist.intrinsics, np.tile(WRIST_K, (n, 1)))
+        assert "extrinsics.wrist" not in ep.metadata["report"]["dropped"]
+    else:
+        assert front.intrinsics is None and wrist.intrinsics is None
+        times = times_of(rig, WRIST, "header")
+        hand = [wrist_pose(times[i]) for i, *_ in want["picks"]["images.wrist"]]
+        np.testing.assert_allclose(wrist.extrinsics, np.stack(hand), atol=1e-9)
+        assert "intrinsics.wrist" not in ep.metadata["report"]["dropped"]
+
+
+def test_ingest_round_trip_frame_times_and_cameras(rig, tmp_path, capsys):
+    """Through `pipeline ingest rosbag` into shards and back with ShardedDataset.timestamps / .camera; a world
+    point in front of the front camera projects (pipeline.cameras.project) onto the pixel computed by hand."""
+    from pipeline.cameras import project
+    from pipeline.dataset import ShardedDataset
+
+    bag = write_ros2(tmp_path / "bag", rig, "sqlite3")
+    out = tmp_path / "out"
+    assert ingest(bag, "--topics", write_topic_map(tmp_path / "map.yaml", SO101_MAP), "--out", out) == 0
+    assert main(["verify", str(out), "--no-progress"]) == 0, capsys.readouterr().err
+    ds = ShardedDataset(str(out))
+    want = expected(rig, SO101_MAP)
+    assert ds.spec.timestamps and all(v.intrinsics and v.extrinsics for v in ds.spec.views)
+    np.testing.assert_array_equal(ds.timestamps(0), np.array(want["kept"], np.int64))
+    front, wrist = ds.camera(0, "front"), ds.camera(0, "wrist")
+    n = len(want["kept"])
+    np.testing.assert_array_equal(front.intrinsics, np.tile(FRONT_K, (n, 1)))
+    np.testing.assert_allclose(front.extrinsics, np.broadcast_to(front_pose(), (n, 4, 4)), atol=1e-9)
+    times = times_of(rig, WRIST, "header")
+    hand = [wrist_pose(times[i]) for i, *_ in want["picks"]["images.wrist"]]
+    np.testing.assert_allclose(wrist.extrinsics, np.stack(hand), atol=1e-9)
+    x, y, z = 0.1, -0.05, 1.5  # in the front camera's optical frame (OpenCV axes)
+    point = (front_pose() @ np.array([x, y, z, 1.0]))[:3]
+    uv, depth = project(point[None], front.intrinsics[0], front.extrinsics[0])
+    fx, fy, cx, cy = FRONT_K
+    np.testing.assert_allclose(uv[0], [fx * x / z + cx, fy * y / z + cy], atol=1e-9)
+    np.testing.assert_allclose(depth, [z], atol=1e-12)
+    report = json.loads((out / "ingest_report.json").read_text())
+    (entry,) = report["episodes"].values()
+    assert entry["dropped_frames"] == want["dropped_frames"]
+
+
+def test_world_frame_on_another_branch(rig, tmp_path):
+    """tf.world_frame front_link (a frame of the tree, not its root, not above the wrist camera): poses are
+    inv(world <- front_link) times the poses in world, composed by hand."""
+    tmap = copy.deepcopy(SO101_MAP)
+    tmap["tf"] = {"world_frame": "front_link", "max_age_s": 0.05}
+    bag = write_ros2(tmp_path / "bag", rig, "mcap")
+    _, (ep,) = run(bag, write_topic_map(tmp_path / "map.yaml", tmap))
+    want = expected(rig, tmap)
+    world_front_link = world_base() @ pose(rot_z(math.pi) @ rot_y(BASE_FRONT[1]), BASE_FRONT[0])
+    to_front_link = np.linalg.inv(world_front_link)
+    n = len(want["kept"])
+    front = np.broadcast_to(to_front_link @ front_pose(), (n, 4, 4))
+    np.testing.assert_allclose(ep.cameras["front"].extrinsics, front, atol=1e-9)
+    np.testing.assert_allclose(front[0], pose(OPTICAL, (0, 0, 0)), atol=1e-12)  # front_link <- front_optical
+    times = times_of(rig, WRIST, "header")
+    hand = [to_front_link @ wrist_pose(times[i]) for i, *_ in want["picks"]["images.wrist"]]
+    np.testing.assert_allclose(ep.cameras["wrist"].extrinsics, np.stack(hand), atol=1e-9)

@@ -16,9 +16,9 @@ Conversions (recorded in the dataset descriptor's `spec.notes`):
   is `Episode.timestamps_ns`; `Episode.metadata["report"]` (ingest_report.json "episodes") has the grid,
   the dropped grid indices and per feature the chosen messages' stamps and ages. The spec's fps is the grid
   rate: `fps`, or the reference topic's median rate rounded to 0.01 Hz.
-- cameras: a camera with `camera_info` (and the map's `tf`) gets `Episode.cameras[view]`: intrinsics from
-  its CameraInfo, extrinsics camera-to-world from tf / tf_static, both at the chosen image's stamp
-  (cameras.py); frames without them are dropped like those missing a feature.
+- cameras: `Episode.cameras[view]` has intrinsics from the camera's `camera_info` topic and, when the map
+  has `tf`, extrinsics camera-to-world from tf / tf_static, both at the chosen image's stamp (cameras.py);
+  frames without them are dropped like those missing a feature.
 - images: decode.py (rgb8 / bgr8 / mono8 Image, jpeg / png CompressedImage -> RGB uint8), then
   `--image-size HxW` (area resize) or native. A camera whose frames are all JPEG CompressedImages passes
   them into the shards unchanged (after a strict decode check) when the size is native and
@@ -51,10 +51,10 @@ from pipeline.sources.rosbag.cameras import (
     TF_TYPES,
     CameraError,
     TfTree,
-    ViewPoses,
+    info_at,
+    poses_at,
     transform_stamp,
     view_intrinsics,
-    view_poses,
 )
 from pipeline.sources.rosbag.decode import IMAGE_TYPES, DecodeError, vector_names
 from pipeline.sources.rosbag.frames import decode_frame, episode_instructions, frames, vector
@@ -266,7 +266,7 @@ class RosbagSource(Source):
     def _tf_tree(self, rec: Recording) -> TfTree | None:
         """The bag's tf tree when the map asks for camera poses (a file-level error when it is unusable)."""
         tf = self.map.tf
-        if tf is None or not any(c.camera_info for c in self.map.cameras):
+        if tf is None:
             return None
         present = [t for t in (tf.topic, tf.static_topic) if t in rec.streams]
         if not present:
@@ -387,55 +387,53 @@ class RosbagSource(Source):
 
     def _poses(
         self, rec: Recording, tree: TfTree | None, samples: dict[str, Sample], key: str
-    ) -> tuple[dict[str, ViewPoses], dict[str, np.ndarray]]:
-        """Per camera with camera_info: its camera_info and pose at every grid frame's chosen image, and the
-        validity masks `intrinsics.<view>` / `extrinsics.<view>` that drop the frames without them."""
-        poses: dict[str, ViewPoses] = {}
+    ) -> tuple[dict[str, tuple[np.ndarray | None, np.ndarray | None]], dict[str, np.ndarray]]:
+        """Per camera, at every grid frame's chosen image: its camera_info message (a camera with
+        camera_info) and its pose (a map with tf), and the masks `intrinsics.<view>` / `extrinsics.<view>`
+        that drop the frames without them."""
+        poses: dict[str, tuple[np.ndarray | None, np.ndarray | None]] = {}
         checks: dict[str, np.ndarray] = {}
-        if tree is None or self.map.tf is None:
-            return poses, checks
         for c in self.map.cameras:
-            if not c.camera_info:
-                continue
-            image = rec.streams[c.topic]
-            try:
-                p = view_poses(
-                    image.times,
-                    image.msgs,
-                    samples[f"images.{c.view}"].index,
-                    rec.streams[c.camera_info].times,
-                    tree,
-                    self.map.tf.world_frame,
-                    c.frame,
-                    _ns(self.map.tf.max_age_s),
-                )
-            except CameraError as e:
-                raise BadEpisode(rec.path, key, f"cameras.{c.view}", str(e)) from None
-            poses[c.view] = p
-            checks[f"intrinsics.{c.view}"], checks[f"extrinsics.{c.view}"] = p.has_info, p.has_pose
+            image, index = rec.streams[c.topic], samples[f"images.{c.view}"].index
+            info_index = extrinsics = None
+            if c.camera_info:
+                info_index = info_at(rec.streams[c.camera_info].times, image.times, index)
+                checks[f"intrinsics.{c.view}"] = info_index >= 0
+            if tree is not None and self.map.tf is not None:
+                world, age = self.map.tf.world_frame, _ns(self.map.tf.max_age_s)
+                try:
+                    extrinsics, ok = poses_at(image.times, image.msgs, index, tree, world, c.frame, age)
+                except CameraError as e:
+                    raise BadEpisode(rec.path, key, f"cameras.{c.view}", str(e)) from None
+                checks[f"extrinsics.{c.view}"] = ok
+            if info_index is not None or extrinsics is not None:
+                poses[c.view] = (info_index, extrinsics)
         return poses, checks
 
     def _cameras(
         self,
         rec: Recording,
-        poses: dict[str, ViewPoses],
+        poses: dict[str, tuple[np.ndarray | None, np.ndarray | None]],
         kept: np.ndarray,
         native: dict[str, list[tuple[int, int]]],
         key: str,
     ) -> dict[str, Camera] | None:
-        """Episode.cameras: per camera with camera_info, its intrinsics (at the stored size) and extrinsics at
-        the kept frames."""
+        """Episode.cameras at the kept frames: intrinsics at the stored size (cameras with camera_info) and
+        extrinsics (a map with tf)."""
         out = {}
         for c in self.map.cameras:
             if c.view not in poses:
                 continue
-            p, info = poses[c.view], rec.streams[str(c.camera_info)]
-            stored = self.image_size or native[c.view][0]
-            try:
-                k = view_intrinsics(info.msgs, p.info_index[kept], native[c.view], stored)
-            except CameraError as e:
-                raise BadEpisode(rec.path, key, info.topic, str(e)) from None
-            out[c.view] = Camera(intrinsics=k, extrinsics=p.extrinsics[kept])
+            info_index, extrinsics = poses[c.view]
+            k = None
+            if info_index is not None:
+                info = rec.streams[str(c.camera_info)]
+                stored = self.image_size or native[c.view][0]
+                try:
+                    k = view_intrinsics(info.msgs, info_index[kept], native[c.view], stored)
+                except CameraError as e:
+                    raise BadEpisode(rec.path, key, info.topic, str(e)) from None
+            out[c.view] = Camera(intrinsics=k, extrinsics=None if extrinsics is None else extrinsics[kept])
         return out or None
 
 

@@ -1,14 +1,14 @@
 """Cameras of a bag: sensor_msgs/msg/CameraInfo -> intrinsics, tf / tf_static -> extrinsics (docs/format.md).
 
-Both are looked up at the chosen image message's stamp (the time the frame was exposed, in the camera's time
+A camera with a `camera_info` topic gets intrinsics; with the map's `tf`, every camera gets extrinsics. Both
+are looked up at the chosen image message's stamp (the time the frame was exposed, in the camera's time
 source), not at the grid time.
 
 Intrinsics: fx, fy, cx, cy from K (row-major 3x3; `k` in ROS 2, `K` in ROS 1) of the latest camera_info at
 or before the image (a calibration holds until the next one; an image before the first camera_info has
 none). K describes the image as recorded (image_raw: distorted; the distortion is neither applied nor
 stored). The camera_info's width x height must be the image's; binning and a region of interest are refused.
-When `--image-size` resizes, they are scaled to the stored size with pixel centres at integer coordinates
-(OpenCV's convention): fx' = fx * W'/W, cx' = (cx + 0.5) * W'/W - 0.5 (likewise fy, cy with H).
+When `--image-size` resizes, they are scaled to the stored size (pipeline.cameras.scale_intrinsics).
 
 Extrinsics: the camera-to-world 4x4 of the camera's frame (the image's header.frame_id, or the map's
 `frame`) in tf.world_frame, composed along the tf tree (parent <- child transforms). ROS optical frames
@@ -25,6 +25,8 @@ import dataclasses
 from typing import Any
 
 import numpy as np
+
+from pipeline.cameras import scale_intrinsics
 
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 TF_TYPES = ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage")
@@ -55,17 +57,6 @@ def intrinsics(msg: Any) -> tuple[np.ndarray, tuple[int, int]]:
         if (w or h) and (x, y, w, h) != (0, 0, width, height):
             raise CameraError(f"a region of interest {(x, y, w, h)} is not supported (only full images)")
     return np.array([fx, fy, cx, cy]), (height, width)
-
-
-def scale_intrinsics(k: np.ndarray, native: tuple[int, int], stored: tuple[int, int]) -> np.ndarray:
-    """fx, fy, cx, cy [..., 4] at `native` (H, W) -> at `stored` (H', W') (module doc)."""
-    sy, sx = stored[0] / native[0], stored[1] / native[1]
-    out = np.array(k, dtype=np.float64)
-    out[..., 0] *= sx
-    out[..., 1] *= sy
-    out[..., 2] = (out[..., 2] + 0.5) * sx - 0.5
-    out[..., 3] = (out[..., 3] + 0.5) * sy - 0.5
-    return out
 
 
 def quaternion_matrix(q: np.ndarray) -> np.ndarray:
@@ -237,40 +228,37 @@ def transform_stamp(tr: Any) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(getattr(stamp, "nanosec", getattr(stamp, "nsec", 0)))
 
 
-@dataclasses.dataclass
-class ViewPoses:
-    """One camera over the grid: its camera_info message and pose per grid frame."""
-
-    info_index: np.ndarray  # int64 [N] camera_info message at or before the image, -1: none
-    extrinsics: np.ndarray  # float64 [N, 4, 4] camera-to-world (NaN where unknown)
-    has_info: np.ndarray  # bool [N]
-    has_pose: np.ndarray  # bool [N]
+def info_at(info_times: np.ndarray, image_times: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """The camera_info message at or before each grid frame's chosen image (`index` [N], -1: none): int64
+    [N], -1 where there is none."""
+    stamps = image_times[np.maximum(index, 0)]
+    found = np.searchsorted(info_times, stamps, side="right") - 1
+    return np.where(index >= 0, found, -1).astype(np.int64)
 
 
-def view_poses(
+def poses_at(
     image_times: np.ndarray,
     image_msgs: list[Any],
     index: np.ndarray,
-    info_times: np.ndarray,
     tree: TfTree,
     world: str,
     frame: str | None,
     max_age_ns: int,
-) -> ViewPoses:
-    """The camera_info and the pose for the chosen image (`index` [N], -1: none) of every grid frame."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """The camera-to-world pose of each grid frame's chosen image (`index` [N], -1: none) at its stamp, in
+    `frame` (None: the image's frame_id): (float64 [N, 4, 4], NaN where unknown; ok bool [N])."""
     n = len(index)
     chosen = index >= 0
     stamps = image_times[np.maximum(index, 0)]
-    info_index = np.where(chosen, np.searchsorted(info_times, stamps, side="right") - 1, -1)
     extrinsics = np.full((n, 4, 4), np.nan)
-    has_pose = np.zeros(n, dtype=bool)
+    ok = np.zeros(n, dtype=bool)
     names = np.array(
         [frame or frame_id(image_msgs[j]) if j >= 0 else "" for j in index.tolist()], dtype=object
     )
     for name in sorted(set(names[chosen].tolist())):
         rows = chosen & (names == name)
-        extrinsics[rows], has_pose[rows] = tree.lookup(world, name, stamps[rows], max_age_ns)
-    return ViewPoses(info_index.astype(np.int64), extrinsics, chosen & (info_index >= 0), has_pose)
+        extrinsics[rows], ok[rows] = tree.lookup(world, name, stamps[rows], max_age_ns)
+    return extrinsics, ok
 
 
 def view_intrinsics(

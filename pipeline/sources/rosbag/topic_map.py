@@ -15,8 +15,8 @@ A small YAML (or JSON) file; every key is checked and a wrong one is named with 
         select: nearest              # latest (at or before the frame time, default) or nearest
         stamp: receive               # this topic's time: header (default: --stamp) or receive
         camera_info: /camera/wrist/camera_info   # sensor_msgs/msg/CameraInfo -> per-frame intrinsics
-        # frame: wrist_optical_frame # the optical frame for tf (default: the image's header.frame_id)
-    tf: {world_frame: world}         # /tf + /tf_static -> extrinsics of the cameras with camera_info
+        # frame: wrist_optical_frame # the optical frame in tf (default: the image's header.frame_id)
+    tf: {world_frame: world}         # /tf + /tf_static -> every camera's extrinsics (camera-to-world)
     state:                           # one part, or a list of parts concatenated in order
       topic: /joint_states           # sensor_msgs/msg/JointState: `joints` selects and orders by name
       joints: [shoulder_pan, shoulder_lift, elbow_flex, wrist_flex, wrist_roll, gripper]
@@ -96,8 +96,10 @@ class Camera:
     max_age_s: float
     select: str = "latest"
     stamp: str | None = None  # None: the --stamp default
-    camera_info: str | None = None  # sensor_msgs/msg/CameraInfo topic -> intrinsics (+ tf -> extrinsics)
-    frame: str | None = None  # the optical frame in tf (None: the image's header.frame_id)
+    camera_info: str | None = None  # sensor_msgs/msg/CameraInfo topic -> intrinsics
+    frame: str | None = (
+        None  # the optical frame in tf, for the extrinsics (None: the image's header.frame_id)
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,7 +118,8 @@ class VectorPart:
 
 @dataclasses.dataclass(frozen=True)
 class TfSpec:
-    """Where camera poses come from: transforms on `topic` (timed) and `static_topic` (hold for all time)."""
+    """Where every camera's pose comes from: transforms on `topic` (timed) and `static_topic` (hold for all
+    time)."""
 
     world_frame: str
     topic: str = "/tf"
@@ -206,13 +209,10 @@ def parse_topic_map(raw: Any, where: str) -> TopicMap:
         raise fail("cameras", f"view names repeat: {views}")
     tf = None if raw.get("tf") is None else _tf(raw["tf"], default_age, fail)
     for c in cams:
-        if c.camera_info and tf is None:
+        if c.frame and tf is None:
             raise fail(
-                f"cameras.{c.topic}.camera_info",
-                "a camera's intrinsics come with its extrinsics: give tf: {world_frame: NAME} as well",
+                f"cameras.{c.topic}.frame", "frame is the camera's frame in tf: give tf: {world_frame: NAME}"
             )
-        if c.frame and not c.camera_info:
-            raise fail(f"cameras.{c.topic}.frame", "frame is the tf frame of a camera with camera_info")
     if "state" not in raw:
         raise fail("state", "missing (a topic of sensor_msgs/msg/JointState, Float64MultiArray, ...)")
     state = _parts(raw["state"], "state", default_age, fail)
