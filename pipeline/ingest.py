@@ -496,6 +496,10 @@ def merge_dataset(out: Path) -> dict[str, Any]:
         skipped.extend(side["skipped"])
         for ep in side["episodes"]:
             row = {"episode_index": len(lines), "frame_offset": frame_offset, **ep}
+            if isinstance(ep.get("metadata"), dict) and "report" in ep["metadata"]:
+                # the per-frame conversion report (rosbag: stamps and ages of every feature, ~12 MB per
+                # recorded hour) lives in ingest_report.json only: readers load episodes.jsonl on open
+                row["metadata"] = {k: v for k, v in ep["metadata"].items() if k != "report"}
             frame_offset += ep["length"]
             lines.append(dumps(row, compact=True).decode())
     st = {
