@@ -18,7 +18,10 @@ LIBERO's processed demos (what `pipeline ingest libero` reads): `data/demo_0/act
 received them), `obs/agentview_rgb`, `obs/eye_in_hand_rgb` [T, R, R, 3] uint8 as rendered (OpenGL rows
 bottom-up, like LIBERO's files), `obs/ee_pos`, `ee_ori` (axis-angle), `ee_states`, `gripper_states`,
 `joint_states`, `states`, `robot_states`, `rewards`, `dones`, and `expert_actions` [T, 7] (the expert's own
-commands: equal to `actions` unless `--action-noise` perturbed what the env received); `data` attrs `problem_info`, `env_args`,
+commands: equal to `actions` unless `--action-noise` perturbed what the env received), and per camera
+`cameras/<camera>/cam_fovy` [T] (degrees), `cam_xpos` [T, 3], `cam_xmat` [T, 9]: MuJoCo's `model.cam_fovy`,
+`data.cam_xpos`, `data.cam_xmat` of the camera each frame was rendered from (the wrist camera moves every
+step; `pipeline ingest libero` stores them as the views' cameras, docs/format.md "Cameras"); `data` attrs `problem_info`, `env_args`,
 `bddl_file_name`, `macros_image_convention` and two of this project's: `obs_alignment = "before_action"`
 (obs[k] is the observation actions[k] was chosen from; LIBERO's own files record it after the action) and
 `render` (JSON: resolution, quality, cameras). The demo group also keeps `model_file` and `states`, so the

@@ -53,6 +53,11 @@ def demo_arrays(trace) -> dict[str, np.ndarray]:
         "obs/ee_states": np.concatenate([eef_pos, axis_angle], 1),  # [T, 6]
         "obs/gripper_states": gripper,
         "obs/joint_states": joints,
+        **{
+            f"cameras/{camera}/{part}": np.stack([o[f"{camera}_{part}"] for o in obs])  # [T], [T, 3], [T, 9]
+            for camera in IMAGE_DATASETS
+            for part in ("cam_fovy", "cam_xpos", "cam_xmat")
+        },
     }
 
 

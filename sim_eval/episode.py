@@ -7,7 +7,8 @@ are rendered at `resolution` and rotated 180° before the policy sees them.
 
 Collection (sim_eval/collect.py) resets with a recorded seed and keeps the placement that LIBERO's own
 samplers drew (no init-state file); with `collect=True` the trace holds, for every policy step, the
-observation (raw renders and proprioception) beside the action the environment received from it.
+observation (raw renders, the MuJoCo cameras they were rendered from, and proprioception) beside the action
+the environment received from it.
 """
 
 from __future__ import annotations
@@ -155,7 +156,9 @@ class LiberoEpisode:
             missing = [k for k in COLLECT_KEYS if k not in self.last_raw]
             if missing:
                 raise KeyError(f"collection needs {missing} in the robosuite observation (cameras rendered?)")
-            self.trace.observations.append({k: np.array(self.last_raw[k]) for k in COLLECT_KEYS})
+            self.trace.observations.append(
+                {**{k: np.array(self.last_raw[k]) for k in COLLECT_KEYS}, **self._camera_poses()}
+            )
             self.trace.policy_states.append(self.env.get_sim_state().copy())
             self.trace.policy_actions.append(action.copy())
             self.trace.expert_actions.append(
@@ -169,6 +172,18 @@ class LiberoEpisode:
             self.trace.states.append(self.env.get_sim_state().copy())
             self.trace.actions.append(np.array([0, 0, 0, 0, 0, 0, action[-1]], dtype=np.float64))
         return self._policy_obs(raw), bool(done)
+
+    def _camera_poses(self) -> dict[str, np.ndarray]:
+        """`<camera>_cam_fovy` (degrees), `_cam_xpos` [3], `_cam_xmat` [9] of every rendered camera: the MuJoCo
+        camera the current observation's images were rendered from (no forward pass since that render)."""
+        model, data = self.env.env.sim.model, self.env.env.sim.data
+        out = {}
+        for camera in self.cfg.cameras:
+            cam_id = model.camera_name2id(camera)
+            out[f"{camera}_cam_fovy"] = np.array(model.cam_fovy[cam_id], dtype=np.float64)  # ()
+            out[f"{camera}_cam_xpos"] = np.array(data.cam_xpos[cam_id], dtype=np.float64)  # [3]
+            out[f"{camera}_cam_xmat"] = np.array(data.cam_xmat[cam_id], dtype=np.float64).reshape(9)  # [9]
+        return out
 
     def official_init_distance(self) -> float:
         """Smallest, over the official init states, of the largest movable-object displacement (m) between it

@@ -270,3 +270,147 @@ def test_without_cameras_and_times_the_bytes_are_those_of_the_earlier_writer(tmp
     assert dumps(spec.to_json()) == artifact("pre_camera_format", "spec.json").read_bytes()
     reader = ShardReader(str(artifact("pre_camera_format", "shard.gwms")))  # and the reader reads it back
     assert [(e.timestamps, e.cameras) for e in reader.episodes] == [(None, {}), (None, {})]
+
+
+def test_libero_files_without_recorded_cameras_store_none_but_frame_times(tmp_path):
+    """LIBERO's own processed files carry no cameras: none are stored (no spec key), frame times are the control
+    rate, and --drop-noops leaves the removed steps' gap in them."""
+    import h5py
+    from libero_fixtures import write_libero_file
+
+    from pipeline.cli import main
+    from pipeline.dataset import ShardedDataset
+
+    path = tmp_path / "src" / "a_demo.hdf5"
+    write_libero_file(path, num_demos=1, lengths=[6], size=16)
+    with h5py.File(path, "a") as f:  # steps 2 and 3 become no-ops (zero motion, gripper unchanged)
+        actions = f["data/demo_0/actions"][()]
+        actions[2:4, :6] = 0
+        actions[1:4, 6] = actions[1, 6]
+        f["data/demo_0/actions"][...] = actions
+    assert (
+        main(
+            [
+                "ingest",
+                "libero",
+                str(tmp_path / "src"),
+                "--out",
+                str(tmp_path / "ds"),
+                "--drop-noops",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    ds = ShardedDataset(str(tmp_path / "ds"))
+    assert ds.camera(0, "eye_in_hand") is None and ds.camera(0, "agentview") is None
+    descriptor = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    assert descriptor["spec"]["timestamps"] is True
+    assert all("intrinsics" not in v and "extrinsics" not in v for v in descriptor["spec"]["views"])
+    np.testing.assert_array_equal(ds.timestamps(0), np.array([0, 1, 4, 5]) * 50_000_000)
+
+
+def test_droid_raw_poses_intrinsics_and_frame_times(tmp_path):
+    """Raw DROID: per-step extrinsics (x, y, z + extrinsic xyz Euler, DROID's scipy convention) become 4 x 4
+    camera-to-base poses; intrinsics only where the trajectory has them (here: the wrist camera), scaled to the
+    stored size; frame times from the robot-state read time; idle-range splits keep their slices."""
+    import h5py
+    from _droid_fixtures import SERIALS, droid_args, write_raw_episode
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.cli import main
+    from pipeline.dataset import ShardedDataset
+    from pipeline.sources.droid import DroidSource
+
+    T = 5
+    raw = write_raw_episode(
+        tmp_path / "raw", "ILIAD", "success", "2023-07-12", "Wed_Jul_12_15:06:22_2023",
+        np.random.default_rng(0), T, uuid="ILIAD+50aee79f+2023-07-12-15h-06m-22s",
+    )  # fmt: skip
+    wrist_pose = np.column_stack([np.linspace(0.3, 0.5, T), np.zeros(T), np.full(T, 0.4), np.linspace(-2, 2, T),
+                                  np.linspace(0.5, -0.5, T), np.linspace(0, 3, T)])  # fmt: skip
+    K = np.array([[20.0, 0, 15.5], [0, 21.0, 11.5], [0, 0, 1]])  # at the 24 x 32 video
+    read_start = 1_690_000_000_000 + np.array([0, 67, 133, 201, 266])  # ms
+    with h5py.File(raw["folder"] / "trajectory.h5", "a") as h5:
+        h5[f"observation/camera_extrinsics/{SERIALS['wrist']}_left"][...] = wrist_pose
+        h5[f"observation/camera_intrinsics/{SERIALS['wrist']}_left"] = np.tile(K, (T, 1, 1))
+        h5["observation/timestamp/robot_state/read_start"] = read_start
+    out = tmp_path / "ds"
+    argv = ["ingest", "droid", str(tmp_path / "raw"), "--format", "raw", "--image-size", "12x16"]
+    assert main([*argv, "--out", str(out), "--no-progress"]) == 0
+    ds = ShardedDataset(str(out))
+    wrist, ext1 = ds.camera(0, "wrist_left"), ds.camera(0, "exterior_1_left")
+    assert wrist is not None and ext1 is not None and wrist.extrinsics is not None
+    want = np.tile(np.eye(4), (T, 1, 1))
+    want[:, :3, :3] = Rotation.from_euler("xyz", wrist_pose[:, 3:]).as_matrix()
+    want[:, :3, 3] = wrist_pose[:, :3]
+    np.testing.assert_allclose(wrist.extrinsics, want, atol=1e-12)
+    np.testing.assert_allclose(wrist.intrinsics, np.tile([10.0, 10.5, 7.5, 5.5], (T, 1)))  # 2x smaller
+    assert ext1.intrinsics is None and ext1.extrinsics is not None  # the release's case: poses only
+    assert ds.spec.view("wrist_left").intrinsics and not ds.spec.view("exterior_1_left").intrinsics
+    np.testing.assert_array_equal(ds.timestamps(0), read_start * 1_000_000)
+
+    idle = tmp_path / "idle.json"
+    idle.write_text(
+        json.dumps({"x--/d/ILIAD/success/2023-07-12/Wed_Jul_12_15:06:22_2023/trajectory.h5": [[1, 4]]})
+    )
+    source = DroidSource(droid_args(image_size="12x16", idle_ranges=str(idle)))
+    (task,) = source.tasks([str(tmp_path / "raw")])
+    (part,) = list(source.episodes(task))
+    assert part.key.endswith("@1-4") and part.cameras is not None and part.timestamps_ns is not None
+    np.testing.assert_array_equal(part.timestamps_ns, read_start[1:4] * 1_000_000)
+    np.testing.assert_allclose(part.cameras["wrist_left"].extrinsics, want[1:4], atol=1e-12)
+
+
+def test_lerobot_camera_features_and_timestamps(tmp_path):
+    """A LeRobot dataset with the exporter's camera features (observation.cameras.<view>.intrinsics [4],
+    .extrinsics [16] row-major camera-to-world) written by lerobot's own writer: the shards hold them (the
+    intrinsics scaled with --image-size) and every frame's `timestamp` as its time."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from pipeline.cli import main
+    from pipeline.dataset import ShardedDataset
+
+    fps, T, H, W = 10, 5, 16, 24
+    features = {
+        "observation.images.front": {"dtype": "image", "shape": (H, W, 3), "names": ["height", "width", "channels"]},
+        "observation.images.wrist": {"dtype": "image", "shape": (H, W, 3), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
+        "observation.cameras.front.intrinsics": {"dtype": "float32", "shape": (4,), "names": ["fx", "fy", "cx", "cy"]},
+        "observation.cameras.front.extrinsics": {"dtype": "float32", "shape": (16,), "names": None},
+    }  # fmt: skip
+    root = tmp_path / "lr"
+    ds = LeRobotDataset.create(
+        repo_id="test/cams", fps=fps, features=features, root=root, robot_type="so101_follower"
+    )
+    poses = []
+    for t in range(T):
+        pose = np.eye(4)
+        angle = 0.3 * t
+        pose[:2, :2] = [[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]
+        pose[:3, 3] = [0.1 * t, 0.2, 0.5]
+        poses.append(pose)
+        ds.add_frame(
+            {
+                "observation.images.front": np.full((H, W, 3), 10 * t, np.uint8),
+                "observation.images.wrist": np.full((H, W, 3), 20 * t, np.uint8),
+                "observation.state": np.array([t, -t], np.float32),
+                "action": np.array([t, t], np.float32),
+                "observation.cameras.front.intrinsics": np.array([30.0, 31.0, 11.5, 7.5], np.float32),
+                "observation.cameras.front.extrinsics": pose.astype(np.float32).reshape(16),
+                "task": "look",
+            }
+        )
+    ds.save_episode()
+    ds.finalize()
+    out = tmp_path / "ds"
+    argv = ["ingest", "lerobot", str(root), "--out", str(out), "--image-size", "8x12", "--no-progress"]
+    assert main(argv) == 0
+    got = ShardedDataset(str(out))
+    front = got.camera(0, "front")
+    assert front is not None and front.extrinsics is not None and got.camera(0, "wrist") is None
+    np.testing.assert_allclose(front.extrinsics, np.stack(poses), atol=1e-6)  # float32 in the dataset
+    np.testing.assert_allclose(front.intrinsics, np.tile([15.0, 15.5, 5.5, 3.5], (T, 1)))  # half the size
+    times = got.timestamps(0)
+    assert times is not None and np.abs(times - np.arange(T) * 1e9 / fps).max() < 1_000  # float32 seconds

@@ -418,3 +418,12 @@ def test_collected_demos_replay_with_ground_truth_depth(collected, cached, tmp_p
                 assert np.abs(a - b).mean() < 6, (view, t)  # same scene, same orientation (flipped: ~70)
                 depth = replayed.depth(i, view, t)
                 assert np.isfinite(depth).all() and depth.min() > 0.01 and depth.max() < 20
+            # the cameras recomputed from the states equal those the collector recorded with each rendered frame
+            # (docs/format.md "Cameras"): up to the motion of one physics substep
+            again, kept = replayed.camera(i, view), recorded.camera(j, view)
+            assert again is not None and kept is not None and kept.extrinsics is not None
+            np.testing.assert_array_equal(again.intrinsics, kept.intrinsics[:3])
+            np.testing.assert_allclose(again.extrinsics, kept.extrinsics[:3], atol=2e-3)
+        wrist = recorded.camera(j, "eye_in_hand")
+        assert wrist is not None and wrist.extrinsics is not None
+        assert np.ptp(wrist.extrinsics[:, :3, 3], axis=0).max() > 0.05  # the wrist camera moves with the hand

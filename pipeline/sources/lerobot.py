@@ -33,6 +33,12 @@ Work is split into tasks of `--episodes-per-task` consecutive episodes of one ro
 
 The DROID LeRobot ports (`pipeline ingest droid --format lerobot`, sources/droid/lerobot.py) go through the same
 conversion, metadata and frame reader.
+
+Cameras and frame times (docs/format.md): a view `<key>` whose dataset has the features
+`observation.cameras.<key>.intrinsics` (float32 [4] = fx, fy, cx, cy at the feature's image size) and / or
+`observation.cameras.<key>.extrinsics` (float32 [16] = the 4 x 4 camera-to-world matrix, row-major, OpenCV
+axes) stores them as its camera (intrinsics scaled with --image-size); every frame's time is its `timestamp`
+column, round(t * 1e9) ns.
 """
 
 from __future__ import annotations
@@ -50,9 +56,10 @@ import numpy as np
 
 from common.exitcodes import BadInput
 from common.typed_cli import POSITIVE_FLOAT, POSITIVE_INT
+from pipeline.cameras import scale_intrinsics, timestamps_problem
 from pipeline.options import IngestOptions, not_content
 from pipeline.schema import VIEW_ROLES, DatasetSpec, ViewSpec
-from pipeline.sources.base import BadEpisode, Episode, Source, Task, safe_id
+from pipeline.sources.base import BadEpisode, Camera, Episode, Source, Task, safe_id
 from pipeline.sources.images import parse_image_size, resize_frames
 
 REPO_ID = (
@@ -448,11 +455,18 @@ class LeRobotSource(Source):
         chosen = self._views(root, info)
         views = []
         for name, key in chosen.items():
-            shape = info["features"][key]["shape"]
-            names = info["features"][key].get("names") or []
-            h, w = (int(shape[1]), int(shape[2])) if list(names)[:1] == ["channels"] else map(int, shape[:2])
-            h, w = self.size or (h, w)
-            views.append(ViewSpec(name=name, role=self.role(name), height=h, width=w))
+            h, w = self.size or image_size(info["features"][key])
+            has = camera_features(info["features"], name)
+            views.append(
+                ViewSpec(
+                    name=name,
+                    role=self.role(name),
+                    height=h,
+                    width=w,
+                    intrinsics="intrinsics" in has,
+                    extrinsics="extrinsics" in has,
+                )
+            )
         robot = str(info.get("robot_type") or "unknown")
         notes: dict[str, Any] = {
             "view_keys": chosen,
@@ -470,6 +484,7 @@ class LeRobotSource(Source):
             state_names=feature_names(info, self.args.state_key),
             action_names=feature_names(info, self.args.action_key),
             notes=notes,
+            timestamps=True,
         )
 
     # -- conversion
@@ -529,6 +544,81 @@ class LeRobotSource(Source):
                     instructions=[text] if text else [],
                     success=True,
                     metadata={"episode_index": e, "task_index": task_index},
+                    timestamps_ns=frame_times(file, ep, rows, T),
+                    cameras=episode_cameras(file, ep, rows, T, spec, ds.meta.features, views),
                 )
             except BadEpisode as err:
                 yield err
+
+
+# ---------------------------------------------------------------------------------------------------------
+# cameras and frame times (docs/format.md "Cameras", "Frame times")
+
+CAMERA_PREFIX = "observation.cameras."  # observation.cameras.<view>.intrinsics [4] / .extrinsics [16]
+CAMERA_SHAPES = {"intrinsics": (4,), "extrinsics": (16,)}
+
+
+def image_size(ft: dict[str, Any]) -> tuple[int, int]:
+    """(height, width) of an image / video feature (shape [H, W, C], or [C, H, W] when names start "channels")."""
+    shape, names = ft["shape"], ft.get("names") or []
+    if list(names)[:1] == ["channels"]:
+        return int(shape[1]), int(shape[2])
+    return int(shape[0]), int(shape[1])
+
+
+def camera_features(features: dict[str, Any], view: str) -> dict[str, str]:
+    """part ("intrinsics" | "extrinsics") -> the feature key holding it, for the camera parts of `view` the
+    dataset has."""
+    return {
+        part: f"{CAMERA_PREFIX}{view}.{part}"
+        for part in CAMERA_SHAPES
+        if f"{CAMERA_PREFIX}{view}.{part}" in features
+    }
+
+
+def frame_times(file: str, ep: str, rows: dict[str, Any], T: int) -> np.ndarray:
+    """int64 [T] ns of the rows' `timestamp` (seconds from the episode start), strictly increasing."""
+    seconds = np.asarray(rows["timestamp"], dtype=np.float64).reshape(-1)  # [T]
+    if seconds.shape != (T,) or not np.isfinite(seconds).all():
+        raise BadEpisode(file, ep, "timestamp", f"expected {T} finite times, got {seconds.tolist()[:8]}")
+    times = np.rint(seconds * 1e9).astype(np.int64)
+    problem = timestamps_problem(times, T)
+    if problem:
+        raise BadEpisode(file, ep, "timestamp", problem)
+    return times
+
+
+def episode_cameras(
+    file: str,
+    ep: str,
+    rows: dict[str, Any],
+    T: int,
+    spec: DatasetSpec,
+    features: dict[str, Any],
+    views: dict[str, str],
+) -> dict[str, Camera]:
+    """view -> Camera of the episode's rows, for the views with camera features; intrinsics at the image
+    feature's size are scaled to the stored size. `views`: view name -> image feature key."""
+    out = {}
+    for name, image_key in views.items():
+        parts = {}
+        for part, key in camera_features(features, name).items():
+            if key not in rows:
+                raise BadEpisode(file, ep, key, "column missing from the data")
+            arr = np.asarray(rows[key], dtype=np.float64)
+            if arr.shape != (T, *CAMERA_SHAPES[part]):
+                raise BadEpisode(
+                    file, ep, key, f"expected [{T}, {CAMERA_SHAPES[part][0]}], got {list(arr.shape)}"
+                )
+            parts[part] = arr
+        if not parts:
+            continue
+        intrinsics = parts.get("intrinsics")
+        if intrinsics is not None:
+            v = spec.view(name)
+            intrinsics = scale_intrinsics(intrinsics, image_size(features[image_key]), (v.height, v.width))
+        extrinsics = parts.get("extrinsics")
+        out[name] = Camera(
+            intrinsics=intrinsics, extrinsics=None if extrinsics is None else extrinsics.reshape(T, 4, 4)
+        )
+    return out

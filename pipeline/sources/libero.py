@@ -18,6 +18,12 @@ Conversions (recorded in the dataset descriptor's `spec.notes`):
 - `--drop-noops`: removes steps whose action is a no-op as OpenVLA's regenerated LIBERO sets do
   (|action[:6]| < 1e-4 and the gripper command unchanged from the previous kept step).
 - instructions: `problem_info.language_instruction`, then the file-name-derived task language.
+- cameras: files written by sim_eval/collect.py keep, beside each rendered frame, the MuJoCo camera it was
+  rendered from (`data/demo_i/cameras/<camera>/cam_fovy` [T] degrees, `cam_xpos` [T, 3], `cam_xmat` [T, 9]:
+  `model.cam_fovy`, `data.cam_xpos`, `data.cam_xmat`); they become the views' intrinsics and extrinsics of the
+  upright images (pipeline.cameras.mujoco_camera, docs/format.md "Cameras"). LIBERO-layout files from
+  elsewhere have none, and none are stored; nor with `--orientation rotate180` (a mirrored image has no camera).
+- frame times: the control rate (20 Hz), round(k * 1e9 / fps) ns for the frame's recorded step k.
 """
 
 from __future__ import annotations
@@ -30,13 +36,20 @@ from typing import Literal
 
 import numpy as np
 
+from pipeline.cameras import fixed_rate_timestamps, mujoco_camera
 from pipeline.options import IngestOptions
 from pipeline.orientation import DEFAULT_ORIENTATION, ORIENTATIONS, orient
 from pipeline.schema import DatasetSpec, ViewSpec
-from pipeline.sources.base import BadEpisode, Episode, Source, Task
+from pipeline.sources.base import BadEpisode, Camera, Episode, Source, Task
 from pipeline.sources.hdf5_util import demo_names, expand_inputs, json_attr, open_hdf5, read_array, task_ids
 
-CAMERAS = (("agentview_rgb", "agentview", "third_person"), ("eye_in_hand_rgb", "eye_in_hand", "wrist"))
+# obs/ image dataset, view name, role, the MuJoCo camera it was rendered from (`cameras/<camera>` of a demo)
+CAMERAS = (
+    ("agentview_rgb", "agentview", "third_person", "agentview"),
+    ("eye_in_hand_rgb", "eye_in_hand", "wrist", "robot0_eye_in_hand"),
+)
+CAMERA_GROUP = "cameras"  # data/demo_i/cameras/<camera>/{cam_fovy [T], cam_xpos [T, 3], cam_xmat [T, 9]}
+CAMERA_DATASETS = ("cam_fovy", "cam_xpos", "cam_xmat")
 # LIBERO obs/ key -> (the state names it contributes, the robosuite observation quantity each name reads;
 # sim_eval.obs_adapter serves a trained policy's state from the same table)
 STATE_KEYS: dict[str, tuple[tuple[str, str, int], ...]] = {
@@ -120,11 +133,22 @@ class LiberoSource(Source):
             if obs is None:
                 raise BadEpisode(path, demos[0], "obs", "group missing")
             views, state_names = [], []
-            for key, name, role in CAMERAS:
+            recorded = f["data"][demos[0]].get(CAMERA_GROUP) or {}
+            with_cameras = self.args.orientation == "upright" and all(c in recorded for *_, c in CAMERAS)
+            for key, name, role, _ in CAMERAS:
                 if key not in obs:
                     raise BadEpisode(path, demos[0], f"obs/{key}", "dataset missing")
                 _, h, w, _ = obs[key].shape
-                views.append(ViewSpec(name=name, role=role, height=int(h), width=int(w)))
+                views.append(
+                    ViewSpec(
+                        name=name,
+                        role=role,
+                        height=int(h),
+                        width=int(w),
+                        intrinsics=with_cameras,
+                        extrinsics=with_cameras,
+                    )
+                )
             for key in self._state_keys():
                 if key not in obs:
                     raise BadEpisode(path, demos[0], f"obs/{key}", "dataset missing")
@@ -146,8 +170,23 @@ class LiberoSource(Source):
                 "state_keys": self._state_keys(),
                 "action_key": self.args.action_key,
                 **declared,
+                **self._camera_note(bool(recorded), with_cameras),
+                "frame_times": f"control rate: round(k * 1e9 / {LIBERO_FPS:g}) ns for recorded step k",
             },
+            timestamps=True,
         )
+
+    def _camera_note(self, recorded: bool, stored: bool) -> dict:
+        if stored:
+            return {
+                "cameras": "recorded MuJoCo cameras (data/demo_i/cameras), as the upright images' OpenCV cameras"
+            }
+        if recorded:
+            return {
+                "cameras": "not stored: --orientation rotate180 mirrors the images left-right, which no camera "
+                "describes (docs/format.md, Cameras)"
+            }
+        return {}
 
     def _declared(self, f, path: str) -> dict:
         """What a collected file declares about itself (obs alignment, render), checked against --pairing."""
@@ -188,6 +227,8 @@ class LiberoSource(Source):
 
     def episodes(self, task: Task) -> Iterator[Episode | BadEpisode]:
         path = task.paths[0]
+        spec = self.spec(task)
+        with_cameras = {v.name: v.extrinsics for v in spec.views}
         with open_hdf5(path) as f:
             demos = demo_names(f, path)
             problem = json_attr(f["data"], "problem_info", path) or {}
@@ -200,11 +241,13 @@ class LiberoSource(Source):
             extra = {k: v.decode() if isinstance(v, bytes) else str(v) for k, v in extra.items()}
             for demo in demos:
                 try:
-                    yield self._episode(f["data"][demo], path, demo, instructions, extra)
+                    yield self._episode(f["data"][demo], path, demo, instructions, extra, with_cameras)
                 except BadEpisode as err:
                     yield err
 
-    def _episode(self, g, path: str, demo: str, instructions: list[str], extra: dict) -> Episode:
+    def _episode(
+        self, g, path: str, demo: str, instructions: list[str], extra: dict, with_cameras: dict[str, bool]
+    ) -> Episode:
         key = self.args.action_key
         actions = np.asarray(read_array(g, key, path, demo), dtype=np.float32)  # [T, 7]
         if actions.ndim != 2 or actions.shape[0] == 0:
@@ -214,7 +257,8 @@ class LiberoSource(Source):
         obs = g["obs"]
         n = actions.shape[0]
         images = {}
-        for key, name, _ in CAMERAS:
+        cameras = {}
+        for key, name, _, camera in CAMERAS:
             img = read_array(obs, key, path, demo, prefix="obs/")  # [T, H, W, 3], upside-down
             if img.shape[0] != n:
                 raise BadEpisode(path, demo, f"obs/{key}", f"{img.shape[0]} frames but {n} actions")
@@ -227,6 +271,8 @@ class LiberoSource(Source):
                 )
             img = orient(img, self.args.orientation)
             images[name] = np.ascontiguousarray(img)
+            if with_cameras[name]:
+                cameras[name] = self._camera(g, path, demo, camera, n, img.shape[1:3])
         parts = []
         for key in self._state_keys():
             x = np.asarray(read_array(obs, key, path, demo, prefix="obs/"), dtype=np.float32)
@@ -251,4 +297,28 @@ class LiberoSource(Source):
             instructions=instructions,
             success=True,
             metadata={"demo": demo, "num_raw_steps": int(n), **extra},
+            timestamps_ns=fixed_rate_timestamps(keep, LIBERO_FPS),
+            cameras={
+                k: Camera(intrinsics=c.intrinsics[keep], extrinsics=c.extrinsics[keep])
+                for k, c in cameras.items()
+            },
         )
+
+    def _camera(self, g, path: str, demo: str, camera: str, n: int, size: tuple[int, int]) -> Camera:
+        """The recorded MuJoCo camera `camera` of demo group `g` as the stored camera of its n upright frames."""
+        group = g.get(CAMERA_GROUP)
+        if group is None or camera not in group:
+            raise BadEpisode(path, demo, f"{CAMERA_GROUP}/{camera}", "missing (the file's first demo has it)")
+        arrays = {}
+        for key, shape in zip(CAMERA_DATASETS, ((n,), (n, 3), (n, 9)), strict=True):
+            where = f"{CAMERA_GROUP}/{camera}/{key}"
+            arr = np.asarray(read_array(group[camera], key, path, demo, prefix=f"{CAMERA_GROUP}/{camera}/"))
+            if arr.shape != shape or not np.issubdtype(arr.dtype, np.floating):
+                raise BadEpisode(
+                    path, demo, where, f"expected float {list(shape)}, got {arr.dtype} {list(arr.shape)}"
+                )
+            arrays[key] = arr.astype(np.float64)
+        intrinsics, extrinsics = mujoco_camera(
+            arrays["cam_fovy"], arrays["cam_xpos"], arrays["cam_xmat"], *size
+        )
+        return Camera(intrinsics=intrinsics, extrinsics=extrinsics)

@@ -33,7 +33,7 @@ from pipeline.options import (
     not_content,
 )
 from pipeline.schema import DatasetSpec, ViewSpec
-from pipeline.sources.base import BadEpisode, Episode
+from pipeline.sources.base import BadEpisode, Camera, Episode
 from pipeline.sources.images import parse_image_size, resize_frames  # noqa: F401  (re-exported)
 
 FPS = 15.0
@@ -309,7 +309,29 @@ def finish_episode(opts: DroidOptions, ep: Episode, ids: list[str]) -> Iterator[
             instructions=list(ep.instructions),
             success=ep.success,
             metadata={**ep.metadata, "source_range": [start, end]},
+            timestamps_ns=None if ep.timestamps_ns is None else ep.timestamps_ns[start:end],
+            cameras={
+                v: Camera(
+                    intrinsics=None if cam.intrinsics is None else cam.intrinsics[start:end],
+                    extrinsics=None if cam.extrinsics is None else cam.extrinsics[start:end],
+                )
+                for v, cam in (ep.cameras or {}).items()
+            },
         )
+
+
+def pose_matrices(pose: np.ndarray) -> np.ndarray:
+    """DROID poses [T, 6] = x, y, z, then extrinsic x-y-z Euler angles in radians (scipy's "xyz", the
+    convention of droid/misc/transformations.py) -> 4 x 4 rigid transforms [T, 4, 4] (R = Rz(c) Ry(b) Rx(a))."""
+    pose = np.asarray(pose, dtype=np.float64).reshape(-1, 6)  # [T, 6]
+    a, b, c = pose[:, 3], pose[:, 4], pose[:, 5]  # [T] each
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    out = np.tile(np.eye(4), (pose.shape[0], 1, 1))  # [T, 4, 4]
+    out[:, 0, :3] = np.stack([cc * cb, cc * sb * sa - sc * ca, cc * sb * ca + sc * sa], axis=1)
+    out[:, 1, :3] = np.stack([sc * cb, sc * sb * sa + cc * ca, sc * sb * ca - cc * sa], axis=1)
+    out[:, 2, :3] = np.stack([-sb, cb * sa, cb * ca], axis=1)
+    out[:, :3, 3] = pose[:, :3]
+    return out
 
 
 def check_finite(file: str, episode: str, key: str, arr: np.ndarray) -> None:

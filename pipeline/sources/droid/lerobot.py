@@ -181,6 +181,7 @@ def chunk_lerobot_episodes(
                     **({"file_path": file_path} if has_path else {}),
                     "columns": {"state": state_cols, "action": action_cols},
                 },
+                timestamps_ns=lerobot.frame_times(file, ep, rows, T),
             )
             yield from finish_episode(opts, episode, ids)
         except BadEpisode as err:

@@ -5,12 +5,20 @@ trajectory.h5 (one row per 15 Hz control step):
   observation/robot_state/{joint_positions (7), cartesian_position (6), gripper_position ()}
   action/{joint_velocity, joint_position (7), cartesian_position (6), gripper_position ()}
   observation/camera_type/<serial>             0 = wrist, 1 = exterior (per step, constant)
-  observation/camera_extrinsics/<serial>_left  (6) camera pose per step
+  observation/camera_extrinsics/<serial>_left  (6) camera pose per step: x, y, z, extrinsic xyz Euler angles
+                                               (camera-to-robot-base, OpenCV camera axes)
+  observation/camera_intrinsics/<serial>_left  (3, 3) camera matrix per step, at the video's resolution:
+                                               written by the DROID code, absent from the 1.0.1 release
   observation/timestamp/cameras/<serial>_estimated_capture   capture time of the step's frame, ms
+  observation/timestamp/robot_state/read_start  host clock (ms) when the step's robot state was read
 Frames are aligned to steps by these timestamps: the step's capture time relative to step 0 is matched to
 the nearest video frame time (PTS) relative to the first frame; a step further than one frame period
 from every frame (the MP4 is shorter than the trajectory or lost frames) is an error. Exterior 1/2 follow
 the metadata's ext1_cam_serial/ext2_cam_serial, else ascending serial.
+
+Cameras (docs/format.md "Cameras"): each view's per-step extrinsics become its 4 x 4 camera-to-base poses
+(common.pose_matrices); intrinsics only where the trajectory has them, scaled to the stored image size. Frame
+times: read_start (ms -> ns) when present, else the control rate (15 Hz).
 """
 
 from __future__ import annotations
@@ -22,8 +30,10 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.sources.base import BadEpisode, Episode
+from pipeline.cameras import fixed_rate_timestamps, scale_intrinsics, timestamps_problem
+from pipeline.sources.base import BadEpisode, Camera, Episode
 from pipeline.sources.droid.common import (
+    FPS,
     VIEWS,
     DroidOptions,
     action_parts,
@@ -32,6 +42,7 @@ from pipeline.sources.droid.common import (
     finish_episode,
     instructions_for,
     is_success,
+    pose_matrices,
     resize_frames,
 )
 
@@ -156,6 +167,42 @@ def align_frames(file: str, ep: str, key: str, video_times: np.ndarray, step_ms:
     return idx
 
 
+INTRINSICS_KEY = "observation/camera_intrinsics/{serial}_left"
+READ_START_KEY = "observation/timestamp/robot_state/read_start"
+
+
+def _intrinsics(
+    file: str, ep: str, h5, serial: str, T: int, video: tuple[int, ...], stored: tuple[int, ...]
+) -> np.ndarray | None:
+    """fx, fy, cx, cy [T, 4] of a camera at the stored image size, from its per-step 3 x 3 camera matrices at
+    the video's size; None when the trajectory has none."""
+    key = INTRINSICS_KEY.format(serial=serial)
+    if key not in h5:
+        return None
+    K = np.asarray(h5[key][()], dtype=np.float64)
+    if K.shape != (T, 3, 3):
+        raise BadEpisode(file, ep, key, f"shape {list(K.shape)}, expected [{T}, 3, 3]")
+    check_finite(file, ep, key, K)
+    native = np.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], axis=1)  # [T, 4]
+    return scale_intrinsics(native, (int(video[0]), int(video[1])), (int(stored[0]), int(stored[1])))
+
+
+def _frame_times(file: str, ep: str, h5, T: int) -> np.ndarray:
+    """int64 [T] ns: the step's robot-state read time when recorded, else the control rate."""
+    if READ_START_KEY not in h5:
+        return fixed_rate_timestamps(np.arange(T), FPS)
+    ms = np.asarray(h5[READ_START_KEY][()], dtype=np.float64)
+    if ms.shape != (T,):
+        raise BadEpisode(file, ep, READ_START_KEY, f"shape {list(ms.shape)}, expected [{T}]")
+    check_finite(file, ep, READ_START_KEY, ms)
+    whole = np.floor(ms)  # ms -> ns in integers: float64 keeps whole epoch ms exactly, not epoch ns
+    times = whole.astype(np.int64) * 1_000_000 + np.rint((ms - whole) * 1e6).astype(np.int64)
+    problem = timestamps_problem(times, T)
+    if problem:
+        raise BadEpisode(file, ep, READ_START_KEY, problem)
+    return times
+
+
 def folder_episodes(opts: DroidOptions, folder: Path) -> Iterator[Episode | BadEpisode]:
     import av
     import h5py
@@ -186,7 +233,7 @@ def folder_episodes(opts: DroidOptions, folder: Path) -> Iterator[Episode | BadE
             [_dataset(file, ep, h5, f"action/{k}", T, d) for k, d in action_parts(opts.action_space)], axis=1
         )  # [T, Da]
         roles = camera_roles(file, ep, h5, meta)
-        images, extrinsics = {}, {}
+        images, extrinsics, cameras = {}, {}, {}
         for name, serial in roles.items():
             ts_key = f"observation/timestamp/cameras/{serial}_estimated_capture"
             if ts_key not in h5:
@@ -205,9 +252,13 @@ def folder_episodes(opts: DroidOptions, folder: Path) -> Iterator[Episode | BadE
             idx = align_frames(file, ep, mp4_key, times, step_ms)
             images[name] = resize_frames(np.ascontiguousarray(frames[idx]), opts.image_size)  # [T, H, W, 3]
             ext_key = f"observation/camera_extrinsics/{serial}_left"
+            pose = None
             if ext_key in h5:
                 ext = np.asarray(h5[ext_key][()], dtype=np.float64)
+                if ext.shape != (T, 6):
+                    raise BadEpisode(file, ep, ext_key, f"shape {list(ext.shape)}, expected [{T}, 6]")
                 check_finite(file, ep, ext_key, ext)
+                pose = pose_matrices(ext)  # [T, 4, 4]
                 extrinsics[name] = {
                     "serial": serial,
                     "first": [float(v) for v in ext[0]],
@@ -215,6 +266,10 @@ def folder_episodes(opts: DroidOptions, folder: Path) -> Iterator[Episode | BadE
                 }
             else:
                 extrinsics[name] = {"serial": serial}
+            intrinsics = _intrinsics(file, ep, h5, serial, T, frames.shape[1:3], images[name].shape[1:3])
+            if pose is not None or intrinsics is not None:
+                cameras[name] = Camera(intrinsics=intrinsics, extrinsics=pose)
+        frame_times = _frame_times(file, ep, h5, T)
     path_key = episode_path_key(str(folder.resolve()))
     keep = ("uuid", "lab", "building", "date", "scene_id", "user", "current_task", "robot_serial")
     episode = Episode(
@@ -226,5 +281,7 @@ def folder_episodes(opts: DroidOptions, folder: Path) -> Iterator[Episode | BadE
         instructions=instructions_for(opts, [uuid, path_key], [str(meta.get("current_task", ""))]),
         success=success,
         metadata={**{k: meta[k] for k in keep if k in meta}, "episode_path": path_key, "cameras": extrinsics},
+        timestamps_ns=frame_times,
+        cameras=cameras,
     )
     yield from finish_episode(opts, episode, [uuid, path_key])

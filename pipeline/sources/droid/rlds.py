@@ -28,9 +28,11 @@ import numpy as np
 import simplejpeg
 from google.protobuf.message import DecodeError
 
+from pipeline.cameras import fixed_rate_timestamps
 from pipeline.shards import decode_jpeg
 from pipeline.sources.base import BadEpisode, Episode
 from pipeline.sources.droid.common import (
+    FPS,
     LANGUAGE_KEYS,
     VIEWS,
     DroidOptions,
@@ -374,6 +376,7 @@ def convert_example(
         instructions=instructions_for(opts, ids, texts),
         success=success,
         metadata={**meta, "record_index": index},
+        timestamps_ns=fixed_rate_timestamps(np.arange(T), FPS),  # RLDS keeps no per-step time
     )
     yield from finish_episode(opts, episode, ids)
 
