@@ -12,7 +12,6 @@ are merged (in plan order) into the dataset files; `dataset.json` is written las
 
 from __future__ import annotations
 
-import contextlib
 import os
 import queue
 import re
@@ -232,8 +231,7 @@ def process_task(source_name: str, args: IngestOptions, task: Task, out: Path) -
             finish_shard()
     except BaseException:
         if writer is not None:
-            with contextlib.suppress(OSError):  # closing flushes: on a full disk it fails again
-                writer.abort()
+            writer.abort()
         if hasattr(items, "close"):
             items.close()  # a source generator stopped mid-file closes its input now (an open h5py file)
         remove_task_files(out, task.task_id)

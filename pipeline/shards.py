@@ -259,7 +259,11 @@ class ShardWriter:
         return footer
 
     def abort(self) -> None:
-        self.f.close()
+        """Remove the partial shard; closing flushes, which fails again on a full disk (the file goes anyway)."""
+        try:
+            self.f.close()
+        except OSError:
+            pass
         self.path.unlink(missing_ok=True)
 
 
