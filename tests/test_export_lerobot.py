@@ -287,6 +287,29 @@ def test_cameras_and_frame_times(recordings, tmp_path, run_cli, capsys):
     images = tmp_path / "images"
     assert run_cli("export", "lerobot", both, "--out", images, "--images", "--no-progress") == 0
     check(images, [near, far], "frames", exact=True)
+    # and back: `pipeline ingest lerobot` reads the exported cameras and frame times as its own
+    back = tmp_path / "back"
+    assert (
+        run_cli("ingest", "lerobot", images, "--out", back, "--image-encoding", "raw", "--no-progress") == 0
+    )
+    data = ShardedDataset(str(back))
+    assert [(v.name, v.intrinsics, v.extrinsics) for v in data.spec.views] == [
+        ("front", True, True),
+        ("wrist", False, True),
+    ]
+    for e, rec in enumerate((near, far)):
+        state, action = data.arrays(e)
+        np.testing.assert_array_equal(state, rec["state"])
+        np.testing.assert_array_equal(action, rec["action"])
+        front, wrist = data.camera(e, "front"), data.camera(e, "wrist")
+        assert front is not None and wrist is not None and wrist.intrinsics is None
+        np.testing.assert_array_equal(front.intrinsics, rec["intrinsics"].astype(np.float32))
+        np.testing.assert_array_equal(front.extrinsics, rec["front_pose"].astype(np.float32))
+        np.testing.assert_array_equal(wrist.extrinsics, rec["wrist_pose"].astype(np.float32))
+        times = data.timestamps(e)
+        assert times is not None
+        assert np.abs(times - (rec["times"] - rec["times"][0])).max() < 100  # ns: float32 seconds in between
+        np.testing.assert_array_equal(data.frame(e, "wrist", 3), rec["wrist"][3])
     grid = tmp_path / "grid"
     assert run_cli("export", "lerobot", both, "--out", grid, "--timestamps", "grid", "--no-progress") == 0
     check(grid, [near, far], "grid")
