@@ -45,7 +45,7 @@ from common.typed_cli import parse
 sys.path.insert(0, str(REPO / "tests"))
 
 HEIGHT, WIDTH, FPS = 180, 320, 15
-DROID_FRAMES = 27.6e6  # REFERENCE.md section 2 (timesteps of 3 views each)
+DROID_FRAMES = 27.6e6  # docs/design.md, "Storage arithmetic of caches" (timesteps of 3 views each)
 MODES = {"passthrough": [], "decode": ["--decode-jpeg"]}  # mode -> extra CLI args
 VIEW_KEYS = ("exterior_image_1_left", "exterior_image_2_left", "wrist_image_left")  # RLDS step keys
 

@@ -274,7 +274,7 @@ def main() -> None:
     body += (
         f"\n\n**Result: 2 workers / 1 worker = {speedup:.2f}x** (goal >= 1.8x: "
         f"{'met' if speedup >= 1.8 else 'NOT met'}) on {os.cpu_count()} cores. One rendering worker "
-        "already uses more than one core (llvmpipe threads, REFERENCE.md §4: ~1.2 cores), so two workers on "
+        "already uses more than one core (llvmpipe threads, docs/design.md, LIBERO: ~1.2 cores), so two workers on "
         "two cores cannot double; the ceiling there is ~1.5-1.7x, less when other jobs load the machine.\n\n"
     )
     body += (

@@ -75,7 +75,7 @@ def make_episodes(num_episodes: int, num_frames: int, size: int = 128, seed: int
 
 
 def write_libero_files(episodes: list[Episode], out_dir: Path, num_files: int = 2) -> list[Path]:
-    """LIBERO processed-demo layout (REFERENCE.md §4), episodes split into `num_files` contiguous blocks, so
+    """LIBERO processed-demo layout (docs/design.md "LIBERO"), episodes split into `num_files` contiguous blocks, so
     the ingested dataset keeps the episodes in their original order (file names sort in plan order)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [

@@ -1,4 +1,4 @@
-"""LIBERO set up offline (REFERENCE.md §4): config file, headless GL backend, assets path.
+"""LIBERO set up offline (docs/design.md "LIBERO"): config file, headless GL backend, assets path.
 
 `setup_libero()` must run before anything imports `libero.libero`: it writes LIBERO's config.yaml into a
 folder the project controls, points `LIBERO_CONFIG_PATH` at it (so LIBERO never calls `input()`), picks a

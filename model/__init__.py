@@ -1,2 +1,2 @@
 """GWM-VLA model: Qwen3-VL with latent-action queries, a block-causal latent world model over VGGT-Omega
-tokens, and a flow-matching action head (see docs and DESIGN.md "Method recap")."""
+tokens, and a flow-matching action head (see docs and docs/design.md "Method")."""

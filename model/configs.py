@@ -1,7 +1,7 @@
 """Typed configs of the GWM-VLA model and its two named recipes, `tiny` (CPU tests) and `paper`.
 
-Sizes of the `paper` recipe: the VLM is Qwen3-VL-2B exactly (REFERENCE.md §6); the VGGT-Omega token width
-is 2048 (frame + global halves of the 1024-d aggregator, REFERENCE.md §1); the world model (depth 12, width
+Sizes of the `paper` recipe: the VLM is Qwen3-VL-2B exactly (docs/design.md "Paper-size model"); the VGGT-Omega token width
+is 2048 (frame + global halves of the 1024-d aggregator, docs/design.md "VGGT-Ω"); the world model (depth 12, width
 1024, 8 heads) follows VLA-JEPA's block-causal predictor; the action head (16 layers, width 768, 12 heads)
 follows VLA-JEPA's DiT-B head. K = 8 queries per step as in VLA-JEPA. T = 8 and P = 256 (a 256 px wrist view
 at patch 16) are this project's choices: the GWM-VLA paper does not state them.

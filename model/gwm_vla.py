@@ -5,7 +5,7 @@ and gives A [B, T, K, H]. The action head is trained with flow matching on the n
 conditioned on A (or on the embodied queries) and s_0. With a cache attached, the world model predicts
 p_hat_{1..T} from the ground-truth p_{0..T-1}, r_{0..T-1} and A (teacher forcing). L = L_action + lambda L_wm.
 
-Batch keys consumed (DESIGN.md "A training window", batched): observation.images.<view> uint8 [B, H, W, 3],
+Batch keys consumed (docs/design.md "A training window", batched): observation.images.<view> uint8 [B, H, W, 3],
 observation.state [B, Ds], action [B, T, Da], action_is_pad bool [B, T], task list[str], and with a cache
 wm.patch_tokens [B, T+1, P, D], wm.register_tokens [B, T, 17, D], wm.is_pad bool [B, T+1]. With
 target_view="mixed" the cache keys come per view role instead: wm.wrist.<name> and wm.third_person.<name>;

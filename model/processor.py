@@ -1,6 +1,6 @@
 """The one processor of GWM-VLA, shared by training and inference.
 
-It turns a batch (DESIGN.md "A training window", batched) or one observation into model inputs:
+It turns a batch (docs/design.md "A training window", batched) or one observation into model inputs:
 - state and action normalised with the dataset statistics (`stats.json` of `pipeline ingest`, keys
   "observation.state" and "action", each with mean/std/q01/q99 lists);
   "mean_std": x_n = (x - mean) / max(std, eps); "quantile": x_n = 2 (x - q01) / max(q99 - q01, eps) - 1

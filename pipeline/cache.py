@@ -196,7 +196,7 @@ def bytes_per_frame(tokens: int, token_dim: int, dtype: str) -> int:
 
 
 def projected_size(ds: ShardedDataset, args: CacheOptions, token_dim: int | None = None) -> dict[str, Any]:
-    """Cache size from the arithmetic of REFERENCE.md §2: frames x (P + 17) x D x bytes (+ int8 scales)."""
+    """Cache size from the arithmetic of docs/design.md "Storage arithmetic of caches": frames x (P + 17) x D x bytes (+ int8 scales)."""
     token_dim = encoder_token_dim(args) if token_dim is None else token_dim
     view = ds.spec.view(resolve_view_order(ds, args.target_view)[0])
     layout = frame_layout(view.height, view.width, args.resolution, args.pool)

@@ -1,4 +1,4 @@
-"""Training windows (DESIGN.md "A training window") and the distributed, resumable sampler.
+"""Training windows (docs/design.md "A training window") and the distributed, resumable sampler.
 
 One window per (episode, start frame t): every view at t, state at t, actions t .. t+T-1 (steps past the
 episode end repeat the last action and are flagged in `action_is_pad`). Only the images at t are read and

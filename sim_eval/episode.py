@@ -1,6 +1,6 @@
 """One evaluation episode under the standard protocol: reset, init state, perturb, settle, step.
 
-Protocol (REFERENCE.md §4): `env.seed(7)` at build; per trial `np.random.seed(reset_seed(7, trial))` (it
+Protocol (docs/design.md "LIBERO"): `env.seed(7)` at build; per trial `np.random.seed(reset_seed(7, trial))` (it
 places the fixed fixtures), `reset()`, then `set_init_state(init[trial])`; `settle_steps` steps with
 `[0,0,0,0,0,0,-1]` (not counted); then up to `max_steps` policy steps; success is the env's `done`. Images
 are rendered at `resolution` and rotated 180° before the policy sees them.

@@ -1,4 +1,4 @@
-"""LIBERO environments built offline, and the standard evaluation protocol (REFERENCE.md §4).
+"""LIBERO environments built offline, and the standard evaluation protocol (docs/design.md "LIBERO").
 
 `setup_libero()` (defined in `common.libero_offline`, re-exported here) must run before anything imports
 `libero.libero`: it writes LIBERO's config.yaml, sets `LIBERO_CONFIG_PATH`, picks a headless GL backend and
@@ -45,7 +45,7 @@ RENDER_RESOLUTION = 256
 ACTION_DIM = 7
 AGENTVIEW = "agentview"
 WRIST = "robot0_eye_in_hand"
-# observation keys handed to policies (the training-window names of DESIGN.md)
+# observation keys handed to policies (the training-window names of docs/design.md)
 IMAGE_KEYS = {AGENTVIEW: "observation.images.agentview", WRIST: "observation.images.wrist"}
 STATE_KEY = "observation.state"  # eef pos (3) + eef axis-angle (3) + gripper qpos (2), openpi's LIBERO state
 

@@ -1,4 +1,4 @@
-"""Policies the harness can evaluate, all behind the DESIGN.md policy contract.
+"""Policies the harness can evaluate, all behind the policy contract of docs/design.md.
 
 `predict_action_chunk(observation) -> float32 [T, 7]` and `reset()`; optionally
 `predict_action_chunks(list[observation]) -> list[float32 [T, 7]]`, which the worker pool calls once per round
@@ -80,7 +80,7 @@ class RandomPolicy:
 
 @dataclass(frozen=True)
 class ScriptedConfig:
-    """Waypoints of the rim-grasp pick-and-place expert (REFERENCE.md §4), metres relative to objects."""
+    """Waypoints of the rim-grasp pick-and-place expert (docs/design.md "LIBERO"), metres relative to objects."""
 
     grasp_offset_y: float = -0.045  # grasp the bowl rim this far along y from its centre
     approach_height: float = 0.10  # hover above the grasp point before descending

@@ -1,4 +1,4 @@
-"""Writes LIBERO processed-demo HDF5 files in the official layout (REFERENCE.md §4) with h5py.
+"""Writes LIBERO processed-demo HDF5 files in the official layout (docs/design.md "LIBERO") with h5py.
 
 Images are stored upside-down (OpenGL convention) as LIBERO's create_dataset.py does: the *upright*
 content is generated first and flipped on write, so tests can compare against the upright truth.

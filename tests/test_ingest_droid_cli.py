@@ -1,5 +1,5 @@
 """End to end: `pipeline ingest droid SRC --out DIR` (RLDS and raw inputs) -> pipeline.loader.WindowDataset;
-bad input through the CLI; the --dry-run projection and its arithmetic (REFERENCE.md section 2)."""
+bad input through the CLI; the --dry-run projection and its arithmetic (docs/design.md, "Storage arithmetic of caches")."""
 
 from __future__ import annotations
 
@@ -125,7 +125,7 @@ def test_cli_bad_input_exit_code_and_skip_bad(tmp_path, run_cli, capsys):
 
 
 def test_dry_run_uses_the_cache_stage_projection(tmp_path):
-    """REFERENCE.md section 2's numbers, through the cache stage's own functions (which the dry run calls)."""
+    """The storage arithmetic of docs/design.md, through the cache stage's own functions (which the dry run calls)."""
     assert model_token_dim() == 2048
     assert bytes_per_frame(256, 2048, "fp16") == 2**20  # 256 tokens fp16 = 1 MiB per frame
     assert abs(bytes_per_frame(1369, 2048, "fp16") / 2**20 - 5.35) < 0.01  # 1369 tokens = 5.3 MiB

@@ -1,4 +1,4 @@
-"""The paper config builds on the meta device with Qwen3-VL-2B's exact parameter counts (REFERENCE.md §6)."""
+"""The paper config builds on the meta device with Qwen3-VL-2B's exact parameter counts (docs/design.md "Paper-size model")."""
 
 from __future__ import annotations
 

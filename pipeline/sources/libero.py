@@ -1,4 +1,4 @@
-"""LIBERO's processed demo HDF5 files (REFERENCE.md §4): one file per task, `data/demo_i/...`.
+"""LIBERO's processed demo HDF5 files (docs/design.md "LIBERO"): one file per task, `data/demo_i/...`.
 
 Conversions (recorded in the dataset descriptor's `spec.notes`):
 - images: both cameras, stored upside-down in the files (OpenGL convention); `--orientation upright`
