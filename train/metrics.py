@@ -1,5 +1,6 @@
 """Rank-0 metric sinks: <out_dir>/metrics.jsonl (always), TensorBoard (if installed), wandb offline (opt-in),
-and a tqdm progress bar with ETA."""
+and a tqdm progress bar with ETA; and `StepWindow`, the per-step values the trainer keeps on the device
+between its sync points and reduces over ranks there, in one collective and one device-to-host copy."""
 
 from __future__ import annotations
 
@@ -10,7 +11,9 @@ import resource
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
+import torch.distributed as dist
 
 METRICS_FILE = "metrics.jsonl"
 
@@ -20,6 +23,78 @@ def peak_memory_mib(device: torch.device) -> float:
     if device.type == "cuda":
         return torch.cuda.max_memory_allocated(device) / 2**20
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # ru_maxrss is KiB on Linux
+
+
+# this rank's host clocks of one step (seconds), in StepWindow's column order; `step_s` is the whole step
+HOST_CLOCKS = ("data_wait_s", "forward_s", "backward_s", "optimizer_s", "step_s")
+
+
+class StepWindow:
+    """The steps since the trainer's last sync point: per step the model's metrics (0-d device tensors, mean
+    over the micro-batches), the global gradient norm and the skip flag (device tensors too), and this rank's
+    host clocks (`HOST_CLOCKS`). Nothing is read from the device until `reduce`."""
+
+    def __init__(self) -> None:
+        self.names: list[str] | None = None  # metric keys, sorted (the same on every step and rank)
+        self._device: list[torch.Tensor] = []  # per step: float64 [M + 2] (metrics, grad norm, skipped)
+        self._host: list[list[float]] = []  # per step: HOST_CLOCKS
+
+    def __len__(self) -> int:
+        return len(self._device)
+
+    def add(
+        self,
+        metrics: dict[str, torch.Tensor],
+        grad_norm: torch.Tensor,
+        skipped: torch.Tensor,
+        clocks: dict[str, float],
+    ) -> None:
+        """Record one step (no host sync: the values are stacked on their device)."""
+        names = sorted(metrics)
+        if self.names is None:
+            self.names = names
+        elif names != self.names:
+            raise ValueError(f"the model's metrics changed from {self.names} to {names} between steps")
+        values = [metrics[k].detach().to(torch.float64) for k in names]
+        self._device.append(torch.stack([*values, grad_norm.detach().double(), skipped.double()]))  # [M+2]
+        self._host.append([float(clocks[k]) for k in HOST_CLOCKS])
+
+    def reduce(self, stop: bool, device: torch.device) -> tuple[list[dict[str, Any]], bool]:
+        """-> (one dict per step, whether any rank asked to stop), and the window is empty again.
+
+        Per step: every metric as the mean over ranks, `grad_norm` and `skipped` (global, so equal on every rank),
+        `data_wait_ranks` (the data wait of every rank, in rank order) and this rank's HOST_CLOCKS. One
+        all_gather of a float64 [W, n, M + 2 + |HOST_CLOCKS| + 1] tensor, then one copy to the host."""
+        if not self._device:
+            return [], stop
+        names = self.names or []
+        host = torch.tensor([[*clocks, float(stop)] for clocks in self._host], dtype=torch.float64).to(
+            device
+        )  # [n, |HOST_CLOCKS| + 1]
+        local = torch.cat([torch.stack(self._device), host], 1)  # [n, C]
+        rank, ranks = 0, local[None]  # [1, n, C]
+        if dist.is_available() and dist.is_initialized():
+            parts = [torch.empty_like(local) for _ in range(dist.get_world_size())]
+            dist.all_gather(parts, local)
+            rank, ranks = dist.get_rank(), torch.stack(parts)  # [W, n, C]
+        values = ranks.cpu().numpy()  # the one device-to-host copy
+        mine = values[rank]  # [n, C]
+        self._device, self._host = [], []
+        m, wait = len(names), len(names) + 2
+        steps = []
+        for i in range(values.shape[1]):
+            row: dict[str, Any] = {k: float(values[:, i, j].mean()) for j, k in enumerate(names)}
+            row["grad_norm"], row["skipped"] = float(values[0, i, m]), float(values[0, i, m + 1])
+            row["data_wait_ranks"] = [float(x) for x in values[:, i, wait]]
+            row.update((k, float(mine[i, wait + j])) for j, k in enumerate(HOST_CLOCKS))
+            steps.append(row)
+        return steps, bool(np.any(values[:, :, -1] > 0))
+
+
+def data_wait_max(steps: list[dict[str, Any]]) -> float:
+    """The data wait per step of the rank that waited most, over `StepWindow.reduce` rows: each rank's mean over
+    the steps, then the max over ranks (one starved rank holds every other one up at the next collective)."""
+    return float(np.mean([s["data_wait_ranks"] for s in steps], axis=0).max())
 
 
 def read_metrics(out_dir: str | Path) -> list[dict[str, Any]]:

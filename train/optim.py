@@ -51,8 +51,21 @@ def param_groups(model: nn.Module, cfg: OptimConfig) -> list[dict]:
 
 
 def build_optimizer(model: nn.Module, cfg: OptimConfig) -> torch.optim.AdamW:
-    # foreach=False: the same kernel for plain tensors and FSDP2 DTensors, so losses match across modes
-    return torch.optim.AdamW(param_groups(model, cfg), betas=cfg.betas, eps=cfg.eps, foreach=False)
+    # fused: one elementwise kernel for plain tensors and FSDP2 DTensor shards alike (losses match across
+    # modes), and the one AdamW implementation that takes `found_inf`, so `optimizer_step` can skip a step
+    # on the device without the host reading a flag
+    return torch.optim.AdamW(param_groups(model, cfg), betas=cfg.betas, eps=cfg.eps, fused=True)
+
+
+def optimizer_step(optimizer: torch.optim.Optimizer, skip: torch.Tensor) -> None:
+    """`optimizer.step()` unless `skip` (float32 0-d tensor, 1.0 = skip) is set, decided on the device: the fused
+    AdamW kernel then leaves parameters, moments and step counts exactly as they were (GradScaler's
+    `found_inf` protocol). No host sync; a non-fused optimizer refuses `found_inf` loudly."""
+    optimizer.found_inf = skip  # type: ignore[attr-defined]  # read by Adam(W).step
+    try:
+        optimizer.step()
+    finally:
+        del optimizer.found_inf  # type: ignore[attr-defined]
 
 
 def lr_factor(step: int, warmup: int, total: int, floor: float) -> float:

@@ -1,9 +1,12 @@
-"""The training loop: data -> forward/backward (grad accumulation) -> non-finite check -> clip -> AdamW ->
-schedule -> metrics -> checkpoint. Reads top to bottom; every rank runs the same code.
+"""The training loop: `run` builds the run (data, model, optimizer, resume) and `Trainer` trains it. A step is
+data -> forward/backward (grad accumulation) -> clip -> AdamW (skipped when the gradient norm is NaN/inf) ->
+schedule, with no host sync: the host reads the steps' values only at sync points (log and checkpoint steps),
+all ranks together in one collective. Every rank runs the same code.
 
-Stops cleanly (checkpoint, then return) on SIGTERM/SIGUSR1 from any rank, after `max_steps_per_run`, or
-at `steps`. A step whose loss or gradient norm is NaN/inf on any rank is skipped on all ranks (no
-optimizer update); `max_nonfinite_steps` consecutive skips abort the run.
+Stops cleanly (checkpoint, then return) on SIGTERM/SIGUSR1 from any rank (at the next sync point), after
+`max_steps_per_run`, or at `steps`. A step whose global gradient norm is NaN/inf (a non-finite loss makes it so)
+leaves the weights untouched on every rank; `max_nonfinite_steps` consecutive skips abort the run, noticed at the
+sync point that follows them (docs/training.md, "Non-finite steps").
 """
 
 from __future__ import annotations
@@ -33,8 +36,8 @@ from train.checkpoint import (
 )
 from train.data import DataError, TrainData, build_data, make_loader
 from train.distributed import DistInfo, all_reduce, init_distributed, parallelize, unwrap
-from train.metrics import MetricsLogger, peak_memory_mib
-from train.optim import build_optimizer, build_scheduler, clip_grad_norm
+from train.metrics import HOST_CLOCKS, MetricsLogger, StepWindow, data_wait_max, peak_memory_mib
+from train.optim import build_optimizer, build_scheduler, clip_grad_norm, optimizer_step
 from train.overrides import to_dict
 from train.recipes import TrainConfig
 
@@ -53,8 +56,8 @@ def gwm_vla_factory(model_cfg, stats: dict) -> nn.Module:
 
 class StopFlag:
     """Set by SIGTERM/SIGUSR1 (preemption), or by the launcher's death: a torchrun worker whose parent (the
-    agent) is gone was orphaned by a kill -9 of the launcher and must not keep training. The loop checks it once
-    per step on every rank."""
+    agent) is gone was orphaned by a kill -9 of the launcher and must not keep training. The trainer reads it at
+    every sync point, every rank's flag in the one reduction there."""
 
     def __init__(self) -> None:
         self.signal: int | None = None
@@ -216,163 +219,225 @@ def _run(
         logger.event(step, "info", note)
     try:
         with StopFlag() as stop:
-            result = _loop(
-                cfg,
-                info,
-                data,
-                model,
-                optimizer,
-                scheduler,
-                ckpt,
-                logger,
-                stop,
-                config_dict,
-                step,
-                skipped,
-                nonfinite_run,
-            )
+            parts = RunParts(cfg, info, data, model, optimizer, scheduler, ckpt, logger, stop, config_dict)
+            result = Trainer(parts, LoopState(step, skipped, nonfinite_run)).fit()
     finally:
         ckpt.wait()
         logger.close()
     return {**result, "notes": notes, "wm_loss": data.has_cache, "out_dir": str(out_dir)}
 
 
-def _loop(
-    cfg,
-    info: DistInfo,
-    data: TrainData,
-    model,
-    optimizer,
-    scheduler,
-    ckpt: Checkpointer,
-    logger: MetricsLogger,
-    stop: StopFlag,
-    config_dict,
-    step: int,
-    skipped: int,
-    nonfinite_run: int,
-):
-    sampler, accum, batch = data.sampler, cfg.optim.grad_accum, cfg.data.batch_size
-    samples_per_step = batch * accum * info.world_size
+@dataclasses.dataclass(frozen=True)
+class RunParts:
+    """What `_run` builds once per run and the trainer uses: config, process, data, the wrapped model and its
+    optimizer and schedule, checkpointer, logger, stop flag, and the config as checkpoints record it."""
 
-    def loader_iter():
+    cfg: TrainConfig
+    info: DistInfo
+    data: TrainData
+    model: nn.Module
+    optimizer: torch.optim.Optimizer
+    scheduler: Any
+    ckpt: Checkpointer
+    logger: MetricsLogger
+    stop: StopFlag
+    config_dict: dict[str, Any]
+
+
+@dataclasses.dataclass
+class LoopState:
+    """The loop's counters a checkpoint records: optimizer steps done, steps skipped, current non-finite run."""
+
+    step: int = 0
+    skipped: int = 0
+    nonfinite_run: int = 0
+
+
+class Trainer:
+    """One run's training state; `train_step` is one optimizer step and `fit` the loop.
+
+    `train_step` never reads a value from the device: the metrics, the gradient norm and the skip decision stay
+    tensors in a `StepWindow`, and a step whose global gradient norm is NaN/inf is skipped by the optimizer
+    kernel itself (`optimizer_step`). The host learns of them at the next *sync point* — a log step
+    (`log.interval`), a checkpoint step, the last step of the run or of `max_steps_per_run` — where `sync`
+    reduces the window over ranks in one collective: it logs the skipped steps and the record, aborts after
+    `max_nonfinite_steps` skips in a row, and saves and stops when any rank asked to stop.
+    """
+
+    def __init__(self, parts: RunParts, state: LoopState) -> None:
+        self.parts, self.state = parts, state
+        cfg, info = parts.cfg, parts.info
+        self.accum, self.batch = cfg.optim.grad_accum, cfg.data.batch_size
+        self.samples_per_step = self.batch * self.accum * info.world_size
+        self.window = StepWindow()
+        self.pending: list[dict[str, Any]] = []  # reduced steps since the last record
+        self.sync_s = 0.0  # time spent in reductions since the last record
+        self.run_steps = 0  # steps of this invocation
+        self.lrs: dict[str, float] = {}  # learning rate per group of the last step
+        self.iterator = self._loader_iter()
+
+    def _loader_iter(self):
+        sampler, batch = self.parts.data.sampler, self.batch
         if len(sampler) < batch:
             sampler.set_epoch(sampler.epoch + 1)
             if len(sampler) < batch:
                 raise DataError(f"{len(sampler)} windows per rank per epoch < data.batch_size={batch}")
         # the loader's base seed comes from its own generator, not the global RNG (which drives the noise)
-        return iter(make_loader(data, cfg.data, torch.Generator().manual_seed(cfg.data.seed + sampler.epoch)))
+        generator = torch.Generator().manual_seed(self.parts.cfg.data.seed + sampler.epoch)
+        return iter(make_loader(self.parts.data, self.parts.cfg.data, generator))
 
-    def save(reason: str) -> None:
-        meta = {
-            "config": config_dict,
-            "scheduler": scheduler.state_dict(),
-            "sampler": sampler.state_dict(),
-            "skipped_steps": skipped,
-            "nonfinite_run": nonfinite_run,
-            "world_size": info.world_size,
-            "reason": reason,
-            "stats": data.stats,
-            "dataset": data.spec,
-        }
-        path = ckpt.save(step, model, optimizer, meta)
-        logger.event(step, "checkpoint", f"{reason}: {path}")
+    def _next_batch(self) -> Any:
+        try:
+            item = next(self.iterator)
+        except StopIteration:
+            self.parts.data.sampler.set_epoch(self.parts.data.sampler.epoch + 1)
+            self.iterator = self._loader_iter()
+            item = next(self.iterator)
+        self.parts.data.sampler.advance(self.batch)
+        return item
 
-    it = loader_iter()
-    start_step, run_steps, stop_reason = step, 0, "done"
-    while step < cfg.steps:
+    def train_step(self) -> None:
+        """grad_accum micro-batches -> clip -> AdamW (skipped on the device when the norm is not finite) ->
+        schedule; the step's values go to the window. No host sync, no collective of the trainer's own."""
+        p = self.parts
+        clocks = dict.fromkeys(HOST_CLOCKS, 0.0)
         t_step = time.perf_counter()
-        data_wait, metric_sums = 0.0, {}
-        phase = dict.fromkeys(("forward_s", "backward_s", "optimizer_s", "sync_s"), 0.0)  # log.phase_times
-        for micro in range(accum):
+        metrics: dict[str, torch.Tensor] = {}
+        for micro in range(self.accum):
             t0 = time.perf_counter()
-            try:
-                item = next(it)
-            except StopIteration:
-                sampler.set_epoch(sampler.epoch + 1)
-                it = loader_iter()
-                item = next(it)
-            data_wait += time.perf_counter() - t0
-            sampler.advance(batch)
-            with micro_sync(model, micro == accum - 1):
-                t1 = time.perf_counter()
-                loss, metrics = model(item)
+            item = self._next_batch()
+            t1 = time.perf_counter()
+            with micro_sync(p.model, micro == self.accum - 1):
+                loss, values = p.model(item)
                 t2 = time.perf_counter()
-                (loss / accum).backward()  # DDP: the bucketed gradient all-reduce overlaps this
-                phase["forward_s"] += t2 - t1
-                phase["backward_s"] += time.perf_counter() - t2
-            for key, value in metrics.items():
-                metric_sums[key] = metric_sums.get(key, 0.0) + float(value) / accum
-        t3 = time.perf_counter()
-        grad_norm = float(clip_grad_norm(model, cfg.optim.grad_clip))
-        finite = all(torch.isfinite(torch.tensor(v)) for v in metric_sums.values()) and torch.isfinite(
-            torch.tensor(grad_norm)
-        )
-        phase["optimizer_s"] += time.perf_counter() - t3  # gradient clipping (its norm is reduced)
+                (loss / self.accum).backward()  # DDP: the bucketed gradient all-reduce overlaps this
+            t3 = time.perf_counter()
+            for key, value in values.items():
+                metrics[key] = metrics.get(key, 0.0) + value.detach().double() / self.accum
+            clocks["data_wait_s"] += t1 - t0
+            clocks["forward_s"] += t2 - t1
+            clocks["backward_s"] += t3 - t2
         t4 = time.perf_counter()
-        wait_max, bad_any, stop_any = all_reduce(
-            [data_wait, float(not finite), float(stop.requested)], "max", info.device
+        grad_norm = clip_grad_norm(p.model, p.cfg.optim.grad_clip)  # global over ranks: every rank agrees
+        skipped = (~torch.isfinite(grad_norm)).float()  # 0-d, 1.0 = no update
+        self.lrs = {g["name"]: g["lr"] for g in p.optimizer.param_groups}
+        optimizer_step(p.optimizer, skipped)
+        p.optimizer.zero_grad(set_to_none=True)
+        p.scheduler.step()
+        clocks["optimizer_s"] = time.perf_counter() - t4
+        clocks["step_s"] = time.perf_counter() - t_step
+        self.window.add(metrics, grad_norm, skipped, clocks)
+        self.state.step += 1
+        self.run_steps += 1
+        p.logger.advance()
+
+    def at_sync_point(self) -> bool:
+        cfg, step = self.parts.cfg, self.state.step
+        return (
+            step % cfg.log.interval == 0
+            or step % cfg.checkpoint.interval == 0
+            or step == cfg.steps
+            or bool(cfg.max_steps_per_run and self.run_steps >= cfg.max_steps_per_run)
         )
-        phase["sync_s"] += time.perf_counter() - t4
-        lrs = {g["name"]: g["lr"] for g in optimizer.param_groups}
-        if bad_any:
-            optimizer.zero_grad(set_to_none=True)
-            skipped, nonfinite_run = skipped + 1, nonfinite_run + 1
-            logger.event(
-                step,
-                "skipped",
-                f"non-finite loss/grad norm (loss={metric_sums.get('loss')}, "
-                f"grad_norm={grad_norm}); {nonfinite_run} in a row",
-            )
-            if nonfinite_run >= cfg.max_nonfinite_steps:
-                raise NonFiniteLossError(
-                    f"{nonfinite_run} consecutive steps with NaN/inf loss or gradient norm "
-                    f"(max_nonfinite_steps={cfg.max_nonfinite_steps}); last at step {step}"
-                )
-        else:
-            t5 = time.perf_counter()
-            optimizer.step()
-            optimizer.zero_grad(set_to_none=True)
-            phase["optimizer_s"] += time.perf_counter() - t5
-            nonfinite_run = 0
-        t6 = time.perf_counter()
-        scheduler.step()
-        phase["optimizer_s"] += time.perf_counter() - t6
-        step, run_steps = step + 1, run_steps + 1
-        logger.advance()
-        names = sorted(metric_sums)
-        t7 = time.perf_counter()
-        means = [v / info.world_size for v in all_reduce([metric_sums[k] for k in names], "sum", info.device)]
-        phase["sync_s"] += time.perf_counter() - t7
-        if step % cfg.log.interval == 0 or step == cfg.steps:
-            elapsed = time.perf_counter() - t_step
-            record = {
-                **dict(zip(names, means, strict=True)),
-                "grad_norm": grad_norm,
-                "skipped": float(bad_any),
-                "lr": lrs.get("action_head", next(iter(lrs.values()))),
-                **{f"lr/{k}": v for k, v in lrs.items()},
-                "samples_per_s": samples_per_step / elapsed,
-                "data_wait_max_s": wait_max,
-                "step_time_s": elapsed,
-                "peak_memory_mib": peak_memory_mib(info.device),
-                "epoch": sampler.epoch,
-                **(phase if cfg.log.phase_times else {}),  # this rank's clock (rank 0 logs)
-            }
-            logger.log(step, record)
+
+    def sync(self) -> str | None:
+        """Reduce the window over ranks; log skipped steps (abort after max_nonfinite_steps in a row) and, at a
+        log step, the record; checkpoint when due. Returns why the run stops here, or None."""
+        p, state = self.parts, self.state
+        t0 = time.perf_counter()
+        steps, stop_any = self.window.reduce(p.stop.requested, p.info.device)
+        self.sync_s += time.perf_counter() - t0
+        first = state.step - len(steps)  # the 0-based index of the window's first step
+        for index, values in enumerate(steps, first):
+            self._count_skip(index, values)
+        self.pending += steps
+        if state.step % p.cfg.log.interval == 0 or state.step == p.cfg.steps:
+            self._log()
+        reason = None
         if stop_any:
-            stop_reason = "launcher_gone" if stop.orphaned else "signal"
-        elif cfg.max_steps_per_run and run_steps >= cfg.max_steps_per_run and step < cfg.steps:
-            stop_reason = "max_steps_per_run"
-        if stop_reason != "done" or step % cfg.checkpoint.interval == 0 or step == cfg.steps:
-            save(stop_reason if stop_reason != "done" else ("final" if step == cfg.steps else "interval"))
-        if stop_reason != "done":
-            logger.event(step, "stopped", f"{stop_reason}; resume with the same command")
-            break
-    return {
-        "step": step,
-        "start_step": start_step,
-        "stopped": stop_reason,
-        "skipped_steps": skipped,
-        "model": unwrap(model),
-    }
+            reason = "launcher_gone" if p.stop.orphaned else "signal"
+        elif (
+            p.cfg.max_steps_per_run and self.run_steps >= p.cfg.max_steps_per_run and state.step < p.cfg.steps
+        ):
+            reason = "max_steps_per_run"
+        if reason or state.step % p.cfg.checkpoint.interval == 0 or state.step == p.cfg.steps:
+            self.save(reason or ("final" if state.step == p.cfg.steps else "interval"))
+        if reason:
+            p.logger.event(state.step, "stopped", f"{reason}; resume with the same command")
+        return reason
+
+    def _count_skip(self, index: int, values: dict[str, Any]) -> None:
+        state = self.state
+        if not values["skipped"]:
+            state.nonfinite_run = 0
+            return
+        state.skipped, state.nonfinite_run = state.skipped + 1, state.nonfinite_run + 1
+        self.parts.logger.event(
+            index,
+            "skipped",
+            f"non-finite gradient norm (loss={values.get('loss')}, grad_norm={values['grad_norm']}); "
+            f"{state.nonfinite_run} in a row",
+        )
+        if state.nonfinite_run >= self.parts.cfg.max_nonfinite_steps:
+            raise NonFiniteLossError(
+                f"{state.nonfinite_run} consecutive steps with NaN/inf loss or gradient norm "
+                f"(max_nonfinite_steps={self.parts.cfg.max_nonfinite_steps}); last at step {index}"
+            )
+
+    def _log(self) -> None:
+        """The record of a log step: its own losses, gradient norm and learning rates; over the steps since the
+        last record, the throughput, the time split, the data wait (max over ranks) and the skipped steps."""
+        p, steps = self.parts, self.pending
+        n = len(steps)
+        elapsed = sum(s["step_s"] for s in steps) + self.sync_s
+        last, names = steps[-1], self.window.names or []
+        lrs = self.lrs
+        record = {
+            **{k: last[k] for k in names},
+            "grad_norm": last["grad_norm"],
+            "skipped": sum(int(s["skipped"]) for s in steps),
+            "lr": lrs.get("action_head", next(iter(lrs.values()))),
+            **{f"lr/{k}": v for k, v in lrs.items()},
+            "samples_per_s": self.samples_per_step * n / elapsed,
+            "data_wait_max_s": data_wait_max(steps),
+            "step_time_s": elapsed / n,
+            "peak_memory_mib": peak_memory_mib(p.info.device),
+            "epoch": p.data.sampler.epoch,
+        }
+        if p.cfg.log.phase_times:  # this rank's clock (rank 0 logs), per step
+            for key in ("forward_s", "backward_s", "optimizer_s"):
+                record[key] = sum(s[key] for s in steps) / n
+            record["sync_s"] = self.sync_s / n
+        p.logger.log(self.state.step, record)
+        self.pending, self.sync_s = [], 0.0
+
+    def save(self, reason: str) -> None:
+        p, state = self.parts, self.state
+        meta = {
+            "config": p.config_dict,
+            "scheduler": p.scheduler.state_dict(),
+            "sampler": p.data.sampler.state_dict(),
+            "skipped_steps": state.skipped,
+            "nonfinite_run": state.nonfinite_run,
+            "world_size": p.info.world_size,
+            "reason": reason,
+            "stats": p.data.stats,
+            "dataset": p.data.spec,
+        }
+        path = p.ckpt.save(state.step, p.model, p.optimizer, meta)
+        p.logger.event(state.step, "checkpoint", f"{reason}: {path}")
+
+    def fit(self) -> dict[str, Any]:
+        """Train up to cfg.steps (or until stopped); returns the run's summary."""
+        start_step, stopped = self.state.step, None
+        while self.state.step < self.parts.cfg.steps and stopped is None:
+            self.train_step()
+            if self.at_sync_point():
+                stopped = self.sync()
+        return {
+            "step": self.state.step,
+            "start_step": start_step,
+            "stopped": stopped or "done",
+            "skipped_steps": self.state.skipped,
+            "model": unwrap(self.parts.model),
+        }
