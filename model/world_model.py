@@ -53,10 +53,15 @@ def time_causal_mask_mod(tokens_per_step: int):
 
 
 def time_causal_block_mask(num_steps: int, tokens_per_step: int, device) -> BlockMask:
-    """The same mask as `time_causal_mask` as a FlexAttention BlockMask (shared over batch and heads)."""
+    """The same mask as `time_causal_mask` as a FlexAttention BlockMask (shared over batch and heads). On CUDA
+    the mask is built by a compiled function (create_block_mask's `_compile`): uncompiled it materialises the
+    dense [L, L] mask first, which the block mask exists to avoid; elsewhere it is built eagerly."""
     length = num_steps * tokens_per_step
     mask_mod = time_causal_mask_mod(tokens_per_step)
-    return create_block_mask(mask_mod, B=None, H=None, Q_LEN=length, KV_LEN=length, device=device)
+    compiled = torch.device(device).type == "cuda"
+    return create_block_mask(
+        mask_mod, B=None, H=None, Q_LEN=length, KV_LEN=length, device=device, _compile=compiled
+    )
 
 
 def _flex(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, block_mask) -> torch.Tensor:

@@ -33,6 +33,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from common.typed_cli import POSITIVE_INT, check_ranges, ranged
+from model.compile import COMPILE_BACKENDS
 from pipeline import SCHEMA_VERSION
 from pipeline.cache_format import (
     NUM_REGISTER_TOKENS,
@@ -127,6 +128,11 @@ class CacheOptions:
     """timesteps per encoder batch"""
     device: str = not_content("auto")
     """cuda / cpu / auto"""
+    compile: bool = not_content(False)
+    """torch.compile the encoder's blocks (model.compile; pays on a GPU over a long run; the tokens equal eager
+    ones within float rounding, as a change of --device does)"""
+    compile_backend: Literal[COMPILE_BACKENDS] = not_content("inductor")  # type: ignore[valid-type]
+    """torch.compile backend with --compile (aot_eager: graph capture without code generation)"""
     precision: Literal["auto", "bf16", "fp32"] = "auto"
     """encoder autocast: bf16 on GPU, fp32 on CPU when auto"""
     no_progress: bool = not_content(False)
@@ -246,6 +252,7 @@ def dataset_fingerprint(ds: ShardedDataset) -> str:
 def load_encoder(args: CacheOptions, device: torch.device, autocast: torch.dtype | None) -> Encoder:
     """The VGGT-Omega aggregator of `--checkpoint` (strict load; `--config` for reduced models), or the
     embedded random-init one (`--encoder embedded`)."""
+    from model.compile import compile_blocks
     from model.vggt_omega.checkpoint import load_aggregator
     from model.vggt_omega.config import AggregatorConfig
     from model.vggt_omega.encode import encode_timesteps
@@ -254,6 +261,9 @@ def load_encoder(args: CacheOptions, device: torch.device, autocast: torch.dtype
         from model.vggt_omega.embedded import EMBEDDED_NOTE, EMBEDDED_SEED, build_embedded, weights_sha256
 
         embedded = build_embedded(EMBEDDED_SEED, device)
+        weights = weights_sha256(embedded)  # before compiling: the sha names the weights, not the wrappers
+        if args.compile:
+            compile_blocks(embedded, args.compile_backend)
 
         def encode_embedded(images: Tensor, layer: Any) -> tuple[Tensor, Tensor]:
             return encode_timesteps(embedded, images, layer, 0, autocast)  # [B, P, D], [B, 17, D]
@@ -263,13 +273,15 @@ def load_encoder(args: CacheOptions, device: torch.device, autocast: torch.dtype
             embedded.config.depth,
             embedded.config.patch_size,
             name="vggt-omega-embedded",
-            weights_sha256=weights_sha256(embedded),
+            weights_sha256=weights,
             note=EMBEDDED_NOTE.format(seed=EMBEDDED_SEED),
         )
     config = None
     if args.config:
         config = AggregatorConfig.from_fixture_config(load_json(args.config))
     model = load_aggregator(args.checkpoint, config, device=device)
+    if args.compile:
+        compile_blocks(model, args.compile_backend)
 
     def encode(images: Tensor, layer: Any) -> tuple[Tensor, Tensor]:
         return encode_timesteps(model, images, layer, 0, autocast)  # [B, P, D], [B, 17, D]

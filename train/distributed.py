@@ -1,8 +1,9 @@
 """Process group from the environment (torchrun) and the parallel wrapping of a single-device model.
 
 `parallelize` applies, in this fixed order (as torchtitan does): activation checkpointing -> torch.compile
-per block -> FSDP2 `fully_shard` per block then the root (or DDP). Blocks are the children of every
-`nn.ModuleList` named `*blocks` or `*layers` (Qwen3-VL decoder + ViT, world model, action head).
+per block (every block, or the world model's / the action head's) -> FSDP2 `fully_shard` per block then the
+root (or DDP). Blocks are the children of every `nn.ModuleList` named `*blocks` or `*layers` (Qwen3-VL decoder
++ ViT, world model, action head; model.compile.block_lists).
 """
 
 from __future__ import annotations
@@ -15,9 +16,9 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from model.compile import block_lists, compile_blocks
 from train.recipes import ParallelConfig
 
-BLOCK_LIST_SUFFIXES = ("blocks", "layers")
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
@@ -57,15 +58,6 @@ def init_distributed(device: str = "auto", timeout_s: int = 1800) -> DistInfo:
     return DistInfo(rank, world, local_rank, dev)
 
 
-def block_lists(model: nn.Module) -> list[tuple[str, nn.ModuleList]]:
-    """(name, ModuleList) of every list of transformer blocks in the model."""
-    return [
-        (name, m)
-        for name, m in model.named_modules()
-        if isinstance(m, nn.ModuleList) and name.rsplit(".", 1)[-1].endswith(BLOCK_LIST_SUFFIXES)
-    ]
-
-
 def apply_activation_checkpointing(model: nn.Module) -> int:
     """Wrap every block in a non-reentrant checkpoint wrapper (state-dict names are unchanged)."""
     from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import checkpoint_wrapper
@@ -78,14 +70,17 @@ def apply_activation_checkpointing(model: nn.Module) -> int:
     return count
 
 
-def apply_compile(model: nn.Module) -> int:
-    """torch.compile each block in place (module.compile keeps parameter names)."""
-    count = 0
-    for _, blocks in block_lists(model):
-        for block in blocks:
-            block.compile()
-            count += 1
-    return count
+def apply_compile(model: nn.Module, cfg: ParallelConfig) -> int:
+    """torch.compile in place every block (`parallel.compile`), or the world model's and/or the action head's
+    (`parallel.compile_world_model` / `compile_action_head`); returns the number of compiled blocks."""
+    if cfg.compile:
+        return compile_blocks(model, cfg.compile_backend)
+    under = tuple(
+        name
+        for name, on in (("world_model", cfg.compile_world_model), ("action_head", cfg.compile_action_head))
+        if on
+    )
+    return compile_blocks(model, cfg.compile_backend, under) if under else 0
 
 
 def apply_fsdp(model: nn.Module, cfg: ParallelConfig, device: torch.device) -> nn.Module:
@@ -106,8 +101,7 @@ def parallelize(model: nn.Module, cfg: ParallelConfig, info: DistInfo) -> nn.Mod
     model.to(info.device)
     if cfg.activation_checkpointing:
         apply_activation_checkpointing(model)
-    if cfg.compile:
-        apply_compile(model)
+    apply_compile(model, cfg)
     if not info.distributed:
         return model
     if cfg.mode == "fsdp":

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from model.compile import COMPILE_BACKENDS
 from model.configs import (
     ActionHeadConfig,
     GWMVLAConfig,
@@ -91,12 +92,21 @@ class ParallelConfig:
     param_dtype: str = "float32"  # FSDP2 MixedPrecisionPolicy compute dtype of parameters
     reduce_dtype: str = "float32"  # FSDP2 gradient reduce dtype
     activation_checkpointing: bool = False  # recompute block activations in backward
-    compile: bool = False  # torch.compile each block
+    compile: bool = False  # torch.compile every block (VLM, world model, action head)
+    # the two below are off in every recipe: on a CPU the compile costs more than it saves, and whether it pays on
+    # a GPU is what benchmarks/device_suite.py measures (eager vs compiled); `compile` includes both
+    compile_world_model: bool = False  # torch.compile the world model's blocks
+    compile_action_head: bool = False  # torch.compile the action head's blocks
+    compile_backend: str = "inductor"  # torch.compile backend: inductor, aot_eager (CPU tests) or eager
     find_unused_parameters: bool = False  # DDP: tolerate parameters without gradients
 
     def __post_init__(self) -> None:
         if self.mode not in PARALLEL_MODES:
             raise ValueError(f"parallel.mode={self.mode!r}; expected one of {PARALLEL_MODES}")
+        if self.compile_backend not in COMPILE_BACKENDS:
+            raise ValueError(
+                f"parallel.compile_backend={self.compile_backend!r}; expected one of {COMPILE_BACKENDS}"
+            )
         for name in ("param_dtype", "reduce_dtype"):
             if getattr(self, name) not in DTYPES:
                 raise ValueError(f"parallel.{name}={getattr(self, name)!r}; expected one of {DTYPES}")
