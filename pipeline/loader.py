@@ -583,7 +583,8 @@ class RingCollate(_RingBuilder):
 class WindowLoader(DataLoader):
     """The DataLoader of `window_loader` and `mixture_loader`: with workers, each iterator hands batches over a
     `BatchRing` of `prefetch_factor` slots per worker (the batches torch lets a worker have in flight), sized
-    for a full batch; the ring lives as long as the iterator."""
+    for a full batch; the ring lives as long as the iterator. `_get_iterator` is private DataLoader API: the
+    torch sources it relies on are pinned by tests/test_loader_ring_contract.py (docs/design_notes.md)."""
 
     def _ring_user(self) -> tuple[_RingBuilder, int, int] | None:
         """What builds batches in the ring, windows per batch, bytes per batch (None: no ring)."""
