@@ -9,6 +9,19 @@ samples/s and MFU part of issue 7 needs CUDA and is skipped without it.
 
     uv run python benchmarks/bench_train.py [--steps 30 --rounds 3 --no-write]
     (worker, launched by the script: torchrun ... benchmarks/bench_train.py --worker SPEC.json)
+
+`--peers`: this trainer against the one users of the plugin would pick, on the same tiny GWM-VLA (the `debug`
+recipe's model, action loss only: no VGGT cache) and the same LeRobot-format data (synthetic episodes written
+by LeRobot's own writer, mp4; our side reads them through `pipeline ingest lerobot`): `torchrun
+train/pretrain.py` with 1 and 2 processes (gloo, DDP) vs `lerobot-train` with the plugin's policy
+(`--policy.path` of an export of the same model) and `accelerate launch --num_processes 2 lerobot-train`;
+same per-process batch, steps and DataLoader workers, one intra-op thread per process. Each side's own records
+give the figures: ours metrics.jsonl (samples_per_s and data_wait_max_s over step_time_s), LeRobot its log
+lines (smp/s = global batch / (updt_s + data_s), data_s the data share; both the slowest rank's); the steps
+of the first log window after warm-up are dropped on both sides. >= 5 interleaved trials; goal >= 1.5x
+lerobot-train at 2 processes.
+
+    uv run python benchmarks/bench_train.py --peers [--trials 5 --steps 40 --no-write]
 """
 
 from __future__ import annotations
@@ -44,6 +57,16 @@ class TrainBenchOptions:
     """per-rank batch (debug recipe default 4)"""
     num_workers: int = 0
     """DataLoader workers per rank (debug default 0)"""
+    peers: bool = False
+    """time torchrun train/pretrain.py against lerobot-train / accelerate launch lerobot-train (see above)"""
+    trials: int = 5
+    """--peers: interleaved launches of every setting (>= 5 for a result)"""
+    episodes: int = 12
+    """--peers: synthetic episodes of the LeRobot dataset"""
+    frames: int = 40
+    """--peers: frames per episode"""
+    work: str | None = None
+    """--peers: work directory (default: a temporary one, removed after)"""
     worker: str | None = None
     """internal: SPEC.json of a worker this script launches under torchrun"""
     no_write: bool = False
@@ -186,6 +209,11 @@ SETTINGS = {  # name -> (processes, threads per process)
 
 def main() -> None:
     args = parse_args()
+    if args.peers:
+        from train_peers import run_peers
+
+        run_peers(args)
+        return
     if args.worker:
         spec = json.loads(Path(args.worker).read_text())
         trainer_worker(spec)

@@ -286,7 +286,10 @@ def case_vggt(ctx: Context) -> list[dict[str, Any]]:
     from model.compile import compile_blocks
 
     if not torch.cuda.is_available() and not ctx.dry:
-        return [row("vggt", "1B VGGT-Omega, bf16", NOT_LENT)]
+        setting = "1B VGGT-Omega in bf16: aggregator forward and `pipeline cache-vggt` end to end, eager and compiled"
+        return [
+            row("vggt", setting, NOT_LENT, note="with VGGT_OMEGA_SRC: the official code's forward beside it")
+        ]
     model, what = vggt_model(ctx)
     images = vggt_images(ctx)  # [B, S, 3, H, W]
     rows = vggt_rows(ctx, model, f"{what}, bf16, eager", images)
@@ -678,10 +681,10 @@ def main() -> None:
     rows = run_suite(opts)
     elapsed = time.perf_counter() - start
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    shown = " ".join(a for a in sys.argv[1:] if not a.startswith("--work"))
+    shown = " ".join(a for a in sys.argv[1:] if not a.startswith("--work")).strip()
     body = "\n".join(
         [
-            f"Script: `uv run python benchmarks/device_suite.py {shown}` ({stamp}), {elapsed:.0f} s",
+            f"Script: `uv run python benchmarks/device_suite.py{' ' + shown if shown else ''}` ({stamp}), {elapsed:.0f} s",
             "",
             f"- device: {device_name()}",
             *machine_lines(),
