@@ -22,10 +22,18 @@ SETTINGS = {  # name -> (trainer, processes)
 }
 LOG_EVERY = 5  # lerobot-train --log_freq; the first window after warm-up is dropped on both sides
 LEROBOT_LINE = re.compile(r"updt_s:([\d.]+).*?data_s:([\d.]+)")
+EXCEPTION_LINE = re.compile(r"^((?:[\w.]+)(?:Error|Exception): .*)$", re.MULTILINE)
 
 
 class LaunchFailed(RuntimeError):
     """A trainer exited with an error; its last stderr line goes into the table."""
+
+
+def cause(stderr: str) -> str:
+    """The last exception line of a trainer's stderr that is not a launcher's report of its child's exit."""
+    errors = [m for m in EXCEPTION_LINE.findall(stderr) if not m.startswith("subprocess.CalledProcessError")]
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    return errors[-1] if errors else (lines[-1][:300] if lines else "no output")
 
 
 def bin_path(name: str) -> str:
@@ -118,9 +126,8 @@ def launch(kind: str, nproc: int, paths: dict[str, Path], out: Path, args) -> di
         ]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=child_env(), timeout=1800, check=False)
     if proc.returncode != 0:
-        lines = [line for line in proc.stderr.splitlines() if line.strip()]
         print(f"{' '.join(cmd)} exited with {proc.returncode}:\n{proc.stderr[-3000:]}", file=sys.stderr)
-        raise LaunchFailed(f"exit {proc.returncode}: {lines[-1] if lines else 'no output'}")
+        raise LaunchFailed(f"exit {proc.returncode}: {cause(proc.stderr)}")
     return (
         ours_figures(out, args, nproc) if kind == "ours" else lerobot_figures(proc.stdout + proc.stderr, args)
     )
