@@ -7,6 +7,9 @@ Layout of <out_dir>/checkpoints/:
     latest                 text file naming the newest complete checkpoint (replaced atomically)
 A checkpoint is written to `step_X.tmp/` and renamed once every rank's files are complete, so an
 interrupted save never becomes `latest`. keep-last-k deletes older complete checkpoints.
+Every read runs no code from the files: DCP data through train.dcp_reader (allow-list unpickler for
+`.metadata`, weights_only for the entries), meta.json as JSON, RNG states as safetensors; a file that is not
+what this module writes is a CheckpointError naming it.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import shutil
 from pathlib import Path
 from typing import Any
@@ -33,13 +37,11 @@ from torch.distributed.checkpoint.state_dict import (
 
 from model.policy_dir import WEIGHTS, is_policy_dir
 from pipeline.fsutil import LOCK_FILE, OutputLock, OutputLockError
+from train.dcp_reader import METADATA_FILE, CheckpointError, load_dcp, read_dcp_metadata
 
 LATEST = "latest"
 META = "meta.json"
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint is missing, incomplete or from another config."""
+STEP_NAME = re.compile(r"step_\d{8,}")  # step_name()
 
 
 RunLockError = OutputLockError  # another process is writing the same run directory
@@ -159,7 +161,10 @@ class Checkpointer:
         pointer = self.root / LATEST
         if not pointer.exists():
             return None
-        path = self.root / pointer.read_text().strip()
+        name = pointer.read_text(errors="replace").strip()
+        if not STEP_NAME.fullmatch(name):
+            raise CheckpointError(f"{pointer}: names {name[:80]!r}, not a step_NNNNNNNN of this folder")
+        path = self.root / name
         if not (path / META).exists():
             raise CheckpointError(f"{pointer} names {path.name}, which is missing or incomplete")
         return path
@@ -169,19 +174,41 @@ def read_meta(path: Path) -> dict[str, Any]:
     meta_path = Path(path) / META
     if not meta_path.exists():
         raise CheckpointError(f"{path}: not a training checkpoint (no {META})")
-    return json.loads(meta_path.read_text())
+    try:
+        meta = json.loads(meta_path.read_bytes())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{meta_path}: not a JSON file ({e})") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
+    return meta
+
+
+def _load_safetensors(file: Path) -> dict[str, torch.Tensor]:
+    try:
+        return load_file(str(file))
+    except Exception as e:  # safetensors' own error type for anything that is not a safetensors file
+        raise CheckpointError(f"{file}: not a safetensors file ({type(e).__name__}: {e})") from None
+
+
+def _read_rng_file(rng_file: Path) -> dict[str, torch.Tensor]:
+    state = _load_safetensors(rng_file)
+    missing = sorted({"torch", "numpy", "numpy_gauss", "python", "python_gauss"} - set(state))
+    if missing:
+        raise CheckpointError(f"{rng_file}: RNG state lacks {missing} (has {sorted(state)})")
+    return state
 
 
 def load_training_state(path: Path, model, optimizer) -> dict[str, Any]:
     """Load model + optimizer (resharded to this world size) and this rank's RNG; returns meta.json."""
     meta = read_meta(path)
+    rng_file = Path(path) / "rng" / f"rank_{_rank()}.safetensors"
+    rng = _read_rng_file(rng_file) if rng_file.exists() else None  # checked before any state changes
     state = {"model": get_model_state_dict(model), "optim": get_optimizer_state_dict(model, optimizer)}
-    dcp.load(state, checkpoint_id=str(path))
+    load_dcp(state, Path(path))
     set_model_state_dict(model, state["model"])
     set_optimizer_state_dict(model, optimizer, state["optim"])
-    rng_file = Path(path) / "rng" / f"rank_{_rank()}.safetensors"
-    if rng_file.exists():
-        set_rng_state(load_file(str(rng_file)))
+    if rng is not None:
+        set_rng_state(rng)
         meta["rng_restored"] = True
     else:  # a rank that did not exist in the saved run (world size grew): the caller reseeds
         meta["rng_restored"] = False
@@ -194,12 +221,15 @@ def load_model_weights(path: Path, model) -> None:
     if is_policy_dir(path):
         from safetensors.torch import load_model
 
-        load_model(model, str(path / WEIGHTS), strict=True)
+        try:
+            load_model(model, str(path / WEIGHTS), strict=True)
+        except Exception as e:  # not a safetensors file, or another model's weights
+            raise CheckpointError(f"{path / WEIGHTS}: cannot load ({type(e).__name__}: {e})") from None
         return
-    if not (path / ".metadata").is_file():
-        raise CheckpointError(f"{path}: neither a DCP checkpoint (.metadata) nor an export ({WEIGHTS})")
+    if not (path / METADATA_FILE).is_file():
+        raise CheckpointError(f"{path}: neither a DCP checkpoint ({METADATA_FILE}) nor an export ({WEIGHTS})")
     state = {"model": get_model_state_dict(model)}
-    dcp.load(state, checkpoint_id=str(path))
+    load_dcp(state, path)
     set_model_state_dict(model, state["model"], options=StateDictOptions(strict=True))
 
 
@@ -221,12 +251,12 @@ def read_model_tensors(path: Path) -> dict[str, torch.Tensor]:
     they were saved with (no model needed)."""
     path = Path(path)
     if is_policy_dir(path):
-        return load_file(str(path / WEIGHTS))
-    if not (path / ".metadata").is_file():
-        raise CheckpointError(f"{path}: neither a DCP checkpoint (.metadata) nor an export ({WEIGHTS})")
+        return _load_safetensors(path / WEIGHTS)
+    if not (path / METADATA_FILE).is_file():
+        raise CheckpointError(f"{path}: neither a DCP checkpoint ({METADATA_FILE}) nor an export ({WEIGHTS})")
     from torch.distributed.checkpoint.metadata import TensorStorageMetadata
 
-    metadata = dcp.FileSystemReader(str(path)).read_metadata()
+    metadata = read_dcp_metadata(path)
     model = {
         key[len("model.") :]: torch.empty(tuple(md.size), dtype=md.properties.dtype)
         for key, md in metadata.state_dict_metadata.items()
@@ -235,7 +265,7 @@ def read_model_tensors(path: Path) -> dict[str, torch.Tensor]:
     if not model:
         raise CheckpointError(f"{path}: the DCP checkpoint has no model tensors")
     state = {"model": model}
-    dcp.load(state, checkpoint_id=str(path))
+    load_dcp(state, path)
     return state["model"]
 
 
