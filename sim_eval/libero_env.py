@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -92,16 +93,42 @@ def task_info(suite: str, task_id: int) -> TaskInfo:
     return TaskInfo(suite, task_id, task.name, task.language, bench.get_task_bddl_file_path(task_id), n_init)
 
 
-def load_init_states(suite: str, task_id: int) -> np.ndarray:
-    """Official init states [N, S] float64 (files of the installed libero package, not user input)."""
+def read_init_states(path: str | Path) -> np.ndarray:
+    """A LIBERO init-state file (torch.save of one numpy float64 array [N, S]) as float64 [N, S], read with
+    `torch.load(weights_only=True)` and exactly the numpy globals such an array pickles to: nothing else
+    in the file is unpickled (ValueError naming the file)."""
+    import pickle
+
     import torch
 
+    reconstruct = (np._core.multiarray._reconstruct, "numpy.core.multiarray._reconstruct")  # the files' name
+    ndarray_globals = [
+        reconstruct,
+        np.ndarray,
+        np.dtype,
+        np.dtypes.Float64DType,
+    ]
+    try:
+        with torch.serialization.safe_globals(ndarray_globals):
+            states = torch.load(path, weights_only=True)
+    except pickle.UnpicklingError as e:
+        named = re.search(r"GLOBAL ([\w.]+)|got <class '([\w.]+)'>", str(e))
+        what = next(g for g in named.groups() if g) if named else "what it holds"
+        raise ValueError(f"{path}: not a LIBERO init-state file, refusing to load {what}") from None
+    if not isinstance(states, np.ndarray) or states.dtype != np.float64 or states.ndim != 2:
+        raise ValueError(f"{path}: expected a float64 [N, S] numpy array, got {type(states).__name__}")
+    return states
+
+
+def load_init_states(suite: str, task_id: int) -> np.ndarray:
+    """Official init states [N, S] float64 of the installed libero package (`read_init_states`)."""
     bench = _benchmark(suite)
     task = bench.get_task(task_id)
     from libero.libero import get_libero_path
 
-    path = Path(get_libero_path("init_states")) / task.problem_folder / task.init_states_file
-    return np.asarray(torch.load(path, weights_only=False), dtype=np.float64)
+    return read_init_states(
+        Path(get_libero_path("init_states")) / task.problem_folder / task.init_states_file
+    )
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +22,7 @@ from sim_eval.libero_env import (
     load_init_states,
     make_env,
     policy_image,
+    read_init_states,
     setup_libero,
     task_info,
 )
@@ -83,6 +85,33 @@ def test_config_written_offline(libero_settings):
     assert libero_pkg._assets_path_cache == config["assets"]
     assert os.path.isdir(os.path.join(config["assets"], "scenes"))
     assert os.environ["MUJOCO_GL"] in ("egl", "osmesa")
+
+
+def test_init_state_files_load_without_unpickling_code(libero_settings, tmp_path):
+    """Every init-state file the libero package installs reads with weights_only=True (and only numpy's
+    array globals allowed) to the array torch's unrestricted unpickler gives; a planted pickle is refused."""
+    import torch
+    from libero.libero import get_libero_path
+
+    files = sorted(Path(get_libero_path("init_states")).rglob("*.pruned_init"))
+    assert len(files) == 130  # 90 + 4 x 10 tasks
+    for path in files:
+        reference = torch.load(path, weights_only=False)  # a file of the installed package: trusted here
+        states = read_init_states(path)
+        assert states.dtype == np.float64 and states.shape == reference.shape
+        np.testing.assert_array_equal(states, reference)
+
+    marker = tmp_path / "marker"
+
+    class Payload:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    crafted = tmp_path / "crafted.pruned_init"
+    torch.save(Payload(), crafted)
+    with pytest.raises(ValueError, match=r"crafted\.pruned_init.*posix\.system"):
+        read_init_states(crafted)
+    assert not marker.exists()
 
 
 @pytest.mark.parametrize("suite", SUITES)
