@@ -173,6 +173,59 @@ def test_bad_input_names_the_key_and_leaves_nothing(so101_root, tmp_path, run_cl
     assert e.value.key == "observation.images.front_depth"
 
 
+@pytest.mark.parametrize(
+    ("key", "form"), [("video_path", "absolute"), ("video_path", "parent"), ("data_path", "parent")]
+)
+def test_path_templates_that_leave_the_root_are_refused(so101_root, tmp_path, run_cli, capsys, key, form):
+    """meta/info.json edited so a template points at a full copy of the files outside the root (which lerobot
+    would read): refused before anything is read or written, naming the key and the resolved path."""
+    root, _ = so101_root
+    copy = tmp_path / "datasets" / "so101"
+    shutil.copytree(root, copy)
+    folder = "videos" if key == "video_path" else "data"
+    outside = tmp_path / "outside"
+    shutil.copytree(copy / folder, outside / folder)
+    info = json.loads((copy / "meta" / "info.json").read_text())
+    template = info[key]  # lerobot's own, relative to the root
+    info[key] = str(outside / template) if form == "absolute" else f"../../outside/{template}"
+    (copy / "meta" / "info.json").write_text(json.dumps(info))
+    out = tmp_path / "out"
+    assert run_cli("ingest", "lerobot", copy, "--out", out, "--no-progress") == 2
+    err = capsys.readouterr().err
+    assert f"key '{key}'" in err and str(outside / template) in err, err
+    assert not out.exists()
+
+
+def test_a_video_key_that_leaves_the_root_is_refused(so101_root, tmp_path, run_cli, capsys):
+    """A feature key with `..` (in info.json and meta/episodes' columns, edited after lerobot's writer) turns
+    lerobot's own template into a path outside the root: refused naming the episode, key and path."""
+    import pyarrow.parquet as pq
+
+    root, _ = so101_root
+    copy = tmp_path / "datasets" / "so101"
+    shutil.copytree(root, copy)
+    old, new = "observation.images.front", "observation.images.front/../../../outside"
+    info = json.loads((copy / "meta" / "info.json").read_text())
+    info["features"] = {(new if k == old else k): v for k, v in info["features"].items()}
+    (copy / "meta" / "info.json").write_text(json.dumps(info))
+    stats = json.loads((copy / "meta" / "stats.json").read_text())
+    stats[new] = stats.pop(old)
+    (copy / "meta" / "stats.json").write_text(json.dumps(stats))
+    for table_file in (copy / "meta" / "episodes").rglob("*.parquet"):
+        table = pq.read_table(table_file)
+        pq.write_table(
+            table.rename_columns([c.replace(f"/{old}/", f"/{new}/") for c in table.column_names]), table_file
+        )
+    resolved = copy.parent / "outside" / "chunk-000" / "file-000.mp4"  # videos/<key> three levels up
+    resolved.parent.mkdir(parents=True)
+    shutil.copy(copy / "videos" / old / "chunk-000" / "file-000.mp4", resolved)  # what would be read
+    out = tmp_path / "out"
+    assert run_cli("ingest", "lerobot", copy, "--out", out, "--no-progress") == 2
+    err = capsys.readouterr().err
+    assert "episode_000000" in err and "key 'video_path'" in err and f"resolves to {resolved}," in err, err
+    assert not out.exists()
+
+
 def test_truncated_video_is_a_bad_episode_with_skip_bad(so101_root, tmp_path, run_cli):
     root, _ = so101_root
     copy = tmp_path / "cut"

@@ -9,6 +9,11 @@ wrapper renames the input in place and talks to the hub, so it is not used) into
 recording the source path, the sha256 of its meta/info.json and the lerobot version; a later run (or another
 worker / rank) reuses it, a stale one is rebuilt. The user's root is never written. Older versions are
 refused. `HF_HUB_OFFLINE=1` is set before lerobot is imported: a missing file is an error, not a download.
+Files stay inside the root: meta/info.json's `data_path` / `video_path` templates must be relative, without
+`..`, and use only lerobot's fields; every data and video file they give for the episodes of meta/episodes
+must lie inside the root (lexically: symlinks inside the root are followed, as lerobot's own hub cache lays a
+dataset out as links into its blob store). Anything else is refused before a file is opened, naming the key
+and the resolved path.
 
 Features -> dataset:
 - views: every `observation.images.<key>` (video or image feature) becomes view `<key>`, role from
@@ -42,6 +47,7 @@ import hashlib
 import json
 import os
 import shutil
+import string
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Literal
@@ -64,6 +70,11 @@ IMAGE_PREFIX = "observation.images."
 SO_ROBOTS = ("so_follower", "so101_follower", "so100_follower")
 SO_UNITS = "as recorded by lerobot: degrees for the body joints, 0-100 for the gripper (lerobot's default)"
 TOLERANCE_S = 1e-4  # LeRobotDataset's default tolerance_s
+# the fields lerobot formats meta/info.json's path templates with (v3.0; v2.1, read by its converter)
+TEMPLATE_FIELDS = {
+    "data_path": {"chunk_index", "file_index", "episode_chunk", "episode_index"},
+    "video_path": {"chunk_index", "file_index", "episode_chunk", "episode_index", "video_key"},
+}
 
 
 def _offline() -> None:
@@ -105,7 +116,73 @@ def read_info(root: Path) -> dict[str, Any]:
             f"{version!r}: lerobot 0.6 reads v3.0, and its converter takes v2.1 only; convert older "
             "roots to v2.1 with an older lerobot first",
         )
+    check_path_templates(info, path)
     return info
+
+
+def check_path_templates(info: dict[str, Any], info_path: Path) -> None:
+    """`data_path` / `video_path` of meta/info.json: relative templates of lerobot's fields that cannot leave
+    the root (no absolute path, no `..`, no attribute or index access in a field)."""
+    root = info_path.parent.parent
+    for key, fields in TEMPLATE_FIELDS.items():
+        template = info.get(key)
+        if template is None:  # no videos; or no data_path, which lerobot names when it reads the metadata
+            continue
+        if not isinstance(template, str) or not template:
+            raise BadEpisode(str(info_path), "-", key, f"expected a relative path template, got {template!r}")
+        try:
+            used = {name for _, name, _, _ in string.Formatter().parse(template) if name is not None}
+        except ValueError as e:
+            raise BadEpisode(
+                str(info_path), "-", key, f"{template!r} is not a format template ({e})"
+            ) from None
+        if not used <= fields:
+            raise BadEpisode(
+                str(info_path),
+                "-",
+                key,
+                f"{template!r} uses {sorted(used - fields)}; lerobot's fields: {sorted(fields)}",
+            )
+        resolved = os.path.normpath(os.path.join(root, template))
+        if os.path.isabs(template) or ".." in template.replace("\\", "/").split("/") or "://" in template:
+            raise BadEpisode(
+                str(info_path),
+                "-",
+                key,
+                f"{template!r} resolves to {resolved}, outside the dataset root {root}; a template must be a "
+                "path inside the root (no absolute path, no '..')",
+            )
+
+
+def check_episode_files(root: Path, meta) -> None:
+    """Every data and video file that meta/episodes and the path templates name lies inside `root`
+    (BadEpisode naming the template key and the resolved path): checked before any of them is opened."""
+    info_path = str(Path(root) / "meta" / "info.json")
+    episodes = meta.episodes
+    columns = set(episodes.column_names)
+    wanted = [("data_path", "data", meta.data_path, {})]
+    wanted += [("video_path", f"videos/{k}", meta.video_path, {"video_key": k}) for k in meta.video_keys]
+    base = os.path.normpath(os.path.abspath(root))
+    for key, prefix, template, extra in wanted:
+        names = [f"{prefix}/chunk_index", f"{prefix}/file_index"]
+        if not set(names) <= columns:  # names no file (a feature never recorded); lerobot errs if it is read
+            continue
+        files: dict[tuple[int, int], int] = {}  # (chunk, file) -> the first episode that uses it
+        for e, chunk, index in zip(
+            episodes["episode_index"], episodes[names[0]], episodes[names[1]], strict=True
+        ):
+            files.setdefault((int(chunk), int(index)), int(e))
+        for (chunk, index), e in files.items():
+            relative = template.format(chunk_index=chunk, file_index=index, **extra)
+            resolved = os.path.normpath(os.path.join(base, relative))
+            if os.path.commonpath([base, resolved]) != base:
+                raise BadEpisode(
+                    info_path,
+                    f"episode_{e:06d}",
+                    key,
+                    f"{template!r} gives {relative!r}, which resolves to {resolved}, outside the dataset root "
+                    f"{base}; refusing to open it",
+                )
 
 
 def readable_root(root: Path, convert_dir: str | None, flag: str = "--convert-dir") -> Path:
@@ -186,14 +263,17 @@ def convert_v21(root: Path, convert_dir: Path, flag: str = "--convert-dir") -> P
 
 
 def open_metadata(root: Path):
-    """lerobot's LeRobotDatasetMetadata of a local v3.0 root (offline)."""
+    """lerobot's LeRobotDatasetMetadata of a local v3.0 root (offline), its episodes' files checked to lie
+    inside the root (`check_episode_files`)."""
     _offline()
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
     try:
-        return LeRobotDatasetMetadata(REPO_ID, root=root)
+        meta = LeRobotDatasetMetadata(REPO_ID, root=root)
     except Exception as e:  # missing meta files, unreadable parquet
         raise BadEpisode(str(root), "-", "meta", f"lerobot cannot read the metadata: {e!r}") from e
+    check_episode_files(root, meta)
+    return meta
 
 
 def open_rows(root: Path, episodes: list[int]):
