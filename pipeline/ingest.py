@@ -33,6 +33,7 @@ from pipeline.fsutil import (
     TMP_SUFFIX,
     OutputLock,
     atomic_write_bytes,
+    member,
     read_sidecar,
     recorded_file_intact,
 )
@@ -45,6 +46,7 @@ from pipeline.schema import (
     SHARD_DIR,
     STATS_FILE,
     DatasetSpec,
+    FormatError,
     dumps,
     load_json,
 )
@@ -54,6 +56,7 @@ from pipeline.sources.base import BadEpisode, Episode, Task, check_episode
 
 PLAN_FILE = "plan.json"
 FORMAT_NAME = "gwm-vla-shards"
+TASK_ID = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")  # pipeline.sources.base.Task: filename-safe
 
 
 class IngestError(RuntimeError):
@@ -435,13 +438,34 @@ def _pool_with_driver(
         feeder.join()
 
 
+def _check_sidecar_names(out: Path, path: Path, side: dict[str, Any]) -> None:
+    """The shard names a sidecar records are names the writer makes inside `out` (pipeline.fsutil.member,
+    as every reader checks them), and each episode's shard is one of its task's shards: checked before the
+    merge writes anything."""
+    rows = [side.get(k) if isinstance(side, dict) else None for k in ("shards", "episodes")]
+    if not all(isinstance(r, list) and all(isinstance(x, dict) for x in r) for r in rows):
+        raise FormatError(f"{path}: not a task sidecar (expected 'shards' and 'episodes' lists of objects)")
+    written = set()
+    for i, row in enumerate(side["shards"]):
+        written.add(member(str(out), row.get("file"), SHARD_NAME, f"{path} shards[{i}].file"))
+    for i, ep in enumerate(side["episodes"]):
+        where = f"{path} episodes[{i}].shard"
+        if member(str(out), ep.get("shard"), SHARD_NAME, where) not in written:
+            raise FormatError(f"{where}: {ep['shard']!r} is not one of the task's shards (shards[].file)")
+
+
 def merge_dataset(out: Path) -> dict[str, Any]:
     """Merge the sidecars of every planned task into dataset.json, manifest.json, episodes.jsonl,
     stats.json and ingest_report.json (deterministic; run by the last rank or by `pipeline merge`)."""
     out = Path(out)
     plan = load_json(out / PLAN_FILE)
     sides = []
-    for t in plan["tasks"]:
+    for i, t in enumerate(plan["tasks"]):
+        if not isinstance(t.get("task_id"), str) or not TASK_ID.fullmatch(t["task_id"]):
+            raise IngestError(
+                f"{out / PLAN_FILE}: tasks[{i}].task_id {t.get('task_id')!r} is not a task id this project "
+                "writes ([A-Za-z0-9_.-], not starting with '.')"
+            )
         path = sidecar_path(out, t["task_id"])
         if not path.exists():
             raise IngestError(
@@ -449,6 +473,7 @@ def merge_dataset(out: Path) -> dict[str, Any]:
                 "run the ingest for every rank before merging"
             )
         sides.append(load_json(path))
+        _check_sidecar_names(out, path, sides[-1])
     spec_json = None
     for side in sides:
         if side["spec"] is None:

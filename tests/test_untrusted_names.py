@@ -96,6 +96,40 @@ def test_episode_shard_names_outside_the_dataset_are_refused(dataset, tmp_path, 
         ShardedDataset(str(ds))
 
 
+MERGED = ("dataset.json", "manifest.json", "episodes.jsonl", "stats.json", "ingest_report.json")
+
+
+@pytest.mark.parametrize("field", ["shards", "episodes"])
+@pytest.mark.parametrize("bad", BAD_NAMES)
+def test_merge_refuses_sidecar_names_outside_the_dataset_and_writes_nothing(
+    dataset, tmp_path, capsys, bad, field
+):
+    ds = copy_of(dataset, tmp_path)
+    for name in MERGED:  # a partitioned ingest before its merge
+        (ds / name).unlink()
+    (side,) = (ds / "shards").glob("*.task.json")
+    key = "file" if field == "shards" else "shard"
+    edit_json(side, lambda d: d[field][0].update({key: bad}))
+    assert pipeline_main(["merge", str(ds)]) == 2
+    err = capsys.readouterr().err
+    assert f"{side} {field}[0].{'file' if field == 'shards' else 'shard'}" in err and repr(bad) in err, err
+    assert not any((ds / name).exists() for name in MERGED)
+
+
+def test_merge_refuses_an_episode_in_a_shard_its_task_did_not_write(dataset, tmp_path, capsys):
+    ds = copy_of(dataset, tmp_path)
+    for name in MERGED:
+        (ds / name).unlink()
+    (side,) = (ds / "shards").glob("*.task.json")
+    edit_json(side, lambda d: d["episodes"][1].update(shard="shards/other_task-000.gwms"))
+    assert pipeline_main(["merge", str(ds)]) == 2
+    assert "episodes[1].shard" in capsys.readouterr().err
+    assert not any((ds / name).exists() for name in MERGED)
+    untouched = tmp_path / "untouched"
+    shutil.copytree(dataset, untouched)
+    assert pipeline_main(["merge", str(untouched)]) == 0
+
+
 def test_a_shard_symlinked_out_of_the_dataset_is_refused(dataset, tmp_path):
     ds = copy_of(dataset, tmp_path)
     name = json.loads((ds / "manifest.json").read_text())["shards"][0]["file"]
