@@ -12,9 +12,9 @@ from typing import TYPE_CHECKING, Any
 from common.exitcodes import BAD_INPUT, BUSY, FAILED, OK, BadInput
 from common.typed_cli import CliError, parse
 from pipeline.fsutil import OutputLockError
-from pipeline.ingest import IngestError
+from pipeline.ingest import IngestError, skipped_lines
 from pipeline.options import DatasetDir, IngestOptions, InspectOptions, VerifyOptions
-from pipeline.schema import FormatError
+from pipeline.schema import REPORT_FILE, FormatError
 from pipeline.sources import SOURCES, get_source_class
 from pipeline.sources.base import BadEpisode
 
@@ -95,6 +95,7 @@ def cmd_ingest(args: IngestOptions, source_name: str) -> int:
         return OK
     res = run_ingest(source_name, list(args.srcs), args)
     if res.get("merged"):
+        print_skipped(res, args.out)
         print(
             f"wrote {args.out}: {res['episodes']} episodes, {res['frames']} frames, {res['shards']} shards, "
             f"{res['bytes'] / 2**20:.1f} MiB; {res['skipped']} skipped"
@@ -107,10 +108,23 @@ def cmd_ingest(args: IngestOptions, source_name: str) -> int:
     return OK
 
 
+def print_skipped(res: dict[str, Any], out: str) -> None:
+    """The episodes --skip-bad skipped, one line each on stderr, then their count (also ingest_report.json)."""
+    skipped = res["skipped_episodes"]
+    for line in skipped_lines(skipped):
+        print(line, file=sys.stderr)
+    if skipped:
+        print(
+            f"{len(skipped)} skipped as bad input (--skip-bad); listed in {out}/{REPORT_FILE}",
+            file=sys.stderr,
+        )
+
+
 def cmd_merge(args: MergeOptions, source_name: None = None) -> int:
     from pipeline.ingest import merge_dataset
 
     res = merge_dataset(Path(args.dir))
+    print_skipped(res, args.dir)
     print(f"merged {args.dir}: {res['episodes']} episodes, {res['frames']} frames, {res['shards']} shards")
     return OK
 

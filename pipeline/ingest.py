@@ -489,8 +489,13 @@ def merge_dataset(out: Path) -> dict[str, Any]:
         skipped = [item for side in sides for item in side["skipped"]]
         atomic_write_bytes(out / REPORT_FILE, dumps({"skipped": skipped}))
         raise IngestError(
-            f"{out}: no episode was converted: all {len(skipped)} were skipped as bad input "
-            f"(see {out / REPORT_FILE})"
+            "\n".join(
+                [
+                    f"{out}: no episode was converted: all {len(skipped)} were skipped as bad input "
+                    f"(see {out / REPORT_FILE}):",
+                    *skipped_lines(skipped),
+                ]
+            )
         )
     spec = DatasetSpec.from_json(spec_json)
     lines, shards, skipped = [], [], []
@@ -541,4 +546,12 @@ def merge_dataset(out: Path) -> dict[str, Any]:
         report["episodes"] = episode_reports
     atomic_write_bytes(out / REPORT_FILE, dumps(report))
     atomic_write_bytes(out / DESCRIPTOR_FILE, dumps(descriptor))
-    return {"merged": True, **descriptor["counts"]}
+    return {"merged": True, **descriptor["counts"], "skipped_episodes": skipped}
+
+
+def skipped_lines(skipped: list[dict[str, str]]) -> list[str]:
+    """One line per input `--skip-bad` skipped (ingest_report.json `skipped`): file, episode, key, error."""
+    return [
+        f"skipped {s['file']}: episode {s['episode']}: key {s['key']!r}: {' '.join(str(s['error']).split())}"
+        for s in skipped
+    ]

@@ -63,7 +63,7 @@ class IngestOptions:
     workers: POSITIVE_INT = not_content(1)
     """worker processes"""
     skip_bad: bool = False
-    """skip bad episodes/files and list them in ingest_report.json instead of stopping"""
+    """skip bad episodes/files instead of stopping; each is listed on stderr and in ingest_report.json"""
     image_encoding: Literal["jpeg", "raw"] = "jpeg"
     """how frames are stored in the shards"""
     jpeg_quality: ranged(int, 1, 100) = JPEG_QUALITY

@@ -95,11 +95,16 @@ def test_bad_episode_fails_then_skips(tmp_path, capsys, how):
 
     rc = main(["ingest", "libero", str(src), "--out", str(tmp_path / "skip"), "--skip-bad", "--no-progress"])
     assert rc == 0
+    err = capsys.readouterr().err  # each skipped episode on a line of its own: file, episode, key, error
+    (line,) = [line for line in err.splitlines() if line.startswith("skipped ")]
+    assert line.startswith(f"skipped {src / BAD}: episode ") and f"{demo}: key {key}: " in line, err
+    assert f"1 skipped as bad input (--skip-bad); listed in {tmp_path / 'skip'}/ingest_report.json" in err
     ds = ShardedDataset(str(tmp_path / "skip"))
     keys = [e["key"].split(":")[-1] for e in ds.episodes if BAD in e["key"]]
     assert keys == ["demo_0", "demo_2"]
     report = json.loads((tmp_path / "skip" / "ingest_report.json").read_text())["skipped"]
     assert len(report) == 1 and report[0]["episode"].endswith(demo) and report[0]["file"] == str(src / BAD)
+    assert line.endswith(report[0]["error"])  # the same error as the report
     assert ds.descriptor["counts"]["skipped"] == 1
     assert verify(ds, progress=False) == []
 
@@ -226,6 +231,9 @@ def test_a_failed_ingest_that_completed_nothing_leaves_nothing_behind(tmp_path, 
     assert main(["ingest", "libero", str(src), "--out", str(skip), "--skip-bad", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "all 2 were skipped" in err and str(skip / "ingest_report.json") in err
+    lines = [line for line in err.splitlines() if line.startswith("skipped ")]
+    assert len(lines) == 2 and all(line.startswith(f"skipped {src / BAD}: episode ") for line in lines)
+    assert [line.split(": key ")[0][-6:] for line in lines] == ["demo_0", "demo_1"], err
     report = json.loads((skip / "ingest_report.json").read_text())["skipped"]
     assert sorted(r["episode"].split("/")[-1] for r in report) == ["demo_0", "demo_1"]
 
