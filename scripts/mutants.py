@@ -1,14 +1,16 @@
-"""Mutation check of the model code: apply one-line mis-wirings to `model/`, run the model tests, list survivors.
+"""Mutation check of the wiring: apply one-line mis-wirings to `model/` (and the loader's sampler in
+`pipeline/loader.py`), run the tests that cover each, list survivors.
 
     bash scripts/mutants.sh                       # every mutation below, report on stdout
     bash scripts/mutants.sh --only wm_target_p_t  # some of them
     bash scripts/mutants.sh --report docs/mutants.md
 
 Each mutation replaces one exact line fragment (it must occur exactly once in its file, or the list is stale
-and the run stops). The mutated tree is a temporary copy of the repository (tracked + untracked-not-ignored
-files), never the working tree; the copy's `model/` is imported first (PYTHONPATH), which the script checks.
-A mutation is KILLED when the tests fail (pytest exit 1) and SURVIVES when they pass; an unmutated baseline
-must pass first. Exit status 1 when any mutation survives.
+and the run stops) and names the test files run against it (the model tests by default). The mutated tree is
+a temporary copy of the repository (tracked + untracked-not-ignored files), never the working tree; the
+copy's `model/` and `pipeline/` are imported first (PYTHONPATH), which the script checks. A mutation is KILLED
+when its tests fail (pytest exit 1) and SURVIVES when they pass; an unmutated baseline of every test file the
+chosen mutations name must pass first. Exit status 1 when any mutation survives.
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ class Mutation:
     old: str
     new: str
     what: str
+    tests: tuple[str, ...] = TESTS  # the test files run against it
 
 
 MUTATIONS = (
@@ -270,6 +273,37 @@ MUTATIONS = (
         "        return s  # [B]",
         "beta time sampling puts its mass at the data end",
     ),
+    # --- the second set (views, statistics, cache tokens, sampler) ---
+    Mutation(
+        "vlm_views_reversed",
+        "model/processor.py",
+        "return self.builder(views, list(tasks)).to(device)",
+        "return self.builder(views[::-1], list(tasks)).to(device)",
+        "the views reversed on their way into the VLM",
+    ),
+    Mutation(
+        "state_with_action_stats",
+        "model/processor.py",
+        "return (state.float() - self.state_offset.float()) / self.state_scale.float()",
+        "return (state.float() - self.action_offset.float()) / self.action_scale.float()",
+        "the state normalised with the action statistics",
+    ),
+    Mutation(
+        "cache_registers_of_last_view",
+        "model/vggt_omega/encode.py",
+        "registers.append(view[:, :start])",
+        "registers.append(tokens[:, -1, :start])",
+        "the cache's camera/register tokens taken from the last view, not the target view",
+        ("tests/test_vggt_omega.py",),
+    ),
+    Mutation(
+        "sampler_epoch_not_restored",
+        "pipeline/loader.py",
+        'self.seed, self.epoch = state["seed"], state["epoch"]',
+        'self.seed = state["seed"]',
+        "WindowSampler.load_state_dict does not restore the epoch",
+        ("tests/test_sampler.py",),
+    ),
 )
 
 
@@ -317,8 +351,8 @@ class MutantsOptions:
 
     only: tuple[str, ...] | None = None
     """mutation names (default: all)"""
-    tests: tuple[str, ...] = TESTS
-    """test files run against each mutant"""
+    tests: tuple[str, ...] | None = None
+    """test files run against every mutant (default: each mutation's own, the model tests for most)"""
     timeout: float = 900.0
     """seconds per mutant run"""
     report: str | None = None
@@ -332,14 +366,16 @@ def main(argv: list[str] | None = None) -> int:
     names = {m.name for m in MUTATIONS}
     if args.list:
         for m in MUTATIONS:
-            print(f"{m.name:32s} {m.path:24s} {m.what}")
+            print(f"{m.name:32s} {m.path:28s} {m.what}")
         return 0
     unknown = sorted(set(args.only or []) - names)
     if unknown:
         print(f"error: unknown mutation(s) {unknown}; see --list", file=sys.stderr)
         return BAD_INPUT
     chosen = [m for m in MUTATIONS if args.only is None or m.name in args.only]
-    tests = tuple(args.tests)
+    if args.tests is not None:
+        chosen = [dataclasses.replace(m, tests=tuple(args.tests)) for m in chosen]
+    baseline = tuple(dict.fromkeys(t for m in chosen for t in m.tests))  # every file, in first-use order
     with tempfile.TemporaryDirectory(prefix="gwm-mutants-") as tmp:
         copy = Path(tmp)
         tree_copy(copy)
@@ -350,15 +386,16 @@ def main(argv: list[str] | None = None) -> int:
                     f"mutation {m.name}: {m.old!r} occurs {count} times in {m.path} (expected 1)"
                 )
         probe = subprocess.run(
-            [sys.executable, "-c", "import model; print(model.__file__)"],
+            [sys.executable, "-c", "import model, pipeline; print(model.__file__); print(pipeline.__file__)"],
             cwd=copy,
             env={**os.environ, "PYTHONPATH": str(copy)},
             capture_output=True,
             text=True,
         )
-        if not probe.stdout.strip().startswith(str(copy)):
-            raise SystemExit(f"the copy's model/ is not the one imported ({probe.stdout.strip()!r})")
-        code, seconds, tail = run_tests(copy, tests, args.timeout)
+        imported = probe.stdout.split()
+        if len(imported) != 2 or not all(path.startswith(str(copy)) for path in imported):
+            raise SystemExit(f"the copy's model/ and pipeline/ are not the ones imported ({imported!r})")
+        code, seconds, tail = run_tests(copy, baseline, args.timeout)
         print(f"baseline (unmutated): exit {code} in {seconds:.0f} s: {tail}", flush=True)
         if code != 0:
             raise SystemExit("the unmutated tests do not pass; nothing to measure")
@@ -368,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
             original = path.read_text()
             path.write_text(original.replace(m.old, m.new))
             try:
-                code, seconds, tail = run_tests(copy, tests, args.timeout)
+                code, seconds, tail = run_tests(copy, m.tests, args.timeout)
             finally:
                 path.write_text(original)
             status = "killed" if code == 1 else "SURVIVED" if code == 0 else f"error (exit {code})"

@@ -20,9 +20,14 @@ The mis-wiring each test guards (scripts/mutants.py applies each as a one-line m
 - test_head_trains_on_normalised_actions_and_state: actions or state not normalised in training while
   predict_action_chunk un-normalises.
 - test_padded_world_model_steps_do_not_count: wm.is_pad ignored (a padded step scored or its values used).
+- test_each_view_reaches_its_own_image_slot: the views reordered (reversed) on their way into the VLM.
+- test_state_uses_the_state_statistics_when_the_dims_match: the state normalised with the action statistics
+  (state_dim == action_dim, so no shape mismatch gives it away).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -30,6 +35,7 @@ import torch
 from test_model_gwm_vla import ACTION_MEAN, ACTION_STD, STATE_MEAN, STATE_STD, STATS, make_batch, make_model
 
 from model.configs import GWMVLAConfig, tiny_config
+from model.gwm_vla import GWMVLA
 from train.recipes import get_recipe
 
 CFG = tiny_config()
@@ -224,6 +230,67 @@ def test_head_trains_on_normalised_actions_and_state(mode):
         want_s = 2 * (raw_s - qs[0]) / (qs[1] - qs[0]) - 1
     torch.testing.assert_close(actions, want_a.float(), rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(state, want_s.float(), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("views", [None, ("wrist", "agentview")])
+def test_each_view_reaches_its_own_image_slot(views):
+    """The VLM's image slot i of every sample holds view i of the configured order (None: the view names
+    sorted): each (sample, view) gets a uniform image of its own brightness v, which the image processor
+    turns into pixels mean_c((v / 255 - image_mean_c) / image_std_c) in that slot's rows of pixel_values."""
+    model = make_model(views=views)
+    batch = make_batch(batch=2, seed=3)
+    level = {
+        (b, name): 20 + 100 * v + 40 * b for b in range(2) for v, name in enumerate(["agentview", "wrist"])
+    }
+    for (b, name), value in level.items():
+        batch[f"observation.images.{name}"][b] = value
+    inputs = model.processor.vlm_inputs(batch, "cpu")
+    order = list(views) if views else ["agentview", "wrist"]
+    processor = model.processor.builder.image_processor
+    mean, std = torch.tensor(processor.image_mean), torch.tensor(processor.image_std)
+    slots = torch.split(
+        inputs.pixel_values, inputs.image_grid_thw.prod(-1).tolist()
+    )  # sample-major, then view
+    assert len(slots) == 4
+    for slot, (b, name) in zip(slots, [(b, name) for b in range(2) for name in order], strict=True):
+        want = ((level[b, name] / 255 - mean) / std).mean().item()
+        assert slot.mean().item() == pytest.approx(want, abs=1e-5), (b, name)
+        assert (slot.max() - slot.min()).item() < 1e-5  # uniform: one view's pixels only
+
+
+@pytest.mark.parametrize("mode", ["mean_std", "quantile"])
+def test_state_uses_the_state_statistics_when_the_dims_match(mode):
+    """state_dim == action_dim: normalising the state with the action statistics would not fail on a shape;
+    the state must follow its own statistics, the actions theirs."""
+    dim = CFG.action_dim
+    state_mean, state_std = np.linspace(5, 9, dim), np.linspace(3, 6, dim)  # far from the action statistics
+    stats = {
+        "observation.state": {
+            "mean": state_mean.tolist(),
+            "std": state_std.tolist(),
+            "q01": (state_mean - 4).tolist(),
+            "q99": (state_mean + 1).tolist(),
+        },
+        "action": STATS["action"],
+    }
+    torch.manual_seed(0)
+    model = GWMVLA(dataclasses.replace(CFG, state_dim=dim, normalization=mode), stats)
+    rec = Recorder(model)
+    batch = make_batch(batch=2, seed=13)
+    batch["observation.state"] = torch.randn(2, dim, dtype=torch.float64) * 4 + 7
+    forward(model, batch)
+    actions, _cond, state = rec.seen["head"]
+    raw_a, raw_s = batch["action"].double(), batch["observation.state"]
+    if mode == "mean_std":
+        want_a = (raw_a - torch.tensor(ACTION_MEAN)) / torch.tensor(ACTION_STD)
+        want_s = (raw_s - torch.tensor(state_mean)) / torch.tensor(state_std)
+    else:
+        qa = [torch.tensor(STATS["action"][q]) for q in ("q01", "q99")]
+        qs = [torch.tensor(stats["observation.state"][q]) for q in ("q01", "q99")]
+        want_a = 2 * (raw_a - qa[0]) / (qa[1] - qa[0]) - 1
+        want_s = 2 * (raw_s - qs[0]) / (qs[1] - qs[0]) - 1
+    torch.testing.assert_close(state, want_s.float(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(actions, want_a.float(), rtol=1e-5, atol=1e-5)
 
 
 def test_padded_world_model_steps_do_not_count():

@@ -43,6 +43,27 @@ def test_resume_continues_the_exact_order():
     assert list(resumed) == order[7:]
 
 
+def test_resume_after_an_epoch_boundary_continues_that_epochs_order():
+    """Saved inside epoch 1 (as the trainer does: set_epoch at the boundary, then advance): the resumed
+    sampler yields the rest of epoch 1's permutation and then epoch 2's, as the uninterrupted run does."""
+    n, seed = 30, 4
+    full = WindowSampler(n, seed=seed)
+    epochs = []
+    for epoch in range(3):
+        full.set_epoch(epoch)
+        epochs.append(list(full))
+    assert epochs[0] != epochs[1] != epochs[2]
+    s = WindowSampler(n, seed=seed)
+    s.advance(n)  # epoch 0 consumed
+    s.set_epoch(s.epoch + 1)
+    s.advance(11)
+    resumed = WindowSampler(n, seed=seed)  # a fresh process: epoch 0 until the state says otherwise
+    resumed.load_state_dict(s.state_dict())
+    assert resumed.epoch == 1 and list(resumed) == epochs[1][11:]
+    resumed.set_epoch(resumed.epoch + 1)
+    assert list(resumed) == epochs[2]
+
+
 def test_reshard_to_another_world_size_covers_the_rest_once():
     n = 60
     old = [WindowSampler(n, seed=9, rank=r, world_size=2) for r in range(2)]

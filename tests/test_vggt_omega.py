@@ -103,6 +103,19 @@ def test_batched_timesteps_are_independent(fixture_a):
         encode_timesteps(model, images, layer=3, target_view=3)
 
 
+def test_each_target_view_keeps_its_own_slot(fixture_a):
+    """Patches AND the 17 camera/register tokens come from the target view's slot of the official layer
+    output, for every view (a target that is not the last one catches tokens taken from the last view)."""
+    model, images, outputs, _, _ = fixture_a
+    num_views = images.shape[1]
+    ref = outputs["layer_3"][0]  # [S, 41, 128]: 17 camera/register tokens + 24 patches per view
+    assert num_views == 3 and _max_err(ref[0, :17], ref[-1, :17]) > 1e-2  # the views' tokens differ
+    for view in range(num_views):
+        patches, registers = encode_timesteps(model, images, layer=3, target_view=view)
+        assert _max_err(patches[0], ref[view, 17:]) < ATOL, view
+        assert _max_err(registers[0], ref[view, :17]) < ATOL, view
+
+
 def test_bf16_autocast_close_to_fp32(fixture_a):
     model, images, _, _, _ = fixture_a
     p32, r32 = encode_timesteps(model, images, layer=3, target_view=0)
