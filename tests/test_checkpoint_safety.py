@@ -217,3 +217,13 @@ def test_a_latest_pointer_outside_the_folder_is_refused(tmp_path):
     (tmp_path / "latest").write_text("../other_run/checkpoints/step_00000010\n")
     with pytest.raises(CheckpointError, match="step_NNNNNNNN"):
         Checkpointer(tmp_path).latest()
+
+
+def test_a_meta_json_without_the_checkpoint_keys_is_refused(trained, tmp_path, capsys):
+    _, source = trained
+    ckpt = tmp_path / "step_00000002"
+    shutil.copytree(source, ckpt)
+    (ckpt / "meta.json").write_text('{"step": 2}')
+    assert export_main([str(ckpt), "--out", str(tmp_path / "policy")]) == 2
+    err = capsys.readouterr().err
+    assert str(ckpt / "meta.json") in err and "'config'" in err and not (tmp_path / "policy").exists()

@@ -180,6 +180,11 @@ def read_meta(path: Path) -> dict[str, Any]:
         raise CheckpointError(f"{meta_path}: not a JSON file ({e})") from None
     if not isinstance(meta, dict):
         raise CheckpointError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
+    missing = [key for key in ("step", "config", "stats") if key not in meta]
+    if missing or not isinstance(meta["config"], dict) or "model" not in meta["config"]:
+        raise CheckpointError(
+            f"{meta_path}: not a training checkpoint's meta.json (no {missing or 'config.model'})"
+        )
     return meta
 
 

@@ -83,15 +83,15 @@ class MetadataUnpickler(pickle.Unpickler):
         )
 
 
+class _Named(Exception):
+    """The first global a pickle names (raised by _FirstGlobal)."""
+
+
 class _FirstGlobal(pickle.Unpickler):
     """Reads a pickle only up to its first global, which it reports instead of importing (no code runs)."""
 
     def find_class(self, module: str, name: str) -> Any:
         raise _Named(f"{module}.{name}")
-
-
-class _Named(Exception):
-    pass
 
 
 def _refusal(error: Exception, data: bytes) -> str:
