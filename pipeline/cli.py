@@ -1,8 +1,9 @@
-"""The `pipeline` command: ingest, merge, inspect, verify, cache-vggt, probe (see docs/cli.md)."""
+"""The `pipeline` command: ingest, merge, inspect, verify, export, cache-vggt, probe (see docs/cli.md)."""
 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import sys
 from collections.abc import Callable
@@ -12,9 +13,9 @@ from typing import TYPE_CHECKING, Any
 from common.exitcodes import BAD_INPUT, BUSY, FAILED, OK, BadInput
 from common.typed_cli import CliError, parse
 from pipeline.fsutil import OutputLockError
-from pipeline.ingest import IngestError
-from pipeline.options import DatasetDir, IngestOptions, InspectOptions, VerifyOptions
-from pipeline.schema import FormatError
+from pipeline.ingest import IngestError, skipped_lines
+from pipeline.options import DatasetDir, IngestOptions, InspectOptions, LeRobotExportOptions, VerifyOptions
+from pipeline.schema import REPORT_FILE, FormatError
 from pipeline.sources import SOURCES, get_source_class
 from pipeline.sources.base import BadEpisode
 
@@ -39,15 +40,24 @@ def _probe_options() -> type:
     return ProbeOptions
 
 
-# verb -> (one-line help, options class loader); sources and the cache stage load only when chosen
+# verb -> (one-line help, options class loader); sources and the cache stage load only when chosen (ingest and
+# export take their options from the source / format named after the verb)
 VERBS: dict[str, tuple[str, Callable[[], type]]] = {
     "ingest": ("convert recordings into a sharded dataset directory", lambda: IngestOptions),
     "merge": ("merge the per-task results of a partitioned (multi-rank) ingest", lambda: MergeOptions),
     "inspect": ("summarise a dataset directory", lambda: InspectOptions),
     "verify": ("check checksums, index consistency and readable windows", lambda: VerifyOptions),
+    "export": (
+        "write a dataset directory in another format (export lerobot: a LeRobot v3.0 dataset)",
+        lambda: LeRobotExportOptions,
+    ),
     "cache-vggt": ("cache frozen VGGT-Omega tokens of the target view for every frame", _cache_options),
     "probe": ("VGGT-Omega depth, cameras and points of chosen frames (PNG, PLY, COLMAP)", _probe_options),
 }
+
+
+# export <format> -> its options
+EXPORTS: dict[str, type] = {"lerobot": LeRobotExportOptions}
 
 
 def usage() -> str:
@@ -55,6 +65,7 @@ def usage() -> str:
     lines += ["GWM-VLA data pipeline. Commands:", ""]
     lines += [f"  {verb:<12}{text}" for verb, (text, _) in VERBS.items()]
     lines += ["", f"  ingest <source>: sources {', '.join(SOURCES)}"]
+    lines += [f"  export <format>: formats {', '.join(EXPORTS)}"]
     return "\n".join(lines)
 
 
@@ -69,6 +80,15 @@ def parse_command(argv: list[str]) -> tuple[str, str | None, Any]:
             f"error: unknown command {verb!r}; choose one of {', '.join(VERBS)}\n\n{usage()}", file=sys.stderr
         )
         raise SystemExit(BAD_INPUT)
+    if verb == "export":
+        if not rest or rest[0] not in EXPORTS:
+            hint = "" if not rest or rest[0] in ("-h", "--help") else f"unknown format {rest[0]!r}; "
+            print(
+                f"{'error: ' if hint else ''}{hint}usage: pipeline export <{'|'.join(EXPORTS)}> DATASET --out DIR",
+                file=sys.stderr,
+            )
+            raise SystemExit(BAD_INPUT if hint or not rest else OK)
+        return verb, rest[0], parse(EXPORTS[rest[0]], rest[1:], prog=f"pipeline export {rest[0]}")
     if verb != "ingest":
         return verb, None, parse(VERBS[verb][1](), rest, prog=f"pipeline {verb}")
     if not rest or rest[0] not in SOURCES:
@@ -95,6 +115,7 @@ def cmd_ingest(args: IngestOptions, source_name: str) -> int:
         return OK
     res = run_ingest(source_name, list(args.srcs), args)
     if res.get("merged"):
+        print_skipped(res, args.out)
         print(
             f"wrote {args.out}: {res['episodes']} episodes, {res['frames']} frames, {res['shards']} shards, "
             f"{res['bytes'] / 2**20:.1f} MiB; {res['skipped']} skipped"
@@ -107,10 +128,23 @@ def cmd_ingest(args: IngestOptions, source_name: str) -> int:
     return OK
 
 
+def print_skipped(res: dict[str, Any], out: str) -> None:
+    """The episodes --skip-bad skipped, one line each on stderr, then their count (also ingest_report.json)."""
+    skipped = res["skipped_episodes"]
+    for line in skipped_lines(skipped):
+        print(line, file=sys.stderr)
+    if skipped:
+        print(
+            f"{len(skipped)} skipped as bad input (--skip-bad); listed in {out}/{REPORT_FILE}",
+            file=sys.stderr,
+        )
+
+
 def cmd_merge(args: MergeOptions, source_name: None = None) -> int:
     from pipeline.ingest import merge_dataset
 
     res = merge_dataset(Path(args.dir))
+    print_skipped(res, args.dir)
     print(f"merged {args.dir}: {res['episodes']} episodes, {res['frames']} frames, {res['shards']} shards")
     return OK
 
@@ -128,7 +162,7 @@ def cmd_verify(args: VerifyOptions, source_name: None = None) -> int:
     from pipeline.dataset import ShardedDataset
     from pipeline.inspect import verify
 
-    ds = ShardedDataset(args.dir)
+    ds = ShardedDataset(args.dir, check_index=False)  # the index problems become FAIL lines
     problems = verify(ds, windows=args.windows, progress=args.progress, all_frames=args.all_frames)
     if problems:
         for p in problems:
@@ -138,6 +172,18 @@ def cmd_verify(args: VerifyOptions, source_name: None = None) -> int:
     print(
         f"OK {args.dir}: {len(ds.manifest['shards'])} shards verified, {len(ds.episodes)} episodes consistent, "
         f"{decoded} decoded"
+    )
+    return OK
+
+
+def cmd_export(args: LeRobotExportOptions, fmt: str) -> int:
+    from pipeline.export_lerobot import run_export
+
+    res = run_export(args)
+    done = "wrote" if res["written"] else "up to date:"
+    print(
+        f"{done} {res['out']}: LeRobot v3.0, {res['episodes']} episodes, {res['frames']} frames; load it with "
+        f"LeRobotDataset({res['repo_id']!r}, root={res['out']!r})"
     )
     return OK
 
@@ -188,9 +234,13 @@ COMMANDS = {
     "merge": cmd_merge,
     "inspect": cmd_inspect,
     "verify": cmd_verify,
+    "export": cmd_export,
     "cache-vggt": cmd_cache_vggt,
     "probe": cmd_probe,
 }
+
+
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)  # one line naming the path, not a traceback
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -207,6 +257,16 @@ def main(argv: list[str] | None = None) -> int:
     except OutputLockError as e:
         print(f"error: {e}", file=sys.stderr)
         return BUSY
+    except OSError as e:
+        if e.errno not in DISK_FULL:
+            raise
+        # a write's OSError often has no file name: name the command's output
+        where = e.filename or getattr(args, "out", None) or getattr(args, "dir", None) or "output"
+        print(
+            f"error: {where}: {e.strerror or e} (free space and rerun: finished work is kept)",
+            file=sys.stderr,
+        )
+        return FAILED
 
 
 if __name__ == "__main__":

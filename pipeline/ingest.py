@@ -33,6 +33,7 @@ from pipeline.fsutil import (
     TMP_SUFFIX,
     OutputLock,
     atomic_write_bytes,
+    member,
     read_sidecar,
     recorded_file_intact,
 )
@@ -45,15 +46,17 @@ from pipeline.schema import (
     SHARD_DIR,
     STATS_FILE,
     DatasetSpec,
+    FormatError,
     dumps,
     load_json,
 )
 from pipeline.shards import ShardWriter, sha256_file
 from pipeline.sources import get_source_class
-from pipeline.sources.base import BadEpisode, Episode, Task, check_episode
+from pipeline.sources.base import BadEpisode, Episode, Task, check_episode, declare_features
 
 PLAN_FILE = "plan.json"
 FORMAT_NAME = "gwm-vla-shards"
+TASK_ID = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")  # pipeline.sources.base.Task: filename-safe
 
 
 class IngestError(RuntimeError):
@@ -174,19 +177,38 @@ def process_task(source_name: str, args: IngestOptions, task: Task, out: Path) -
                 if isinstance(item, BadEpisode):
                     bad(item)
                     continue
+                # the task's first good episode declares its optional features (frame times, cameras)
+                item_spec = spec if episodes else declare_features(spec, item)
                 try:
-                    check_episode(item, spec)
+                    check_episode(item, item_spec)
                     for v in spec.views:
                         if not isinstance(item.images[v.name], np.ndarray):
                             _check_jpeg_bytes(item, v.name, item.images[v.name])
                 except BadEpisode as err:
                     bad(err)
                     continue
+                spec = item_spec
                 if writer is None:
                     tmp = shard_dir / f".{task.task_id}-{len(shards):03d}.gwms{TMP_SUFFIX}"
-                    depth_views = [v.name for v in spec.views if v.depth]
-                    writer = ShardWriter(tmp, [v.name for v in spec.views], encoding, quality, depth_views)
-                writer.add_episode(item.key, item.images, item.state, item.action, item.depth)
+                    writer = ShardWriter(
+                        tmp,
+                        [v.name for v in spec.views],
+                        encoding,
+                        quality,
+                        depth_views=[v.name for v in spec.views if v.depth],
+                        intrinsics_views=[v.name for v in spec.views if v.intrinsics],
+                        extrinsics_views=[v.name for v in spec.views if v.extrinsics],
+                        timestamps=spec.timestamps,
+                    )
+                writer.add_episode(
+                    item.key,
+                    item.images,
+                    item.state,
+                    item.action,
+                    item.depth,
+                    item.timestamps_ns,
+                    item.cameras,
+                )
                 episodes.append(
                     {
                         "key": item.key,
@@ -435,13 +457,34 @@ def _pool_with_driver(
         feeder.join()
 
 
+def _check_sidecar_names(out: Path, path: Path, side: dict[str, Any]) -> None:
+    """The shard names a sidecar records are names the writer makes inside `out` (pipeline.fsutil.member,
+    as every reader checks them), and each episode's shard is one of its task's shards: checked before the
+    merge writes anything."""
+    rows = [side.get(k) if isinstance(side, dict) else None for k in ("shards", "episodes")]
+    if not all(isinstance(r, list) and all(isinstance(x, dict) for x in r) for r in rows):
+        raise FormatError(f"{path}: not a task sidecar (expected 'shards' and 'episodes' lists of objects)")
+    written = set()
+    for i, row in enumerate(side["shards"]):
+        written.add(member(str(out), row.get("file"), SHARD_NAME, f"{path} shards[{i}].file"))
+    for i, ep in enumerate(side["episodes"]):
+        where = f"{path} episodes[{i}].shard"
+        if member(str(out), ep.get("shard"), SHARD_NAME, where) not in written:
+            raise FormatError(f"{where}: {ep['shard']!r} is not one of the task's shards (shards[].file)")
+
+
 def merge_dataset(out: Path) -> dict[str, Any]:
     """Merge the sidecars of every planned task into dataset.json, manifest.json, episodes.jsonl,
     stats.json and ingest_report.json (deterministic; run by the last rank or by `pipeline merge`)."""
     out = Path(out)
     plan = load_json(out / PLAN_FILE)
     sides = []
-    for t in plan["tasks"]:
+    for i, t in enumerate(plan["tasks"]):
+        if not isinstance(t.get("task_id"), str) or not TASK_ID.fullmatch(t["task_id"]):
+            raise IngestError(
+                f"{out / PLAN_FILE}: tasks[{i}].task_id {t.get('task_id')!r} is not a task id this project "
+                "writes ([A-Za-z0-9_.-], not starting with '.')"
+            )
         path = sidecar_path(out, t["task_id"])
         if not path.exists():
             raise IngestError(
@@ -449,6 +492,7 @@ def merge_dataset(out: Path) -> dict[str, Any]:
                 "run the ingest for every rank before merging"
             )
         sides.append(load_json(path))
+        _check_sidecar_names(out, path, sides[-1])
     spec_json = None
     for side in sides:
         if side["spec"] is None:
@@ -464,8 +508,13 @@ def merge_dataset(out: Path) -> dict[str, Any]:
         skipped = [item for side in sides for item in side["skipped"]]
         atomic_write_bytes(out / REPORT_FILE, dumps({"skipped": skipped}))
         raise IngestError(
-            f"{out}: no episode was converted: all {len(skipped)} were skipped as bad input "
-            f"(see {out / REPORT_FILE})"
+            "\n".join(
+                [
+                    f"{out}: no episode was converted: all {len(skipped)} were skipped as bad input "
+                    f"(see {out / REPORT_FILE}):",
+                    *skipped_lines(skipped),
+                ]
+            )
         )
     spec = DatasetSpec.from_json(spec_json)
     lines, shards, skipped = [], [], []
@@ -475,6 +524,10 @@ def merge_dataset(out: Path) -> dict[str, Any]:
         skipped.extend(side["skipped"])
         for ep in side["episodes"]:
             row = {"episode_index": len(lines), "frame_offset": frame_offset, **ep}
+            if isinstance(ep.get("metadata"), dict) and "report" in ep["metadata"]:
+                # the per-frame conversion report (rosbag: stamps and ages of every feature, ~12 MB per
+                # recorded hour) lives in ingest_report.json only: readers load episodes.jsonl on open
+                row["metadata"] = {k: v for k, v in ep["metadata"].items() if k != "report"}
             frame_offset += ep["length"]
             lines.append(dumps(row, compact=True).decode())
     st = {
@@ -516,4 +569,12 @@ def merge_dataset(out: Path) -> dict[str, Any]:
         report["episodes"] = episode_reports
     atomic_write_bytes(out / REPORT_FILE, dumps(report))
     atomic_write_bytes(out / DESCRIPTOR_FILE, dumps(descriptor))
-    return {"merged": True, **descriptor["counts"]}
+    return {"merged": True, **descriptor["counts"], "skipped_episodes": skipped}
+
+
+def skipped_lines(skipped: list[dict[str, str]]) -> list[str]:
+    """One line per input `--skip-bad` skipped (ingest_report.json `skipped`): file, episode, key, error."""
+    return [
+        f"skipped {s['file']}: episode {s['episode']}: key {s['key']!r}: {' '.join(str(s['error']).split())}"
+        for s in skipped
+    ]

@@ -1,4 +1,4 @@
-"""Training windows (DESIGN.md "A training window") and the distributed, resumable sampler.
+"""Training windows (docs/design.md "A training window") and the distributed, resumable sampler.
 
 One window per (episode, start frame t): every view at t, state at t, actions t .. t+T-1 (steps past the
 episode end repeat the last action and are flagged in `action_is_pad`). Only the images at t are read and
@@ -583,7 +583,8 @@ class RingCollate(_RingBuilder):
 class WindowLoader(DataLoader):
     """The DataLoader of `window_loader` and `mixture_loader`: with workers, each iterator hands batches over a
     `BatchRing` of `prefetch_factor` slots per worker (the batches torch lets a worker have in flight), sized
-    for a full batch; the ring lives as long as the iterator."""
+    for a full batch; the ring lives as long as the iterator. `_get_iterator` is private DataLoader API: the
+    torch sources it relies on are pinned by tests/test_loader_ring_contract.py (docs/design_notes.md)."""
 
     def _ring_user(self) -> tuple[_RingBuilder, int, int] | None:
         """What builds batches in the ring, windows per batch, bytes per batch (None: no ring)."""

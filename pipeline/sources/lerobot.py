@@ -9,6 +9,11 @@ wrapper renames the input in place and talks to the hub, so it is not used) into
 recording the source path, the sha256 of its meta/info.json and the lerobot version; a later run (or another
 worker / rank) reuses it, a stale one is rebuilt. The user's root is never written. Older versions are
 refused. `HF_HUB_OFFLINE=1` is set before lerobot is imported: a missing file is an error, not a download.
+Files stay inside the root: meta/info.json's `data_path` / `video_path` templates must be relative, without
+`..`, and use only lerobot's fields; every data and video file they give for the episodes of meta/episodes
+must lie inside the root (lexically: symlinks inside the root are followed, as lerobot's own hub cache lays a
+dataset out as links into its blob store). Anything else is refused before a file is opened, naming the key
+and the resolved path.
 
 Features -> dataset:
 - views: every `observation.images.<key>` (video or image feature) becomes view `<key>`, role from
@@ -33,6 +38,12 @@ Work is split into tasks of `--episodes-per-task` consecutive episodes of one ro
 
 The DROID LeRobot ports (`pipeline ingest droid --format lerobot`, sources/droid/lerobot.py) go through the same
 conversion, metadata and frame reader.
+
+Cameras and frame times (docs/format.md): a view `<key>` whose dataset has the features
+`observation.cameras.<key>.intrinsics` (float32 [4] = fx, fy, cx, cy at the feature's image size) and / or
+`observation.cameras.<key>.extrinsics` (float32 [16] = the 4 x 4 camera-to-world matrix, row-major, OpenCV
+axes) stores them as its camera (intrinsics scaled with --image-size); every frame's time is its `timestamp`
+column, round(t * 1e9) ns.
 """
 
 from __future__ import annotations
@@ -42,6 +53,7 @@ import hashlib
 import json
 import os
 import shutil
+import string
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Literal
@@ -50,9 +62,10 @@ import numpy as np
 
 from common.exitcodes import BadInput
 from common.typed_cli import POSITIVE_FLOAT, POSITIVE_INT
+from pipeline.cameras import scale_intrinsics, timestamps_problem
 from pipeline.options import IngestOptions, not_content
 from pipeline.schema import VIEW_ROLES, DatasetSpec, ViewSpec
-from pipeline.sources.base import BadEpisode, Episode, Source, Task, safe_id
+from pipeline.sources.base import BadEpisode, Camera, Episode, Source, Task, safe_id
 from pipeline.sources.images import parse_image_size, resize_frames
 
 REPO_ID = (
@@ -64,6 +77,11 @@ IMAGE_PREFIX = "observation.images."
 SO_ROBOTS = ("so_follower", "so101_follower", "so100_follower")
 SO_UNITS = "as recorded by lerobot: degrees for the body joints, 0-100 for the gripper (lerobot's default)"
 TOLERANCE_S = 1e-4  # LeRobotDataset's default tolerance_s
+# the fields lerobot formats meta/info.json's path templates with (v3.0; v2.1, read by its converter)
+TEMPLATE_FIELDS = {
+    "data_path": {"chunk_index", "file_index", "episode_chunk", "episode_index"},
+    "video_path": {"chunk_index", "file_index", "episode_chunk", "episode_index", "video_key"},
+}
 
 
 def _offline() -> None:
@@ -105,7 +123,73 @@ def read_info(root: Path) -> dict[str, Any]:
             f"{version!r}: lerobot 0.6 reads v3.0, and its converter takes v2.1 only; convert older "
             "roots to v2.1 with an older lerobot first",
         )
+    check_path_templates(info, path)
     return info
+
+
+def check_path_templates(info: dict[str, Any], info_path: Path) -> None:
+    """`data_path` / `video_path` of meta/info.json: relative templates of lerobot's fields that cannot leave
+    the root (no absolute path, no `..`, no attribute or index access in a field)."""
+    root = info_path.parent.parent
+    for key, fields in TEMPLATE_FIELDS.items():
+        template = info.get(key)
+        if template is None:  # no videos; or no data_path, which lerobot names when it reads the metadata
+            continue
+        if not isinstance(template, str) or not template:
+            raise BadEpisode(str(info_path), "-", key, f"expected a relative path template, got {template!r}")
+        try:
+            used = {name for _, name, _, _ in string.Formatter().parse(template) if name is not None}
+        except ValueError as e:
+            raise BadEpisode(
+                str(info_path), "-", key, f"{template!r} is not a format template ({e})"
+            ) from None
+        if not used <= fields:
+            raise BadEpisode(
+                str(info_path),
+                "-",
+                key,
+                f"{template!r} uses {sorted(used - fields)}; lerobot's fields: {sorted(fields)}",
+            )
+        resolved = os.path.normpath(os.path.join(root, template))
+        if os.path.isabs(template) or ".." in template.replace("\\", "/").split("/") or "://" in template:
+            raise BadEpisode(
+                str(info_path),
+                "-",
+                key,
+                f"{template!r} resolves to {resolved}, outside the dataset root {root}; a template must be a "
+                "path inside the root (no absolute path, no '..')",
+            )
+
+
+def check_episode_files(root: Path, meta) -> None:
+    """Every data and video file that meta/episodes and the path templates name lies inside `root`
+    (BadEpisode naming the template key and the resolved path): checked before any of them is opened."""
+    info_path = str(Path(root) / "meta" / "info.json")
+    episodes = meta.episodes
+    columns = set(episodes.column_names)
+    wanted = [("data_path", "data", meta.data_path, {})]
+    wanted += [("video_path", f"videos/{k}", meta.video_path, {"video_key": k}) for k in meta.video_keys]
+    base = os.path.normpath(os.path.abspath(root))
+    for key, prefix, template, extra in wanted:
+        names = [f"{prefix}/chunk_index", f"{prefix}/file_index"]
+        if not set(names) <= columns:  # names no file (a feature never recorded); lerobot errs if it is read
+            continue
+        files: dict[tuple[int, int], int] = {}  # (chunk, file) -> the first episode that uses it
+        for e, chunk, index in zip(
+            episodes["episode_index"], episodes[names[0]], episodes[names[1]], strict=True
+        ):
+            files.setdefault((int(chunk), int(index)), int(e))
+        for (chunk, index), e in files.items():
+            relative = template.format(chunk_index=chunk, file_index=index, **extra)
+            resolved = os.path.normpath(os.path.join(base, relative))
+            if os.path.commonpath([base, resolved]) != base:
+                raise BadEpisode(
+                    info_path,
+                    f"episode_{e:06d}",
+                    key,
+                    f"{template!r} gives {relative!r}, which resolves to {resolved}, outside the dataset root "
+                    f"{base}; refusing to open it",
+                )
 
 
 def readable_root(root: Path, convert_dir: str | None, flag: str = "--convert-dir") -> Path:
@@ -186,14 +270,17 @@ def convert_v21(root: Path, convert_dir: Path, flag: str = "--convert-dir") -> P
 
 
 def open_metadata(root: Path):
-    """lerobot's LeRobotDatasetMetadata of a local v3.0 root (offline)."""
+    """lerobot's LeRobotDatasetMetadata of a local v3.0 root (offline), its episodes' files checked to lie
+    inside the root (`check_episode_files`)."""
     _offline()
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
     try:
-        return LeRobotDatasetMetadata(REPO_ID, root=root)
+        meta = LeRobotDatasetMetadata(REPO_ID, root=root)
     except Exception as e:  # missing meta files, unreadable parquet
         raise BadEpisode(str(root), "-", "meta", f"lerobot cannot read the metadata: {e!r}") from e
+    check_episode_files(root, meta)
+    return meta
 
 
 def open_rows(root: Path, episodes: list[int]):
@@ -448,11 +535,18 @@ class LeRobotSource(Source):
         chosen = self._views(root, info)
         views = []
         for name, key in chosen.items():
-            shape = info["features"][key]["shape"]
-            names = info["features"][key].get("names") or []
-            h, w = (int(shape[1]), int(shape[2])) if list(names)[:1] == ["channels"] else map(int, shape[:2])
-            h, w = self.size or (h, w)
-            views.append(ViewSpec(name=name, role=self.role(name), height=h, width=w))
+            h, w = self.size or image_size(info["features"][key])
+            has = camera_features(info["features"], name)
+            views.append(
+                ViewSpec(
+                    name=name,
+                    role=self.role(name),
+                    height=h,
+                    width=w,
+                    intrinsics="intrinsics" in has,
+                    extrinsics="extrinsics" in has,
+                )
+            )
         robot = str(info.get("robot_type") or "unknown")
         notes: dict[str, Any] = {
             "view_keys": chosen,
@@ -470,6 +564,7 @@ class LeRobotSource(Source):
             state_names=feature_names(info, self.args.state_key),
             action_names=feature_names(info, self.args.action_key),
             notes=notes,
+            timestamps=True,
         )
 
     # -- conversion
@@ -529,6 +624,81 @@ class LeRobotSource(Source):
                     instructions=[text] if text else [],
                     success=True,
                     metadata={"episode_index": e, "task_index": task_index},
+                    timestamps_ns=frame_times(file, ep, rows, T),
+                    cameras=episode_cameras(file, ep, rows, T, spec, ds.meta.features, views),
                 )
             except BadEpisode as err:
                 yield err
+
+
+# ---------------------------------------------------------------------------------------------------------
+# cameras and frame times (docs/format.md "Cameras", "Frame times")
+
+CAMERA_PREFIX = "observation.cameras."  # observation.cameras.<view>.intrinsics [4] / .extrinsics [16]
+CAMERA_SHAPES = {"intrinsics": (4,), "extrinsics": (16,)}
+
+
+def image_size(ft: dict[str, Any]) -> tuple[int, int]:
+    """(height, width) of an image / video feature (shape [H, W, C], or [C, H, W] when names start "channels")."""
+    shape, names = ft["shape"], ft.get("names") or []
+    if list(names)[:1] == ["channels"]:
+        return int(shape[1]), int(shape[2])
+    return int(shape[0]), int(shape[1])
+
+
+def camera_features(features: dict[str, Any], view: str) -> dict[str, str]:
+    """part ("intrinsics" | "extrinsics") -> the feature key holding it, for the camera parts of `view` the
+    dataset has."""
+    return {
+        part: f"{CAMERA_PREFIX}{view}.{part}"
+        for part in CAMERA_SHAPES
+        if f"{CAMERA_PREFIX}{view}.{part}" in features
+    }
+
+
+def frame_times(file: str, ep: str, rows: dict[str, Any], T: int) -> np.ndarray:
+    """int64 [T] ns of the rows' `timestamp` (seconds from the episode start), strictly increasing."""
+    seconds = np.asarray(rows["timestamp"], dtype=np.float64).reshape(-1)  # [T]
+    if seconds.shape != (T,) or not np.isfinite(seconds).all():
+        raise BadEpisode(file, ep, "timestamp", f"expected {T} finite times, got {seconds.tolist()[:8]}")
+    times = np.rint(seconds * 1e9).astype(np.int64)
+    problem = timestamps_problem(times, T)
+    if problem:
+        raise BadEpisode(file, ep, "timestamp", problem)
+    return times
+
+
+def episode_cameras(
+    file: str,
+    ep: str,
+    rows: dict[str, Any],
+    T: int,
+    spec: DatasetSpec,
+    features: dict[str, Any],
+    views: dict[str, str],
+) -> dict[str, Camera]:
+    """view -> Camera of the episode's rows, for the views with camera features; intrinsics at the image
+    feature's size are scaled to the stored size. `views`: view name -> image feature key."""
+    out = {}
+    for name, image_key in views.items():
+        parts = {}
+        for part, key in camera_features(features, name).items():
+            if key not in rows:
+                raise BadEpisode(file, ep, key, "column missing from the data")
+            arr = np.asarray(rows[key], dtype=np.float64)
+            if arr.shape != (T, *CAMERA_SHAPES[part]):
+                raise BadEpisode(
+                    file, ep, key, f"expected [{T}, {CAMERA_SHAPES[part][0]}], got {list(arr.shape)}"
+                )
+            parts[part] = arr
+        if not parts:
+            continue
+        intrinsics = parts.get("intrinsics")
+        if intrinsics is not None:
+            v = spec.view(name)
+            intrinsics = scale_intrinsics(intrinsics, image_size(features[image_key]), (v.height, v.width))
+        extrinsics = parts.get("extrinsics")
+        out[name] = Camera(
+            intrinsics=intrinsics, extrinsics=None if extrinsics is None else extrinsics.reshape(T, 4, 4)
+        )
+    return out
