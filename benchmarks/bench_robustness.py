@@ -100,9 +100,10 @@ class RobustnessBenchOptions:
     dimensions: str = DIMENSIONS
     """sim_eval perturbations evaluated, one condition each, comma list"""
     clean_trials: str = "50"
-    """official init states of the clean evaluation (sim_eval --trials forms: N, A-B, comma list)"""
+    """official init states of the clean evaluation, in sim_eval's --trials forms: N (the first N), A-B, a
+    comma list"""
     perturb_trials: str = PERTURB_TRIALS
-    """official init states of every perturbed condition (a subset of --clean-trials)"""
+    """official init states of every perturbed condition (a subset of --clean-trials; one state A: A-A)"""
     chunk: POSITIVE_INT = 10
     """episodes per evaluation chunk (the unit that resumes)"""
     max_steps: ranged(int, 1, optional=True) = None
@@ -142,13 +143,20 @@ class RobustnessBenchOptions:
             "geometry-trained": [int(x) for x in self.trained_seeds.split(",") if x.strip()],
         }
         self.dimension_names = [d.strip() for d in self.dimensions.split(",") if d.strip()]
-        self.clean_ids = parse_trials(self.clean_trials)
-        self.perturb_ids = parse_trials(self.perturb_trials)
+        self.clean_ids = _trials("--clean-trials", self.clean_trials)
+        self.perturb_ids = _trials("--perturb-trials", self.perturb_trials)
         self.paired, self.rest = plan_chunks(
             self.clean_ids, self.perturb_ids, self.dimension_names, self.severity, self.chunk
         )
         if self.probe_episodes and self.probe_held_out >= self.probe_episodes:
             raise ValueError(f"--probe-held-out {self.probe_held_out} must be < --probe-episodes")
+
+
+def _trials(option: str, text: str) -> list[int]:
+    try:
+        return parse_trials(text)
+    except ValueError as e:
+        raise ValueError(f"{option}: {e}") from None
 
 
 def parse_args(argv: list[str] | None = None) -> RobustnessBenchOptions:

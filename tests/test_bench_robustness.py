@@ -172,6 +172,15 @@ def test_render_marks_every_cell_without_results_pending():
     assert "- (a) random-init: pending" in text
 
 
+def test_bad_trial_options_name_the_option(capsys):
+    from benchmarks import bench_robustness as br
+
+    with pytest.raises(SystemExit) as exit_info:
+        br.parse_args(["--perturb-trials", "0"])  # sim_eval's 'N' form: the first 0 states
+    assert exit_info.value.code == 2
+    assert "--perturb-trials: --trials '0': needs at least one trial" in capsys.readouterr().err
+
+
 def test_bench_skips_recorded_chunks_and_records_new_ones(tmp_path, monkeypatch):
     """Chunk-level resume: a chunk in the result file runs no stage; a new one runs sim_eval once with exactly
     its trials and condition and is recorded from sim_eval's results.jsonl."""
