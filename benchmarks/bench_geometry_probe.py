@@ -127,10 +127,9 @@ def main(argv: list[str] | None = None) -> dict:
         world_model_predictions,
     )
     from model.gwm_vla import load_policy
-    from model.vggt_omega.preprocess import preprocessed_shape
+    from model.vggt_omega.preprocess import preprocess_depth, preprocessed_shape
     from pipeline.dataset import ShardedDataset
     from pipeline.loader import WindowDataset, collate_windows
-    from pipeline.probe import gt_in_model_frame
 
     args = parse(
         GeometryProbeOptions,
@@ -160,7 +159,7 @@ def main(argv: list[str] | None = None) -> dict:
     depth_shape = (grid[0] * cell, grid[1] * cell)
 
     def gt(ep: int, t: int) -> np.ndarray:  # ground truth in the cache's input frame, block-averaged
-        full = gt_in_model_frame(ds.depth(ep, target, t), cache["resolution"], 16, input_shape)
+        full = preprocess_depth(ds.depth(ep, target, t), cache["resolution"], 16, input_shape)
         return downsample_depth(full, depth_shape)
 
     n = len(ds.episodes)

@@ -107,7 +107,8 @@ class CacheOptions:
     checkpoint: str | None = not_content(None)  # its sha256 is content (checkpoint_sha256)
     """VGGT-Omega checkpoint (.pt state dict or .safetensors); required with --encoder vggt-omega"""
     config: str | None = None
-    """config.json of a reduced model (fixture layout); default: the 1B-512 architecture"""
+    """config.json of a reduced model (fixture layout); default: the config the checkpoint records (encoder
+    pretraining's export), else the 1B-512 architecture"""
     target_view: str = "wrist"
     """view name, or a role (wrist / third_person)"""
     layer: Annotated[int | None, tyro.conf.arg(help_behavior_hint="(default: the last)")] = None
@@ -174,6 +175,12 @@ def encoder_token_dim(args: CacheOptions) -> int:
         return 2 * embedded_config().embed_dim
     if args.config:
         return 2 * AggregatorConfig.from_fixture_config(load_json(args.config)).embed_dim
+    if args.checkpoint:
+        from model.vggt_omega.export import recorded_config
+
+        recorded = recorded_config(args.checkpoint)  # the size encoder pretraining's export records
+        if recorded is not None:
+            return 2 * recorded.aggregator.embed_dim
     return 2 * AggregatorConfig().embed_dim
 
 
@@ -269,12 +276,14 @@ def load_encoder(args: CacheOptions, device: torch.device, autocast: torch.dtype
     config = None
     if args.config:
         config = AggregatorConfig.from_fixture_config(load_json(args.config))
-    model = load_aggregator(args.checkpoint, config, device=device)
+    model = load_aggregator(args.checkpoint, config, device=device)  # without --config: the recorded one
 
     def encode(images: Tensor, layer: Any) -> tuple[Tensor, Tensor]:
         return encode_timesteps(model, images, layer, 0, autocast)  # [B, P, D], [B, 17, D]
 
-    return Encoder(encode, model.config.depth, model.config.patch_size)
+    from model.vggt_omega.export import recorded_note
+
+    return Encoder(encode, model.config.depth, model.config.patch_size, note=recorded_note(args.checkpoint))
 
 
 def encode_episode(

@@ -16,6 +16,9 @@ camera is the world frame of that timestep's points and cameras. Per episode (OU
 
 Views whose dataset holds ground-truth depth (`pipeline ingest robosuite --depth`) get the heads' depth error
 per frame and in all (AbsRel and delta < 1.25 after median scale alignment; `depth_error` in probe.json).
+Datasets with cameras (docs/format.md "Cameras") get the camera head's errors against them (`camera_error`): for
+each view after the first, the rotation and translation-direction error of its pose relative to the first
+view, and for every view the field-of-view error, in degrees.
 
 `--encoder embedded` uses the embedded random-init VGGT-Omega with random-init heads: its depth and cameras are
 NOT geometry (they show that the probe runs). Points kept per frame: confidence >= its `--conf-quantile`
@@ -40,6 +43,7 @@ import tyro
 
 from common.exitcodes import BadInput
 from model.depth_probe import depth_errors
+from model.vggt_omega.preprocess import preprocess_depth
 
 ENCODERS = ("vggt-omega", "embedded")
 DEPTH_PNG_MAX = 65535
@@ -63,7 +67,8 @@ class ProbeOptions:
     instead of the images: depth and confidence of the cache's target view only (no cameras: the camera head
     attends across all views, which a target-view cache does not hold), so no PLY / COLMAP"""
     model_config: str | None = None
-    """a fixture-style config.json for a checkpoint of another size (default: the 1B-512 model)"""
+    """a fixture-style config.json for a checkpoint of another size (default: the config the checkpoint records,
+    as encoder pretraining's export does, else the 1B-512 model)"""
     episodes: str = "0"
     """episode indices, comma list"""
     frames: str = ""
@@ -131,7 +136,13 @@ def load_model(args: ProbeOptions, device: torch.device):
         model = load_vggt_omega(args.checkpoint, config, device)
     except (ValueError, KeyError, RuntimeError) as e:  # missing head keys, wrong shapes: named by the loader
         raise BadInput(f"{args.checkpoint}: {e}") from None
-    return model, {"encoder": "vggt-omega", "checkpoint": Path(args.checkpoint).name}
+    from model.vggt_omega.export import recorded_note
+
+    described = {"encoder": "vggt-omega", "checkpoint": Path(args.checkpoint).name}
+    note = recorded_note(
+        args.checkpoint
+    )  # what the weights are, when the checkpoint says (encoder pretraining)
+    return model, {**described, "note": note} if note else described
 
 
 def select_frames(args: ProbeOptions, lengths: np.ndarray) -> dict[int, list[int]]:
@@ -223,7 +234,8 @@ def run_frame(
     model, images: list[np.ndarray], resolution: int, device: torch.device
 ) -> dict[str, np.ndarray]:
     """S uint8 views of one timestep -> numpy float arrays: image [S, H, W, 3] in [0, 1], depth [S, H, W],
-    conf [S, H, W], extrinsics [S, 3, 4] (camera from world), intrinsics [S, 3, 3], points [S, H, W, 3]."""
+    conf [S, H, W], extrinsics [S, 3, 4] (camera from world), intrinsics [S, 3, 3], points [S, H, W, 3],
+    pose_enc [S, 9]."""
     from model.vggt_omega.geometry import depth_to_world_points, pose_encoding_to_camera
     from model.vggt_omega.preprocess import preprocess_views
 
@@ -240,23 +252,47 @@ def run_frame(
         "extrinsics": extrinsics.cpu().numpy(),
         "intrinsics": intrinsics.cpu().numpy(),
         "points": points.cpu().numpy(),
+        "pose_enc": out["pose_enc"][0].float().cpu().numpy(),
     }
 
 
-def gt_in_model_frame(gt: np.ndarray, resolution: int, patch: int, shape: tuple[int, int]) -> np.ndarray:
-    """Ground-truth depth [H, W] of a raw view -> the model's input frame [h, w] = `shape`: the same centre
-    crop and resize as `preprocess_image` (nearest, so no depths are blended across edges) and the same
-    centred padding (NaN there)."""
-    from model.vggt_omega.preprocess import aspect_crop_box, balanced_target_shape
+def true_pose_encoding(
+    ds, episode: int, views: list[str], t: int, resolution: int, patch: int, shape: tuple[int, int]
+) -> np.ndarray | None:
+    """The stored cameras of frame t as VGGT's pose encoding [S, 9] of the model's input images, relative to
+    the first view (what the camera head is trained to predict); None when a view has no cameras."""
+    from model.vggt_omega.geometry import camera_to_pose_encoding, relative_extrinsics
+    from model.vggt_omega.preprocess import preprocess_intrinsics
+    from pipeline.schema import FormatError
 
-    top, left, crop_h, crop_w = aspect_crop_box(*gt.shape)
-    target_h, target_w = balanced_target_shape(crop_h, crop_w, resolution, patch)
-    cropped = np.ascontiguousarray(gt[top : top + crop_h, left : left + crop_w], dtype=np.float32)
-    resized = cv2.resize(cropped, (target_w, target_h), interpolation=cv2.INTER_NEAREST)
-    out = np.full(shape, np.nan, dtype=np.float32)
-    pad_top, pad_left = (shape[0] - target_h) // 2, (shape[1] - target_w) // 2
-    out[pad_top : pad_top + target_h, pad_left : pad_left + target_w] = resized
-    return out
+    poses, intrinsics = [], []
+    for v in views:
+        try:
+            camera = ds.camera(episode, v)
+        except FormatError as bad:
+            raise BadInput(str(bad)) from None
+        if camera is None:
+            return None
+        spec = ds.spec.view(v)
+        poses.append(camera.extrinsics[t])
+        k = camera.intrinsics[t]
+        intrinsics.append(preprocess_intrinsics(k, spec.height, spec.width, resolution, patch, shape))
+    extrinsics = relative_extrinsics(torch.from_numpy(np.stack(poses)).double())  # [S, 4, 4]
+    k = torch.from_numpy(np.stack(intrinsics))  # [S, 3, 3]
+    return camera_to_pose_encoding(extrinsics[:, :3], k, shape).numpy()  # [S, 9]
+
+
+def camera_error_entry(views: list[str], pred: np.ndarray, true: np.ndarray, shape: tuple[int, int]) -> dict:
+    """Per view: rotation / translation-direction error of the pair (first view, view) and the mean of both
+    field-of-view errors, in degrees (model.vggt_omega.geometry.camera_errors)."""
+    from model.vggt_omega.geometry import camera_errors
+
+    errors = camera_errors(torch.from_numpy(pred), torch.from_numpy(true).float(), shape)
+    return {
+        "rotation_deg": {v: float(e) for v, e in zip(views[1:], errors["rotation_deg"], strict=True)},
+        "translation_deg": {v: float(e) for v, e in zip(views[1:], errors["translation_deg"], strict=True)},
+        "fov_deg": {v: float(e.mean()) for v, e in zip(views, errors["fov_deg"], strict=True)},
+    }
 
 
 def kept_points(
@@ -388,6 +424,21 @@ def summarise_errors(episodes: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def summarise_camera_errors(episodes: dict[str, Any]) -> dict[str, Any]:
+    """Per view: mean camera errors in degrees over the probed frames with stored cameras ({} without any);
+    rotation and translation for every view but the first (the pair's reference)."""
+    per_view: dict[str, dict[str, list[float]]] = {}
+    for episode in episodes.values():
+        for frame in episode["frames"].values():
+            for metric, values in frame.get("camera_error", {}).items():
+                for view, value in values.items():
+                    per_view.setdefault(view, {}).setdefault(metric, []).append(value)
+    return {
+        view: {"frames": len(m["fov_deg"]), **{k: float(np.mean(v)) for k, v in m.items()}}
+        for view, m in per_view.items()
+    }
+
+
 def probe(args: ProbeOptions) -> dict[str, Any]:
     from pipeline.dataset import ShardedDataset
     from pipeline.schema import FormatError
@@ -446,13 +497,17 @@ def probe(args: ProbeOptions) -> dict[str, Any]:
                 errors = {}
                 for i, v in enumerate(views):
                     if ds.spec.view(v).depth:  # the simulator's depth, stored at ingest
-                        gt = gt_in_model_frame(
+                        gt = preprocess_depth(
                             ds.depth(episode, v, t), resolution, patch, result["depth"].shape[1:]
                         )
                         errors[v] = depth_errors(result["depth"][i], gt)
                 if errors:
                     entry["depth_error"] = errors
                 if cache is None:  # cameras and points need every view through the model
+                    shape = (int(result["depth"].shape[1]), int(result["depth"].shape[2]))
+                    true = true_pose_encoding(ds, episode, views, t, resolution, patch, shape)
+                    if true is not None:  # the cameras stored at ingest
+                        entry["camera_error"] = camera_error_entry(views, result["pose_enc"], true, shape)
                     xyz, rgb = kept_points(result, args.conf_quantile, args.max_points)
                     write_reconstruction(folder, views, result, xyz, rgb)
                     entry["points"] = int(len(xyz))
@@ -463,6 +518,7 @@ def probe(args: ProbeOptions) -> dict[str, Any]:
             summary["episodes"][str(episode)] = {"key": ds.episodes[episode]["key"], "frames": entries}
         bar.close()
         summary["depth_error"] = summarise_errors(summary["episodes"])
+        summary["camera_error"] = summarise_camera_errors(summary["episodes"])
         (tmp / "probe.json").write_text(json.dumps(summary, indent=1) + "\n")
         if out.exists():
             shutil.rmtree(out)
@@ -476,6 +532,13 @@ def probe(args: ProbeOptions) -> dict[str, Any]:
             f"probe: depth vs ground truth, {view}: AbsRel {err['abs_rel']:.3f}, delta<1.25 {err['delta_1.25']:.3f} "
             f"(median-scaled, {err['frames']} frames; {encoder['encoder']} encoder)"
         )
+    for view, err in summary["camera_error"].items():
+        pair = (
+            f"rotation {err['rotation_deg']:.2f} deg, translation direction {err['translation_deg']:.2f} deg, "
+            if "rotation_deg" in err
+            else ""
+        )
+        print(f"probe: camera vs stored, {view}: {pair}FoV {err['fov_deg']:.2f} deg ({err['frames']} frames)")
     return summary
 
 

@@ -3,7 +3,11 @@
     collect   python sim_eval/collect.py          scripted-expert demos on NEW initial states (not the 50 official)
     ingest    pipeline ingest libero               -> dataset dir; `pipeline verify` checks it
     cache     pipeline cache-vggt                  wrist-view tokens: the embedded random-init encoder, or the
-                                                   official VGGT-Omega when VGGT_CHECKPOINT / --vggt-checkpoint is set
+                                                   official VGGT-Omega when VGGT_CHECKPOINT / --vggt-checkpoint is set,
+                                                   or with --encoder trained the embedded encoder geometry-trained
+                                                   first: pipeline ingest robosuite --depth of the first
+                                                   --encoder-episodes demos (images, depth, cameras) ->
+                                                   torchrun train/pretrain_encoder.py --config encoder_main_job
     train     torchrun --nproc_per_node=N train/pretrain.py --config main_job   (L = L_action + 0.1 L_wm)
     export    python -m train.export               -> safetensors policy dir
     eval      python sim_eval/run.py               the learned policy, noop and the scripted expert on the
@@ -89,7 +93,15 @@ class MainJobOptions:
     cache_resolution: ranged(int, 16) = 64
     """VGGT-Omega token budget side, patches = (R/16)^2 (DEMO_CACHE_RESOLUTION)"""
     vggt_checkpoint: str | None = None
-    """official VGGT-Omega checkpoint; unset = the embedded random-init encoder (VGGT_CHECKPOINT)"""
+    """official VGGT-Omega checkpoint; unset = the encoder of --encoder (VGGT_CHECKPOINT)"""
+    encoder: Literal["embedded", "trained"] = "embedded"
+    """without --vggt-checkpoint: the embedded random-init encoder, or the embedded encoder geometry-trained
+    first on the collected demos re-rendered with depth and cameras (train/pretrain_encoder.py) (DEMO_ENCODER)"""
+    encoder_episodes: POSITIVE_INT = 8
+    """--encoder trained: the first N collected demo files re-rendered for encoder pretraining
+    (DEMO_ENCODER_EPISODES)"""
+    encoder_steps: POSITIVE_INT = 1500
+    """--encoder trained: pretraining steps (DEMO_ENCODER_STEPS)"""
     wm_loss_weight: ranged(float, 0.0) = 0.1
     """lambda, the world-model loss weight (DEMO_WM_WEIGHT)"""
     seed: int = 0
@@ -103,6 +115,8 @@ class MainJobOptions:
 
     def __post_init__(self) -> None:
         check_ranges(self)
+        if self.vggt_checkpoint and self.encoder == "trained":
+            raise ValueError("give --vggt-checkpoint or --encoder trained, not both")
         self.trials = "50" if self.trials == "all" else self.trials
         self.baseline_trials = "50" if self.baseline_trials == "all" else self.baseline_trials
 
@@ -126,6 +140,9 @@ ENV_DEFAULTS = {
     "DEMO_WORKERS": "workers",
     "DEMO_CACHE_RESOLUTION": "cache_resolution",
     "VGGT_CHECKPOINT": "vggt_checkpoint",
+    "DEMO_ENCODER": "encoder",
+    "DEMO_ENCODER_EPISODES": "encoder_episodes",
+    "DEMO_ENCODER_STEPS": "encoder_steps",
     "DEMO_WM_WEIGHT": "wm_loss_weight",
     "DEMO_SEED": "seed",
     "DEMO_COLLECT_SEED": "collect_seed",
@@ -248,6 +265,9 @@ def prepare_data(args: MainJobOptions, out: Path, stages: Stages) -> tuple[Path,
             ),
         )
     stages.run("verify", py("-m", "pipeline.cli", "verify", str(dataset)))
+    checkpoint = args.vggt_checkpoint
+    if args.encoder == "trained":
+        checkpoint = str(pretrain_encoder(args, out, collected, stages))
     cache_cmd = py(
         "-m",
         "pipeline.cli",
@@ -260,9 +280,10 @@ def prepare_data(args: MainJobOptions, out: Path, stages: Stages) -> tuple[Path,
         "--dtype",
         "bf16",
     )
-    cache_cmd += ["--checkpoint", args.vggt_checkpoint] if args.vggt_checkpoint else ["--encoder", "embedded"]
+    cache_cmd += ["--checkpoint", checkpoint] if checkpoint else ["--encoder", "embedded"]
     stages.run("cache", cache_cmd)
-    prefix = "vggt-omega-" if args.vggt_checkpoint else "vggt-omega-embedded-"
+    # the cache id names the encoder: embedded, or vggt-omega with the checkpoint's sha256
+    prefix = f"vggt-omega-{file_sha256(Path(checkpoint))[:12]}-" if checkpoint else "vggt-omega-embedded-"
     caches = sorted(
         p
         for p in (dataset / "caches").iterdir()
@@ -270,9 +291,64 @@ def prepare_data(args: MainJobOptions, out: Path, stages: Stages) -> tuple[Path,
         and p.name.startswith(prefix)
         and f"-r{args.cache_resolution}-" in p.name
     )
-    if args.vggt_checkpoint:
-        caches = [p for p in caches if not p.name.startswith("vggt-omega-embedded-")]
     return dataset, caches[0]
+
+
+def file_sha256(path: Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+ENCODER_CAMERAS = (
+    "agentview:third_person:agentview,robot0_eye_in_hand:wrist:eye_in_hand"  # the main job's views
+)
+
+
+def pretrain_encoder(args: MainJobOptions, out: Path, collected: Path, stages: Stages) -> Path:
+    """--encoder trained: the first --encoder-episodes collected demos re-rendered with the simulator's depth and
+    cameras (`pipeline ingest robosuite --depth`: new initial states, never the official ones), then
+    `torchrun train/pretrain_encoder.py --config encoder_main_job` on them; returns the exported encoder
+    (official VGGT-Omega key layout). Both stages resume; a finished run only exports again (same bytes), so
+    the cache it feeds is found again by its checkpoint's sha256."""
+    files = sorted(collected.rglob("*.hdf5"))[: args.encoder_episodes]
+    if len(files) < args.encoder_episodes:
+        raise SystemExit(
+            f"main job: --encoder-episodes {args.encoder_episodes}, but {collected} holds {len(files)} demo files"
+        )
+    demos, dataset, run_dir = out / "encoder_demos", out / "encoder_dataset", out / "encoder"
+    if (dataset / "dataset.json").exists():  # a rerun: the dataset must hold these demos
+        held = json.loads((dataset / "dataset.json").read_text()).get("counts", {}).get("episodes")
+        if held != len(files):
+            raise SystemExit(
+                f"main job: {dataset} holds {held} episodes, --encoder-episodes asks for {len(files)}; remove "
+                f"{demos}, {dataset}, {run_dir} and {out / 'train'} (or choose another --out) to rebuild"
+            )
+    else:
+        demos.mkdir(parents=True, exist_ok=True)
+        for f in files:  # the chosen files by link (the collection is left as it is)
+            link = demos / f"{f.parent.name}__{f.name}"
+            if not link.exists():
+                link.symlink_to(f.resolve())
+        ingest = ["ingest", "robosuite", str(demos), "--out", str(dataset), "--cameras", ENCODER_CAMERAS]
+        ingest += ["--resolution", str(args.resolution), "--depth", "--workers", str(args.workers)]
+        stages.run("encoder_data", py("-m", "pipeline.cli", *ingest))
+    train = ["--config", "encoder_main_job", f"--data.roots={dataset}", f"--out_dir={run_dir}"]
+    train += [f"--data.resolution={args.cache_resolution}", f"--steps={args.encoder_steps}"]
+    script = "train/pretrain_encoder.py"
+    cmd = (
+        py("-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={args.nproc}", script, *train)
+        if args.nproc > 1
+        else py(script, *train)
+    )
+    stages.run(
+        "encoder_train", cmd, env={"OMP_NUM_THREADS": str(max(1, (os.cpu_count() or 2) // args.nproc))}
+    )
+    return run_dir / "encoder.safetensors"
 
 
 def train_policy(

@@ -7,7 +7,8 @@ Aggregator keys are `aggregator.<name>`; `load_aggregator` drops head keys only 
 match the model (unknown, missing, wrong shape) is an error that lists the keys; a checkpoint without
 `camera_head.*` / `dense_head.*` keys cannot load into the full model. `.pt` files are read with
 `torch.load(weights_only=True)`: a pickle that holds anything other than tensors and plain containers is
-refused.
+refused. Without an explicit config, both loaders take the config a checkpoint records in its safetensors
+metadata (`model.vggt_omega.export`: e.g. the trained embedded encoder), else the 1B-512 one.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from torch import Tensor, nn
 
 from model.vggt_omega.aggregator import Aggregator
 from model.vggt_omega.config import AggregatorConfig
+from model.vggt_omega.export import recorded_config
 from model.vggt_omega.heads import VGGTOmegaConfig, VGGTOmegaWithHeads
 
 AGGREGATOR_PREFIX = "aggregator."
@@ -146,10 +148,13 @@ def load_aggregator(
     config: AggregatorConfig | None = None,
     device: str | torch.device = "cpu",
 ) -> Aggregator:
-    """Build the aggregator (default: the 1B-512 config) and load `path` strictly; returns it in eval mode
-    with gradients off, in float32 (cast the checkpoint if it is stored in another float dtype)."""
+    """Build the aggregator (default: the config `path` records, else the 1B-512 one) and load `path`
+    strictly; returns it in eval mode with gradients off, in float32 (cast the checkpoint if it is stored in
+    another float dtype)."""
     source = str(path)
     state, _ignored = split_aggregator_state(read_state_dict(path), source)
+    if config is None and (recorded := recorded_config(path)) is not None:
+        config = recorded.aggregator
     with torch.device("meta"):
         model = Aggregator(config)
     check_state_matches(model, state, source)
@@ -210,9 +215,10 @@ def load_vggt_omega(
     config: VGGTOmegaConfig | None = None,
     device: str | torch.device = "cpu",
 ) -> VGGTOmegaWithHeads:
-    """Build aggregator + camera head + dense head (default: the 1B-512 config) and load `path` strictly;
-    returns it in eval mode with gradients off, in float32."""
+    """Build aggregator + camera head + dense head (default: the config `path` records, else the 1B-512
+    one) and load `path` strictly; returns it in eval mode with gradients off, in float32."""
     state = read_state_dict(path)
+    config = config if config is not None else recorded_config(path)
     with torch.device("meta"):
         model = VGGTOmegaWithHeads(config)
     load_model_state(model, state, str(path), assign=True)

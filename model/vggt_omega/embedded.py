@@ -107,9 +107,15 @@ def build_embedded_with_heads(seed: int = EMBEDDED_SEED, device: str | torch.dev
     from model.vggt_omega.heads import VGGTOmegaWithHeads
 
     model = VGGTOmegaWithHeads(embedded_heads_config())
+    init_weights_with_heads(model, seed)
+    model.requires_grad_(False)
+    return model.eval().to(device)
+
+
+def init_weights_with_heads(model, seed: int) -> None:
+    """The embedded init of aggregator + heads (any size): the aggregator from `seed`, the camera head from
+    seed + 1, the dense head from seed + 2 (encoder pretraining starts from it)."""
     init_weights(model.aggregator, seed)
     init_weights(model.camera_head, seed + 1)
     init_weights(model.dense_head, seed + 2)
     model.aggregator.reset_constants()
-    model.requires_grad_(False)
-    return model.eval().to(device)

@@ -140,3 +140,64 @@ def depth_to_world_points(
     relative = camera - translation[..., None, None, :]  # [..., H, W, 3]
     world = relative @ rotation[..., None, :, :]  # [..., H, W, 3]: row vector v @ R = R^T v
     return world.to(depth.dtype)
+
+
+def invert_rigid(transform: Tensor) -> Tensor:
+    """[..., 4, 4] rigid transforms [R | t] -> their inverses [R^T | -R^T t] (exact for rotations)."""
+    if transform.shape[-2:] != (4, 4):
+        raise ValueError(f"expected rigid transforms [..., 4, 4], got shape {tuple(transform.shape)}")
+    rotation_t = transform[..., :3, :3].transpose(-1, -2)  # [..., 3, 3]
+    translation = -(rotation_t @ transform[..., :3, 3:])  # [..., 3, 1]
+    top = torch.cat([rotation_t, translation], dim=-1)  # [..., 3, 4]
+    return torch.cat([top, transform[..., 3:, :]], dim=-2)  # [..., 4, 4]
+
+
+def relative_extrinsics(camera_to_world: Tensor) -> Tensor:
+    """Camera-to-world poses [..., S, 4, 4] (OpenCV axes, any world frame) -> VGGT's extrinsics [..., S, 4, 4]:
+    camera-from-world with the FIRST view's camera as the world, E_i = C_i^-1 C_0 (so E_0 = I). VGGT trains
+    and predicts cameras in this frame."""
+    if camera_to_world.dim() < 3 or camera_to_world.shape[-2:] != (4, 4):
+        raise ValueError(f"expected camera-to-world poses [..., S, 4, 4], got {tuple(camera_to_world.shape)}")
+    first = camera_to_world[..., :1, :, :]  # [..., 1, 4, 4]
+    return invert_rigid(camera_to_world) @ first  # [..., S, 4, 4]
+
+
+def rotation_angle_degrees(rotation: Tensor) -> Tensor:
+    """[..., 3, 3] rotations -> their rotation angles in degrees, acos((trace - 1) / 2)."""
+    trace = rotation.diagonal(dim1=-2, dim2=-1).sum(-1)  # [...]
+    return torch.rad2deg(torch.acos(((trace - 1) / 2).clamp(-1.0, 1.0)))
+
+
+def vector_angle_degrees(a: Tensor, b: Tensor) -> Tensor:
+    """[..., 3] x [..., 3] -> the angle between the vectors in degrees (atan2 of |a x b| and a . b)."""
+    return torch.rad2deg(torch.atan2(torch.linalg.cross(a, b).norm(dim=-1), (a * b).sum(-1)))
+
+
+def camera_errors(
+    pred_encoding: Tensor, true_encoding: Tensor, image_size: tuple[int, int]
+) -> dict[str, Tensor]:
+    """Camera errors of predicted vs true pose encodings [S, 9] of one timestep (the true one relative to its
+    first view), for the pairs (first view, view i), i >= 1, as VGGT's relative pose metrics take them:
+
+    - `rotation_deg` [S-1]: the angle of R_rel_pred R_rel_true^T, R_rel = R_i R_0^T;
+    - `translation_deg` [S-1]: the angle between t_rel_pred and t_rel_true, t_rel = t_i - R_rel t_0 (the
+      direction: VGGT's cameras are up to scale);
+    - `fov_deg` [S, 2]: |fov_pred - fov_true| (vertical, horizontal) of every view."""
+    if pred_encoding.shape != true_encoding.shape or pred_encoding.dim() != 2:
+        raise ValueError(
+            f"expected two pose encodings [S, 9], got {tuple(pred_encoding.shape)} and {tuple(true_encoding.shape)}"
+        )
+    relative = []
+    for encoding in (pred_encoding, true_encoding):
+        extrinsics, _ = pose_encoding_to_camera(encoding.double(), image_size)  # [S, 3, 4]
+        rotation, translation = extrinsics[:, :, :3], extrinsics[:, :, 3]  # [S, 3, 3], [S, 3]
+        rel_rotation = rotation[1:] @ rotation[0].T  # [S-1, 3, 3]
+        rel_translation = translation[1:] - (rel_rotation @ translation[0])  # [S-1, 3]
+        relative.append((rel_rotation, rel_translation))
+    (pred_r, pred_t), (true_r, true_t) = relative
+    fov = (pred_encoding[:, 7:] - true_encoding[:, 7:]).double().abs()  # [S, 2]
+    return {
+        "rotation_deg": rotation_angle_degrees(pred_r @ true_r.transpose(-1, -2)),
+        "translation_deg": vector_angle_degrees(pred_t, true_t),
+        "fov_deg": torch.rad2deg(fov),
+    }

@@ -7,6 +7,8 @@
 3. Views of different output shapes are padded (centred, white = 1.0) to a common size.
 
 Outputs are float32 [S, 3, H, W] in [0, 1]; mean/std normalisation happens inside the aggregator.
+`preprocess_depth` and `preprocess_intrinsics` take a view's ground-truth depth and camera through the same
+crop, resize and padding, so they describe the model's input image (encoder pretraining, the probe).
 """
 
 from __future__ import annotations
@@ -74,6 +76,58 @@ def preprocess_image(image: np.ndarray, image_resolution: int = 512, patch_size:
     return torch.from_numpy(array).permute(2, 0, 1).contiguous()  # [3, h, w]
 
 
+def padding_offsets(shape: tuple[int, int], padded: tuple[int, int]) -> tuple[int, int]:
+    """(top, left) offset of an image of `shape` inside the centred padding to `padded` (preprocess_views)."""
+    return (padded[0] - shape[0]) // 2, (padded[1] - shape[1]) // 2
+
+
+def preprocess_depth(
+    depth: np.ndarray, image_resolution: int, patch_size: int, padded: tuple[int, int]
+) -> np.ndarray:
+    """Depth [H, W] of a raw view (metres, NaN = none) -> float32 `padded` [h, w] in the model's input frame:
+    `preprocess_image`'s centre crop and resize (nearest, so no depths are blended across edges) and
+    `preprocess_views`' centred padding (NaN there)."""
+    import cv2
+
+    top, left, crop_h, crop_w = aspect_crop_box(*depth.shape)
+    target_h, target_w = balanced_target_shape(crop_h, crop_w, image_resolution, patch_size)
+    cropped = np.ascontiguousarray(depth[top : top + crop_h, left : left + crop_w], dtype=np.float32)
+    resized = cv2.resize(cropped, (target_w, target_h), interpolation=cv2.INTER_NEAREST)  # [h0, w0]
+    out = np.full(padded, np.nan, dtype=np.float32)
+    pad_top, pad_left = padding_offsets((target_h, target_w), padded)
+    out[pad_top : pad_top + target_h, pad_left : pad_left + target_w] = resized
+    return out
+
+
+def preprocess_intrinsics(
+    intrinsics: np.ndarray,
+    height: int,
+    width: int,
+    image_resolution: int,
+    patch_size: int,
+    padded: tuple[int, int],
+) -> np.ndarray:
+    """Pinhole intrinsics [..., 4] = fx, fy, cx, cy of a raw `height` x `width` view -> K [..., 3, 3]
+    (float64) of the model's input image: the centre crop shifts the principal point, the resize scales
+    focal lengths and principal point by target / crop size per axis, the centred padding shifts it again
+    (continuous image coordinates: the resize maps the crop's edges onto the output's edges)."""
+    values = np.asarray(intrinsics, dtype=np.float64)
+    if values.shape[-1] != 4:
+        raise ValueError(f"expected intrinsics [..., 4] (fx, fy, cx, cy), got shape {values.shape}")
+    top, left, crop_h, crop_w = aspect_crop_box(height, width)
+    target_h, target_w = balanced_target_shape(crop_h, crop_w, image_resolution, patch_size)
+    pad_top, pad_left = padding_offsets((target_h, target_w), padded)
+    scale_x, scale_y = target_w / crop_w, target_h / crop_h
+    fx, fy, cx, cy = np.moveaxis(values, -1, 0)  # each [...]
+    out = np.zeros((*values.shape[:-1], 3, 3), dtype=np.float64)
+    out[..., 0, 0] = fx * scale_x
+    out[..., 1, 1] = fy * scale_y
+    out[..., 0, 2] = (cx - left) * scale_x + pad_left
+    out[..., 1, 2] = (cy - top) * scale_y + pad_top
+    out[..., 2, 2] = 1.0
+    return out
+
+
 def preprocess_views(
     images: Sequence[np.ndarray], image_resolution: int = 512, patch_size: int = 16
 ) -> Tensor:
@@ -85,7 +139,8 @@ def preprocess_views(
     max_w = max(v.shape[2] for v in views)
     padded = []
     for view in views:
+        pad_top, pad_left = padding_offsets((view.shape[1], view.shape[2]), (max_h, max_w))
         pad_h, pad_w = max_h - view.shape[1], max_w - view.shape[2]
-        padding = (pad_w // 2, pad_w - pad_w // 2, pad_h // 2, pad_h - pad_h // 2)  # left, right, top, bottom
+        padding = (pad_left, pad_w - pad_left, pad_top, pad_h - pad_top)  # left, right, top, bottom
         padded.append(torch.nn.functional.pad(view, padding, value=1.0))  # [3, H', W']
     return torch.stack(padded)  # [S, 3, H', W']
