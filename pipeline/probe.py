@@ -271,7 +271,7 @@ def true_pose_encoding(
             camera = ds.camera(episode, v)
         except FormatError as bad:
             raise BadInput(str(bad)) from None
-        if camera is None:
+        if camera is None or camera.intrinsics is None or camera.extrinsics is None:
             return None
         spec = ds.spec.view(v)
         poses.append(camera.extrinsics[t])

@@ -154,7 +154,12 @@ def test_intrinsics_and_depth_follow_the_crop_resize_and_padding():
     # 100 x 400 at 512: centre crop to 100 x 200 (left 100), resize to 368 x 720, padded to 512 x 720 (top 72)
     assert preprocessed_shape(100, 400, 512) == (368, 720)
     k = preprocess_intrinsics(np.array([200.0, 210.0, 200.0, 50.0]), 100, 400, 512, 16, (512, 720))
-    expected = [[200 * 3.6, 0, (200 - 100) * 3.6], [0, 210 * 3.68, 50 * 3.68 + 72], [0, 0, 1]]
+    # pixel centres at integers: a resize by s keeps the edges, u' + 0.5 = s (u + 0.5)
+    expected = [
+        [200 * 3.6, 0, (200 - 100 + 0.5) * 3.6 - 0.5],
+        [0, 210 * 3.68, (50 + 0.5) * 3.68 - 0.5 + 72],
+        [0, 0, 1],
+    ]
     np.testing.assert_allclose(k, expected)
     assert preprocess_intrinsics(np.zeros((5, 3, 4)), 100, 400, 512, 16, (512, 720)).shape == (5, 3, 3, 3)
     depth = np.arange(16, dtype=np.float32).reshape(4, 4)
@@ -172,6 +177,9 @@ def test_export_records_its_size_and_loads_strictly(tmp_path):
     model = build_embedded_with_heads(3)
     path = save_vggt_omega(model, tmp_path / "encoder.safetensors", "a test encoder")
     assert recorded_config(path) == embedded_heads_config() and recorded_note(path) == "a test encoder"
+    for i in range(4):  # the same weights, the same bytes (a cache id holds their sha256)
+        again = save_vggt_omega(model, tmp_path / f"again_{i}.safetensors", "a test encoder")
+        assert again.read_bytes() == path.read_bytes()
     official = {k for k, _, _ in json.loads((ARTIFACTS / "vggt_omega_1b_512_keys.json").read_text())}
     assert set(model.state_dict()) <= official  # the official names, fewer blocks
     full = load_vggt_omega(path)  # no config given: the recorded one

@@ -103,8 +103,12 @@ class GeometryFrames(Dataset):
                 except FormatError as e:
                     raise DataError(str(e)) from None
                 where = f"{ds.root}: episode {ds.episodes[ep]['key']}: view {view}"
-                if camera is None:
-                    raise DataError(f"{where}: no cameras (key cameras.{view}); the dataset must store them")
+                missing = [k for k in ("intrinsics", "extrinsics") if getattr(camera, k, None) is None]
+                if missing:
+                    raise DataError(
+                        f"{where}: no camera {' / '.join(missing)} (key camera.{view}.{missing[0]}); encoder "
+                        "pretraining needs both (docs/format.md, 'Cameras')"
+                    )
                 length = int(ds.lengths[ep])
                 for key, array, shape in (
                     ("intrinsics", camera.intrinsics, (length, 4)),

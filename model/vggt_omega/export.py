@@ -2,9 +2,10 @@
 says its own size.
 
 `save_vggt_omega` writes `model.state_dict()` -- the official keys `aggregator.*`, `camera_head.*`,
-`dense_head.*`, float32 -- as safetensors, with two header metadata entries: `vggt_omega_config` (the model's
-config as JSON in the parity fixtures' `config.json` layout, which `VGGTOmegaConfig.from_fixture_config` reads)
-and `note` (what the weights are). `recorded_config` reads the config back; the strict loaders
+`dense_head.*`, float32 -- as safetensors with one header metadata entry, `vggt_omega`: JSON (sorted keys) of
+`config` (the model's config in the parity fixtures' `config.json` layout, which
+`VGGTOmegaConfig.from_fixture_config` reads) and `note` (what the weights are). One entry, because safetensors
+writes several in no fixed order: the same weights always give the same bytes (a cache id holds their sha256). `recorded_config` reads the config back; the strict loaders
 (`load_aggregator`, `load_vggt_omega`) use it when no config is given, so a checkpoint smaller than the 1B
 model loads through the same code as the real weights (whose `.pt` file records none: the 1B-512 default).
 """
@@ -22,8 +23,7 @@ from safetensors.torch import save_file
 from model.vggt_omega.config import AggregatorConfig
 from model.vggt_omega.heads import VGGTOmegaConfig, VGGTOmegaWithHeads
 
-CONFIG_KEY = "vggt_omega_config"  # safetensors metadata: the config, fixture layout, JSON
-NOTE_KEY = "note"  # safetensors metadata: what the weights are
+METADATA_KEY = "vggt_omega"  # safetensors metadata: JSON {"config": fixture layout, "note": str}
 
 
 def aggregator_fixture_config(config: AggregatorConfig) -> dict[str, Any]:
@@ -92,7 +92,8 @@ def save_vggt_omega(model: VGGTOmegaWithHeads, path: str | Path, note: str) -> P
     if path.suffix != ".safetensors":
         raise ValueError(f"{path}: the encoder checkpoint is written as .safetensors")
     state = {k: v.detach().to("cpu").float().contiguous() for k, v in model.state_dict().items()}
-    metadata = {CONFIG_KEY: json.dumps(fixture_config(model.config), sort_keys=True), NOTE_KEY: note}
+    described = {"config": fixture_config(model.config), "note": note}
+    metadata = {METADATA_KEY: json.dumps(described, sort_keys=True)}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
@@ -103,25 +104,38 @@ def save_vggt_omega(model: VGGTOmegaWithHeads, path: str | Path, note: str) -> P
     return path
 
 
-def _metadata(path: str | Path) -> dict[str, str]:
+def _recorded(path: str | Path) -> dict[str, Any]:
+    """The `vggt_omega` metadata of a .safetensors checkpoint ({} for none, or another format)."""
     if Path(path).suffix != ".safetensors":
         return {}
     with safe_open(str(path), framework="pt") as f:
-        return f.metadata() or {}
+        text = (f.metadata() or {}).get(METADATA_KEY)
+    if text is None:
+        return {}
+    try:
+        recorded = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: metadata {METADATA_KEY!r} is not JSON ({e})") from e
+    if not isinstance(recorded, dict):
+        raise ValueError(f"{path}: metadata {METADATA_KEY!r} is not a JSON object")
+    return recorded
 
 
 def recorded_config(path: str | Path) -> VGGTOmegaConfig | None:
     """The config a checkpoint records (`save_vggt_omega`), None for one without (the official `.pt`);
     a recorded config that does not parse raises ValueError naming the file."""
-    text = _metadata(path).get(CONFIG_KEY)
-    if text is None:
+    config = _recorded(path).get("config")
+    if config is None:
         return None
     try:
-        return VGGTOmegaConfig.from_fixture_config(json.loads(text))
+        return VGGTOmegaConfig.from_fixture_config(config)
     except (ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"{path}: metadata {CONFIG_KEY!r} is not a usable VGGT-Omega config ({e})") from e
+        raise ValueError(
+            f"{path}: metadata {METADATA_KEY}.config is not a usable VGGT-Omega config ({e})"
+        ) from e
 
 
 def recorded_note(path: str | Path) -> str | None:
     """The `note` a checkpoint records (`save_vggt_omega`), None for one without."""
-    return _metadata(path).get(NOTE_KEY)
+    note = _recorded(path).get("note")
+    return None if note is None else str(note)

@@ -108,9 +108,9 @@ def preprocess_intrinsics(
     padded: tuple[int, int],
 ) -> np.ndarray:
     """Pinhole intrinsics [..., 4] = fx, fy, cx, cy of a raw `height` x `width` view -> K [..., 3, 3]
-    (float64) of the model's input image: the centre crop shifts the principal point, the resize scales
-    focal lengths and principal point by target / crop size per axis, the centred padding shifts it again
-    (continuous image coordinates: the resize maps the crop's edges onto the output's edges)."""
+    (float64) of the model's input image, pixel centres at integer coordinates (the shards' convention): the
+    centre crop shifts the principal point, the resize scales by target / crop size per axis with the image's
+    edges kept on the edges (u' + 0.5 = s (u + 0.5)), the centred padding shifts it again."""
     values = np.asarray(intrinsics, dtype=np.float64)
     if values.shape[-1] != 4:
         raise ValueError(f"expected intrinsics [..., 4] (fx, fy, cx, cy), got shape {values.shape}")
@@ -122,8 +122,8 @@ def preprocess_intrinsics(
     out = np.zeros((*values.shape[:-1], 3, 3), dtype=np.float64)
     out[..., 0, 0] = fx * scale_x
     out[..., 1, 1] = fy * scale_y
-    out[..., 0, 2] = (cx - left) * scale_x + pad_left
-    out[..., 1, 2] = (cy - top) * scale_y + pad_top
+    out[..., 0, 2] = (cx - left + 0.5) * scale_x - 0.5 + pad_left
+    out[..., 1, 2] = (cy - top + 0.5) * scale_y - 0.5 + pad_top
     out[..., 2, 2] = 1.0
     return out
 
