@@ -40,6 +40,7 @@ sys.path.insert(0, str(REPO))
 
 from common.exitcodes import BAD_INPUT  # noqa: E402
 from common.typed_cli import POSITIVE_FLOAT, POSITIVE_INT, CliError, check_ranges, parse, ranged  # noqa: E402
+from pipeline.shards import sha256_file  # noqa: E402
 
 SUITE = "libero_spatial"
 # ee_ori is left out: the scripted expert never turns the hand, so in the demos the axis-angle spans ~0.01 rad
@@ -283,7 +284,7 @@ def prepare_data(args: MainJobOptions, out: Path, stages: Stages) -> tuple[Path,
     cache_cmd += ["--checkpoint", checkpoint] if checkpoint else ["--encoder", "embedded"]
     stages.run("cache", cache_cmd)
     # the cache id names the encoder: embedded, or vggt-omega with the checkpoint's sha256
-    prefix = f"vggt-omega-{file_sha256(Path(checkpoint))[:12]}-" if checkpoint else "vggt-omega-embedded-"
+    prefix = f"vggt-omega-{sha256_file(Path(checkpoint))[:12]}-" if checkpoint else "vggt-omega-embedded-"
     caches = sorted(
         p
         for p in (dataset / "caches").iterdir()
@@ -292,16 +293,6 @@ def prepare_data(args: MainJobOptions, out: Path, stages: Stages) -> tuple[Path,
         and f"-r{args.cache_resolution}-" in p.name
     )
     return dataset, caches[0]
-
-
-def file_sha256(path: Path) -> str:
-    import hashlib
-
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 ENCODER_CAMERAS = (

@@ -418,3 +418,62 @@ def test_collected_demos_replay_with_ground_truth_depth(collected, cached, tmp_p
                 assert np.abs(a - b).mean() < 6, (view, t)  # same scene, same orientation (flipped: ~70)
                 depth = replayed.depth(i, view, t)
                 assert np.isfinite(depth).all() and depth.min() > 0.01 and depth.max() < 20
+
+
+def test_main_job_trains_the_encoder_then_caches_with_it(tmp_path, monkeypatch):
+    """--encoder trained: the first --encoder-episodes collected demos re-rendered with depth and cameras (the
+    main job's two views), pretraining under torchrun on them, then the cache from the exported checkpoint; the
+    cache is found by that checkpoint's sha256 among others of the same resolution."""
+    import sys as _sys
+
+    _sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import main_job
+
+    ran = []
+    monkeypatch.setattr(main_job.Stages, "run", lambda self, name, cmd, env=None: ran.append((name, cmd)))
+    out = tmp_path / "job"
+    for task in ("task_a", "task_b"):
+        for seed in range(3):
+            demo = out / "collected" / "libero_spatial" / task / f"seed{seed}_demo.hdf5"
+            demo.parent.mkdir(parents=True, exist_ok=True)
+            demo.write_bytes(b"demo")
+    export = out / "encoder" / "encoder.safetensors"
+    export.parent.mkdir(parents=True)
+    export.write_bytes(b"trained weights")
+    sha = hashlib.sha256(b"trained weights").hexdigest()
+    caches = out / "dataset" / "caches"
+    for name in (
+        "vggt-omega-embedded-abc-L3-r64-eye_in_hand-pool1-s1-bf16",
+        "vggt-omega-0123456789ab-L3-r64-x",
+    ):
+        (caches / name).mkdir(parents=True)
+        (caches / name / "cache.json").write_text("{}")
+    ours = caches / f"vggt-omega-{sha[:12]}-L3-r64-eye_in_hand-pool1-s1-bf16"
+    ours.mkdir()
+    (ours / "cache.json").write_text("{}")
+    args = main_job.parse_args(["--out", str(out), "--encoder", "trained", "--encoder-episodes", "4"])
+    assert main_job.prepare_data(args, out, main_job.Stages(out)) == (out / "dataset", ours)
+    names = [name for name, _ in ran]
+    assert (
+        names.index("verify")
+        < names.index("encoder_data")
+        < names.index("encoder_train")
+        < names.index("cache")
+    )
+    ingest = dict(ran)["encoder_data"]
+    assert ingest[ingest.index("ingest") + 1] == "robosuite" and "--depth" in ingest
+    assert ingest[ingest.index("--cameras") + 1] == main_job.ENCODER_CAMERAS
+    linked = sorted(p.resolve() for p in (out / "encoder_demos").iterdir())
+    assert linked == sorted(out.rglob("collected/**/*.hdf5"))[:4]  # the first four, by path
+    train = dict(ran)["encoder_train"]
+    assert "train/pretrain_encoder.py" in train and "--config" in train and "encoder_main_job" in train
+    assert f"--data.roots={out / 'encoder_dataset'}" in train and "--data.resolution=64" in train
+    cache = dict(ran)["cache"]
+    assert cache[cache.index("--checkpoint") + 1] == str(export)
+    # a rerun over an encoder dataset of another size stops instead of training on it
+    (out / "encoder_dataset").mkdir()
+    (out / "encoder_dataset" / "dataset.json").write_text(json.dumps({"counts": {"episodes": 3}}))
+    with pytest.raises(SystemExit, match="holds 3 episodes, --encoder-episodes asks for 4"):
+        main_job.prepare_data(args, out, main_job.Stages(out))
+    with pytest.raises(SystemExit):
+        main_job.parse_args(["--encoder", "trained", "--vggt-checkpoint", str(export)])
