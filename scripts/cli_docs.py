@@ -34,6 +34,7 @@ def entries() -> list[tuple[str, type, str, object]]:
     from pipeline.sources import SOURCES, get_source_class
     from sim_eval.collect import CollectOptions
     from sim_eval.run import EvalOptions
+    from train.encoder_recipes import EncoderTrainConfig, get_encoder_recipe
     from train.export import ExportOptions
     from train.plot import PlotOptions
     from train.recipes import TrainConfig, get_recipe
@@ -64,6 +65,13 @@ def entries() -> list[tuple[str, type, str, object]]:
             TrainConfig,
             "config",
             get_recipe("debug"),
+        ),
+        (
+            "[torchrun ...] train/pretrain_encoder.py --config <recipe> (defaults of the `encoder_debug` recipe; "
+            "`--print-config` shows the others)",
+            EncoderTrainConfig,
+            "config",
+            get_encoder_recipe("encoder_debug"),
         ),
         ("python -m train.export CHECKPOINT --out DIR", ExportOptions, "command", None),
         ("python -m train.plot RUN... [--out PNG]", PlotOptions, "command", None),

@@ -67,14 +67,9 @@ class EncoderDataConfig:
     """Frames of dataset directories with ground-truth depth and cameras on every view used."""
 
     roots: tuple[str, ...] = ()  # dataset directories (`pipeline ingest robosuite --depth` with cameras)
-    views: tuple[
-        str, ...
-    ] = ()  # view names or roles, jointly per timestep; empty = every view of the dataset
-    every_view_first: bool = True  # each frame once per view as the first (reference) view: cache-vggt puts
-    # its target view first, the probe the dataset's first view
-    resolution: int = (
-        64  # model input: token budget side, (R / 16)^2 patches per view (cache-vggt --resolution)
-    )
+    views: tuple[str, ...] = ()  # view names or roles, fed jointly per timestep; empty = every view
+    every_view_first: bool = True  # each frame once with each view first (the reference camera)
+    resolution: int = 64  # model input: (R / 16)^2 patches per view (cache-vggt --resolution)
     frame_stride: int = 1  # every k-th frame of each episode
     batch_size: int = 8  # per-rank samples per step
     num_workers: int = 0  # DataLoader worker processes per rank
@@ -111,6 +106,13 @@ class EncoderOptimConfig:
 
 
 @dataclass
+class EncoderCheckpointConfig(CheckpointConfig):
+    """Sharded DCP saves under <out_dir>/checkpoints/step_<8-digit step> (train/checkpoint.py)."""
+
+    init_from: str | None = None  # start from these official-layout VGGT-Omega weights (.pt / .safetensors)
+
+
+@dataclass
 class EncoderTrainConfig:
     """One encoder pretraining run; its output is <out_dir>/encoder.safetensors (the official key layout)."""
 
@@ -121,9 +123,7 @@ class EncoderTrainConfig:
     loss: GeometryLossConfig = field(default_factory=GeometryLossConfig)
     optim: EncoderOptimConfig = field(default_factory=EncoderOptimConfig)
     parallel: ParallelConfig = field(default_factory=ParallelConfig)  # DDP over the torchrun processes
-    checkpoint: CheckpointConfig = field(
-        default_factory=CheckpointConfig
-    )  # init_from: official-layout weights
+    checkpoint: EncoderCheckpointConfig = field(default_factory=EncoderCheckpointConfig)
     log: LogConfig = field(default_factory=LogConfig)
     steps: int = 10  # optimizer steps of the whole run (a resume continues up to it)
     seed: int = 0  # seed of the global RNG on rank 0 (rank r: seed + r)
@@ -152,7 +152,7 @@ def encoder_debug() -> EncoderTrainConfig:
         data=EncoderDataConfig(resolution=32, batch_size=2),
         optim=EncoderOptimConfig(warmup_steps=1),
         steps=4,
-        checkpoint=CheckpointConfig(interval=2, keep_last=2),
+        checkpoint=EncoderCheckpointConfig(interval=2, keep_last=2),
         log=LogConfig(interval=1, tensorboard=False),
     )
 
@@ -165,7 +165,7 @@ def encoder_embedded() -> EncoderTrainConfig:
         out_dir="outputs/encoder_embedded",
         steps=3000,
         optim=EncoderOptimConfig(lr=1e-3, warmup_steps=100),
-        checkpoint=CheckpointConfig(interval=500, keep_last=2),
+        checkpoint=EncoderCheckpointConfig(interval=500, keep_last=2),
         log=LogConfig(interval=10, tensorboard=False),
     )
 
