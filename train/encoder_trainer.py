@@ -63,7 +63,7 @@ def build_optimizer(model: nn.Module, cfg: EncoderOptimConfig) -> torch.optim.Ad
         {"params": decay, "weight_decay": cfg.weight_decay, "name": "decay"},
         {"params": no_decay, "weight_decay": 0.0, "name": "no_decay"},
     ]
-    return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, foreach=False)
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, foreach=True)  # DDP: plain tensors
 
 
 def resolve_resume(cfg: EncoderTrainConfig, ckpt: Checkpointer) -> Path | None:
