@@ -152,6 +152,36 @@ def decoder_errors(args: EncoderBenchOptions, encoder: str) -> dict:
     }
 
 
+def fusion_reference(args: EncoderBenchOptions, probed: dict) -> dict[str, float]:
+    """Per view: the AbsRel of the ground truth itself through the dense head's fusion resolution (H/4 x W/4,
+    area-downsampled, bilinear back up) on the probed frames: how much of the error sits in detail finer than
+    that map (a reference for the heads' numbers, not a model)."""
+    import cv2
+
+    from model.depth_probe import depth_errors
+    from model.vggt_omega.preprocess import preprocess_depth, preprocessed_shape
+    from pipeline.dataset import ShardedDataset
+
+    ds = ShardedDataset(args.held_out)
+    out = {}
+    for view in probed["views"]:
+        spec = ds.spec.view(view)
+        height, width = preprocessed_shape(spec.height, spec.width, args.resolution)
+        errors = []
+        for episode, entry in probed["episodes"].items():
+            for t in entry["frames"]:
+                gt = preprocess_depth(
+                    ds.depth(int(episode), view, int(t)), args.resolution, 16, (height, width)
+                )
+                small = cv2.resize(np.nan_to_num(gt), (width // 4, height // 4), interpolation=cv2.INTER_AREA)
+                back = cv2.resize(small, (width, height), interpolation=cv2.INTER_LINEAR)
+                err = depth_errors(back, gt)
+                if err is not None:
+                    errors.append(err["abs_rel"])
+        out[view] = float(np.mean(errors))
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     args = parse(
         EncoderBenchOptions, sys.argv[1:] if argv is None else argv, prog="benchmarks/bench_encoder.py"
@@ -171,13 +201,16 @@ def main(argv: list[str] | None = None) -> dict:
             "decoder": decoder_errors(args, encoder),
         }
         seconds[f"decoder_{encoder}"] = round(time.perf_counter() - start, 1)
-    print(json.dumps({"result": result, "seconds": seconds}, indent=1))
+    reference = fusion_reference(args, probed)
+    print(json.dumps({"result": result, "fusion_reference": reference, "seconds": seconds}, indent=1))
     if not args.no_doc:
-        write_doc(args, result, seconds, load_before)
+        write_doc(args, result, reference, seconds, load_before)
     return result
 
 
-def write_doc(args: EncoderBenchOptions, result: dict, seconds: dict, load_before: str) -> None:
+def write_doc(
+    args: EncoderBenchOptions, result: dict, reference: dict, seconds: dict, load_before: str
+) -> None:
     from pipeline.dataset import ShardedDataset
 
     held = ShardedDataset(args.held_out)
@@ -199,6 +232,16 @@ def write_doc(args: EncoderBenchOptions, result: dict, seconds: dict, load_befor
                 f"{r['decoder']['abs_rel']:.3f} / {r['decoder']['delta_1.25']:.3f}",
             ]
         )
+    rows.append(
+        [
+            "reference: ground truth at the dense head's fusion map (H/4 x W/4, bilinear up)",
+            *[f"{reference[v]:.3f} / -" for v in views],
+            "-",
+            "-",
+            "-",
+            "-",
+        ]
+    )
     trained, random_init = result["trained"], result["random-init"]
     heads = max(trained["depth"][v]["abs_rel"] for v in views)
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())

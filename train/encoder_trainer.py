@@ -63,7 +63,9 @@ def build_optimizer(model: nn.Module, cfg: EncoderOptimConfig) -> torch.optim.Ad
         {"params": decay, "weight_decay": cfg.weight_decay, "name": "decay"},
         {"params": no_decay, "weight_decay": 0.0, "name": "no_decay"},
     ]
-    return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, foreach=True)  # DDP: plain tensors
+    return torch.optim.AdamW(
+        groups, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, foreach=True
+    )  # DDP: plain tensors
 
 
 def resolve_resume(cfg: EncoderTrainConfig, ckpt: Checkpointer) -> Path | None:
@@ -192,7 +194,21 @@ def export_note(cfg: EncoderTrainConfig, frames: GeometryFrames) -> str:
     )
 
 
-def _loop(cfg, info, frames, sampler, model, optimizer, scheduler, ckpt, logger, stop, state) -> str:
+def _loop(
+    cfg: EncoderTrainConfig,
+    info: DistInfo,
+    frames: GeometryFrames,
+    sampler: WindowSampler,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    ckpt: Checkpointer,
+    logger: MetricsLogger,
+    stop: StopFlag,
+    state: dict[str, int],
+) -> str:
+    """Steps until cfg.steps (or a stop); `state` (step, skipped, nonfinite_run) is updated in place. Returns
+    why it stopped: done, max_steps_per_run, signal or launcher_gone."""
     batch_size = cfg.data.batch_size
     samples_per_step = batch_size * info.world_size
 

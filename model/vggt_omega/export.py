@@ -98,6 +98,7 @@ def save_vggt_omega(model: VGGTOmegaWithHeads, path: str | Path, note: str) -> P
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         save_file(state, str(tmp), metadata=metadata)
+        os.chmod(tmp, 0o644)  # safetensors creates the file private (0600); a checkpoint is shared
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
