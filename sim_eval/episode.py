@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from sim_eval.failures import OutcomeTracker, final_facts, peers_of
 from sim_eval.libero_env import (
     ACTION_DIM,
     AGENTVIEW,
@@ -28,6 +29,7 @@ from sim_eval.libero_env import (
     load_init_states,
     make_env,
     reset_seed,
+    scene_facts,
     task_info,
     to_policy_obs,
 )
@@ -77,6 +79,8 @@ class LiberoEpisode:
         self.collect = collect
         self.instruction = self.info.language
         self.goal: list[list[str]] = []
+        self.scene: dict[str, Any] = {}  # libero_env.scene_facts of the current episode (privileged)
+        self.tracker: OutcomeTracker | None = None  # failure analysis of the current episode
         self.perturber: EpisodePerturber | None = None
         self.trace = EpisodeTrace()
         self.keep_frames = False
@@ -86,12 +90,19 @@ class LiberoEpisode:
         self.seed_used = 0
 
     def reset(
-        self, trial: int, condition: Condition, keep_frames: bool = False, sampled_seed: int | None = None
+        self,
+        trial: int,
+        condition: Condition,
+        keep_frames: bool = False,
+        sampled_seed: int | None = None,
+        instruction_task: int | None = None,
     ) -> dict[str, Any]:
         """Start trial `trial` under `condition`; returns the first policy obs.
 
         Official init state `trial % N` by default; with `sampled_seed`, the placement LIBERO's samplers
         draw after `np.random.seed(sampled_seed)` (a new initial state, for collecting demonstrations).
+        `instruction_task`: the policy is told that task's instruction (of the same suite) instead of this
+        one's; the scene, the goal and success stay this task's.
         """
         n_init = len(self.init_states)
         self.perturber = EpisodePerturber(condition, self.cfg.seed, self.cfg.task_id, trial)
@@ -117,13 +128,18 @@ class LiberoEpisode:
         inner.sim.forward()  # derived quantities (camera/light poses) must reflect the edited model before rendering
         inner._update_observables(force=True)
         self.goal = [list(g) for g in inner.parsed_problem["goal_state"]]
-        self.instruction = self.perturber.apply_language(self.info.language)
+        self.scene = scene_facts(inner)
+        told = self.info if instruction_task is None else task_info(self.cfg.suite, instruction_task)
+        self.instruction = self.perturber.apply_language(told.language)
         raw = None
         for _ in range(self.cfg.settle_steps):
             raw, _, _, _ = self._step_raw(np.asarray(SETTLE_ACTION))
         if raw is None:
             raw = inner._get_observations(force_update=True)
-        return self._policy_obs(raw)
+        obs = self._policy_obs(raw)
+        obj = self.goal[0][1] if self.goal and len(self.goal[0]) == 3 else ""
+        self.tracker = OutcomeTracker.start(self.goal, peers_of(inner, obj), obs["privileged"])
+        return obs
 
     def _step_raw(self, action: np.ndarray):
         if self.record:
@@ -136,7 +152,7 @@ class LiberoEpisode:
 
     def _policy_obs(self, raw: dict[str, np.ndarray]) -> dict[str, Any]:
         self.last_raw = raw  # the robosuite observation the policy obs was made from
-        obs = to_policy_obs(raw, self.instruction, self.goal)
+        obs = to_policy_obs(raw, self.instruction, self.goal, self.scene)
         assert self.perturber is not None
         for key in IMAGE_KEYS.values():
             if key in obs:
@@ -168,7 +184,17 @@ class LiberoEpisode:
             # action (no motion, same gripper) so that its last state satisfies the goal, as LIBERO's demos do
             self.trace.states.append(self.env.get_sim_state().copy())
             self.trace.actions.append(np.array([0, 0, 0, 0, 0, 0, action[-1]], dtype=np.float64))
-        return self._policy_obs(raw), bool(done)
+        obs = self._policy_obs(raw)
+        if self.tracker is not None:
+            self.tracker.update(obs["privileged"])
+        return obs, bool(done)
+
+    def outcome(self, success: bool, error: str | None) -> dict[str, Any]:
+        """Failure analysis of the episode that just ended (sim_eval/failures.py)."""
+        if self.tracker is None:
+            return {"failure": None if success else ("error" if error else "unclassified")}
+        held, on_target = final_facts(self.env.env, self.tracker)
+        return self.tracker.outcome(success, error, held, on_target)
 
     def official_init_distance(self) -> float:
         """Smallest, over the official init states, of the largest movable-object displacement (m) between it

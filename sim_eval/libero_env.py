@@ -211,8 +211,24 @@ def policy_image(raw: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(orient(raw, "rotate180"))
 
 
-def to_policy_obs(raw_obs: dict[str, np.ndarray], instruction: str, goal: list[list[str]]) -> dict[str, Any]:
-    """Raw robosuite obs -> the policy observation (rotated images, 8-d state, task, privileged poses)."""
+def scene_facts(env) -> dict[str, Any]:
+    """Privileged facts of a reset LIBERO (robosuite) env that its observation lacks: the BDDL initial
+    predicates (`initial_state`, e.g. `['in', 'akita_black_bowl_1', 'wooden_cabinet_1_top_region']`) and
+    `<fixture>_pos`, the world position (3,) of every fixture's root body (fixtures do not move)."""
+    facts: dict[str, Any] = {"initial_state": [list(p) for p in env.parsed_problem["initial_state"]]}
+    for name in env.fixtures_dict:
+        facts[f"{name}_pos"] = np.array(env.sim.data.body_xpos[env.obj_body_id[name]])
+    return facts
+
+
+def to_policy_obs(
+    raw_obs: dict[str, np.ndarray],
+    instruction: str,
+    goal: list[list[str]],
+    scene: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Raw robosuite obs -> the policy observation (rotated images, 8-d state, task, privileged poses;
+    `scene`: scene_facts(), added to the privileged state)."""
     obs: dict[str, Any] = {}
     for cam, key in IMAGE_KEYS.items():
         if f"{cam}_image" in raw_obs:
@@ -226,5 +242,6 @@ def to_policy_obs(raw_obs: dict[str, np.ndarray], instruction: str, goal: list[l
     ).astype(np.float32)  # [8]
     obs["task"] = instruction
     obs["privileged"] = {k: np.asarray(v) for k, v in raw_obs.items() if not k.endswith("_image")}
+    obs["privileged"].update(scene or {})
     obs["privileged"]["goal_state"] = [list(g) for g in goal]
     return obs

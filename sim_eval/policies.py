@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import importlib
 import inspect
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,10 +98,21 @@ class ScriptedConfig:
     near_distance: float = 0.03  # (m) a descend stalled this close to the grasp point closes there
     min_lift: float = 0.04  # after lifting, the object must have risen this much (m), else it was not held
     max_attempts: int = 3  # grasp attempts; each retry grasps the rim from the other side (y offset negated)
+    yaw_gain: float = 2.0  # drawer grasps: z-rotation action = clip(yaw_gain * yaw error (rad)), 1 = 0.5 rad
+    yaw_tolerance: float = 0.05  # (rad) drawer grasps: the approach waits until the hand is turned this close
 
 
 class ScriptedPickPlace:
-    """Privileged-pose expert for `on(obj, target)` pick-and-place goals (libero_spatial)."""
+    """Privileged-pose expert for `on(obj, target)` pick-and-place goals (libero_spatial).
+
+    The fingers straddle the bowl's rim along the rim axis: world y, the hand as it starts (it never
+    turns), except for an object that starts `in` a fixture's region (a drawer: the BDDL initial state and
+    the fixture's position are in the privileged observation, libero_env.scene_facts). Along the line from
+    the fixture to the object, the drawer's front wall and the cabinet's top panel above its back leave no
+    room for the open fingers (libero_spatial task 4 failed 10/10 there); across the drawer they fit. So for
+    such an object the rim axis is perpendicular to that line, the grasp point on the rim side that faces the
+    hand, and the hand turns about z to it (P control on the yaw, `yaw_gain`) before descending.
+    """
 
     PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
 
@@ -115,6 +127,8 @@ class ScriptedPickPlace:
         self.attempt = 0  # retries flip the grasp side: something (a fixture) blocked the hand or the lift
         self.obj_z0: float | None = None  # object height when the attempt's lift began
         self.recent: list[np.ndarray] = []  # eef positions of the current phase (stall detection)
+        self.rim_axis: np.ndarray | None = None  # unit xy axis of the grasp offset, chosen at the first step
+        self.turn = False  # the hand turns to the rim axis (an object in a drawer)
 
     def _retry(self) -> bool:
         """Start over from `approach` on the other side of the rim; False when the attempts are used up."""
@@ -142,11 +156,48 @@ class ScriptedPickPlace:
                 raise ValueError(f"scripted expert: no '{name}_pos' in the observation (goal {goal[0]})")
         return obj, target
 
+    def _container(self, priv: dict[str, Any], obj: str) -> str | None:
+        """The fixture whose region `obj` starts in (`in(obj, <fixture>_<region>)`), if its position is known."""
+        for pred in priv.get("initial_state") or []:
+            if len(pred) == 3 and pred[0] == "in" and pred[1] == obj:
+                fixtures = [k[: -len("_pos")] for k in priv if k.endswith("_pos")]
+                owners = [f for f in fixtures if pred[2].startswith(f + "_")]
+                return max(owners, key=len) if owners else None
+        return None
+
+    def _choose_rim_axis(self, priv: dict[str, Any]) -> None:
+        """World y; for an object in a drawer, across the drawer, signed so that the first grasp point (offset
+        `grasp_offset_y` along the axis) lies on the rim side facing the hand."""
+        obj, _ = self._goal(priv)
+        self.rim_axis, self.turn = np.array([0.0, 1.0]), False
+        fixture = self._container(priv, obj)
+        if fixture is None:
+            return
+        obj_xy = np.asarray(priv[f"{obj}_pos"], dtype=np.float64)[:2]
+        out = (
+            obj_xy - np.asarray(priv[f"{fixture}_pos"], dtype=np.float64)[:2]
+        )  # the drawer's opening direction
+        across = np.array([-out[1], out[0]]) / max(float(np.linalg.norm(out)), 1e-9)
+        toward_hand = np.asarray(priv["robot0_eef_pos"], dtype=np.float64)[:2] - obj_xy
+        if self.cfg.grasp_offset_y * float(across @ toward_hand) < 0:
+            across = -across
+        self.rim_axis, self.turn = across, True
+
+    def _yaw_error(self, priv: dict[str, Any]) -> float:
+        """Rotation about world z (rad, in [-pi/2, pi/2)) that brings the finger axis onto the rim axis."""
+        from robosuite.utils.transform_utils import quat2mat
+
+        assert self.rim_axis is not None
+        fingers = quat2mat(np.asarray(priv["robot0_eef_quat"], dtype=np.float64))[:2, 1]  # eef y: finger axis
+        error = math.atan2(self.rim_axis[1], self.rim_axis[0]) - math.atan2(fingers[1], fingers[0])
+        return (error + math.pi / 2) % math.pi - math.pi / 2  # the fingers are symmetric: mod pi
+
     def _waypoint(self, priv: dict[str, Any]) -> tuple[np.ndarray, float]:
         cfg = self.cfg
         obj, target = self._goal(priv)
         side = -1.0 if self.attempt % 2 else 1.0
-        offset = np.array([0.0, side * cfg.grasp_offset_y, 0.0])
+        assert self.rim_axis is not None
+        offset = np.array([*(side * cfg.grasp_offset_y * self.rim_axis), 0.0])
         obj_pos, target_pos = np.asarray(priv[f"{obj}_pos"]), np.asarray(priv[f"{target}_pos"])
         name = self.PHASES[self.phase]
         grasp = obj_pos + offset + np.array([0.0, 0.0, cfg.grasp_height])
@@ -171,6 +222,9 @@ class ScriptedPickPlace:
         cfg = self.cfg
         priv = observation["privileged"]
         eef = np.asarray(priv["robot0_eef_pos"], dtype=np.float64)
+        if self.rim_axis is None:
+            self._choose_rim_axis(priv)
+        yaw_error = self._yaw_error(priv) if self.turn else 0.0
         target, gripper = self._waypoint(priv)
         name = self.PHASES[self.phase]
         obj_z = float(np.asarray(priv[f"{self._goal(priv)[0]}_pos"])[2])
@@ -188,6 +242,7 @@ class ScriptedPickPlace:
             self.phase_steps >= timed[name] if name in timed else np.linalg.norm(target - eef) < cfg.tolerance
         )
         reached = reached or (stalled and near and name == "descend")
+        reached = reached and (name != "approach" or abs(yaw_error) < cfg.yaw_tolerance)
         if (reached or self.phase_steps >= cfg.max_phase_steps) and self.phase < len(self.PHASES) - 1:
             if name == "descend":
                 self.grasp_z = float(eef[2])
@@ -199,7 +254,8 @@ class ScriptedPickPlace:
             target, gripper = self._waypoint(priv)
         self.phase_steps += 1
         delta = np.clip(cfg.gain * (target - eef), -1.0, 1.0)
-        return np.asarray([[*delta, 0.0, 0.0, 0.0, gripper]], dtype=np.float32)  # [1, 7]
+        yaw = float(np.clip(cfg.yaw_gain * yaw_error, -1.0, 1.0))  # OSC_POSE: about world z, 1 = 0.5 rad
+        return np.asarray([[*delta, 0.0, 0.0, yaw, gripper]], dtype=np.float32)  # [1, 7]
 
     def predict_action_chunks(self, observations: list[dict[str, Any]]) -> list[np.ndarray]:
         """One object per env slot (it keeps the episode's phase), so the pool hands it that env's obs only."""

@@ -1,10 +1,16 @@
 """Reports from results.jsonl: summary.json, summary.md (per-task / per-suite and LIBERO-Plus tables),
 a bar chart PNG (matplotlib) and MP4 videos (PyAV).
 
-Rates: a task's rate is successes / episodes of that task; a suite's rate is the mean of its task rates
-(equal to the episode mean when every task has the same number of trials). A LIBERO-Plus column is the
-success rate over every episode whose condition perturbs only that dimension (all severities pooled);
-`Avg` is the mean of the columns that have episodes.
+Rates: a task's rate is successes / episodes of that task, with its Wilson 95 % score interval; a suite's
+rate is the mean of its task rates (equal to the episode mean when every task has the same number of
+trials). A LIBERO-Plus column is the success rate over every episode whose condition perturbs only that
+dimension (all severities pooled); `Avg` is the mean of the columns that have episodes.
+
+Failure analysis (sim_eval/failures.py): every failed episode's class, counted per task and per suite and
+condition, split into "language" (moved the other object of the goal object's kind: the other bowl) and
+"manipulation" (grasped nothing, dropped, placed off the target, timed out holding it); `other_moved` and
+`other_on_target` count the episodes (successes too) that moved the other bowl / left it on the target.
+Episodes recorded before the analysis existed (no `outcome`) count as `unclassified`.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from sim_eval.failures import FAILURE_CLASSES, LANGUAGE_CLASSES, MANIPULATION_CLASSES
 from sim_eval.perturbations import TABLE_COLUMNS
 
 RESULTS_FILE = "results.jsonl"
@@ -59,14 +66,53 @@ def _rate(successes: int, episodes: int) -> float | None:
     return successes / episodes if episodes else None
 
 
+def wilson_interval(successes: int, episodes: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a binomial rate (95 % for the default z); (0, 1) without episodes."""
+    if episodes == 0:
+        return 0.0, 1.0
+    p = successes / episodes
+    centre = (p + z * z / (2 * episodes)) / (1 + z * z / episodes)
+    half = z / (1 + z * z / episodes) * float(np.sqrt(p * (1 - p) / episodes + z * z / (4 * episodes**2)))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _failure(r: dict[str, Any]) -> str | None:
+    """The failure class of an episode record (None for a success)."""
+    if r["success"]:
+        return None
+    return str((r.get("outcome") or {}).get("failure") or "unclassified")
+
+
+def failure_counts(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Failure classes of `records` (every class, zeros included), their language / manipulation split, and
+    the episodes that moved the other object of the goal object's kind / left it on the target."""
+    classes = dict.fromkeys(FAILURE_CLASSES, 0)
+    for r in records:
+        failure = _failure(r)
+        if failure is not None:
+            classes[failure] = classes.get(failure, 0) + 1
+    outcomes = [r.get("outcome") or {} for r in records]
+    return {
+        "classes": classes,
+        "failed": sum(classes.values()),
+        "language": sum(classes[c] for c in LANGUAGE_CLASSES),
+        "manipulation": sum(classes[c] for c in MANIPULATION_CLASSES),
+        "other_moved": sum(1 for o in outcomes if o.get("other_moved")),
+        "other_on_target": sum(1 for o in outcomes if o.get("other_on_target")),
+    }
+
+
 def summarize(results: list[dict[str, Any]], settings: dict[str, Any] | None = None) -> dict[str, Any]:
     """Per-condition / per-suite / per-task rates and the LIBERO-Plus row."""
-    tasks: dict[tuple[str, str, int], list[bool]] = defaultdict(list)
+    tasks: dict[tuple[str, str, int], list[dict[str, Any]]] = defaultdict(list)
     names: dict[tuple[str, int], str] = {}
+    told: dict[tuple[str, int], int] = {}  # task -> the task whose instruction it was told
     dims: dict[str, list[bool]] = defaultdict(list)
     errors: dict[str, int] = defaultdict(int)
     for r in results:
-        tasks[(r["condition"], r["suite"], int(r["task_id"]))].append(bool(r["success"]))
+        tasks[(r["condition"], r["suite"], int(r["task_id"]))].append(r)
+        if r.get("instruction_task") is not None:
+            told[(r["suite"], int(r["task_id"]))] = int(r["instruction_task"])
         if r.get("task"):
             names[(r["suite"], int(r["task_id"]))] = r["task"]
         if r.get("dimension"):
@@ -74,14 +120,19 @@ def summarize(results: list[dict[str, Any]], settings: dict[str, Any] | None = N
         if r.get("error"):
             errors[str(r["error"])] += 1
     conditions: dict[str, Any] = {}
-    for (cond, suite, task_id), outcomes in sorted(tasks.items()):
+    for (cond, suite, task_id), records in sorted(tasks.items()):
         entry = conditions.setdefault(cond, {"suites": {}})
-        suite_entry = entry["suites"].setdefault(suite, {"tasks": {}})
+        suite_entry = entry["suites"].setdefault(suite, {"tasks": {}, "records": []})
+        successes = sum(bool(r["success"]) for r in records)
+        suite_entry["records"] += records
         suite_entry["tasks"][str(task_id)] = {
             "task": names.get((suite, task_id)),
-            "episodes": len(outcomes),
-            "successes": int(sum(outcomes)),
-            "success_rate": _rate(int(sum(outcomes)), len(outcomes)),
+            "instruction_task": told.get((suite, task_id), task_id),
+            "episodes": len(records),
+            "successes": successes,
+            "success_rate": _rate(successes, len(records)),
+            "wilson95": list(wilson_interval(successes, len(records))),
+            "failures": failure_counts(records),
         }
     for entry in conditions.values():
         for suite_entry in entry["suites"].values():
@@ -89,6 +140,7 @@ def summarize(results: list[dict[str, Any]], settings: dict[str, Any] | None = N
             suite_entry["success_rate"] = float(np.mean(rates))
             suite_entry["episodes"] = sum(t["episodes"] for t in suite_entry["tasks"].values())
             suite_entry["successes"] = sum(t["successes"] for t in suite_entry["tasks"].values())
+            suite_entry["failures"] = failure_counts(suite_entry.pop("records"))
     plus = {col: _rate(int(sum(dims[col])), len(dims[col])) for col in TABLE_COLUMNS}
     present = [v for v in plus.values() if v is not None]
     plus["Avg"] = float(np.mean(present)) if present else None
@@ -114,6 +166,47 @@ def _pct(x: float | None) -> str:
     return "–" if x is None else f"{100 * x:.1f}"
 
 
+FAILURE_LABELS = {  # failure class -> column of the report (language first, then manipulation)
+    "moved_other": "moved the other object of its kind (language)",
+    "grasped_nothing": "grasped nothing",
+    "dropped": "dropped it",
+    "placed_off_target": "placed it off the target",
+    "timed_out": "timed out holding it",
+    "error": "error",
+    "unclassified": "unclassified",
+}
+
+
+def failure_lines(suite_entry: dict[str, Any]) -> list[str]:
+    """Markdown table of the failure classes per task of one suite and condition."""
+    tasks = suite_entry["tasks"]
+    classes = [c for c in FAILURE_LABELS if c != "unclassified" or suite_entry["failures"]["classes"][c]]
+    head = [
+        "task",
+        "told task",
+        "failed",
+        *(FAILURE_LABELS[c] for c in classes),
+        "other moved",
+        "other on target",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---:|" * len(head)]
+    rows = [(tid, t["instruction_task"], t["failures"]) for tid, t in tasks.items()]
+    rows.append(("**all**", "", suite_entry["failures"]))
+    for tid, told, f in rows:
+        cells = [str(tid), str(told), str(f["failed"]), *(str(f["classes"][c]) for c in classes)]
+        lines.append("| " + " | ".join([*cells, str(f["other_moved"]), str(f["other_on_target"])]) + " |")
+    f = suite_entry["failures"]
+    lines += [
+        "",
+        f"Of {f['failed']} failed episodes: **{f['language']} language** (moved the other object of the goal "
+        f"object's kind) and **{f['manipulation']} manipulation** (the right object: grasped nothing, "
+        f"dropped, placed off the target, timed out); {f['classes']['error']} errors. In "
+        f"{f['other_moved']} of {suite_entry['episodes']} episodes the other object moved, in "
+        f"{f['other_on_target']} it ended on the target.",
+    ]
+    return lines
+
+
 def markdown(summary: dict[str, Any]) -> str:
     lines = ["# sim_eval summary", ""]
     settings = summary.get("settings") or {}
@@ -129,18 +222,20 @@ def markdown(summary: dict[str, Any]) -> str:
             lines += [
                 f"## {suite} · condition `{cond}`",
                 "",
-                "| task | name | episodes | successes | success % |",
-                "|---:|---|---:|---:|---:|",
+                "| task | name | episodes | successes | success % | Wilson 95 % |",
+                "|---:|---|---:|---:|---:|---:|",
             ]
             for task_id, t in suite_entry["tasks"].items():
+                low, high = t["wilson95"]
                 lines.append(
-                    f"| {task_id} | {t['task'] or ''} | {t['episodes']} | {t['successes']} | {_pct(t['success_rate'])} |"
+                    f"| {task_id} | {t['task'] or ''} | {t['episodes']} | {t['successes']} | "
+                    f"{_pct(t['success_rate'])} | {_pct(low)}-{_pct(high)} |"
                 )
             lines.append(
                 f"| **all** | **{suite}** | {suite_entry['episodes']} | {suite_entry['successes']} | "
-                f"**{_pct(suite_entry['success_rate'])}** |"
+                f"**{_pct(suite_entry['success_rate'])}** | |"
             )
-            lines.append("")
+            lines += ["", f"### Failure analysis · {suite} · `{cond}`", "", *failure_lines(suite_entry), ""]
     plus = summary["libero_plus"]
     cols = list(TABLE_COLUMNS) + ["Avg"]
     lines += [

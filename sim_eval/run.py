@@ -4,9 +4,11 @@
         --perturb none camera=2 all=1 --out runs/eval_scripted
 
 Writes OUT/settings.json (every protocol setting; a rerun with other settings is refused), OUT/results.jsonl
-(one JSON line per episode, appended as episodes finish; a rerun skips finished episodes), OUT/summary.json,
-OUT/summary.md, OUT/summary.png, OUT/run_log.jsonl (wall time, steps/s per invocation), OUT/videos/*.mp4
-(first --video episodes) and, with --record DIR, raw demos under DIR.
+(one JSON line per episode, appended as episodes finish; a rerun skips finished episodes; each failed episode
+classified from the simulator state: sim_eval/failures.py), OUT/summary.json, OUT/summary.md (per-task success
+with Wilson intervals, failure classes: language vs manipulation), OUT/summary.png, OUT/run_log.jsonl (wall
+time, steps/s per invocation), OUT/videos/*.mp4 (first --video episodes) and, with --record DIR, raw demos
+under DIR. `--instruction-shift 1` tells every task another task's instruction (does the policy read it?).
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ PROTOCOL_KEYS = (
     "reset_seeding",
     "policy_noise",
     "paraphrases",
+    "instruction_from",
     "observation",
 )
 RESET_SEEDING = "per_trial"  # np.random.seed(libero_env.reset_seed(seed, trial)) before every reset
@@ -90,6 +93,10 @@ class EvalOptions:
     """conditions, each NAME=S or NAME=S+NAME=S (joint); 'none' = standard; 'all=S' = every dimension"""
     paraphrases: Annotated[str | None, tyro.conf.arg(help_behavior_hint="(default: none)")] = None
     """JSON {instruction: [paraphrase, ...]} for language"""
+    instruction_shift: NON_NEGATIVE_INT = 0
+    """tell each task of --tasks the instruction of the task this many places after it in --tasks (cyclic;
+    0 = its own): scene, goal and success stay the task's own, and the report counts how often the policy
+    moved the other object of the goal object's kind (the other bowl) instead"""
     record: Annotated[str | None, tyro.conf.arg(metavar="DIR", help_behavior_hint="(default: off)")] = None
     """save rollouts as raw robosuite demos under DIR"""
     record_failures: bool = False
@@ -188,6 +195,18 @@ def parse_tasks(text: str, n_tasks: int, suite: str) -> list[int]:
     return ids
 
 
+def instruction_sources(task_ids: list[int], shift: int) -> dict[int, int] | None:
+    """task -> the task whose instruction it is told (--instruction-shift); None for their own."""
+    if shift == 0:
+        return None
+    if shift % len(task_ids) == 0:
+        raise BadInput(
+            f"--instruction-shift {shift} over --tasks {','.join(map(str, task_ids))} gives every task its own "
+            "instruction; choose a shift that is not a multiple of the number of tasks"
+        )
+    return {t: task_ids[(i + shift) % len(task_ids)] for i, t in enumerate(task_ids)}
+
+
 def check_settings(out: Path, settings: dict[str, Any]) -> None:
     """Refuse to append to an OUT whose earlier results came from different protocol settings."""
     check_run_settings(out / "settings.json", settings, PROTOCOL_KEYS, "earlier results")
@@ -207,6 +226,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     tasks_info = list_tasks(args.suite)
     task_ids = parse_tasks(args.tasks, len(tasks_info), args.suite)
+    told = instruction_sources(task_ids, args.instruction_shift)
     try:
         conditions = expand_conditions(args.perturb, args.paraphrases)
     except ValueError as e:
@@ -235,6 +255,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "replan_steps": args.replan_steps,
             "conditions": [c.label for c in conditions],
             "paraphrases": args.paraphrases,
+            "instruction_from": None if told is None else {str(t): u for t, u in told.items()},
             "seed": args.seed,
             "settle_steps": args.settle_steps,
             "max_steps": args.max_steps or MAX_STEPS[args.suite],
@@ -260,21 +281,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
         done = {episode_key(r) for r in read_results(out / RESULTS_FILE)}
         all_jobs = [
-            EpisodeJob(args.suite, t, trial, cond)
+            EpisodeJob(args.suite, t, trial, cond, instruction_task=None if told is None else told[t])
             for cond in conditions
             for t in task_ids
             for trial in args.trial_ids
         ]
         video_keys = {j.key for j in all_jobs[: args.video]} if not args.no_render else set()
         jobs = [
-            EpisodeJob(
-                j.suite,
-                j.task_id,
-                j.trial,
-                j.condition,
-                keep_frames=j.key in video_keys,
-                record=args.record is not None,
-            )
+            dataclasses.replace(j, keep_frames=j.key in video_keys, record=args.record is not None)
             for j in all_jobs
             if j.key not in done
         ]

@@ -51,6 +51,9 @@ class EpisodeJob:
     sampled_seed: int | None = None  # reset with this np.random seed and keep LIBERO's sampled placement
     collect: bool = False  # return every policy step's observation and action (sim_eval/collect.py)
     action_noise: float = 0.0  # std of gaussian noise on the executed xyz action (collection; DART-style)
+    instruction_task: int | None = (
+        None  # tell the policy this task's instruction instead (run.py --instruction-shift)
+    )
 
     @property
     def key(self) -> tuple[str, int, int, str]:
@@ -126,7 +129,13 @@ def sampling_seed(seed: int, job: EpisodeJob, query: int) -> int:
 
 def _run_episode(conn: Connection, episode, job: EpisodeJob, replan_steps: int):
     start = time.perf_counter()
-    obs = episode.reset(job.trial, job.condition, keep_frames=job.keep_frames, sampled_seed=job.sampled_seed)
+    obs = episode.reset(
+        job.trial,
+        job.condition,
+        keep_frames=job.keep_frames,
+        sampled_seed=job.sampled_seed,
+        instruction_task=job.instruction_task,
+    )
     done, reason, queries = False, None, 0
     # noise on the executed translation (never on the policy's own action, which is recorded beside it): its
     # own stream per episode, so the kept set depends on the seeds only
@@ -157,6 +166,7 @@ def _run_episode(conn: Connection, episode, job: EpisodeJob, replan_steps: int):
         "condition": job.condition.label,
         "dimension": job.condition.dimension,
         "instruction": episode.instruction,
+        "instruction_task": job.task_id if job.instruction_task is None else job.instruction_task,
         "success": bool(done),
         "steps": episode.steps,
         "policy_queries": queries,
@@ -164,6 +174,7 @@ def _run_episode(conn: Connection, episode, job: EpisodeJob, replan_steps: int):
         "env_seconds": round(episode.env_seconds, 4),
         "episode_seconds": round(time.perf_counter() - start, 4),
         "perturbation": episode.perturber.applied if episode.perturber else {},
+        "outcome": episode.outcome(bool(done), reason),
     }
     if job.sampled_seed is not None:  # how far the sampled placement is from every official init state
         result["official_init_min_distance"] = round(episode.official_init_distance(), 6)
@@ -365,6 +376,7 @@ def _failed_result(job: EpisodeJob, reason: str, detail: str | None) -> dict[str
         "condition": job.condition.label,
         "dimension": job.condition.dimension,
         "instruction": None,
+        "instruction_task": job.task_id if job.instruction_task is None else job.instruction_task,
         "success": False,
         "steps": 0,
         "policy_queries": 0,
@@ -373,4 +385,5 @@ def _failed_result(job: EpisodeJob, reason: str, detail: str | None) -> dict[str
         "env_seconds": 0.0,
         "episode_seconds": 0.0,
         "perturbation": {},
+        "outcome": {"failure": "error"},
     }

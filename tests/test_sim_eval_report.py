@@ -123,3 +123,44 @@ def test_write_video_round_trips_through_pyav(tmp_path):
     assert len(decoded) == 12 and decoded[0].shape == (64, 64, 3)
     brightness = [float(f.mean()) for f in decoded]
     assert brightness[-1] > brightness[0] + 80  # the frames' content, in order
+
+
+def _outcome(failure, other_moved=(), other_on_target=()):
+    return {"failure": failure, "other_moved": list(other_moved), "other_on_target": list(other_on_target)}
+
+
+def test_failure_classes_split_language_from_manipulation():
+    bowl = "akita_black_bowl_2"
+    recs = [
+        {**_rec(0, 0, "none", True), "outcome": _outcome(None, [bowl])},  # success, the other bowl nudged
+        {**_rec(0, 1, "none", False), "outcome": _outcome("moved_other", [bowl], [bowl])},
+        {**_rec(0, 2, "none", False), "outcome": _outcome("grasped_nothing")},
+        {**_rec(1, 0, "none", False), "outcome": _outcome("dropped")},
+        {**_rec(1, 1, "none", False), "outcome": _outcome("timed_out")},
+        _rec(1, 2, "none", False),  # recorded before the analysis: no outcome
+        {**_rec(1, 3, "none", False, err="policy raised"), "outcome": _outcome("error")},
+    ]
+    std = summarize(recs)["conditions"]["none"]["suites"]["libero_spatial"]
+    f = std["failures"]
+    assert f["failed"] == 6 and f["language"] == 1 and f["manipulation"] == 3
+    assert f["classes"]["unclassified"] == 1 and f["classes"]["error"] == 1
+    assert f["classes"]["placed_off_target"] == 0
+    assert (f["other_moved"], f["other_on_target"]) == (2, 1)
+    assert std["tasks"]["0"]["failures"]["classes"]["moved_other"] == 1
+    assert std["tasks"]["1"]["failures"]["manipulation"] == 2
+    md = markdown(summarize(recs))
+    assert "**1 language**" in md and "**3 manipulation**" in md
+    assert "| **all** |  | 6 | 1 | 1 | 1 | 0 | 1 | 1 | 1 | 2 | 1 |" in md
+
+
+def test_wilson_interval_matches_scipy():
+    from scipy.stats import binomtest
+
+    from sim_eval.report import wilson_interval
+
+    for k, n in [(0, 10), (3, 10), (37, 50), (50, 50), (400, 500)]:
+        ci = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+        assert wilson_interval(k, n) == pytest.approx((ci.low, ci.high), abs=1e-6)
+    summary = summarize([_rec(0, i, "none", i < 3) for i in range(10)])
+    low, high = summary["conditions"]["none"]["suites"]["libero_spatial"]["tasks"]["0"]["wilson95"]
+    assert (round(100 * low, 1), round(100 * high, 1)) == (10.8, 60.3)
