@@ -1,9 +1,11 @@
 """Does the main job learn? Success on ALL 50 official init states vs training steps, lambda = 0.1 vs 0 (world
-model off), several seeds, and one multi-task run (>= 3 libero_spatial tasks trained together, per-task success,
-so that the instruction must pick the task).
+model off), several seeds, and one multi-task run (several libero_spatial tasks, or `all` ten, trained together
+into one policy: per-task success with Wilson intervals, the failure classes of sim_eval's analysis, and the
+language checks: the policy told paraphrased instructions and told another task's instruction).
 
     uv run python benchmarks/bench_learning.py [--steps 3000 --eval-at 1000,2000,3000 --seeds 0,1
         --lambdas 0.1,0 --multitask 0,1,2 --episodes 40 --trials 50 --workers 2 --out outputs/bench_learning]
+    uv run python benchmarks/bench_learning.py --seeds '' --multitask all --out outputs/bench_ten   # ten tasks only
 
 The stages are the main job's own (scripts/main_job.py: collect on new initial states -> ingest -> embedded
 VGGT-Omega cache -> torchrun training with the `main_job` recipe -> export -> sim_eval), so the numbers are
@@ -30,6 +32,7 @@ import main_job  # noqa: E402  (scripts/main_job.py)
 
 from benchmarks.harness import REPO, machine_lines, md_table, write_section  # noqa: E402
 from common.typed_cli import parse  # noqa: E402
+from sim_eval.report import wilson_interval  # noqa: E402
 
 RESULTS_DIR = REPO / "docs" / "bench_learning"
 
@@ -48,15 +51,17 @@ class LearningBenchOptions:
     eval_at: str = "1000,2000,3000"
     """checkpoint steps evaluated (the curve), comma list"""
     seeds: str = "0,1"
-    """training seeds, comma list"""
+    """training seeds of the single-task runs, comma list ('' = no single-task runs)"""
     lambdas: str = "0.1,0"
     """world-model loss weights, comma list"""
     multitask: str = "0,1,2"
-    """tasks trained together ('' = skip the multi-task run)"""
+    """tasks trained together, comma list or 'all' ('' = skip the multi-task run)"""
     multitask_steps: int | None = None
     """steps of the multi-task run (default: --steps)"""
     multitask_trials: str | None = None
     """official init states per task of the multi-task run (default: --trials)"""
+    language_trials: str = main_job.DEFAULT_LANGUAGE_TRIALS
+    """official init states per task of the multi-task run's language checks ('0' = skip them)"""
     episodes: int = 40
     """demos per task"""
     trials: str = "50"
@@ -73,6 +78,8 @@ class LearningBenchOptions:
         self.eval_points = sorted(int(x) for x in self.eval_at.split(",") if x)
         if max(self.eval_points) > self.steps:
             raise ValueError(f"--eval-at {self.eval_points} goes past --steps {self.steps}")
+        if not self.seeds and not self.multitask:
+            raise ValueError("--seeds '' and --multitask '': nothing to run")
 
 
 def parse_args(argv: list[str] | None = None) -> LearningBenchOptions:
@@ -91,6 +98,8 @@ def job_args(
 ) -> main_job.MainJobOptions:
     return main_job.parse_args(
         [
+            "--language-trials",
+            args.language_trials,
             "--tasks",
             tasks,
             "--episodes",
@@ -154,13 +163,45 @@ def eval_point(args: LearningBenchOptions, cfg: Config, step: int, stages) -> No
         stages,
         f"eval {cfg.name}@{step}",
     )
-    tasks = summary["conditions"]["none"]["suites"][cfg.job.suite]["tasks"]
+    suite = summary["conditions"]["none"]["suites"][cfg.job.suite]
     cfg.points[step] = {
         "step": step,
         "successes": summary["successes"],
         "episodes": summary["episodes"],
-        "per_task": {t: [v["successes"], v["episodes"]] for t, v in tasks.items()},
+        "task_mean_rate": suite["success_rate"],
+        "per_task": {t: [v["successes"], v["episodes"]] for t, v in suite["tasks"].items()},
+        "failures": suite.get("failures"),
     }
+    if step == cfg.eval_at[-1] and cfg.job.several_tasks and cfg.job.language_trials != "0":
+        cfg.points[step]["language"] = language_checks(cfg, policy, train_dir / f"eval_{step:08d}", stages)
+
+
+def language_checks(cfg: Config, policy: Path, eval_dir: Path, stages) -> list[dict]:
+    """The main job's language checks of one multi-task policy (paraphrased / another task's instruction)."""
+    rows = []
+    for name, extra in main_job.LANGUAGE_CHECKS.items():
+        summary = main_job.evaluate(
+            cfg.job,
+            f"checkpoint:{policy}",
+            cfg.job.language_trials,
+            eval_dir.with_name(f"{eval_dir.name}_{name.removeprefix('eval_policy_')}"),
+            stages,
+            f"{name.replace('eval_policy', 'eval')} {cfg.name}",
+            extra=extra,
+        )
+        condition = main_job.PARAPHRASE if "--perturb" in extra else "none"
+        suite = summary["conditions"][condition]["suites"][cfg.job.suite]
+        rows.append(
+            {
+                "check": name.removeprefix("eval_policy_"),
+                "arguments": " ".join(extra),
+                "successes": suite["successes"],
+                "episodes": suite["episodes"],
+                "per_task": {t: [v["successes"], v["episodes"]] for t, v in suite["tasks"].items()},
+                "failures": suite["failures"],
+            }
+        )
+    return rows
 
 
 def run_record(args: LearningBenchOptions, cfg: Config) -> dict:
@@ -175,19 +216,8 @@ def run_record(args: LearningBenchOptions, cfg: Config) -> dict:
         "points": [cfg.points[s] for s in cfg.eval_at if s in cfg.points],
         "final_loss_action": last["loss_action"],
         "final_loss_wm": last.get("loss_wm"),
-        "train_seconds": stage_seconds(Path(args.out)).get(f"train {cfg.name}"),
+        "train_seconds": main_job.stage_totals(Path(args.out) / "stages.jsonl").get(f"train {cfg.name}"),
     }
-
-
-def stage_seconds(out: Path) -> dict[str, float]:
-    """Seconds of every finished stage of this output folder, over all invocations (a resumed stage: its runs
-    summed)."""
-    seconds: dict[str, float] = {}
-    log = out / "stages.jsonl"
-    for line in log.read_text().splitlines() if log.exists() else []:
-        entry = json.loads(line)
-        seconds[entry["stage"]] = round(seconds.get(entry["stage"], 0.0) + entry["seconds"], 1)
-    return seconds
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -208,8 +238,8 @@ def main(argv: list[str] | None = None) -> dict:
             out / f"data_task{args.task}",
             args.eval_points,
         )
-        for lam in [float(x) for x in args.lambdas.split(",")]
-        for seed in [int(x) for x in args.seeds.split(",")]
+        for lam in [float(x) for x in args.lambdas.split(",") if x]
+        for seed in [int(x) for x in args.seeds.split(",") if x]
     ]
     if args.multitask:
         steps = args.multitask_steps or args.steps
@@ -235,7 +265,8 @@ def main(argv: list[str] | None = None) -> dict:
             },
             "runs": [run_record(args, c) for c in configs if c.points],
             "noop": noop,
-            "stage_seconds": stage_seconds(out),
+            "stage_seconds": main_job.stage_totals(out / "stages.jsonl"),
+            "stage_cpu_seconds": main_job.stage_totals(out / "stages.jsonl", "cpu_seconds"),
             "wall_seconds": round(time.perf_counter() - started, 1),
         }
         if not args.no_doc:
@@ -253,7 +284,10 @@ def main(argv: list[str] | None = None) -> dict:
     for cfg in configs:
         eval_point(args, cfg, cfg.eval_at[-1], stages)
         record(complete=False)
-    noop_tasks = ",".join(sorted({str(args.task), *args.multitask.split(",")} - {""}))
+    single = {str(args.task)} if args.seeds and args.lambdas else set()
+    noop_tasks = (
+        "all" if args.multitask == "all" else ",".join(sorted(single | set(args.multitask.split(",")) - {""}))
+    )
     summary = main_job.evaluate(
         job_args(args, noop_tasks, args.steps),
         "noop",
@@ -290,7 +324,9 @@ def render_docs() -> None:
         rows = []
         for run in res["runs"]:
             for p in run["points"]:
-                per_task = ", ".join(f"task {t}: {s}/{n}" for t, (s, n) in sorted(p["per_task"].items()))
+                per_task = ", ".join(
+                    f"task {t}: {s}/{n} ({wilson_text(s, n)})" for t, (s, n) in sorted(p["per_task"].items())
+                )
                 rows.append(
                     [
                         run["name"],
@@ -329,7 +365,22 @@ def render_docs() -> None:
                 for r in res["runs"]
             ),
             "",
-            md_table(["run", "tasks", "lambda", "seed", "step", "success", "rate", "per task"], rows),
+            md_table(
+                ["run", "tasks", "lambda", "seed", "step", "success", "rate", "per task (Wilson 95 %)"], rows
+            ),
+            "",
+            *analysis_lines(res),
+            "- stage wall times (all invocations summed; CPU time of the stage's processes in brackets where "
+            "recorded): "
+            + ", ".join(
+                f"{k} {v / 60:.0f} min"
+                + (
+                    f" ({res['stage_cpu_seconds'][k] / 60:.0f} CPU min)"
+                    if res.get("stage_cpu_seconds")
+                    else ""
+                )
+                for k, v in res["stage_seconds"].items()
+            ),
             "",
         ]
     body = "\n".join(
@@ -347,6 +398,31 @@ def render_docs() -> None:
         "learning", "Learning: success of the main job's policy (LIBERO-Spatial, official init states)", body
     )
     plot_curve(stored[-1] if stored else None)
+
+
+def wilson_text(successes: int, episodes: int) -> str:
+    low, high = wilson_interval(successes, episodes)
+    return f"{100 * low:.0f}-{100 * high:.0f} %"
+
+
+def analysis_lines(res: dict) -> list[str]:
+    """Failure classes and language checks of every run's last point that has them (multi-task runs)."""
+    lines = []
+    for run in res["runs"]:
+        last = run["points"][-1] if run["points"] else {}
+        f = last.get("failures")
+        if f:
+            lines.append(
+                f"- {run['name']} at step {last['step']}: {main_job.failure_sentence(f)}; mean of the task rates "
+                f"{100 * last['task_mean_rate']:.0f} %"
+            )
+        for c in last.get("language", []):
+            lines.append(
+                f"- {run['name']} language check `{c['arguments']}`: scene's own goal {c['successes']}/"
+                f"{c['episodes']}, other bowl moved in {c['failures']['other_moved']}, left on the plate in "
+                f"{c['failures']['other_on_target']}; {main_job.failure_sentence(c['failures'])}"
+            )
+    return [*lines, ""] if lines else []
 
 
 def plot_curve(result: dict | None) -> None:

@@ -7,8 +7,13 @@
     train     torchrun --nproc_per_node=N train/pretrain.py --config main_job   (L = L_action + 0.1 L_wm)
     export    python -m train.export               -> safetensors policy dir
     eval      python sim_eval/run.py               the learned policy, noop and the scripted expert on the
-                                                   OFFICIAL init states of the trained task(s)
-    report    OUT/report.md + report.json: success of each, episodes, wall time of every stage; loss curve PNG
+                                                   OFFICIAL init states of the trained task(s); with several
+                                                   tasks also the policy told paraphrased instructions and
+                                                   told another task's instruction (the language checks)
+    report    OUT/report.md + report.json: success of each (per task, Wilson 95 % intervals), the policy's
+              failure classes (language vs manipulation), wall time of every stage; loss curve PNG
+
+    DEMO_TASKS=all python scripts/main_job.py     # one policy for all ten libero_spatial tasks
 
     python scripts/main_job.py [--out outputs/main_job] [--episodes 40] [--steps 1500] [--trials 20] ...
 
@@ -22,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import resource
 import shlex
 import subprocess
 import sys
@@ -45,6 +51,13 @@ MAIN_JOB_STATE_KEYS = "ee_pos,gripper_states,joint_states"
 DEFAULT_EPISODES, DEFAULT_STEPS = 40, 1500  # mj40 at step 1500: 17/20 (docs/benchmarks.md)
 # noop never succeeds and the expert nearly always does: 10 init states show that at a third of the cost
 DEFAULT_BASELINE_TRIALS = "10"
+DEFAULT_LANGUAGE_TRIALS = "10"
+PARAPHRASE = "language=2"  # sim_eval's paraphrase perturbation: synonyms + a template around the instruction
+# the language checks of a multi-task run: (output folder / stage name, extra sim_eval/run.py arguments)
+LANGUAGE_CHECKS = {
+    "eval_policy_paraphrased": ["--perturb", PARAPHRASE],
+    "eval_policy_other_instruction": ["--instruction-shift", "1"],
+}
 
 
 @dataclasses.dataclass
@@ -57,7 +70,7 @@ class MainJobOptions:
     suite: str = SUITE
     """LIBERO suite"""
     tasks: str = "0"
-    """task ids trained together, comma list (DEMO_TASKS)"""
+    """task ids trained together, comma list, or 'all' (every task of the suite) (DEMO_TASKS)"""
     episodes: POSITIVE_INT = DEFAULT_EPISODES
     """demos kept per task (DEMO_EPISODES)"""
     resolution: ranged(int, 16, 2048) = 128
@@ -82,6 +95,10 @@ class MainJobOptions:
     """official init states evaluated per task: N (the first N), A-B, or 'all' (50) (DEMO_TRIALS)"""
     baseline_trials: str = DEFAULT_BASELINE_TRIALS
     """official init states for noop / scripted (same forms as --trials) (DEMO_BASELINE_TRIALS)"""
+    language_trials: str = DEFAULT_LANGUAGE_TRIALS
+    """several tasks: official init states per task (same forms as --trials) of the language checks, the policy
+    told paraphrased instructions (sim_eval --perturb language=2) and told the next trained task's
+    instruction (--instruction-shift 1); 0 = skip them; a single task skips them (DEMO_LANGUAGE_TRIALS)"""
     max_steps: ranged(int, 1, optional=True) = None
     """policy steps per evaluation episode; default: the suite's protocol (DEMO_EVAL_STEPS)"""
     workers: POSITIVE_INT = 2
@@ -103,8 +120,16 @@ class MainJobOptions:
 
     def __post_init__(self) -> None:
         check_ranges(self)
+        if self.tasks != "all" and not all(t.strip().isdigit() for t in self.tasks.split(",")):
+            raise ValueError(f"--tasks {self.tasks!r}: expected comma-separated task ids or 'all'")
         self.trials = "50" if self.trials == "all" else self.trials
         self.baseline_trials = "50" if self.baseline_trials == "all" else self.baseline_trials
+        self.language_trials = "50" if self.language_trials == "all" else self.language_trials
+
+    @property
+    def several_tasks(self) -> bool:
+        """More than one task trained together (a policy that must read the instruction)."""
+        return self.tasks == "all" or len({t.strip() for t in self.tasks.split(",")}) > 1
 
 
 # environment variable -> field: the defaults a user (or scripts/demo.sh) sets without flags
@@ -122,6 +147,7 @@ ENV_DEFAULTS = {
     "DEMO_NPROC": "nproc",
     "DEMO_TRIALS": "trials",
     "DEMO_BASELINE_TRIALS": "baseline_trials",
+    "DEMO_LANGUAGE_TRIALS": "language_trials",
     "DEMO_EVAL_STEPS": "max_steps",
     "DEMO_WORKERS": "workers",
     "DEMO_CACHE_RESOLUTION": "cache_resolution",
@@ -147,7 +173,9 @@ def parse_args(argv: list[str] | None = None) -> MainJobOptions:
 
 
 class Stages:
-    """Runs stage commands, times them, appends to OUT/stages.jsonl; stops the job at the first failure."""
+    """Runs stage commands, times them (wall, and the CPU time of the stage's processes: what a run costs on
+    another machine, whatever else loaded this one), appends to OUT/stages.jsonl; stops the job at the first
+    failure."""
 
     def __init__(self, out: Path):
         self.out = out
@@ -156,9 +184,11 @@ class Stages:
 
     def run(self, name: str, cmd: list[str], env: dict[str, str] | None = None) -> None:
         print(f"\n=== [{name}] {' '.join(shlex.quote(c) for c in cmd)}", flush=True)
-        start = time.perf_counter()
+        start, before = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
         proc = subprocess.run(cmd, cwd=REPO, env={**os.environ, **(env or {})}, check=False)
-        seconds = time.perf_counter() - start
+        seconds, after = time.perf_counter() - start, resource.getrusage(resource.RUSAGE_CHILDREN)
+        # user + system time of the stage's processes (its workers included once they are waited for)
+        cpu = after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
         self.times[name] = seconds
         with open(self.log, "a") as f:
             f.write(
@@ -166,6 +196,7 @@ class Stages:
                     {
                         "stage": name,
                         "seconds": round(seconds, 1),
+                        "cpu_seconds": round(cpu, 1),
                         "rc": proc.returncode,
                         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
                     }
@@ -320,8 +351,10 @@ def evaluate(
     stages: Stages,
     name: str,
     no_render: bool = False,
+    extra: list[str] | None = None,
 ) -> dict[str, Any]:
-    """sim_eval/run.py on the official init states of args.tasks; returns its summary.json."""
+    """sim_eval/run.py on the official init states of args.tasks (+ `extra` arguments); returns its
+    summary.json."""
     cmd = py(
         "sim_eval/run.py",
         "--policy",
@@ -341,7 +374,7 @@ def evaluate(
     cmd += (
         ["--no-render"] if no_render else []
     )  # noop / scripted need no cameras: same init states and scenes
-    stages.run(name, cmd)
+    stages.run(name, cmd + (extra or []))
     return json.loads((out_dir / "summary.json").read_text())
 
 
@@ -357,6 +390,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     stages.run("export", py("-m", "train.export", str(train_dir / "checkpoints"), "--out", str(policy)))
     stages.run("plot", py("-m", "train.plot", str(train_dir), "--out", str(out / "loss.png")))
     evaluate(args, f"checkpoint:{policy}", args.trials, out / "eval_policy", stages, "eval_policy")
+    if args.several_tasks and args.language_trials != "0":
+        for name, extra in LANGUAGE_CHECKS.items():
+            evaluate(
+                args, f"checkpoint:{policy}", args.language_trials, out / name, stages, name, extra=extra
+            )
     if not args.skip_baselines:
         for name in ("noop", "scripted"):
             evaluate(
@@ -371,20 +409,59 @@ def _summary(path: Path) -> dict[str, Any] | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
+def _suite_entry(summary: dict[str, Any], condition: str, suite: str) -> dict[str, Any]:
+    return summary["conditions"].get(condition, {}).get("suites", {}).get(suite, {})
+
+
+def stage_totals(log: Path, key: str = "seconds") -> dict[str, float]:
+    """Wall seconds (or `cpu_seconds`) of every stage over all invocations in OUT/stages.jsonl (a resumed stage:
+    its runs summed; lines written before CPU time was recorded count 0)."""
+    totals: dict[str, float] = {}
+    for line in log.read_text().splitlines() if log.exists() else []:
+        entry = json.loads(line)
+        totals[entry["stage"]] = round(totals.get(entry["stage"], 0.0) + entry.get(key, 0.0), 1)
+    return totals
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.0f} %"
+
+
 def write_report(out: Path, args: MainJobOptions, stages: Stages, wall: float) -> dict[str, Any]:
     rows = []
     for name in ("policy", "noop", "scripted"):
         summary = _summary(out / f"eval_{name}" / "summary.json")
         if summary is None:
             continue
-        tasks = summary["conditions"].get("none", {}).get("suites", {}).get(args.suite, {}).get("tasks", {})
+        suite = _suite_entry(summary, "none", args.suite)
+        tasks = suite.get("tasks", {})
         rows.append(
             {
                 "policy": name,
                 "successes": summary["successes"],
                 "episodes": summary["episodes"],
                 "rate": summary["successes"] / max(1, summary["episodes"]),
+                "task_mean_rate": suite.get("success_rate"),
                 "per_task": {t: [v["successes"], v["episodes"]] for t, v in tasks.items()},
+                "per_task_wilson95": {t: v["wilson95"] for t, v in tasks.items() if "wilson95" in v},
+                "failures": suite.get("failures"),
+            }
+        )
+    language = []
+    for name, extra in LANGUAGE_CHECKS.items():
+        summary = _summary(out / name / "summary.json")
+        if summary is None:
+            continue
+        condition = PARAPHRASE if "--perturb" in extra else "none"
+        suite = _suite_entry(summary, condition, args.suite)
+        language.append(
+            {
+                "check": name,
+                "arguments": " ".join(extra),
+                "successes": suite.get("successes"),
+                "episodes": suite.get("episodes"),
+                "task_mean_rate": suite.get("success_rate"),
+                "failures": suite.get("failures"),
             }
         )
     collect = _summary(out / "collected" / "report.json") or {}
@@ -394,22 +471,37 @@ def write_report(out: Path, args: MainJobOptions, stages: Stages, wall: float) -
     cache = json.loads((cache_dir / "cache.json").read_text()) if cache_dir else {}
     metrics = [json.loads(x) for x in (out / "train" / "metrics.jsonl").read_text().splitlines() if x.strip()]
     steps = [m for m in metrics if "loss_action" in m]
+    totals = stage_totals(stages.log)
     report = {
         "date": time.strftime("%Y-%m-%d %H:%M"),
         "suite": args.suite,
         "tasks": args.tasks,
         "demos_kept": collect.get("kept"),
         "collection_attempts": collect.get("attempts"),
+        "collection_per_task": {
+            t: [v["kept"], v["attempts"]] for t, v in (collect.get("tasks") or {}).items()
+        },
         "encoder": cache.get("encoder"),
         "encoder_note": cache.get("encoder_note"),
         "train_steps": steps[-1]["step"] if steps else 0,
         "first_loss": {k: steps[0].get(k) for k in ("loss_action", "loss_wm")} if steps else {},
         "last_loss": {k: steps[-1].get(k) for k in ("loss_action", "loss_wm")} if steps else {},
         "results": rows,
+        "language_checks": language,
         "stage_seconds": {k: round(v, 1) for k, v in stages.times.items()},
+        "stage_seconds_all_runs": totals,
+        "stage_cpu_seconds_all_runs": stage_totals(stages.log, "cpu_seconds"),
         "wall_seconds": round(wall, 1),
     }
     (out / "report.json").write_text(json.dumps(report, indent=1, sort_keys=True) + "\n")
+    (out / "report.md").write_text(report_markdown(report, args, stages.times, wall, out))
+    return report
+
+
+def report_markdown(
+    report: dict[str, Any], args: MainJobOptions, times: dict[str, float], wall: float, out: Path
+) -> str:
+    rows = report["results"]
     lines = [
         f"# Main job: {args.suite} task(s) {args.tasks} ({report['date']})",
         "",
@@ -419,27 +511,88 @@ def write_report(out: Path, args: MainJobOptions, stages: Stages, wall: float) -
         + f"; {report['train_steps']} "
         f"training steps on {args.nproc} process(es), lambda = {args.wm_loss_weight}.",
         "",
-        "| policy | success | episodes | rate |",
-        "|---|---|---|---|",
+        "| policy | success | episodes | rate | mean of task rates |",
+        "|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append(f"| {r['policy']} | {r['successes']} | {r['episodes']} | {100 * r['rate']:.0f} % |")
-    if steps:
+        mean = "" if r["task_mean_rate"] is None else _pct(r["task_mean_rate"])
+        lines.append(f"| {r['policy']} | {r['successes']} | {r['episodes']} | {_pct(r['rate'])} | {mean} |")
+    policy = next((r for r in rows if r["policy"] == "policy"), None)
+    if policy is not None and policy["per_task"]:
         lines += [
             "",
-            f"Loss: L_action {report['first_loss']['loss_action']:.3f} -> {report['last_loss']['loss_action']:.3f}"
+            "The learned policy per task (official init states; Wilson 95 % score intervals; demos kept / "
+            "collection attempts):",
+            "",
+            "| task | success | rate | Wilson 95 % | demos (attempts) |",
+            "|---|---|---|---|---|",
+        ]
+        for t, (wins, n) in policy["per_task"].items():
+            low, high = policy["per_task_wilson95"].get(t, (0.0, 1.0))
+            kept, attempts = report["collection_per_task"].get(t, ("?", "?"))
+            lines.append(
+                f"| {t} | {wins}/{n} | {_pct(wins / max(1, n))} | {100 * low:.0f}-{100 * high:.0f} % | "
+                f"{kept} ({attempts}) |"
+            )
+    if policy is not None and policy["failures"]:
+        lines += ["", "Failures of the learned policy: " + failure_sentence(policy["failures"])]
+    if report["language_checks"]:
+        lines += [
+            "",
+            "Language checks (the same policy; sim_eval/run.py with the arguments shown):",
+            "",
+            "| check | arguments | success (scene's own goal) | other bowl moved | other bowl on the plate | failures |",
+            "|---|---|---|---|---|---|",
+        ]
+        for c in report["language_checks"]:
+            f = c["failures"] or {}
+            lines.append(
+                f"| {c['check']} | `{c['arguments']}` | {c['successes']}/{c['episodes']} | "
+                f"{f.get('other_moved')} | {f.get('other_on_target')} | {failure_sentence(f) if f else ''} |"
+            )
+    if report["train_steps"]:
+        first, last = report["first_loss"], report["last_loss"]
+        lines += [
+            "",
+            f"Loss: L_action {first['loss_action']:.3f} -> {last['loss_action']:.3f}"
             + (
-                f", L_wm {report['first_loss']['loss_wm']:.3f} -> {report['last_loss']['loss_wm']:.3f}"
-                if report["last_loss"].get("loss_wm") is not None
+                f", L_wm {first['loss_wm']:.3f} -> {last['loss_wm']:.3f}"
+                if last.get("loss_wm") is not None
                 else ", L_wm off"
             )
             + f" (curve: {out / 'loss.png'})",
         ]
-    lines += ["", "| stage | wall (s) |", "|---|---|"]
-    lines += [f"| {k} | {v:.0f} |" for k, v in stages.times.items()]
-    lines += [f"| **total** | **{wall:.0f}** |", ""]
-    (out / "report.md").write_text("\n".join(lines))
-    return report
+    totals, cpu = report["stage_seconds_all_runs"], report["stage_cpu_seconds_all_runs"]
+    lines += [
+        "",
+        "| stage | wall (s), this run | wall (s), all runs | CPU (s), all runs |",
+        "|---|---|---|---|",
+    ]
+    lines += [
+        f"| {k} | {times.get(k, 0.0):.0f} | {v:.0f} | {cpu.get(k, 0.0):.0f} |" for k, v in totals.items()
+    ]
+    lines += [
+        f"| **total** | **{wall:.0f}** | **{sum(totals.values()):.0f}** | **{sum(cpu.values()):.0f}** |",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def failure_sentence(failures: dict[str, Any]) -> str:
+    """'N failed: L language (moved the other bowl), M manipulation (...)' from a sim_eval failure count."""
+    classes = failures["classes"]
+    detail = ", ".join(
+        f"{classes[c]} {c.replace('_', ' ')}"
+        for c in ("grasped_nothing", "dropped", "placed_off_target", "timed_out")
+        if classes.get(c)
+    )
+    extra = [f"{classes[c]} {c}" for c in ("error", "unclassified") if classes.get(c)]
+    return (
+        f"{failures['failed']} failed: {failures['language']} language (moved the other bowl), "
+        f"{failures['manipulation']} manipulation"
+        + (f" ({detail})" if detail else "")
+        + (f"; {', '.join(extra)}" if extra else "")
+    )
 
 
 if __name__ == "__main__":

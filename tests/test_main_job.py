@@ -418,3 +418,130 @@ def test_collected_demos_replay_with_ground_truth_depth(collected, cached, tmp_p
                 assert np.abs(a - b).mean() < 6, (view, t)  # same scene, same orientation (flipped: ~70)
                 depth = replayed.depth(i, view, t)
                 assert np.isfinite(depth).all() and depth.min() > 0.01 and depth.max() < 20
+
+
+def _fake_eval_results(cmd: list[str]) -> list[dict]:
+    """What sim_eval/run.py would append for `cmd`: task 0 3/4, task 1 1/4 (one episode moved the other bowl,
+    two grasped nothing, one dropped); `--instruction-shift` and `--perturb` as given."""
+    told = int(cmd[cmd.index("--instruction-shift") + 1]) if "--instruction-shift" in cmd else 0
+    cond = cmd[cmd.index("--perturb") + 1] if "--perturb" in cmd else "none"
+    failures = [None, None, None, "dropped", None, "moved_other", "grasped_nothing", "grasped_nothing"]
+    return [
+        {
+            "suite": "libero_spatial",
+            "task_id": i // 4,
+            "trial": i % 4,
+            "condition": cond,
+            "success": f is None,
+            "instruction_task": (i // 4 + told) % 2,
+            "outcome": {"failure": f, "other_moved": ["b"] if f == "moved_other" else []},
+        }
+        for i, f in enumerate(failures)
+    ]
+
+
+def _fake_stages(monkeypatch, main_job) -> list[tuple[str, list[str]]]:
+    """Stand-ins for every stage: each writes what the real one leaves for the report (eval summaries, the
+    trainer's metrics), and prepare_data runs a collect stage only. Returns the (name, command) log."""
+    from sim_eval.report import write_reports
+
+    ran: list[tuple[str, list[str]]] = []
+
+    def fake_run(self, name, cmd, env=None):
+        ran.append((name, cmd))
+        self.times[name] = 1.0
+        with open(self.log, "a") as f:
+            f.write(json.dumps({"stage": name, "seconds": 1.0, "cpu_seconds": 1.5, "rc": 0}) + "\n")
+        if name.startswith("eval"):
+            out = Path(cmd[cmd.index("--out") + 1])
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "results.jsonl").write_text(
+                "\n".join(json.dumps(r) for r in _fake_eval_results(cmd)) + "\n"
+            )
+            write_reports(out)
+        if name.startswith("train"):
+            train_dir = Path(next(c for c in cmd if c.startswith("--out_dir=")).split("=", 1)[1])
+            train_dir.mkdir(parents=True, exist_ok=True)
+            line = {"step": 5, "loss_action": 0.5, "loss_wm": 0.2}
+            (train_dir / "metrics.jsonl").write_text(json.dumps(line) + "\n")
+
+    def fake_prepare(args, out, stages):
+        stages.run("collect", ["--tasks", args.tasks])
+        return out / "dataset", out / "dataset" / "caches" / "c"
+
+    monkeypatch.setattr(main_job.Stages, "run", fake_run)
+    monkeypatch.setattr(main_job, "prepare_data", fake_prepare)
+    return ran
+
+
+def _import_main_job():
+    import sys as _sys
+
+    _sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import main_job
+
+    return main_job
+
+
+def test_all_tasks_reach_every_stage_and_the_report_has_per_task_intervals(tmp_path, monkeypatch):
+    """DEMO_TASKS=all goes through to the collector and every evaluation, a multi-task run adds the two language
+    checks, and the report gives per-task Wilson intervals, the failure split and the stage times of all runs.
+    The stages are stand-ins that write what each real stage writes (no simulator, no training)."""
+    main_job = _import_main_job()
+    ran = _fake_stages(monkeypatch, main_job)
+    out_dir = tmp_path / "job"
+    monkeypatch.setenv("DEMO_TASKS", "all")
+    monkeypatch.setenv("DEMO_OUT", str(out_dir))
+    report = main_job.main(["--skip-baselines"])
+    names = [n for n, _ in ran]
+    assert names[0] == "collect" and ran[0][1] == ["--tasks", "all"]
+    evals = {n: cmd for n, cmd in ran if n.startswith("eval")}
+    assert set(evals) == {"eval_policy", "eval_policy_paraphrased", "eval_policy_other_instruction"}
+    assert all(cmd[cmd.index("--tasks") + 1] == "all" for cmd in evals.values())
+    assert evals["eval_policy_paraphrased"][-2:] == ["--perturb", "language=2"]
+    assert evals["eval_policy_other_instruction"][-2:] == ["--instruction-shift", "1"]
+    assert evals["eval_policy_other_instruction"][evals["eval_policy"].index("--trials") + 1] == "10"
+    policy = report["results"][0]
+    assert policy["per_task"] == {"0": [3, 4], "1": [1, 4]} and policy["task_mean_rate"] == 0.5
+    md = (out_dir / "report.md").read_text()
+    # Wilson 95 % of 3/4: 30.1-95.4 %, of 1/4: 4.6-69.9 % (the score interval, z = 1.96)
+    assert "| 0 | 3/4 | 75 % | 30-95 % |" in md and "| 1 | 1/4 | 25 % | 5-70 % |" in md
+    assert "4 failed: 1 language (moved the other bowl), 3 manipulation (2 grasped nothing, 1 dropped)" in md
+    checks = {c["check"]: c for c in report["language_checks"]}
+    assert checks["eval_policy_other_instruction"]["failures"]["other_moved"] == 1
+    assert "| eval_policy_paraphrased | `--perturb language=2` | 4/8 |" in md
+    # a second invocation: the stage table sums both
+    main_job.main(["--skip-baselines"])
+    again = json.loads((out_dir / "report.json").read_text())
+    assert again["stage_seconds_all_runs"]["eval_policy"] == 2.0
+    assert again["stage_cpu_seconds_all_runs"]["eval_policy"] == 3.0
+    # a single task has no other instruction: no language checks
+    ran.clear()
+    main_job.main(["--skip-baselines", "--tasks", "3", "--out", str(tmp_path / "one")])
+    assert [n for n, _ in ran if n.startswith("eval")] == ["eval_policy"]
+    with pytest.raises(SystemExit):
+        main_job.parse_args(["--tasks", "0,x"])
+
+
+def test_bench_learning_multitask_run_alone_with_language_checks(tmp_path, monkeypatch):
+    """bench_learning --seeds '' --multitask all: the multi-task run only (no single-task configurations), its
+    last point with the language checks, noop on every task, and the docs lines with Wilson intervals."""
+    main_job = _import_main_job()
+    ran = _fake_stages(monkeypatch, main_job)
+    import benchmarks.bench_learning as bench
+
+    argv = ["--seeds", "", "--multitask", "all", "--steps", "10", "--eval-at", "10", "--trials", "4"]
+    result = bench.main([*argv, "--language-trials", "2", "--out", str(tmp_path / "b"), "--no-doc"])
+    names = [n for n, _ in ran]
+    assert [n for n in names if n.startswith("train")] == ["train tasksall_lambda0.1_seed0"]
+    assert (
+        "eval noop" in names and dict(ran)["eval noop"][dict(ran)["eval noop"].index("--tasks") + 1] == "all"
+    )
+    (run,) = result["runs"]
+    point = run["points"][-1]
+    assert point["per_task"] == {"0": [3, 4], "1": [1, 4]} and point["failures"]["language"] == 1
+    assert [c["check"] for c in point["language"]] == ["paraphrased", "other_instruction"]
+    assert result["stage_cpu_seconds"]["train tasksall_lambda0.1_seed0"] == 1.5
+    lines = bench.analysis_lines(result)
+    assert any("language check `--instruction-shift 1`" in x and "other bowl moved in 1" in x for x in lines)
+    assert bench.wilson_text(3, 4) == "30-95 %"
