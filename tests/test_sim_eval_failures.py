@@ -1,4 +1,5 @@
-"""Failure analysis on constructed simulator states, and the scripted expert's grasp of the bowl in the drawer.
+"""Failure analysis on constructed simulator states, another task's instruction, and the scripted expert's grasp of
+the bowl in the drawer.
 
 Physics only (no cameras): objects are put where a failure would leave them by writing their free joints,
 and the class is read back through the episode's own tracker; only the held-bowl and drawer cases step the
@@ -136,3 +137,19 @@ def test_expert_reaches_into_the_drawer_across_it_and_lifts_the_bowl():
         assert bowl[2] - z0 > 0.1  # lifted out of the drawer
     finally:
         ep.close()
+
+
+def test_another_tasks_instruction_keeps_the_scene_and_goal(episode):
+    from common.exitcodes import BadInput
+    from sim_eval.libero_env import task_info
+    from sim_eval.run import instruction_sources
+
+    assert instruction_sources([0, 1, 2], 1) == {0: 1, 1: 2, 2: 0}
+    assert instruction_sources([0, 4], 1) == {0: 4, 4: 0} and instruction_sources([0, 4], 0) is None
+    with pytest.raises(BadInput, match="gives every task its own instruction"):
+        instruction_sources([3], 1)
+    own = episode.reset(0, Condition(()))
+    told = episode.reset(0, Condition(()), instruction_task=4)
+    assert told["task"] == task_info("libero_spatial", 4).language != own["task"]
+    assert told["privileged"]["goal_state"] == own["privileged"]["goal_state"] == [["on", BOWL, PLATE]]
+    np.testing.assert_array_equal(told["privileged"][f"{BOWL}_pos"], own["privileged"][f"{BOWL}_pos"])
