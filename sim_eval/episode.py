@@ -128,7 +128,6 @@ class LiberoEpisode:
         inner.sim.forward()  # derived quantities (camera/light poses) must reflect the edited model before rendering
         inner._update_observables(force=True)
         self.goal = [list(g) for g in inner.parsed_problem["goal_state"]]
-        self.scene = scene_facts(inner)
         told = self.info if instruction_task is None else task_info(self.cfg.suite, instruction_task)
         self.instruction = self.perturber.apply_language(told.language)
         raw = None
@@ -136,6 +135,8 @@ class LiberoEpisode:
             raw, _, _, _ = self._step_raw(np.asarray(SETTLE_ACTION))
         if raw is None:
             raw = inner._get_observations(force_update=True)
+        # after the settle steps: the objects of an init state drop a few cm onto their supports first
+        self.scene = scene_facts(inner)
         obs = self._policy_obs(raw)
         obj = self.goal[0][1] if self.goal and len(self.goal[0]) == 3 else ""
         self.tracker = OutcomeTracker.start(self.goal, peers_of(inner, obj), obs["privileged"])

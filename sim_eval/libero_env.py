@@ -213,11 +213,26 @@ def policy_image(raw: np.ndarray) -> np.ndarray:
 
 def scene_facts(env) -> dict[str, Any]:
     """Privileged facts of a reset LIBERO (robosuite) env that its observation lacks: the BDDL initial
-    predicates (`initial_state`, e.g. `['in', 'akita_black_bowl_1', 'wooden_cabinet_1_top_region']`) and
-    `<fixture>_pos`, the world position (3,) of every fixture's root body (fixtures do not move)."""
+    predicates (`initial_state`, e.g. `['in', 'akita_black_bowl_1', 'wooden_cabinet_1_top_region']`),
+    `<fixture>_pos`, the world position (3,) of every fixture's root body (fixtures do not move), and
+    `footprints`: name -> [xmin, ymin, zmin, xmax, ymax, zmax] (m, world frame), the box around the collision
+    geoms of every object and fixture at the reset (each geom's own bounding box, rotated into the world)."""
     facts: dict[str, Any] = {"initial_state": [list(p) for p in env.parsed_problem["initial_state"]]}
     for name in env.fixtures_dict:
         facts[f"{name}_pos"] = np.array(env.sim.data.body_xpos[env.obj_body_id[name]])
+    model, data = env.sim.model._model, env.sim.data._data
+    collides = (model.geom_contype | model.geom_conaffinity) > 0
+    root_of_geom = model.body_rootid[model.geom_bodyid]  # [G] the top-level body each geom belongs to
+    facts["footprints"] = {}
+    for name, body in env.obj_body_id.items():
+        geoms = np.flatnonzero(collides & (root_of_geom == model.body_rootid[body]))
+        if not len(geoms):
+            continue
+        rot = data.geom_xmat[geoms].reshape(-1, 3, 3)  # [g, 3, 3]
+        centre = data.geom_xpos[geoms] + np.einsum("gij,gj->gi", rot, model.geom_aabb[geoms, :3])  # [g, 3]
+        half = np.einsum("gij,gj->gi", np.abs(rot), model.geom_aabb[geoms, 3:])  # [g, 3]
+        box = np.concatenate([(centre - half).min(0), (centre + half).max(0)])  # [6]
+        facts["footprints"][name] = box.round(4).tolist()
     return facts
 
 

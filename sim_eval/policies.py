@@ -99,19 +99,32 @@ class ScriptedConfig:
     min_lift: float = 0.04  # after lifting, the object must have risen this much (m), else it was not held
     max_attempts: int = 3  # grasp attempts; each retry grasps the rim from the other side (y offset negated)
     yaw_gain: float = 2.0  # drawer grasps: z-rotation action = clip(yaw_gain * yaw error (rad)), 1 = 0.5 rad
-    yaw_tolerance: float = 0.05  # (rad) drawer grasps: the approach waits until the hand is turned this close
+    yaw_tolerance: float = 0.05  # (rad) turned grasps: the approach waits until the hand is turned this close
+    # the Panda hand's collision box around the eef (robosuite's hand_collision geom): half length along the
+    # finger axis, half width across it, and its bottom above the eef; a grasp whose hand box would meet
+    # another object's or fixture's footprint (libero_env.scene_facts) is not chosen
+    hand_half_length: float = 0.104
+    hand_half_width: float = 0.032
+    hand_bottom: float = 0.024
+    hand_margin: float = 0.005  # (m) added around the hand box
 
 
 class ScriptedPickPlace:
     """Privileged-pose expert for `on(obj, target)` pick-and-place goals (libero_spatial).
 
-    The fingers straddle the bowl's rim along the rim axis: world y, the hand as it starts (it never
-    turns), except for an object that starts `in` a fixture's region (a drawer: the BDDL initial state and
-    the fixture's position are in the privileged observation, libero_env.scene_facts). Along the line from
-    the fixture to the object, the drawer's front wall and the cabinet's top panel above its back leave no
-    room for the open fingers (libero_spatial task 4 failed 10/10 there); across the drawer they fit. So for
-    such an object the rim axis is perpendicular to that line, the grasp point on the rim side that faces the
-    hand, and the hand turns about z to it (P control on the yaw, `yaw_gain`) before descending.
+    The fingers straddle the bowl's rim along the rim axis, the grasp point `grasp_offset_y` from the bowl's
+    centre along it. The rim axis is chosen at the first step from the privileged scene (libero_env.scene_facts:
+    the BDDL initial state, fixture positions, footprints):
+    - an object that starts `in` a fixture's region (a drawer): perpendicular to the line from the fixture to
+      the object, the grasp point on the rim side that faces the hand. Along that line the drawer's front wall
+      and the cabinet's top panel above its back leave no room for the open fingers (libero_spatial task 4
+      failed 10/10 there); across the drawer they fit;
+    - else world y as the hand starts (grasp point at -y first, then +y), unless the hand's collision box at
+      that grasp would meet the footprint of another object or fixture (not the one the object stands on):
+      then world x, the grasp point facing the hand first (libero_spatial task 6: a cabinet beside the bowl at
+      -y and the cookie box at +y stopped the hand on both sides).
+    A turned rim axis turns the hand about z before the descent (P control on the yaw, `yaw_gain`); on world y
+    it never turns. Retries grasp the other side of the same axis.
     """
 
     PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
@@ -166,22 +179,46 @@ class ScriptedPickPlace:
         return None
 
     def _choose_rim_axis(self, priv: dict[str, Any]) -> None:
-        """World y; for an object in a drawer, across the drawer, signed so that the first grasp point (offset
-        `grasp_offset_y` along the axis) lies on the rim side facing the hand."""
+        """The rim axis of the class doc, signed so that the first grasp point (offset `grasp_offset_y` along
+        the axis) is the one to try first."""
         obj, _ = self._goal(priv)
-        self.rim_axis, self.turn = np.array([0.0, 1.0]), False
-        fixture = self._container(priv, obj)
-        if fixture is None:
-            return
         obj_xy = np.asarray(priv[f"{obj}_pos"], dtype=np.float64)[:2]
-        out = (
-            obj_xy - np.asarray(priv[f"{fixture}_pos"], dtype=np.float64)[:2]
-        )  # the drawer's opening direction
-        across = np.array([-out[1], out[0]]) / max(float(np.linalg.norm(out)), 1e-9)
         toward_hand = np.asarray(priv["robot0_eef_pos"], dtype=np.float64)[:2] - obj_xy
-        if self.cfg.grasp_offset_y * float(across @ toward_hand) < 0:
-            across = -across
-        self.rim_axis, self.turn = across, True
+
+        def facing_hand(axis: np.ndarray) -> np.ndarray:
+            return axis if self.cfg.grasp_offset_y * float(axis @ toward_hand) >= 0 else -axis
+
+        fixture = self._container(priv, obj)
+        if fixture is not None:
+            out = obj_xy - np.asarray(priv[f"{fixture}_pos"], dtype=np.float64)[:2]  # the drawer's opening
+            across = np.array([-out[1], out[0]]) / max(float(np.linalg.norm(out)), 1e-9)
+            self.rim_axis, self.turn = facing_hand(across), True
+            return
+        x_axis = facing_hand(np.array([1.0, 0.0]))
+        candidates = [np.array([0.0, 1.0]), np.array([0.0, -1.0]), x_axis, -x_axis]
+        clear = [axis for axis in candidates if not self._hand_blocked(priv, obj, axis)]
+        self.rim_axis = clear[0] if clear else candidates[0]
+        self.turn = bool(self.rim_axis[0] != 0.0)
+
+    def _hand_blocked(self, priv: dict[str, Any], obj: str, axis: np.ndarray) -> bool:
+        """The hand's collision box at the first grasp point on `axis` (a world axis) would overlap the
+        footprint of another object or fixture that rises above the hand's bottom; the object's own support
+        (the body its initial `on`/`in` region belongs to) does not count."""
+        cfg = self.cfg
+        obj_pos = np.asarray(priv[f"{obj}_pos"], dtype=np.float64)
+        centre = obj_pos[:2] + cfg.grasp_offset_y * axis  # [2] the eef at the grasp
+        half = (
+            np.abs(axis) * cfg.hand_half_length + np.abs(axis[::-1]) * cfg.hand_half_width + cfg.hand_margin
+        )
+        bottom = obj_pos[2] + cfg.grasp_height + cfg.hand_bottom
+        regions = [p[2] for p in priv.get("initial_state") or [] if len(p) == 3 and p[1] == obj]
+        for name, box in (priv.get("footprints") or {}).items():
+            support = any(r == name or r.startswith(name + "_") for r in regions)
+            if name == obj or support or box[5] <= bottom:
+                continue
+            if all(box[i] < centre[i] + half[i] and box[i + 3] > centre[i] - half[i] for i in (0, 1)):
+                return True
+        return False
 
     def _yaw_error(self, priv: dict[str, Any]) -> float:
         """Rotation about world z (rad, in [-pi/2, pi/2)) that brings the finger axis onto the rim axis."""

@@ -153,3 +153,37 @@ def test_another_tasks_instruction_keeps_the_scene_and_goal(episode):
     assert told["task"] == task_info("libero_spatial", 4).language != own["task"]
     assert told["privileged"]["goal_state"] == own["privileged"]["goal_state"] == [["on", BOWL, PLATE]]
     np.testing.assert_array_equal(told["privileged"][f"{BOWL}_pos"], own["privileged"][f"{BOWL}_pos"])
+
+
+def test_expert_turns_away_from_footprints_in_the_way():
+    """The rim axis from constructed privileged scenes: world y (grasp at -y) when the hand fits there, +y when
+    a footprint is in the way at -y, world x (facing the hand) when both sides are blocked; the support the
+    bowl stands on and objects lower than the hand's bottom are no obstacles."""
+    from sim_eval.policies import ScriptedPickPlace
+
+    bowl = np.array([0.1, 0.0, 0.9])
+
+    def scene(**footprints):
+        return {
+            f"{BOWL}_pos": bowl,
+            f"{PLATE}_pos": np.array([0.1, 0.3, 0.9]),
+            "robot0_eef_pos": np.array([-0.2, 0.0, 1.2]),
+            "goal_state": [["on", BOWL, PLATE]],
+            "initial_state": [["on", BOWL, "stove_1_cook_region"]],
+            "footprints": {BOWL: [0.05, -0.05, 0.9, 0.15, 0.05, 0.95], **footprints},
+        }
+
+    def axis(priv):
+        expert = ScriptedPickPlace()
+        expert._choose_rim_axis(priv)
+        return expert.rim_axis.tolist(), expert.turn
+
+    cabinet_at_minus_y = [0.0, -0.4, 0.9, 0.2, -0.13, 1.13]  # the hand at -y reaches y = -0.154
+    box_at_plus_y = [0.05, 0.045, 0.9, 0.12, 0.1, 0.98]  # the hand at +y reaches y = +0.154, along x +0.037
+    assert axis(scene()) == ([0.0, 1.0], False)  # offset = grasp_offset_y (< 0) * axis: the -y side first
+    assert axis(scene(cabinet=cabinet_at_minus_y)) == ([0.0, -1.0], False)
+    # both sides of y blocked: world x, the grasp point (offset -0.045 along the axis) on the hand's side (-x)
+    assert axis(scene(cabinet=cabinet_at_minus_y, box=box_at_plus_y)) == ([1.0, 0.0], True)
+    low = [0.0, -0.4, 0.9, 0.2, -0.13, 0.92]  # below the hand's bottom (0.9 + 0.005 + 0.024)
+    assert axis(scene(cabinet=low)) == ([0.0, 1.0], False)
+    assert axis(scene(stove_1=cabinet_at_minus_y)) == ([0.0, 1.0], False)  # the bowl's own support
