@@ -2,6 +2,7 @@
 workers (rendering on), and the per-step time split into physics / rendering / observation / policy.
 
     uv run python benchmarks/bench_sim_eval.py [--trials 10 --workers 2 --throughput-episodes 4 --no-write]
+    uv run python benchmarks/bench_sim_eval.py --only-success --success-out runs/scripted   # the success table only
 
 1. Success: `python sim_eval/run.py --policy scripted --suite libero_spatial --trials N --workers W
    --no-render` in a subprocess (physics only), per-task successes from its results.jsonl. `--success-out DIR`
@@ -55,6 +56,8 @@ class SimEvalBenchOptions:
     """timed policy steps per env in the split"""
     split_trials: int = 2
     """interleaved repeats of the split"""
+    only_success: bool = False
+    """the success run only (no throughput or split timings: they need a quiet machine)"""
     no_write: bool = False
     """print only, leave docs/ alone"""
 
@@ -94,7 +97,9 @@ def success_run(args: SimEvalBenchOptions, out: Path) -> dict:
         "results": results,
         "wall": wall,
         "load": load,
-        "last_run": runs[-1],
+        "invocations": len(runs),
+        "policy_steps": sum(r["policy_steps"] for r in runs),
+        "episode_wall": sum(r["wall_seconds"] for r in runs),
     }
 
 
@@ -120,6 +125,17 @@ def success_rows(results: list[dict]) -> tuple[list[list[str]], int, int]:
         )
         total, wins = total + len(rs), wins + len(ok)
     return rows, wins, total
+
+
+def goal_text(results: list[dict]) -> str:
+    """'met' or the tasks below their goal (issue 35: task 4 >= 80 %, every other task >= 90 %)."""
+    below = []
+    for task_id in sorted({int(r["task_id"]) for r in results}):
+        rs = [r for r in results if int(r["task_id"]) == task_id]
+        wins = sum(bool(r["success"]) for r in rs)
+        if wins < (0.8 if task_id == 4 else 0.9) * len(rs):
+            below.append(f"task {task_id} {wins}/{len(rs)}")
+    return "met" if not below else "NOT met (" + ", ".join(below) + ")"
 
 
 def throughput_case(n_workers: int, args: SimEvalBenchOptions) -> dict:
@@ -198,7 +214,43 @@ def main() -> None:
     gl = setup_libero(render=True)["mujoco_gl"]
     head = machine_lines({name: version(name) for name in ("mujoco", "robosuite", "libero")})
 
-    print(f"throughput: 1 vs 2 workers, cameras {args.resolution} px ({gl})", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(args.success_out) if args.success_out else Path(tmp) / "scripted"
+        print(f"success run -> {out}", flush=True)
+        sr = success_run(args, out)
+    rows, wins, total = success_rows(sr["results"])
+    rate = wins / total
+
+    body = (
+        "\n".join(head)
+        + f"\n- MuJoCo GL backend: `{gl}` (Mesa llvmpipe: rendering runs on the CPU cores)\n\n"
+    )
+    body += (
+        f"### Scripted expert on {SUITE} (privileged poses, rim grasp; physics only)\n\n"
+        f"Command: `{sr['cmd']}` (seed 7, 10 settle steps, 220 policy steps max; load average at start "
+        f"{sr['load']}; {sr['policy_steps']} policy steps in {sr['episode_wall']:.0f} s over "
+        f"{sr['invocations']} invocation(s) = {sr['policy_steps'] / max(sr['episode_wall'], 1e-9):.1f} "
+        "policy steps/s).\n\n"
+    )
+    body += md_table(["task", "name", "successes", "median steps (successes)", "failed init states"], rows)
+    body += (
+        f"\n\n**Result: {wins}/{total} = {100 * rate:.0f} %**; per task (goal: at least 90 % of each task's "
+        f"trials, 80 % for task 4, the bowl in the drawer): {goal_text(sr['results'])}.\n\n"
+    )
+    if not args.only_success:
+        body += timing_sections(args)
+    print(body)
+    if args.write:
+        stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+        title = "LIBERO harness (sim_eval): scripted expert" + (
+            "" if args.only_success else ", workers, step time"
+        )
+        write_dated_section("sim_eval", title, body, stamp)
+
+
+def timing_sections(args: SimEvalBenchOptions) -> str:
+    """Env-steps/s with 1 vs 2 workers and the per-step time split, as markdown."""
+    print(f"throughput: 1 vs 2 workers, cameras {args.resolution} px", flush=True)
     tp = {n: throughput_case(n, args) for n in (1, 2)}
     for n, r in tp.items():
         print(f"  {n} worker(s): {r['steps_s']:.2f} env-steps/s ({r['env_steps']} steps, {r['wall']:.1f} s)")
@@ -215,30 +267,7 @@ def main() -> None:
     print(
         f"  physics {physics:.1f} ms, rendering {render_ms:.1f} ms, obs {obs_ms:.2f} ms, policy {policy_ms:.2f} ms"
     )
-
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(args.success_out) if args.success_out else Path(tmp) / "scripted"
-        print(f"success run -> {out}", flush=True)
-        sr = success_run(args, out)
-    rows, wins, total = success_rows(sr["results"])
-    rate = wins / total
-
     body = (
-        "\n".join(head)
-        + f"\n- MuJoCo GL backend: `{gl}` (Mesa llvmpipe: rendering runs on the CPU cores)\n\n"
-    )
-    body += (
-        f"### Scripted expert on {SUITE} (privileged poses, rim grasp; physics only)\n\n"
-        f"Command: `{sr['cmd']}` (seed 7, 10 settle steps, 220 policy steps max; load average at start "
-        f"{sr['load']}; wall {sr['wall']:.0f} s including start-up; last invocation "
-        f"{sr['last_run']['steps_per_second']:.1f} policy steps/s).\n\n"
-    )
-    body += md_table(["task", "name", "successes", "median steps (successes)", "failed init states"], rows)
-    body += (
-        f"\n\n**Result: {wins}/{total} = {100 * rate:.0f} %** (goal >= 60 %: "
-        f"{'met' if rate >= 0.6 else 'NOT met'}).\n\n"
-    )
-    body += (
         f"### Env-steps/s with 1 vs 2 env workers (two cameras at {args.resolution} px)\n\n"
         f"`WorkerPool` with the scripted expert on task 0, {args.throughput_episodes} timed episodes of at most "
         f"{args.throughput_steps} policy steps + 10 settle steps (replan 5), after one warm-up episode per "
@@ -309,12 +338,7 @@ def main() -> None:
         "\n\nThe scripted expert is nearly free; a learned policy's forward adds its own time, once per "
         "replan (5 steps) and batched across workers (`predict_action_chunks`)."
     )
-    print(body)
-    if args.write:
-        stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-        write_dated_section(
-            "sim_eval", "LIBERO harness (sim_eval): scripted expert, workers, step time", body, stamp
-        )
+    return body
 
 
 if __name__ == "__main__":
