@@ -41,7 +41,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
 import main_job  # noqa: E402  (scripts/main_job.py)
 
-from benchmarks.bench_learning import stage_seconds  # noqa: E402
 from benchmarks.harness import REPO, load_average, machine_lines, write_section  # noqa: E402
 from benchmarks.robustness_report import TITLE, render  # noqa: E402
 from benchmarks.robustness_results import (  # noqa: E402
@@ -280,7 +279,7 @@ class Bench:
 
     def save(self, finished: bool = False) -> None:
         self.invocation.update(saved=_now(), load_end=load_average(), finished=finished)
-        self.result["stage_seconds"] = stage_seconds(self.out)
+        self.result["stage_seconds"] = main_job.stage_totals(self.out / "stages.jsonl")
         save_result(self.result, self.path)
         self.write_docs()
 
@@ -304,7 +303,7 @@ class Bench:
         metrics = [json.loads(x) for x in (root / "train" / "metrics.jsonl").read_text().splitlines() if x]
         last = [m for m in metrics if "loss_action" in m][-1]
         record["train"] = {
-            "seconds": stage_seconds(self.out).get(f"train {spec.name}"),
+            "seconds": main_job.stage_totals(self.out / "stages.jsonl").get(f"train {spec.name}"),
             "final_loss_action": last["loss_action"],
             "final_loss_wm": last.get("loss_wm"),
         }
@@ -342,7 +341,7 @@ class Bench:
         ]
         try:
             record["chunks"][chunk.key] = chunk_record(
-                chunk, episodes, stage_seconds(self.out).get(name), self.args.workers
+                chunk, episodes, main_job.stage_totals(self.out / "stages.jsonl").get(name), self.args.workers
             )
         except ValueError as e:
             raise SystemExit(f"{eval_dir / RESULTS_FILE}: {e}") from None
@@ -377,7 +376,7 @@ class Bench:
             "overall": probe["overall"],
             "train_fit": probe["train_fit"],
             "encoder": probe["encoder"],
-            "seconds": stage_seconds(self.out).get(name),
+            "seconds": main_job.stage_totals(self.out / "stages.jsonl").get(name),
         }
         self.save()
 
