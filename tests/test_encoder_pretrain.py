@@ -169,11 +169,15 @@ def test_the_export_caches_and_probes_through_the_official_loaders(trained, repl
     summary = json.loads((out / "probe.json").read_text())
     assert "geometry-trained" in summary["note"]
     second = summary["views"][1]
-    assert summary["camera_error"][second]["frames"] == 4 and "rotation_deg" in summary["camera_error"][second]
+    assert (
+        summary["camera_error"][second]["frames"] == 4 and "rotation_deg" in summary["camera_error"][second]
+    )
     assert set(summary["depth_error"]) == set(summary["views"])
 
 
-if __name__ == "__main__":  # torchrun tests/test_encoder_pretrain.py SPEC.json: the runs of the spec, in order
+if (
+    __name__ == "__main__"
+):  # torchrun tests/test_encoder_pretrain.py SPEC.json: the runs of the spec, in order
     sys.path.insert(0, str(REPO))
     from train.pretrain_encoder import main as pretrain_main
 
