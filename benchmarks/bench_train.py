@@ -14,9 +14,11 @@ samples/s and MFU part of issue 7 needs CUDA and is skipped without it.
 recipe's model, action loss only: no VGGT cache) and the same LeRobot-format data (synthetic episodes written
 by LeRobot's own writer, mp4; our side reads them through `pipeline ingest lerobot`): `torchrun
 train/pretrain.py` with 1 and 2 processes (gloo, DDP) vs `lerobot-train` with the plugin's policy
-(`--policy.path` of an export of the same model) and `accelerate launch --num_processes 2 lerobot-train`;
-same per-process batch, steps and DataLoader workers, one intra-op thread per process. Each side's own records
-give the figures: ours metrics.jsonl (samples_per_s and data_wait_max_s over step_time_s), LeRobot its log
+(`--policy.type=gwm_vla --policy.recipe=debug`: the same recipe's model, sizes from the same data, from scratch
+like ours) and `accelerate launch --multi_gpu --num_processes 2 lerobot-train` (torchrun's launcher; the
+policy's device cpu makes it CPU DDP over gloo; `--cpu` would start one process, so each run's "Effective
+batch size" line is checked); same per-process batch, steps and DataLoader workers, one intra-op thread per
+process. Each side's own records give the figures: ours metrics.jsonl (samples_per_s and data_wait_max_s over step_time_s), LeRobot its log
 lines (smp/s = global batch / (updt_s + data_s), data_s the data share; both the slowest rank's); the steps
 of the first log window after warm-up are dropped on both sides. >= 5 interleaved trials; goal >= 1.5x
 lerobot-train at 2 processes.

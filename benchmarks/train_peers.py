@@ -22,6 +22,7 @@ SETTINGS = {  # name -> (trainer, processes)
 }
 LOG_EVERY = 5  # lerobot-train --log_freq; the first window after warm-up is dropped on both sides
 LEROBOT_LINE = re.compile(r"updt_s:([\d.]+).*?data_s:([\d.]+)")
+LEROBOT_BATCH = re.compile(r"Effective batch size: \d+ x (\d+)")  # per-process batch x processes
 EXCEPTION_LINE = re.compile(r"^((?:[\w.]+)(?:Error|Exception): .*)$", re.MULTILINE)
 
 
@@ -45,13 +46,10 @@ def bin_path(name: str) -> str:
 
 
 def prepare(args, work: Path) -> dict[str, Path]:
-    """The LeRobot dataset (LeRobot's writer), its shards (`pipeline ingest lerobot`) and the plugin policy folder
-    of the debug recipe's model (1 step of train/pretrain.py, then `train.export --format lerobot`)."""
+    """The LeRobot dataset (LeRobot's writer) and its shards (`pipeline ingest lerobot`)."""
     from episodes import make_episodes, quiet_third_party_logs, write_lerobot
 
-    from model.configs import tiny_config
     from pipeline.cli import main as pipeline_main
-    from train.export import main as export_main
 
     quiet_third_party_logs()
     root, ds = work / "lerobot", work / "ds"
@@ -59,23 +57,7 @@ def prepare(args, work: Path) -> dict[str, Path]:
     write_lerobot(make_episodes(args.episodes, args.frames, 64), root, 64)
     if pipeline_main(["ingest", "lerobot", str(root), "--out", str(ds), "--no-progress"]) != 0:
         raise SystemExit("pipeline ingest lerobot failed")
-    seed = work / "seed"
-    cmd = [sys.executable, str(REPO / "train" / "pretrain.py"), *ours_args(ds, seed, 1, args.batch_size, 0)]
-    subprocess.run(cmd, check=True, capture_output=True, env=child_env())
-    policy = work / "policy"
-    horizon = str(tiny_config().horizon)
-    argv = [
-        str(seed / "checkpoints"),
-        "--out",
-        str(policy),
-        "--format",
-        "lerobot",
-        "--lerobot-inputs",
-        "dataset",
-    ]
-    if export_main([*argv, "--n-action-steps", horizon]) != 0:
-        raise SystemExit("train.export --format lerobot failed")
-    return {"lerobot": root, "ds": ds, "policy": policy}
+    return {"lerobot": root, "ds": ds}
 
 
 def ours_args(ds: Path, out: Path, steps: int, batch: int, workers: int) -> list[str]:
@@ -106,14 +88,18 @@ def launch(kind: str, nproc: int, paths: dict[str, Path], out: Path, args) -> di
         cmd += ["--rdzv_endpoint=localhost:0", str(REPO / "train" / "pretrain.py")]
         cmd += ours_args(paths["ds"], out, steps, args.batch_size, args.num_workers)
     else:
+        from model.configs import tiny_config
+
         cmd = [bin_path("lerobot-train")]
-        if nproc > 1:
-            cmd = [bin_path("accelerate"), "launch", "--cpu", f"--num_processes={nproc}", "--num_machines=1"]
+        if nproc > 1:  # torchrun's launcher: `--cpu` would start one process; policy.device=cpu -> CPU DDP
+            cmd = [bin_path("accelerate"), "launch", "--multi_gpu", f"--num_processes={nproc}", "--num_machines=1"]
             cmd += ["--mixed_precision=no", "--dynamo_backend=no", "-m", "lerobot.scripts.lerobot_train"]
         cmd += [
             "--dataset.repo_id=bench/synthetic",
             f"--dataset.root={paths['lerobot']}",
-            f"--policy.path={paths['policy']}",
+            "--policy.type=gwm_vla",  # the debug recipe's model, sizes from the data: what ours trains
+            "--policy.recipe=debug",
+            f"--policy.n_action_steps={tiny_config().horizon}",
             "--policy.push_to_hub=false",
             "--policy.device=cpu",
             f"--batch_size={args.batch_size}",
@@ -128,6 +114,10 @@ def launch(kind: str, nproc: int, paths: dict[str, Path], out: Path, args) -> di
     if proc.returncode != 0:
         print(f"{' '.join(cmd)} exited with {proc.returncode}:\n{proc.stderr[-3000:]}", file=sys.stderr)
         raise LaunchFailed(f"exit {proc.returncode}: {cause(proc.stderr)}")
+    if kind == "lerobot":
+        ran = LEROBOT_BATCH.search(proc.stdout + proc.stderr)
+        if ran is None or int(ran.group(1)) != nproc:
+            raise LaunchFailed(f"lerobot-train ran {ran.group(1) if ran else '?'} processes, not {nproc}")
     return (
         ours_figures(out, args, nproc) if kind == "ours" else lerobot_figures(proc.stdout + proc.stderr, args)
     )
@@ -138,6 +128,8 @@ def ours_figures(out: Path, args, nproc: int) -> dict[str, float]:
 
     first = args.warmup + LOG_EVERY  # the same steps LeRobot's log windows leave out
     recs = [r for r in read_metrics(out) if "step_time_s" in r and r["step"] > first]
+    if not recs:
+        raise RuntimeError(f"no train/pretrain.py record after step {first}: raise --steps")
     seconds = sum(r["step_time_s"] for r in recs)
     return {
         "samples_s": nproc * args.batch_size * len(recs) / seconds,
@@ -239,7 +231,10 @@ def report(args, results, failed: dict[str, str]) -> None:
             *machine_lines({"accelerate": version("accelerate")}),
             f"- data: {args.episodes} synthetic episodes x {args.frames} frames, two 64 px views, written by LeRobot's "
             "writer (mp4); ours reads them through `pipeline ingest lerobot` (JPEG shards)",
-            f"- model: the `debug` recipe's tiny GWM-VLA, action loss only (no cache); per-process batch "
+            "- model: the `debug` recipe's tiny GWM-VLA from scratch on both sides (LeRobot: `--policy.type=gwm_vla "
+            "--policy.recipe=debug`), sizes from the data, action loss only (no cache); 2 LeRobot processes by "
+            "`accelerate launch --multi_gpu` (CPU DDP, gloo)",
+            f"- per-process batch "
             f"{args.batch_size}, {args.num_workers} DataLoader workers, {args.warmup} + {args.steps} steps, "
             f"one intra-op thread per process; figures over the steps after step {args.warmup + LOG_EVERY}",
             f"- {args.trials} interleaved trials per setting",

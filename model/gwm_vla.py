@@ -70,7 +70,7 @@ class GWMVLA(nn.Module):
     def encode(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (A [B, T, K, H], action-head conditioning [B, N, H])."""
         cfg = self.cfg
-        hidden = self.vlm(self.processor.vlm_inputs(batch, self.device))  # [B, Q, H]
+        hidden = self.vlm(self.processor.vlm_inputs(batch))  # [B, Q, H]
         batch_size, _, width = hidden.shape
         num_latent = cfg.horizon * cfg.queries_per_step
         latent = hidden[:, :num_latent].reshape(
@@ -132,15 +132,23 @@ class GWMVLA(nn.Module):
 
     def forward(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """-> (L = L_action + lambda L_wm, metrics of detached 0-d tensors)."""
+        batch = self.processor.to_device(batch, self.device)
+        state = self.processor.state(batch, self.device)  # [B, Ds]
+        actions, is_pad = self.processor.actions(batch, self.device)  # [B, T, Da], [B, T]
+        return self.loss_normalized(batch, state, actions, is_pad)
+
+    def loss_normalized(
+        self, batch: Mapping[str, Any], state: torch.Tensor, actions: torch.Tensor, is_pad: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """forward's losses from the state [B, Ds] and action chunk [B, T, Da] normalised already (by forward,
+        or by the LeRobot plugin's processors), is_pad bool [B, T]; the images, task and cache from `batch`."""
         cfg = self.cfg
         if self.training and cfg.image_shift > 0:
             batch = self.augment(batch)
         latent, cond = self.encode(batch)
-        state = self.processor.state(batch, self.device)  # [B, Ds]
         if self.training and cfg.state_dropout > 0:
             keep = torch.rand(state.shape[0], 1, device=state.device) >= cfg.state_dropout  # [B, 1]
             state = state * keep  # dropped samples see the dataset mean (0 after normalisation)
-        actions, is_pad = self.processor.actions(batch, self.device)  # [B, T, Da], [B, T]
         if actions.shape[1:] != (cfg.horizon, cfg.action_dim):
             raise ValueError(
                 f"batch['action'] has shape {tuple(actions.shape)}; model expects [B, {cfg.horizon}, "

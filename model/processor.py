@@ -7,6 +7,10 @@ It turns a batch (docs/design.md "A training window", batched) or one observatio
   (no clipping); eps = 1e-6 keeps constant dimensions finite. `unnormalize_action` inverts it exactly.
 - the VLM prompt and pixels (model.vlm.VLMInputBuilder) from `observation.images.<view>` and `task`.
 The statistics live in buffers of `Normalizer`, so a checkpoint's state dict carries them.
+
+Nothing here reads a device tensor on the host (a GPU would stall): the "statistics are set" check is a Python
+flag set where the buffers are (set_stats, load_state_dict), and the batch goes to the device with
+non-blocking copies (`to_device`); the images stay on the host, where the VLM prompt is built from them.
 """
 
 from __future__ import annotations
@@ -33,13 +37,14 @@ class Normalizer(nn.Module):
     state_scale: torch.Tensor  # [Ds] std or (q99 - q01) / 2
     action_offset: torch.Tensor  # [Da]
     action_scale: torch.Tensor  # [Da]
-    loaded: torch.Tensor  # bool scalar: statistics were set
+    loaded: torch.Tensor  # bool scalar: statistics were set (in the state dict; `stats_set` mirrors it)
 
     def __init__(self, state_dim: int, action_dim: int, mode: str) -> None:
         super().__init__()
         if mode not in ("mean_std", "quantile"):
             raise ValueError(f"normalization mode {mode!r}; expected 'mean_std' or 'quantile'")
         self.mode = mode
+        self.stats_set = False  # the host's copy of `loaded`, read by every (un)normalisation
         for key, dim in (("state", state_dim), ("action", action_dim)):
             self.register_buffer(f"{key}_offset", torch.zeros(dim))  # mean or (q01 + q99) / 2
             self.register_buffer(f"{key}_scale", torch.ones(dim))  # std or (q99 - q01) / 2
@@ -70,9 +75,20 @@ class Normalizer(nn.Module):
             getattr(self, f"{key}_offset").copy_(offset)
             getattr(self, f"{key}_scale").copy_(scale)
         self.loaded.fill_(True)
+        self.stats_set = True
+
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ) -> None:
+        """load_state_dict: the buffers, then `stats_set` from the loaded flag (one host read, at load time)."""
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
+        if prefix + "loaded" in state_dict and self.loaded.device.type != "meta":
+            self.stats_set = bool(self.loaded)
 
     def _check(self) -> None:
-        if not bool(self.loaded):
+        if not self.stats_set:
             raise RuntimeError(
                 "Normalizer has no dataset statistics: pass stats to GWMVLA or load a checkpoint"
             )
@@ -112,13 +128,23 @@ class GWMProcessor:
             raise KeyError(f"batch lacks {[IMAGE_PREFIX + v for v in missing]} (has views {present})")
         return list(self.views)
 
-    def vlm_inputs(self, batch: Mapping[str, Any], device) -> VLMInputs:
-        """images uint8 [B, H, W, 3] per view + task list[str] -> VLMInputs on `device`."""
+    @staticmethod
+    def to_device(batch: Mapping[str, Any], device) -> dict[str, Any]:
+        """Every tensor of the batch but the images on `device`, copied without blocking the host (a blocking
+        host-to-device copy waits for the device's queue); the images stay where the prompt is built."""
+        return {
+            k: v.to(device, non_blocking=True) if torch.is_tensor(v) and not k.startswith(IMAGE_PREFIX) else v
+            for k, v in batch.items()
+        }
+
+    def vlm_inputs(self, batch: Mapping[str, Any]) -> VLMInputs:
+        """images uint8 [B, H, W, 3] per view + task list[str] -> VLMInputs on the host (LatentActionVLM moves
+        them to its device)."""
         tasks = batch["task"]
         if isinstance(tasks, str):
             raise TypeError("batch['task'] must be a list of strings (one per sample), got a str")
         views = [torch.as_tensor(batch[IMAGE_PREFIX + v]) for v in self.view_names(batch)]
-        return self.builder(views, list(tasks)).to(device)
+        return self.builder(views, list(tasks))
 
     def state(self, batch: Mapping[str, Any], device) -> torch.Tensor:
         """observation.state [B, Ds] -> normalised float32 [B, Ds] on `device`."""

@@ -12,6 +12,15 @@ embeddings are replaced by the learnable `queries` parameter [Q, H], one distinc
 decoder's last hidden states at those positions are returned; no vocabulary logits are computed.
 
 `preprocess_image` is the one image resize used by training and by sim_eval.
+
+No host sync in the forward (a GPU keeps running ahead of the host): everything that transformers' Qwen3-VL
+would read back from the device is computed on the host from the prompt the builder made, before the copy —
+the M-RoPE position ids (Qwen3VLModel.get_rope_index) and the text attention mask (transformers'
+create_causal_mask: None without padding, else the 4D mask it would build) — and passed precomputed;
+`image_grid_thw` never leaves the host (the vision tower reads it with `tolist()`); the image features go into
+their prompt slots, and the DeepStack features onto them, by index (`image_index`, known on the host) instead of
+a boolean mask, whose indexing is a `nonzero` (a sync). What transformers still does on CUDA is listed in
+docs/training.md ("Host syncs").
 """
 
 from __future__ import annotations
@@ -25,6 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 from transformers import AutoImageProcessor, AutoTokenizer, Qwen3VLConfig, Qwen3VLModel
+from transformers.masking_utils import create_causal_mask
+from transformers.utils.generic import is_flash_attention_requested
 from transformers.models.qwen2_vl.image_processing_qwen2_vl import Qwen2VLImageProcessor
 
 from model.configs import VLMConfig
@@ -137,16 +148,19 @@ def qwen3vl_config(cfg: VLMConfig, ids: dict[str, int]) -> Qwen3VLConfig:
 
 @dataclass
 class VLMInputs:
-    """Tensors of one VLM call (see module docstring for the layout)."""
+    """Tensors of one VLM call (see module docstring for the layout), as the builder makes them on the host."""
 
     input_ids: torch.Tensor  # long [B, L]
     attention_mask: torch.Tensor  # long [B, L], 0 on left padding
     mm_token_type_ids: torch.Tensor  # int [B, L], 1 on image tokens
     pixel_values: torch.Tensor  # float [sum_i h_i*w_i, 3*2*patch*patch]
-    image_grid_thw: torch.Tensor  # long [B*V, 3]
+    image_grid_thw: torch.Tensor  # long [B*V, 3]; stays on the host (`to` leaves it)
+    image_index: torch.Tensor  # long [N_img], flat positions b * L + j of the image tokens, ascending
 
     def to(self, device: torch.device | str) -> VLMInputs:
-        return VLMInputs(**{k: getattr(self, k).to(device) for k in self.__dataclass_fields__})
+        """On `device` without blocking the host, but `image_grid_thw` (host metadata of the vision tower)."""
+        moved = {k: getattr(self, k).to(device, non_blocking=True) for k in self.__dataclass_fields__}
+        return VLMInputs(**{**moved, "image_grid_thw": self.image_grid_thw})
 
 
 class VLMInputBuilder:
@@ -187,13 +201,31 @@ class VLMInputBuilder:
             input_ids[b, length - len(row) :] = torch.tensor(row)
             attention_mask[b, length - len(row) :] = 1
         mm_token_type_ids = (input_ids == self.ids["image"]).to(torch.int32)  # [B, L]
+        image_index = [  # from the Python rows: no tensor is read
+            b * length + length - len(row) + j
+            for b, row in enumerate(rows)
+            for j, token in enumerate(row)
+            if token == self.ids["image"]
+        ]
         return VLMInputs(
             input_ids=input_ids,
             attention_mask=attention_mask,
             mm_token_type_ids=mm_token_type_ids,
             pixel_values=pixels["pixel_values"],
             image_grid_thw=pixels["image_grid_thw"],
+            image_index=torch.tensor(image_index, dtype=torch.long),
         )
+
+
+def deepstack_by_index(
+    hidden_states: torch.Tensor, visual_pos_masks: torch.Tensor, visual_embeds: torch.Tensor
+) -> torch.Tensor:
+    """transformers' Qwen3VLTextModel._deepstack_process (hidden[mask] += visual_embeds, on a copy) with the
+    image positions given as flat indices into [B * L] (`VLMInputs.image_index`) instead of a boolean mask:
+    the same values, without the `nonzero` a boolean index runs (a device sync on CUDA)."""
+    flat = hidden_states.reshape(-1, hidden_states.shape[-1])  # [B*L, H]
+    summed = flat.index_select(0, visual_pos_masks) + visual_embeds.to(flat.dtype)  # [N_img, H]
+    return flat.index_put((visual_pos_masks,), summed).view_as(hidden_states)
 
 
 class LatentActionVLM(nn.Module):
@@ -214,6 +246,8 @@ class LatentActionVLM(nn.Module):
                 f"{cfg.pretrained_path}: config image_token_id={self.backbone.config.image_token_id} but the "
                 f"tokenizer's {IMAGE_TOKEN} is {ids['image']}"
             )
+        # the language model's DeepStack step takes the image positions as indices (see deepstack_by_index)
+        self.backbone.language_model._deepstack_process = deepstack_by_index
         text_config = self.backbone.config.text_config
         self.hidden_size = int(text_config.hidden_size)
         self.num_queries = num_queries
@@ -221,35 +255,58 @@ class LatentActionVLM(nn.Module):
         std = float(text_config.initializer_range)
         self.queries = nn.Parameter(torch.randn(num_queries, self.hidden_size) * std)  # [Q, H]
 
-    def forward(self, inputs: VLMInputs) -> torch.Tensor:
-        """-> float [B, Q, H], the last hidden states at the query positions."""
+    def host_inputs(self, inputs: VLMInputs) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(M-RoPE position ids long [3, B, L], the text attention mask: None or [B, 1, L, L]) on the host, by
+        transformers' own functions on the host tensors of `inputs`: what the language model would otherwise
+        derive on the device with host reads (get_rope_index's tolist / item, the padding mask's all())."""
         backbone = self.backbone
-        input_ids = inputs.input_ids  # [B, L]
-        batch_size, length = input_ids.shape
-        if length < self.num_queries:
-            raise ValueError(f"prompt length {length} is shorter than the {self.num_queries} queries")
-        embeds = backbone.get_input_embeddings()(input_ids)  # [B, L, H]
-        vision = backbone.get_image_features(inputs.pixel_values, inputs.image_grid_thw, return_dict=True)
-        image_embeds = torch.cat(vision.pooler_output, 0).to(embeds.dtype)  # [N_img, H]
-        image_mask = input_ids == self.image_token_id  # [B, L]
-        if int(image_mask.sum()) != image_embeds.shape[0]:
-            raise ValueError(
-                f"{int(image_mask.sum())} image tokens in the prompt, {image_embeds.shape[0]} features"
-            )
-        embeds = embeds.masked_scatter(image_mask[..., None], image_embeds)  # [B, L, H]
-        queries = self.queries.to(embeds.dtype)[None].expand(batch_size, -1, -1)  # [B, Q, H]
-        embeds = torch.cat([embeds[:, : length - self.num_queries], queries], 1)  # [B, L, H]
         position_ids, _ = backbone.get_rope_index(
-            input_ids,
+            inputs.input_ids,
             inputs.mm_token_type_ids,
             image_grid_thw=inputs.image_grid_thw,
             attention_mask=inputs.attention_mask,
         )  # [3, B, L]
+        shape = (*inputs.input_ids.shape, 0)  # [B, L, 0]: create_causal_mask reads shape, dtype, device only
+        mask = create_causal_mask(
+            config=backbone.language_model.config,
+            inputs_embeds=torch.empty(shape, dtype=self.queries.dtype),
+            attention_mask=inputs.attention_mask,
+            past_key_values=None,
+        )
+        return position_ids, mask
+
+    def forward(self, inputs: VLMInputs) -> torch.Tensor:
+        """inputs on the host (VLMInputBuilder) -> float [B, Q, H], the last hidden states at the query
+        positions, on the module's device."""
+        backbone = self.backbone
+        batch_size, length = inputs.input_ids.shape
+        if length < self.num_queries:
+            raise ValueError(f"prompt length {length} is shorter than the {self.num_queries} queries")
+        position_ids, mask = self.host_inputs(inputs)
+        device = self.queries.device
+        moved = inputs.to(device)
+        position_ids = position_ids.to(device, non_blocking=True)
+        if mask is not None:
+            mask = mask.to(device, non_blocking=True)
+        grid = inputs.image_grid_thw
+        if is_flash_attention_requested(backbone.visual.config):  # its varlen kernel takes cu_seqlens on the device
+            grid = grid.to(device)
+        embeds = backbone.get_input_embeddings()(moved.input_ids)  # [B, L, H]
+        vision = backbone.get_image_features(moved.pixel_values, grid, return_dict=True)
+        image_embeds = torch.cat(vision.pooler_output, 0).to(embeds.dtype)  # [N_img, H]
+        if inputs.image_index.shape[0] != image_embeds.shape[0]:
+            raise ValueError(
+                f"{inputs.image_index.shape[0]} image tokens in the prompt, {image_embeds.shape[0]} features"
+            )
+        flat = embeds.reshape(batch_size * length, -1).index_copy(0, moved.image_index, image_embeds)
+        embeds = flat.view(batch_size, length, -1)  # [B, L, H], image features in their prompt slots
+        queries = self.queries.to(embeds.dtype)[None].expand(batch_size, -1, -1)  # [B, Q, H]
+        embeds = torch.cat([embeds[:, : length - self.num_queries], queries], 1)  # [B, L, H]
         out = backbone.language_model(
             inputs_embeds=embeds,
-            attention_mask=inputs.attention_mask,
+            attention_mask=mask,
             position_ids=position_ids,
-            visual_pos_masks=image_mask,
+            visual_pos_masks=moved.image_index,  # indices: deepstack_by_index
             deepstack_visual_embeds=vision.deepstack_features,
             use_cache=False,
         )

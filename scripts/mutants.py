@@ -277,8 +277,8 @@ MUTATIONS = (
     Mutation(
         "vlm_views_reversed",
         "model/processor.py",
-        "return self.builder(views, list(tasks)).to(device)",
-        "return self.builder(views[::-1], list(tasks)).to(device)",
+        "return self.builder(views, list(tasks))",
+        "return self.builder(views[::-1], list(tasks))",
         "the views reversed on their way into the VLM",
     ),
     Mutation(

@@ -104,7 +104,7 @@ print(type(cfg).__name__, type(policy).__name__, [type(s).__name__ for s in pre.
     assert out.returncode == 0, out.stderr[-3000:]
     line = out.stdout.strip().splitlines()[-1]
     assert line.startswith("GwmVlaConfig GwmVlaPolicy"), line
-    assert "GwmVlaObservationStep" in line and "GwmVlaNormalizeStep" in line
+    assert "GwmVlaObservationStep" in line and "NormalizerProcessorStep" in line
 
 
 def _lerobot(policy_dir):
@@ -175,21 +175,26 @@ def test_view_names_follow_the_dataset(trained):
 
 
 def test_processor_files_round_trip_with_the_training_statistics(trained):
-    """The processor JSON + safetensors reload into the same steps; normalisation is x -> (x - mean) / std with
-    the dataset's stats.json, written out here by hand."""
+    """The processor JSON + safetensors reload into the same steps, under the names lerobot-train's overrides
+    address; normalisation is x -> (x - mean) / max(std, 1e-6) with the dataset's stats.json, written out here by
+    hand (LeRobot's steps with eps 1e-14, which adds nothing to a float32 scale >= 1e-6)."""
     from lerobot.processor import PolicyProcessorPipeline
+
+    from lerobot_policy_gwm_vla.processor_gwm_vla import LEROBOT_EPS
 
     d = trained["libero"]
     pre_json = json.loads((d / "policy_preprocessor.json").read_text())
     names = [s.get("registry_name") for s in pre_json["steps"]]
     assert names == [
         "rename_observations_processor",
+        "normalizer_processor",
         "gwm_vla_observation",
         "device_processor",
-        "gwm_vla_normalize",
     ]
     post_json = json.loads((d / "policy_postprocessor.json").read_text())
-    assert [s.get("registry_name") for s in post_json["steps"]] == ["gwm_vla_unnormalize", "device_processor"]
+    assert [s.get("registry_name") for s in post_json["steps"]] == ["unnormalizer_processor", "device_processor"]
+    scales = torch.cat([torch.tensor([1e-6, 5e-7]), torch.logspace(-6, 4, 2001)]).float()
+    assert torch.equal(scales + LEROBOT_EPS, scales)
 
     stats = json.loads((trained["ds"] / "stats.json").read_text())
     mean = np.asarray(stats["observation.state"]["mean"], np.float32)
@@ -218,6 +223,29 @@ def test_processor_files_round_trip_with_the_training_statistics(trained):
     for a, b in zip(pre.steps, reloaded.steps, strict=True):
         for key, value in a.state_dict().items():
             assert torch.equal(value, b.state_dict()[key])
+
+
+def test_export_writes_the_folder_whole_or_not_at_all(trained, tmp_path, capsys):
+    """A bad option (--n-action-steps above the horizon) leaves no --out and no temporary sibling, and an
+    earlier export there untouched; a re-export replaces an export; a folder with other files is refused."""
+    from train.export import main as export_main
+
+    ckpt = str(trained["root"] / "run" / "checkpoints")
+    out = tmp_path / "policy"
+    bad = [ckpt, "--out", str(out), "--format", "lerobot", "--n-action-steps", "5"]  # horizon 4
+    assert export_main(bad) == 2
+    assert "n_action_steps=5" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+    assert export_main([ckpt, "--out", str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert export_main(bad) == 2
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before and sorted(tmp_path.iterdir()) == [out]
+    assert export_main([ckpt, "--out", str(out), "--format", "lerobot"]) == 0  # replaces the native export
+    assert (out / "policy_preprocessor.json").is_file() and sorted(tmp_path.iterdir()) == [out]
+    assert (out / "model.safetensors").read_bytes() == before["model.safetensors"]
+    (out / "notes.txt").write_text("mine")
+    assert export_main([ckpt, "--out", str(out)]) == 2
+    assert "notes.txt" in capsys.readouterr().err and (out / "notes.txt").read_text() == "mine"
 
 
 def test_one_folder_serves_lerobot_and_the_project_loader(trained):

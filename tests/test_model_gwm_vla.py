@@ -139,7 +139,7 @@ def test_embodied_variant_conditions_the_head_on_extra_queries():
     batch = make_batch()
     with torch.no_grad():
         latent, cond = model.encode(batch)
-        hidden = model.vlm(model.processor.vlm_inputs(batch, model.device))
+        hidden = model.vlm(model.processor.vlm_inputs(batch))
     assert latent.shape == (2, T, CFG.queries_per_step, model.vlm.hidden_size)
     torch.testing.assert_close(cond, hidden[:, -CFG.num_embodied_queries :])
     torch.testing.assert_close(latent.flatten(1, 2), hidden[:, : T * CFG.queries_per_step])
@@ -193,11 +193,30 @@ def test_predict_action_chunk_returns_robot_units(mode):
 
 
 def test_stats_travel_in_the_state_dict():
+    """The statistics and their "set" flag come with load_state_dict (the host's flag follows the buffer), and a
+    model without statistics refuses to normalise, also after loading another one without."""
     model = make_model()
     restored = GWMVLA(tiny_config())  # no stats: a checkpoint follows
-    restored.load_state_dict(model.state_dict())
     x = torch.randn(3, DA)
+    with pytest.raises(RuntimeError, match="no dataset statistics"):
+        restored.normalizer.normalize_action(x)
+    restored.load_state_dict(GWMVLA(tiny_config()).state_dict())
+    with pytest.raises(RuntimeError, match="no dataset statistics"):
+        restored.normalizer.normalize_action(x)
+    restored.load_state_dict(model.state_dict())
     torch.testing.assert_close(restored.normalizer.normalize_action(x), model.normalizer.normalize_action(x))
+
+
+def test_a_training_step_reads_nothing_back_from_the_device():
+    """Every parameter and buffer on the meta device, where any host read of a device tensor raises (item,
+    bool, tolist, a boolean index's nonzero, repeat_interleave without a size): the training forward (image
+    shift, state dropout, the world model on its cache) and backward run, with the batch as the loader gives it
+    (host tensors, which forward moves itself)."""
+    model = make_model(image_shift=2, state_dropout=0.5).to("meta").train()
+    loss, metrics = model(make_batch())
+    assert loss.device.type == "meta" and set(metrics) == {"loss", "loss_action", "loss_wm"}
+    loss.backward()
+    assert model.vlm.queries.grad is not None and next(model.world_model.parameters()).grad is not None
 
 
 def test_config_validation_names_the_field():

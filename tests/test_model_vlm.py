@@ -141,3 +141,73 @@ def test_loads_a_local_pretrained_directory(tmp_path):
     assert saved.keys() == loaded.keys()
     for key in saved:
         torch.testing.assert_close(loaded[key], saved[key], atol=0, rtol=0, msg=key)
+
+
+def stock_forward(vlm, inputs):
+    """The query states as transformers' Qwen3-VL computes them by itself: image features scattered by a
+    boolean mask, M-RoPE positions and the padding mask derived inside from the 2-D attention mask, DeepStack by
+    a boolean index (the class's own _deepstack_process) — the reference of LatentActionVLM.forward."""
+    backbone = vlm.backbone
+    input_ids = inputs.input_ids
+    batch_size, length = input_ids.shape
+    embeds = backbone.get_input_embeddings()(input_ids)
+    vision = backbone.get_image_features(inputs.pixel_values, inputs.image_grid_thw, return_dict=True)
+    image_mask = input_ids == vlm.image_token_id
+    embeds = embeds.masked_scatter(image_mask[..., None], torch.cat(vision.pooler_output, 0))
+    queries = vlm.queries[None].expand(batch_size, -1, -1)
+    embeds = torch.cat([embeds[:, : length - Q], queries], 1)
+    position_ids, _ = backbone.get_rope_index(
+        input_ids, inputs.mm_token_type_ids, inputs.image_grid_thw, attention_mask=inputs.attention_mask
+    )
+    out = backbone.language_model(
+        inputs_embeds=embeds,
+        attention_mask=inputs.attention_mask,
+        position_ids=position_ids,
+        visual_pos_masks=image_mask,
+        deepstack_visual_embeds=vision.deepstack_features,
+        use_cache=False,
+    )
+    return out.last_hidden_state[:, length - Q :]
+
+
+@pytest.mark.parametrize("tasks", [["put the cream cheese in the bowl", "go"], ["open it", "open it"]])
+def test_host_side_inputs_give_transformers_own_result(parts, tasks, monkeypatch):
+    """Positions and mask precomputed on the host, image features and DeepStack by index: the query states
+    and the gradients equal transformers' own path bitwise, with left padding (a 4-D mask) and without (None)."""
+    _, vlm, builder = parts
+    inputs = builder(views(2, seed=4), tasks)
+    _, mask = vlm.host_inputs(inputs)
+    assert (mask is None) == (tasks[0] == tasks[1])
+    vlm.zero_grad()
+    ours = vlm(inputs)
+    ours.square().sum().backward()
+    ours_grads = {n: p.grad.clone() for n, p in vlm.named_parameters() if p.grad is not None}
+    monkeypatch.delattr(vlm.backbone.language_model, "_deepstack_process")  # the class's own
+    vlm.zero_grad()
+    theirs = stock_forward(vlm, inputs)
+    theirs.square().sum().backward()
+    assert torch.equal(ours, theirs), (ours - theirs).abs().max()
+    theirs_grads = {n: p.grad for n, p in vlm.named_parameters() if p.grad is not None}
+    assert ours_grads.keys() == theirs_grads.keys()
+    for name, grad in ours_grads.items():
+        assert torch.equal(grad, theirs_grads[name]), name
+
+
+def test_the_forward_reads_nothing_back_from_the_device(parts, monkeypatch):
+    """On the meta device every host read of a device tensor raises (item, tolist, a boolean index's
+    nonzero): the VLM's forward and backward run there, with the prompt's tensors on the host; transformers'
+    own path does not."""
+    import copy
+
+    _, vlm, builder = parts
+    meta = copy.deepcopy(vlm).to("meta")
+    inputs = builder(views(2, seed=5), ["put the cream cheese in the bowl", "go"])
+    moved = inputs.to("meta")
+    assert moved.image_grid_thw.device.type == "cpu" and moved.pixel_values.device.type == "meta"
+    out = meta(inputs)
+    assert out.device.type == "meta" and out.shape == (2, Q, meta.hidden_size)
+    out.sum().backward()
+    assert meta.queries.grad is not None
+    monkeypatch.delattr(meta.backbone.language_model, "_deepstack_process")
+    with pytest.raises((RuntimeError, NotImplementedError)):
+        stock_forward(meta, moved)

@@ -244,7 +244,7 @@ def test_each_view_reaches_its_own_image_slot(views):
     }
     for (b, name), value in level.items():
         batch[f"observation.images.{name}"][b] = value
-    inputs = model.processor.vlm_inputs(batch, "cpu")
+    inputs = model.processor.vlm_inputs(batch)
     order = list(views) if views else ["agentview", "wrist"]
     processor = model.processor.builder.image_processor
     mean, std = torch.tensor(processor.image_mean), torch.tensor(processor.image_std)

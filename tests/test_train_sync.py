@@ -1,7 +1,11 @@
 """The training step reads nothing from the device between log steps: host syncs of a CPU run counted by
-patching every Tensor method that copies a value to the host (item, __float__, __int__, __bool__, cpu, tolist,
-numpy) and the torch.distributed collectives (a 1-rank gloo group, so the trainer's own collectives run);
-each call is charged to the step whose forward ran last. On CUDA the same run executes every step under
+patching every Tensor method that copies a value to the host (item, __float__, __int__, __bool__, __index__,
+cpu, tolist, numpy, all, any) and the torch.distributed collectives (a 1-rank gloo group, so the trainer's own
+collectives run); each call is charged to the step whose forward ran last. The stand-in model isolates the
+trainer; the real tiny GWM-VLA (with a cache: L_wm on) adds the model: none of the project's own code reads a
+tensor between log steps, and transformers' Qwen3-VL reads only the host-side tensors the prompt builder made,
+listed one by one below (that they never touch a device tensor: test_model_gwm_vla.py runs the step on the meta
+device, where such a read raises). On CUDA the same run executes every step under
 torch.cuda.set_sync_debug_mode("error") (skipped without a GPU). Also: the deferred reduction logs what a
 per-step one logs, and a NaN step is skipped on the device exactly as when the host checks every step."""
 
@@ -10,16 +14,17 @@ from __future__ import annotations
 import math
 import os
 import sys
+from pathlib import Path
 
 import pytest
 import torch
 import torch.distributed as dist
-from test_train_support import StandIn, make_dataset, standin_config
+from test_train_support import StandIn, SyntheticCache, make_dataset, standin_config
 
 from train.metrics import read_metrics
-from train.trainer import NonFiniteLossError, run
+from train.trainer import NonFiniteLossError, Trainer, run
 
-SYNC_METHODS = ("item", "__float__", "__int__", "__bool__", "cpu", "tolist", "numpy")
+SYNC_METHODS = ("item", "__float__", "__int__", "__bool__", "__index__", "cpu", "tolist", "numpy", "all", "any")
 COLLECTIVES = (
     "all_reduce",
     "all_gather",
@@ -40,6 +45,23 @@ DATA_SIDE = tuple(
     os.sep + os.path.join(*parts) + os.sep for parts in (("pipeline",), ("torch", "utils", "data"))
 )
 STEPS, LOG_EVERY, ACCUM = 8, 4, 2
+REPO_DIR = str(Path(__file__).resolve().parents[1]) + os.sep
+# (function, method) of every host read transformers' Qwen3-VL makes in a step of the real tiny model, each of a
+# tensor on the host (docs/training.md, "Host syncs"): the vision tower reads image_grid_thw (never moved to the
+# device, model/vlm.py) and the CPU index lists it builds from it; get_rope_index / get_vision_position_ids and
+# the padding-mask check run on the prompt's host tensors before the copy (LatentActionVLM.host_inputs)
+TRANSFORMERS_HOST_READS = {
+    ("Qwen3VLVisionModel.fast_pos_embed_interpolate", "tolist"),
+    ("Qwen3VLVisionModel.rot_pos_emb", "tolist"),
+    ("Qwen3VLVisionAttention.forward", "tolist"),
+    ("Qwen3VLModel.get_image_features", "tolist"),
+    ("Qwen3VLModel.get_rope_index", "tolist"),
+    ("Qwen3VLModel.get_rope_index", "__bool__"),
+    ("Qwen3VLModel.get_rope_index", "__index__"),
+    ("Qwen3VLModel.get_vision_position_ids", "item"),
+    ("_ignore_causal_mask_sdpa", "all"),
+    ("_ignore_causal_mask_sdpa", "__bool__"),
+}
 
 
 @pytest.fixture(scope="module")
@@ -109,6 +131,76 @@ def test_no_host_sync_between_log_steps(ds, tmp_path, sync_log):
     assert not between, f"host syncs / collectives between log steps (step, call): {between}"
     at_sync = {step for step, _ in calls}
     assert sync_steps <= at_sync, f"the counter saw nothing at the log steps {sync_steps - at_sync}"
+
+
+def caller(frame) -> tuple[str, str]:
+    """(where, function) of the innermost frame outside torch: where is "project" (this repository), a
+    site-packages distribution (e.g. "transformers") or the file."""
+    while frame is not None and os.sep + "torch" + os.sep in frame.f_code.co_filename:
+        frame = frame.f_back
+    if frame is None:
+        return "torch", "?"
+    name = frame.f_code.co_filename
+    if "site-packages" + os.sep in name:
+        return name.split("site-packages" + os.sep)[1].split(os.sep)[0], frame.f_code.co_qualname
+    return ("project" if name.startswith(REPO_DIR) else name), frame.f_code.co_qualname
+
+
+def test_the_real_model_step_has_no_project_sync(ds, tmp_path, monkeypatch):
+    """The real tiny GWM-VLA with a cache (L_wm on), log every 2 of 4 steps: between log
+    steps nothing of the project's code reads a tensor or calls a collective, and transformers' reads are
+    exactly TRANSFORMERS_HOST_READS (a new one fails here: check it and list it in docs/training.md)."""
+    from pipeline.dataset import ShardedDataset
+    from train.trainer import gwm_vla_factory
+
+    steps, log_every = 4, 2
+    step = [0]
+    calls: list[tuple[int, str, str, str]] = []
+    original_step = Trainer.train_step
+
+    def train_step(self):
+        step[0] = self.state.step + 1  # the step whose forward runs (and whose sync point follows)
+        original_step(self)
+
+    def patch(owner, name: str) -> None:
+        original = getattr(owner, name)
+
+        def counted(*args, **kwargs):
+            if step[0] and not from_data_side():
+                calls.append((step[0], *caller(sys._getframe(1)), name))
+            return original(*args, **kwargs)
+
+        monkeypatch.setattr(owner, name, counted)
+
+    monkeypatch.setattr(Trainer, "train_step", train_step)
+    cfg = standin_config(
+        ds,
+        tmp_path / "real",
+        f"--steps={steps}",
+        f"--log.interval={log_every}",
+        "--checkpoint.interval=100",
+    )
+    cache = SyntheticCache(
+        ShardedDataset(ds).lengths, cfg.model.world_model.num_patches, cfg.model.world_model.token_dim
+    )
+    for name in SYNC_METHODS:
+        patch(torch.Tensor, name)
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'store'}", rank=0, world_size=1)
+    try:
+        for name in COLLECTIVES:
+            patch(dist, name)
+        out = run(cfg, gwm_vla_factory, [cache])
+    finally:
+        monkeypatch.undo()
+        dist.destroy_process_group()
+    assert out["step"] == steps
+    between = [c for c in calls if c[0] % log_every]
+    project = sorted({c for c in between if c[1] != "transformers"})
+    assert not project, f"host reads / collectives between log steps (step, where, function, call): {project}"
+    assert {(function, method) for _, _, function, method in between} == TRANSFORMERS_HOST_READS
+    at_sync = {c[3] for c in calls if c[0] % log_every == 0 and c[1] == "project"}
+    assert "all_gather" in at_sync, f"the counter saw no reduction at the log steps: {at_sync}"
+    assert [r["step"] for r in read_metrics(tmp_path / "real") if "loss_wm" in r] == [2, 4]
 
 
 def test_deferred_log_records_equal_per_step_ones(ds, tmp_path):

@@ -14,6 +14,9 @@ config.json of type "gwm_vla" that keeps the entries above, policy_preprocessor.
 and their safetensors state), so `lerobot-eval --policy.path=DIR` / `lerobot-rollout --policy.path=DIR` and
 `load_policy(DIR)` read one folder.
 Runs in one process (DCP reshards the saved shards into full tensors); `load_policy(dir)` reads it back.
+The folder appears whole or not at all: everything is written into a temporary sibling (the LeRobot config and
+processors first, so a bad option is refused before the weights are built) and renamed into place; a previous
+export there is replaced, a folder holding anything else is refused.
 `dataset` is the observation layout the policy was trained on (sim_eval builds its observations from it);
 checkpoints written before it was recorded export without the key.
 """
@@ -22,6 +25,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import shutil
 import sys
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -62,12 +67,8 @@ def export_policy(
     (keyword arguments of lerobot_policy_gwm_vla.export.write_lerobot_files) the LeRobot files too."""
     ckpt = resolve_checkpoint(checkpoint)
     meta = read_meta(ckpt)
-    model_cfg = from_dict(GWMVLAConfig, meta["config"]["model"])
-    model = (model_factory or gwm_vla_factory)(model_cfg, meta["stats"])
-    load_model_weights(ckpt, model)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    save_model(model, str(out / WEIGHTS))
+    check_replaceable(out)
     config = {
         "model": meta["config"]["model"],
         "source": str(ckpt),
@@ -76,14 +77,57 @@ def export_policy(
     }
     if meta.get("dataset"):
         config["dataset"] = meta["dataset"]
-    (out / STATS).write_text(json.dumps(meta["stats"], indent=1))
-    if lerobot is not None:
-        from lerobot_policy_gwm_vla.export import write_lerobot_files
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        if lerobot is not None:  # first: it checks the options and the dataset spec
+            from lerobot_policy_gwm_vla.export import write_lerobot_files
 
-        write_lerobot_files(out, config, meta["stats"], **lerobot)  # its config.json keeps `config`'s entries
-    else:
-        (out / CONFIG).write_text(json.dumps(config, indent=1))
+            write_lerobot_files(tmp, config, meta["stats"], **lerobot)  # its config.json keeps `config`'s entries
+        else:
+            (tmp / CONFIG).write_text(json.dumps(config, indent=1))
+        (tmp / STATS).write_text(json.dumps(meta["stats"], indent=1))
+        model_cfg = from_dict(GWMVLAConfig, meta["config"]["model"])
+        model = (model_factory or gwm_vla_factory)(model_cfg, meta["stats"])
+        load_model_weights(ckpt, model)
+        save_model(model, str(tmp / WEIGHTS))
+        replace_dir(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return out
+
+
+def check_replaceable(out: Path) -> None:
+    """`out` is absent, or a folder of an earlier export (only files an export writes): it will be replaced."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    foreign = sorted(
+        p.name for p in out.iterdir() if p.name not in (WEIGHTS, CONFIG, STATS) and not is_processor_file(p)
+    )
+    if foreign:
+        raise ValueError(f"--out {out}: holds {foreign[:5]}, not an exported policy; refusing to replace it")
+
+
+def is_processor_file(path: Path) -> bool:
+    """A LeRobot processor file of `--format lerobot` (policy_{pre,post}processor*.json / .safetensors)."""
+    return path.is_file() and path.name.startswith(("policy_preprocessor", "policy_postprocessor"))
+
+
+def replace_dir(tmp: Path, out: Path) -> None:
+    """Rename `tmp` to `out`; an earlier `out` is renamed aside first and removed after, so a reader sees the old
+    export or the new one."""
+    if not out.exists():
+        os.replace(tmp, out)
+        return
+    old = out.parent / f".{out.name}.old-{os.getpid()}"
+    os.replace(out, old)
+    os.replace(tmp, out)
+    shutil.rmtree(old)
 
 
 @dataclasses.dataclass

@@ -6,6 +6,12 @@ notes incl. orientation), `source`/`step`/`recipe` the checkpoint it came from. 
 arrives from the env or robot (`input_features`, keyed as the env/robot names them) and what leaves
 (`output_features`: `action`); the preprocessor's `gwm_vla_observation` step maps the one onto the other by
 name (processor_gwm_vla.py).
+
+A fresh policy (`lerobot-train --policy.type=gwm_vla --policy.recipe=NAME`) takes `model` from the
+train/recipes.py recipe NAME (LeRobot reads the horizon before it opens the dataset); LeRobot's make_policy then
+hands the dataset's features to `set_dataset_feature_metadata`, which sets state_dim / action_dim from them (as
+train/pretrain.py's sizes_from_data) and builds `dataset` (views = the camera keys, names as `pipeline ingest
+lerobot` gives them), so the folder LeRobot saves describes the policy as an export does.
 """
 
 from __future__ import annotations
@@ -14,7 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
@@ -45,6 +51,16 @@ class GwmVlaConfig(PreTrainedConfig):
     """the checkpoint this policy was exported from"""
     step: int | None = None
     recipe: str | None = None
+    """the train/recipes.py recipe: of the checkpoint (an export), or the one a fresh policy's model comes from"""
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,  # the model normalises pixels itself (Qwen3-VL's processor)
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        }
+    )
+    """LeRobot's normalizer steps (processor_gwm_vla.py: mean / std hold model.processor.Normalizer's offset /
+    scale, whatever the model's mode); lerobot-train --policy.path re-normalises by it with the dataset's stats"""
 
     optimizer_lr: float = 1e-4
     optimizer_weight_decay: float = 0.01
@@ -54,11 +70,26 @@ class GwmVlaConfig(PreTrainedConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if not self.model and self.recipe is not None:  # a fresh policy
+            from train.overrides import to_dict
+            from train.recipes import RECIPES
+
+            if self.recipe not in RECIPES:
+                raise ValueError(f"gwm_vla: recipe {self.recipe!r}; known: {sorted(RECIPES)}")
+            self.model = to_dict(RECIPES[self.recipe]().model)
         if self.model and not 1 <= self.n_action_steps <= self.horizon:
-            raise ValueError(f"n_action_steps={self.n_action_steps} must be in [1, horizon={self.horizon}]")
+            raise ValueError(
+                f"n_action_steps={self.n_action_steps} must be in [1, horizon={self.horizon}] "
+                "(--policy.n_action_steps)"
+            )
 
     @property
     def horizon(self) -> int:
+        if "horizon" not in self.model:
+            raise ValueError(
+                "gwm_vla: the config has no model: --policy.recipe=NAME builds a fresh one (train/recipes.py), "
+                "--policy.path=DIR loads an exported one"
+            )
         return int(self.model["horizon"])
 
     @property
@@ -90,8 +121,12 @@ class GwmVlaConfig(PreTrainedConfig):
             )
 
     def set_dataset_feature_metadata(self, dataset_features: dict[str, Any]) -> None:
-        """Called by LeRobot's make_policy with the dataset / robot features it drives the policy with: the names
-        of its observation.state must be the policy's state_input_names, in order — never a silent reorder."""
+        """Called by LeRobot's make_policy with the dataset / robot features it drives the policy with: a fresh
+        policy is built from them (module docstring); otherwise the names of its observation.state must be the
+        policy's state_input_names, in order — never a silent reorder."""
+        if not self.dataset:
+            self._build_from_dataset(dataset_features)
+            return
         names = (dataset_features.get(STATE) or {}).get("names")
         if isinstance(names, dict):  # {"motors": [...]} in some datasets
             names = [n for group in names.values() for n in group]
@@ -102,6 +137,38 @@ class GwmVlaConfig(PreTrainedConfig):
                 f"state_input_names {self.state_input_names}"
                 + (f" (missing: {missing})" if missing else " (same names, another order)")
             )
+
+    def _build_from_dataset(self, features: dict[str, Any]) -> None:
+        """A fresh policy's state_dim / action_dim and `dataset` / `image_inputs` / `state_input_names` from LeRobot
+        dataset features (meta/info.json's): the layout it is then trained and driven with."""
+        from pipeline.sources.lerobot import feature_names, image_keys, image_size
+
+        self.horizon  # noqa: B018 -- raises naming the fix when there is no model
+        info = {"features": features}
+        for key in (STATE, ACTION):
+            if key not in features:
+                raise ValueError(f"gwm_vla: the dataset has no {key!r} feature (features: {sorted(features)})")
+        cameras, _ = image_keys(info)
+        if not cameras:
+            raise ValueError(f"gwm_vla: the dataset has no {IMAGE_PREFIX}* image or video feature")
+        views = []
+        for key in cameras:
+            name = key[len(IMAGE_PREFIX) :]
+            height, width = image_size(features[key])
+            # the default role of `pipeline ingest lerobot` (its --view-roles overrides it there)
+            role = "wrist" if "wrist" in name.lower() else "third_person"
+            views.append({"name": name, "role": role, "height": height, "width": width})
+        state_names, action_names = list(feature_names(info, STATE)), list(feature_names(info, ACTION))
+        self.model = {**self.model, "state_dim": len(state_names), "action_dim": len(action_names)}
+        self.dataset = {
+            "views": views,
+            "state_names": state_names,
+            "action_names": action_names,
+            "notes": {"orientation": "upright"},
+        }
+        self.image_inputs = {v["name"]: v["name"] for v in views}
+        self.image_orientation = "upright"
+        self.state_input_names = list(state_names)
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(

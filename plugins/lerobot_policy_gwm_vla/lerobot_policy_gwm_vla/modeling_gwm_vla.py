@@ -7,10 +7,17 @@ normalised chunks; the postprocessor turns them into robot units.
 model.safetensors holds GWMVLA's own state dict (no "model." prefix), the file `python -m train.export`
 writes for the project's loader, so one exported folder serves LeRobot (`--policy.path`) and
 `model.gwm_vla.load_policy` / `sim_eval` alike. Weights load strictly.
+
+Training through LeRobot (`lerobot-train`) runs GWMVLA's own training loss on the processors' normalised state
+and chunk (`GWMVLA.loss_normalized`: the image shift and state dropout of the recipe included). LeRobot datasets
+carry no VGGT-Omega cache, so L_wm is off (the model is built with wm_loss_weight = 0, as train/pretrain.py
+without a cache) and the world model is frozen: it gets no gradient, and DDP (`accelerate launch`) refuses
+parameters without one. The config.json LeRobot saves keeps the recipe's wm_loss_weight.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from collections import deque
@@ -18,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from huggingface_hub import save_torch_state_dict
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 from safetensors.torch import load_model, save_model
@@ -29,6 +37,8 @@ from model.policy_dir import WEIGHTS
 
 from .configuration_gwm_vla import ACTION, POLICY_TYPE, STATE, GwmVlaConfig
 
+MODEL_PREFIX = "model."  # the GWMVLA inside the policy
+WEIGHTS_PATTERN = WEIGHTS.replace(".safetensors", "{suffix}.safetensors")  # save_torch_state_dict's file name
 PROCESSOR_FILES = (f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json", f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json")
 
 
@@ -58,8 +68,15 @@ class GwmVlaPolicy(PreTrainedPolicy):
                 f"GwmVlaPolicy needs a {POLICY_TYPE!r} config, got type {getattr(config, 'type', type(config))!r}"
             )
         super().__init__(config)
+        if not config.model:
+            raise ValueError(
+                f"{POLICY_TYPE}: the config has no model; build a fresh policy from a dataset (lerobot-train "
+                "--policy.type=gwm_vla --policy.recipe=NAME) or load an exported one (--policy.path)"
+            )
         config.validate_features()
-        self.model = GWMVLA(config_from_dict(GWMVLAConfig, config.model))
+        model_cfg = config_from_dict(GWMVLAConfig, config.model)
+        self.model = GWMVLA(dataclasses.replace(model_cfg, wm_loss_weight=0.0))  # no cache: L_wm off
+        self.model.world_model.requires_grad_(False)
         self.reset()
 
     # --- LeRobot policy interface ---
@@ -76,15 +93,17 @@ class GwmVlaPolicy(PreTrainedPolicy):
         """L_action on a preprocessed LeRobot batch (normalised state and action chunk [B, T, Da],
         action_is_pad). The world-model loss needs the VGGT-Omega cache, which LeRobot datasets do not carry:
         train with train/pretrain.py for L = L_action + lambda L_wm."""
-        if "action_is_pad" not in batch:
-            raise KeyError("gwm_vla forward: batch lacks 'action_is_pad' (action chunk padding)")
-        _, cond = self.model.encode(batch)
-        state = batch[STATE].to(self.model.device).float()
-        action = batch[ACTION].to(self.model.device).float()
-        loss = self.model.action_head.loss(
-            action, batch["action_is_pad"].bool().to(action.device), cond, state
+        for key in (STATE, ACTION, "action_is_pad"):
+            if key not in batch:
+                raise KeyError(f"gwm_vla forward: the batch lacks {key!r} (has {sorted(batch)})")
+        device = self.model.device
+        loss, metrics = self.model.loss_normalized(
+            batch,
+            batch[STATE].to(device, non_blocking=True).float(),
+            batch[ACTION].to(device, non_blocking=True).float(),
+            batch["action_is_pad"].to(device, non_blocking=True).bool(),
         )
-        return loss, {"loss_action": loss.item()}
+        return loss, {"loss_action": metrics["loss_action"].item()}  # LeRobot logs floats (it reads loss too)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
@@ -107,9 +126,19 @@ class GwmVlaPolicy(PreTrainedPolicy):
 
     # --- files: GWMVLA's own state dict, strict ---
 
-    def _save_pretrained(self, save_directory: Path) -> None:
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        """config.json + model.safetensors with GWMVLA's own names; `state_dict`: the policy's, gathered by the
+        caller (lerobot-train under FSDP), keys "model.<name>"."""
         self.config._save_pretrained(save_directory)
-        save_model(self.model, str(save_directory / WEIGHTS))
+        if state_dict is None:
+            save_model(self.model, str(save_directory / WEIGHTS))
+            return
+        foreign = sorted(k for k in state_dict if not k.startswith(MODEL_PREFIX))
+        if foreign:
+            raise ValueError(f"gwm_vla: state dict entries outside the model: {foreign[:5]}")
+        own = {k[len(MODEL_PREFIX) :]: v for k, v in state_dict.items()}
+        total = sum(t.numel() * t.element_size() for t in own.values())  # one file, as save_model writes
+        save_torch_state_dict(own, str(save_directory), filename_pattern=WEIGHTS_PATTERN, max_shard_size=total + 1)
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path: str | Path, **kwargs: Any):

@@ -2,19 +2,25 @@
 
 preprocessor (policy_preprocessor.json):
     rename_observations_processor   LeRobot's own (lerobot-eval's --rename_map lands here)
+    normalizer_processor            LeRobot's own: observation.state (in the input layout) and, when present, the
+                                    action chunk, x_n = (x - mean) / (std + eps)
     gwm_vla_observation             input image keys -> training view names, frames turned to the training
                                     orientation and resized to the view's resolution (uint8 [B, H, W, 3], the
                                     model's input); observation.state reordered BY NAME from the input layout
                                     (state_input_names) to the training one (state_names)
     device_processor                to the policy's device
-    gwm_vla_normalize               state (and action, when present) with the training statistics
 postprocessor (policy_postprocessor.json):
-    gwm_vla_unnormalize             the chunk back to robot units
+    unnormalizer_processor          LeRobot's own: the chunk back to robot units, x = x_n * std + mean
     device_processor                to the CPU
 
-The (un)normalisation is model.processor.Normalizer itself (its buffers are the steps' state), so predictions
-through LeRobot are bitwise those of model.gwm_vla. LeRobot's NormalizerProcessorStep is not used: its
-mean/std rule divides by std + 1e-8 where training divides by max(std, 1e-6).
+The normalizer steps are LeRobot's, under the names lerobot-train's --policy.path / --resume overrides address
+(`normalizer_processor`, `unnormalizer_processor`, `device_processor`), but their statistics are the training
+code's: `mean` / `std` hold model.processor.Normalizer's offset / scale (mean / max(std, 1e-6), or the
+quantile centre / half-width), in the input layout (dimensions the policy does not read: 0 / 1), and eps =
+LEROBOT_EPS, which never changes a float32 scale >= 1e-6 — so LeRobot normalises exactly as training does and
+predictions through LeRobot are bitwise those of model.gwm_vla. Normalising before the reorder keeps the state
+statistics in the layout lerobot-train's dataset statistics come in when it replaces them (--policy.path:
+LeRobot's mean / std rule on the new dataset).
 """
 
 from __future__ import annotations
@@ -24,16 +30,18 @@ from typing import Any
 
 import numpy as np
 import torch
-from lerobot.configs.types import PipelineFeatureType, PolicyFeature
+from lerobot.configs.types import FeatureType, NormalizationMode, PipelineFeatureType, PolicyFeature
 from lerobot.processor import (
     DeviceProcessorStep,
     EnvTransition,
+    NormalizerProcessorStep,
     PolicyAction,
     PolicyProcessorPipeline,
     ProcessorStep,
     ProcessorStepRegistry,
     RenameObservationsProcessorStep,
     TransitionKey,
+    UnnormalizerProcessorStep,
 )
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
@@ -44,7 +52,10 @@ from pipeline.sources.images import resize
 
 from .configuration_gwm_vla import ACTION, IMAGE_PREFIX, STATE, GwmVlaConfig
 
-NORMALIZER_KEYS = ("state_offset", "state_scale", "action_offset", "action_scale")
+# below half a float32 ulp of every scale model.processor.Normalizer can hold (>= EPS / 2 = 5e-7, whose half ulp
+# is 2.8e-14), so std + LEROBOT_EPS == std exactly; not 0, so statistics lerobot-train substitutes (a constant
+# dimension has std 0) never divide by zero
+LEROBOT_EPS = 1e-14
 
 
 def to_uint8_hwc(image: torch.Tensor, key: str) -> np.ndarray:
@@ -152,70 +163,29 @@ class GwmVlaObservationStep(ProcessorStep):
         return features
 
 
-class _NormalizerStep(ProcessorStep):
-    """A step whose state is a model.processor.Normalizer's buffers (state_dict -> safetensors)."""
-
-    def __init__(self, mode: str = "mean_std", state_dim: int = 1, action_dim: int = 1) -> None:
-        self.mode, self.state_dim, self.action_dim = mode, state_dim, action_dim
-        self.normalizer = Normalizer(state_dim, action_dim, mode)
-
-    def get_config(self) -> dict[str, Any]:
-        return {"mode": self.mode, "state_dim": self.state_dim, "action_dim": self.action_dim}
-
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        return {k: getattr(self.normalizer, k).detach().clone() for k in NORMALIZER_KEYS}
-
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        missing = [k for k in NORMALIZER_KEYS if k not in state]
-        if missing:
-            raise KeyError(f"{type(self).__name__}: processor state lacks {missing}")
-        for key in NORMALIZER_KEYS:
-            getattr(self.normalizer, key).copy_(state[key])
-        self.normalizer.loaded.fill_(True)
-
-    def set_stats(self, stats: dict[str, Any]) -> None:
-        """stats.json content (lists or tensors) -> the buffers, by Normalizer.set_stats's own rule."""
-        plain = {
-            k: {
-                n: np.asarray(torch.as_tensor(v).cpu() if torch.is_tensor(v) else v).tolist()
-                for n, v in entry.items()
-            }
-            for k, entry in stats.items()
-            if isinstance(entry, dict)
+def normalizer_stats(
+    stats: dict[str, Any], mode: str, state_names: list[str], state_input_names: list[str], action_dim: int
+) -> dict[str, dict[str, torch.Tensor]]:
+    """Dataset statistics (stats.json of `pipeline ingest`, or a LeRobot dataset's meta stats: mean / std / q01 /
+    q99 per key) -> LeRobot normalizer stats {key: {"mean", "std"}} holding model.processor.Normalizer's offset /
+    scale by its own rule (`mode`), the state ones scattered from the training order into the input layout."""
+    plain = {
+        key: {
+            name: np.asarray(torch.as_tensor(v).cpu() if torch.is_tensor(v) else v).tolist()
+            for name, v in stats[key].items()
         }
-        self.normalizer.set_stats(plain)
-
-    def transform_features(
-        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
-    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
-        return features
-
-
-@ProcessorStepRegistry.register(name="gwm_vla_normalize")
-class GwmVlaNormalizeStep(_NormalizerStep):
-    def __call__(self, transition: EnvTransition) -> EnvTransition:
-        new = dict(transition)
-        observation = dict(transition.get(TransitionKey.OBSERVATION) or {})
-        if STATE in observation:
-            observation[STATE] = self.normalizer.to(observation[STATE].device).normalize_state(
-                observation[STATE]
-            )
-        new[TransitionKey.OBSERVATION] = observation
-        action = transition.get(TransitionKey.ACTION)
-        if isinstance(action, torch.Tensor):  # training batches
-            new[TransitionKey.ACTION] = self.normalizer.to(action.device).normalize_action(action)
-        return new
-
-
-@ProcessorStepRegistry.register(name="gwm_vla_unnormalize")
-class GwmVlaUnnormalizeStep(_NormalizerStep):
-    def __call__(self, transition: EnvTransition) -> EnvTransition:
-        action = transition.get(TransitionKey.ACTION)
-        if not isinstance(action, torch.Tensor):
-            raise ValueError("gwm_vla_unnormalize: the transition has no action tensor")
-        new = dict(transition)
-        new[TransitionKey.ACTION] = self.normalizer.to(action.device).unnormalize_action(action)
-        return new
+        for key in (STATE, ACTION)
+        if isinstance(stats.get(key), dict)
+    }
+    normalizer = Normalizer(len(state_names), action_dim, mode)
+    normalizer.set_stats(plain)  # raises naming a missing key or a wrong length
+    offset, scale = torch.zeros(len(state_input_names)), torch.ones(len(state_input_names))
+    index = torch.tensor([state_input_names.index(n) for n in state_names], dtype=torch.long)
+    offset[index], scale[index] = normalizer.state_offset, normalizer.state_scale
+    return {
+        STATE: {"mean": offset, "std": scale},
+        ACTION: {"mean": normalizer.action_offset.clone(), "std": normalizer.action_scale.clone()},
+    }
 
 
 def make_gwm_vla_pre_post_processors(
@@ -225,31 +195,46 @@ def make_gwm_vla_pre_post_processors(
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
     """The processors of `config` with the training statistics (stats.json content) in their state."""
+    if dataset_stats is None:
+        raise ValueError("gwm_vla processors need the dataset statistics (stats.json, or the dataset's meta stats)")
     model = config.model
     notes = config.dataset.get("notes") or {}
-    dims = {
-        "mode": model.get("normalization", "mean_std"),
-        "state_dim": int(model["state_dim"]),
-        "action_dim": int(model["action_dim"]),
-    }
-    normalize, unnormalize = GwmVlaNormalizeStep(**dims), GwmVlaUnnormalizeStep(**dims)
-    if dataset_stats is not None:
-        normalize.set_stats(dataset_stats)
-        unnormalize.set_stats(dataset_stats)
+    state_names = config.state_names
+    stats = normalizer_stats(
+        dataset_stats,
+        model.get("normalization", "mean_std"),
+        state_names,
+        list(config.state_input_names),
+        int(model["action_dim"]),
+    )
+    state = {STATE: PolicyFeature(type=FeatureType.STATE, shape=(len(config.state_input_names),))}
+    action = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(int(model["action_dim"]),))}
+    norm_map = dict(config.normalization_mapping)
+    modes = {kind: norm_map.get(kind) for kind in (FeatureType.STATE.value, FeatureType.ACTION.value)}
+    if any(mode != NormalizationMode.MEAN_STD for mode in modes.values()):
+        raise ValueError(
+            f"gwm_vla: normalization_mapping {modes}; the processors hold the model's offset / scale as "
+            "MEAN_STD statistics (STATE and ACTION must be MEAN_STD)"
+        )
     pre = [
         RenameObservationsProcessorStep(rename_map={}),
+        NormalizerProcessorStep(
+            features={**state, **action}, norm_map=norm_map, stats=stats, eps=LEROBOT_EPS
+        ),
         GwmVlaObservationStep(
             views=[{k: v[k] for k in ("name", "height", "width")} for v in config.views],
             image_inputs=dict(config.image_inputs),
             image_orientation=config.image_orientation,
             training_orientation=str(notes.get("orientation", "upright")),
             state_input_names=list(config.state_input_names),
-            state_names=config.state_names,
+            state_names=state_names,
         ),
         DeviceProcessorStep(device=config.device),
-        normalize,
     ]
-    post = [unnormalize, DeviceProcessorStep(device="cpu")]
+    post = [
+        UnnormalizerProcessorStep(features=action, norm_map=norm_map, stats=stats, eps=LEROBOT_EPS),
+        DeviceProcessorStep(device="cpu"),
+    ]
     return (
         PolicyProcessorPipeline[dict[str, Any], dict[str, Any]](
             steps=pre, name=POLICY_PREPROCESSOR_DEFAULT_NAME
