@@ -35,8 +35,8 @@ import torch.nn.functional as F
 from torch import nn
 from transformers import AutoImageProcessor, AutoTokenizer, Qwen3VLConfig, Qwen3VLModel
 from transformers.masking_utils import create_causal_mask
-from transformers.utils.generic import is_flash_attention_requested
 from transformers.models.qwen2_vl.image_processing_qwen2_vl import Qwen2VLImageProcessor
+from transformers.utils.generic import is_flash_attention_requested
 
 from model.configs import VLMConfig
 from model.tiny_tokenizer import build_tiny_tokenizer
@@ -289,7 +289,9 @@ class LatentActionVLM(nn.Module):
         if mask is not None:
             mask = mask.to(device, non_blocking=True)
         grid = inputs.image_grid_thw
-        if is_flash_attention_requested(backbone.visual.config):  # its varlen kernel takes cu_seqlens on the device
+        if is_flash_attention_requested(
+            backbone.visual.config
+        ):  # its varlen kernel takes cu_seqlens on the device
             grid = grid.to(device)
         embeds = backbone.get_input_embeddings()(moved.input_ids)  # [B, L, H]
         vision = backbone.get_image_features(moved.pixel_values, grid, return_dict=True)

@@ -24,7 +24,18 @@ from test_train_support import StandIn, SyntheticCache, make_dataset, standin_co
 from train.metrics import read_metrics
 from train.trainer import NonFiniteLossError, Trainer, run
 
-SYNC_METHODS = ("item", "__float__", "__int__", "__bool__", "__index__", "cpu", "tolist", "numpy", "all", "any")
+SYNC_METHODS = (
+    "item",
+    "__float__",
+    "__int__",
+    "__bool__",
+    "__index__",
+    "cpu",
+    "tolist",
+    "numpy",
+    "all",
+    "any",
+)
 COLLECTIVES = (
     "all_reduce",
     "all_gather",
