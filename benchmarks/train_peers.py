@@ -20,6 +20,7 @@ SETTINGS = {  # name -> (trainer, processes)
     "lerobot-train, 1 process": ("lerobot", 1),
     "accelerate launch lerobot-train, 2 processes": ("lerobot", 2),
 }
+MIN_TRIALS = 5  # interleaved trials per setting for a result (docs/benchmarks.md)
 LOG_EVERY = 5  # lerobot-train --log_freq; the first window after warm-up is dropped on both sides
 LEROBOT_LINE = re.compile(r"updt_s:([\d.]+).*?data_s:([\d.]+)")
 LEROBOT_BATCH = re.compile(r"Effective batch size: \d+ x (\d+)")  # per-process batch x processes
@@ -92,7 +93,13 @@ def launch(kind: str, nproc: int, paths: dict[str, Path], out: Path, args) -> di
 
         cmd = [bin_path("lerobot-train")]
         if nproc > 1:  # torchrun's launcher: `--cpu` would start one process; policy.device=cpu -> CPU DDP
-            cmd = [bin_path("accelerate"), "launch", "--multi_gpu", f"--num_processes={nproc}", "--num_machines=1"]
+            cmd = [
+                bin_path("accelerate"),
+                "launch",
+                "--multi_gpu",
+                f"--num_processes={nproc}",
+                "--num_machines=1",
+            ]
             cmd += ["--mixed_precision=no", "--dynamo_backend=no", "-m", "lerobot.scripts.lerobot_train"]
         cmd += [
             "--dataset.repo_id=bench/synthetic",
@@ -223,6 +230,8 @@ def report(args, results, failed: dict[str, str]) -> None:
         if measured
         else "not measured (see the failed rows)"
     )
+    if measured and args.trials < MIN_TRIALS:
+        verdict = f"{two:.2f}x over {args.trials} trial(s): not a result (>= {MIN_TRIALS} trials)"
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     body = "\n".join(
         [

@@ -104,7 +104,9 @@ print(type(cfg).__name__, type(policy).__name__, [type(s).__name__ for s in pre.
     assert out.returncode == 0, out.stderr[-3000:]
     line = out.stdout.strip().splitlines()[-1]
     assert line.startswith("GwmVlaConfig GwmVlaPolicy"), line
-    assert "GwmVlaObservationStep" in line and "NormalizerProcessorStep" in line
+    assert (
+        "GwmVlaInputsStep" in line and "GwmVlaObservationStep" in line and "NormalizerProcessorStep" in line
+    )
 
 
 def _lerobot(policy_dir):
@@ -179,7 +181,6 @@ def test_processor_files_round_trip_with_the_training_statistics(trained):
     address; normalisation is x -> (x - mean) / max(std, 1e-6) with the dataset's stats.json, written out here by
     hand (LeRobot's steps with eps 1e-14, which adds nothing to a float32 scale >= 1e-6)."""
     from lerobot.processor import PolicyProcessorPipeline
-
     from lerobot_policy_gwm_vla.processor_gwm_vla import LEROBOT_EPS
 
     d = trained["libero"]
@@ -187,12 +188,16 @@ def test_processor_files_round_trip_with_the_training_statistics(trained):
     names = [s.get("registry_name") for s in pre_json["steps"]]
     assert names == [
         "rename_observations_processor",
+        "gwm_vla_inputs",
         "normalizer_processor",
         "gwm_vla_observation",
         "device_processor",
     ]
     post_json = json.loads((d / "policy_postprocessor.json").read_text())
-    assert [s.get("registry_name") for s in post_json["steps"]] == ["unnormalizer_processor", "device_processor"]
+    assert [s.get("registry_name") for s in post_json["steps"]] == [
+        "unnormalizer_processor",
+        "device_processor",
+    ]
     scales = torch.cat([torch.tensor([1e-6, 5e-7]), torch.logspace(-6, 4, 2001)]).float()
     assert torch.equal(scales + LEROBOT_EPS, scales)
 
@@ -240,7 +245,8 @@ def test_export_writes_the_folder_whole_or_not_at_all(trained, tmp_path, capsys)
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     assert export_main(bad) == 2
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before and sorted(tmp_path.iterdir()) == [out]
-    assert export_main([ckpt, "--out", str(out), "--format", "lerobot"]) == 0  # replaces the native export
+    good = [ckpt, "--out", str(out), "--format", "lerobot", "--n-action-steps", "4"]
+    assert export_main(good) == 0  # replaces the native export
     assert (out / "policy_preprocessor.json").is_file() and sorted(tmp_path.iterdir()) == [out]
     assert (out / "model.safetensors").read_bytes() == before["model.safetensors"]
     (out / "notes.txt").write_text("mine")

@@ -38,7 +38,9 @@ def dataset(tmp_path_factory) -> Path:
     ds = LeRobotDataset.create(repo_id="test/gwm", fps=10, features=features, root=root, use_videos=False)
     rng = np.random.default_rng(0)
     for length in LENGTHS:
-        state = (rng.normal(size=(length, len(NAMES))) * [1, 2, 3, 4, 0]).astype(np.float32)  # gripper constant
+        state = (rng.normal(size=(length, len(NAMES))) * [1, 2, 3, 4, 0]).astype(
+            np.float32
+        )  # gripper constant
         for t in range(length):
             ds.add_frame(
                 {

@@ -85,7 +85,9 @@ def export_policy(
         if lerobot is not None:  # first: it checks the options and the dataset spec
             from lerobot_policy_gwm_vla.export import write_lerobot_files
 
-            write_lerobot_files(tmp, config, meta["stats"], **lerobot)  # its config.json keeps `config`'s entries
+            write_lerobot_files(
+                tmp, config, meta["stats"], **lerobot
+            )  # its config.json keeps `config`'s entries
         else:
             (tmp / CONFIG).write_text(json.dumps(config, indent=1))
         (tmp / STATS).write_text(json.dumps(meta["stats"], indent=1))

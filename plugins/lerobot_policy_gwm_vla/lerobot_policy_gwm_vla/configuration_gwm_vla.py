@@ -147,17 +147,21 @@ class GwmVlaConfig(PreTrainedConfig):
         info = {"features": features}
         for key in (STATE, ACTION):
             if key not in features:
-                raise ValueError(f"gwm_vla: the dataset has no {key!r} feature (features: {sorted(features)})")
+                raise ValueError(
+                    f"gwm_vla: the dataset has no {key!r} feature (features: {sorted(features)})"
+                )
         cameras, _ = image_keys(info)
         if not cameras:
             raise ValueError(f"gwm_vla: the dataset has no {IMAGE_PREFIX}* image or video feature")
-        views = []
+        views: list[dict[str, Any]] = []
+        view_names: list[str] = []
         for key in cameras:
             name = key[len(IMAGE_PREFIX) :]
             height, width = image_size(features[key])
             # the default role of `pipeline ingest lerobot` (its --view-roles overrides it there)
             role = "wrist" if "wrist" in name.lower() else "third_person"
             views.append({"name": name, "role": role, "height": height, "width": width})
+            view_names.append(name)
         state_names, action_names = list(feature_names(info, STATE)), list(feature_names(info, ACTION))
         self.model = {**self.model, "state_dim": len(state_names), "action_dim": len(action_names)}
         self.dataset = {
@@ -166,7 +170,7 @@ class GwmVlaConfig(PreTrainedConfig):
             "action_names": action_names,
             "notes": {"orientation": "upright"},
         }
-        self.image_inputs = {v["name"]: v["name"] for v in views}
+        self.image_inputs = {name: name for name in view_names}
         self.image_orientation = "upright"
         self.state_input_names = list(state_names)
 

@@ -138,7 +138,9 @@ class GwmVlaPolicy(PreTrainedPolicy):
             raise ValueError(f"gwm_vla: state dict entries outside the model: {foreign[:5]}")
         own = {k[len(MODEL_PREFIX) :]: v for k, v in state_dict.items()}
         total = sum(t.numel() * t.element_size() for t in own.values())  # one file, as save_model writes
-        save_torch_state_dict(own, str(save_directory), filename_pattern=WEIGHTS_PATTERN, max_shard_size=total + 1)
+        save_torch_state_dict(
+            own, str(save_directory), filename_pattern=WEIGHTS_PATTERN, max_shard_size=total + 1
+        )
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path: str | Path, **kwargs: Any):

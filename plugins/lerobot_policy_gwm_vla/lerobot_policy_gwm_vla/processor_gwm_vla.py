@@ -2,6 +2,9 @@
 
 preprocessor (policy_preprocessor.json):
     rename_observations_processor   LeRobot's own (lerobot-eval's --rename_map lands here)
+    gwm_vla_inputs                  the observation is this policy's input layout: every input image key and no
+                                    other, observation.state of len(state_input_names) dimensions (else an error
+                                    naming the key, before LeRobot's normalizer fails on a bare shape mismatch)
     normalizer_processor            LeRobot's own: observation.state (in the input layout) and, when present, the
                                     action chunk, x_n = (x - mean) / (std + eps)
     gwm_vla_observation             input image keys -> training view names, frames turned to the training
@@ -72,10 +75,50 @@ def to_uint8_hwc(image: torch.Tensor, key: str) -> np.ndarray:
     return (image.float().clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
 
 
+@ProcessorStepRegistry.register(name="gwm_vla_inputs")
+@dataclass
+class GwmVlaInputsStep(ProcessorStep):
+    """Refuses an observation that is not the policy's input layout, naming the key: an image key it was not
+    exported for, a missing one, or an observation.state of another width."""
+
+    image_keys: list[str] = field(default_factory=list)  # the input image keys, observation.images.<key>
+    state_input_names: list[str] = field(default_factory=list)
+
+    def __call__(self, transition: EnvTransition) -> EnvTransition:
+        observation = transition.get(TransitionKey.OBSERVATION)
+        if not isinstance(observation, dict):
+            raise ValueError("gwm_vla_inputs: the transition has no observation dict")
+        known = set(self.image_keys)
+        unknown = sorted(k for k in observation if k.startswith(IMAGE_PREFIX) and k not in known)
+        if unknown:
+            raise KeyError(
+                f"gwm_vla: image key(s) {unknown} are not inputs of this policy (inputs: {sorted(known)}; "
+                "rename them with --rename_map or export with --lerobot-image-inputs)"
+            )
+        for key in (*self.image_keys, STATE):
+            if key not in observation:
+                raise KeyError(f"gwm_vla: observation lacks {key!r} (has {sorted(observation)})")
+        width = torch.as_tensor(observation[STATE]).shape[-1]
+        if width != len(self.state_input_names):
+            raise ValueError(
+                f"gwm_vla: {STATE} has {width} dimensions, the policy's input layout "
+                f"{self.state_input_names} has {len(self.state_input_names)}"
+            )
+        return transition
+
+    def get_config(self) -> dict[str, Any]:
+        return {"image_keys": self.image_keys, "state_input_names": self.state_input_names}
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
+
+
 @ProcessorStepRegistry.register(name="gwm_vla_observation")
 @dataclass
 class GwmVlaObservationStep(ProcessorStep):
-    """Env/robot observation layout -> the training layout (by name; unknown or missing keys are errors)."""
+    """Env/robot observation layout -> the training layout, by name (the keys were checked by gwm_vla_inputs)."""
 
     views: list[dict[str, Any]] = field(default_factory=list)  # training views: name, height, width
     image_inputs: dict[str, str] = field(default_factory=dict)  # view name -> input image key
@@ -105,23 +148,10 @@ class GwmVlaObservationStep(ProcessorStep):
         )
 
     def __call__(self, transition: EnvTransition) -> EnvTransition:
-        observation = transition.get(TransitionKey.OBSERVATION)
-        if not isinstance(observation, dict):
-            raise ValueError("gwm_vla_observation: the transition has no observation dict")
-        known = {IMAGE_PREFIX + key for key in self.image_inputs.values()}
-        unknown = sorted(k for k in observation if k.startswith(IMAGE_PREFIX) and k not in known)
-        if unknown:
-            raise KeyError(
-                f"gwm_vla: image key(s) {unknown} are not inputs of this policy (inputs: {sorted(known)}; "
-                "rename them with --rename_map or export with --lerobot-image-inputs)"
-            )
+        observation = transition[TransitionKey.OBSERVATION]  # checked by gwm_vla_inputs
         out = {k: v for k, v in observation.items() if not k.startswith(IMAGE_PREFIX) and k != STATE}
         for view in self.views:
             key = IMAGE_PREFIX + self.image_inputs[view["name"]]
-            if key not in observation:
-                raise KeyError(
-                    f"gwm_vla: observation lacks {key!r} (view {view['name']!r}; has {sorted(observation)})"
-                )
             frames = reorient(
                 to_uint8_hwc(torch.as_tensor(observation[key]), key),
                 self.image_orientation,
@@ -133,15 +163,8 @@ class GwmVlaObservationStep(ProcessorStep):
             out[IMAGE_PREFIX + view["name"]] = torch.from_numpy(
                 np.ascontiguousarray(frames)
             )  # uint8 [B, H, W, 3]
-        if STATE not in observation:
-            raise KeyError(f"gwm_vla: observation lacks {STATE!r} (has {sorted(observation)})")
         state = torch.as_tensor(observation[STATE])
         state = state[None] if state.dim() == 1 else state
-        if state.shape[-1] != len(self.state_input_names):
-            raise ValueError(
-                f"gwm_vla: {STATE} has {state.shape[-1]} dimensions, the policy's input layout "
-                f"{self.state_input_names} has {len(self.state_input_names)}"
-            )
         out[STATE] = state[..., self._index.to(state.device)]
         new = dict(transition)
         new[TransitionKey.OBSERVATION] = out
@@ -196,7 +219,9 @@ def make_gwm_vla_pre_post_processors(
 ]:
     """The processors of `config` with the training statistics (stats.json content) in their state."""
     if dataset_stats is None:
-        raise ValueError("gwm_vla processors need the dataset statistics (stats.json, or the dataset's meta stats)")
+        raise ValueError(
+            "gwm_vla processors need the dataset statistics (stats.json, or the dataset's meta stats)"
+        )
     model = config.model
     notes = config.dataset.get("notes") or {}
     state_names = config.state_names
@@ -218,6 +243,14 @@ def make_gwm_vla_pre_post_processors(
         )
     pre = [
         RenameObservationsProcessorStep(rename_map={}),
+        GwmVlaInputsStep(
+            image_keys=[
+                IMAGE_PREFIX + config.image_inputs[v["name"]]
+                for v in config.views
+                if v["name"] in config.image_inputs
+            ],
+            state_input_names=list(config.state_input_names),
+        ),
         NormalizerProcessorStep(
             features={**state, **action}, norm_map=norm_map, stats=stats, eps=LEROBOT_EPS
         ),
