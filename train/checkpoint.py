@@ -170,7 +170,14 @@ class Checkpointer:
         return path
 
 
-def read_meta(path: Path) -> dict[str, Any]:
+POLICY_META_KEYS = ("step", "config", "stats")
+"""What a policy checkpoint's meta.json must hold (the export needs the dataset statistics)."""
+ENCODER_META_KEYS = ("step", "config")
+"""An encoder pretraining checkpoint's (train/encoder_trainer.py: no action/state statistics)."""
+
+
+def read_meta(path: Path, required: tuple[str, ...] = POLICY_META_KEYS) -> dict[str, Any]:
+    """meta.json of the checkpoint folder `path`, checked to hold the `required` keys and `config.model`."""
     meta_path = Path(path) / META
     if not meta_path.exists():
         raise CheckpointError(f"{path}: not a training checkpoint (no {META})")
@@ -180,7 +187,7 @@ def read_meta(path: Path) -> dict[str, Any]:
         raise CheckpointError(f"{meta_path}: not a JSON file ({e})") from None
     if not isinstance(meta, dict):
         raise CheckpointError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
-    missing = [key for key in ("step", "config", "stats") if key not in meta]
+    missing = [key for key in required if key not in meta]
     if missing or not isinstance(meta["config"], dict) or "model" not in meta["config"]:
         raise CheckpointError(
             f"{meta_path}: not a training checkpoint's meta.json (no {missing or 'config.model'})"
@@ -203,9 +210,12 @@ def _read_rng_file(rng_file: Path) -> dict[str, torch.Tensor]:
     return state
 
 
-def load_training_state(path: Path, model, optimizer) -> dict[str, Any]:
-    """Load model + optimizer (resharded to this world size) and this rank's RNG; returns meta.json."""
-    meta = read_meta(path)
+def load_training_state(
+    path: Path, model, optimizer, required: tuple[str, ...] = POLICY_META_KEYS
+) -> dict[str, Any]:
+    """Load model + optimizer (resharded to this world size) and this rank's RNG; returns meta.json (checked
+    to hold `required`)."""
+    meta = read_meta(path, required)
     rng_file = Path(path) / "rng" / f"rank_{_rank()}.safetensors"
     rng = _read_rng_file(rng_file) if rng_file.exists() else None  # checked before any state changes
     state = {"model": get_model_state_dict(model), "optim": get_optimizer_state_dict(model, optimizer)}

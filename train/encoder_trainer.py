@@ -26,6 +26,7 @@ from model.vggt_omega.heads import VGGTOmegaWithHeads
 from model.vggt_omega.losses import SceneTargets, geometry_loss, normalize_scene
 from pipeline.loader import WindowSampler
 from train.checkpoint import (
+    ENCODER_META_KEYS,
     Checkpointer,
     CheckpointError,
     RunLock,
@@ -76,7 +77,7 @@ def resolve_resume(cfg: EncoderTrainConfig, ckpt: Checkpointer) -> Path | None:
     path = Path(cfg.checkpoint.resume)
     if (path / "latest").exists():  # a checkpoints/ dir was given
         return Checkpointer(path).latest()
-    read_meta(path)  # raises for a non-checkpoint dir
+    read_meta(path, ENCODER_META_KEYS)  # raises for a non-checkpoint dir
     return path
 
 
@@ -123,7 +124,7 @@ def _run(cfg: EncoderTrainConfig, info: DistInfo) -> dict[str, Any]:
     resume_path = resolve_resume(cfg, ckpt)
     config_dict = to_dict(cfg)
     if resume_path is not None:
-        diffs = config_diffs(read_meta(resume_path)["config"], config_dict)
+        diffs = config_diffs(read_meta(resume_path, ENCODER_META_KEYS)["config"], config_dict)
         if diffs:
             raise CheckpointError(f"{resume_path} was written with another config: " + "; ".join(diffs))
     frames = GeometryFrames(cfg.data)
@@ -148,7 +149,7 @@ def _run(cfg: EncoderTrainConfig, info: DistInfo) -> dict[str, Any]:
     torch.manual_seed(cfg.seed + info.rank)
     step, nonfinite_run, skipped = 0, 0, 0
     if resume_path is not None:
-        meta = load_training_state(resume_path, model, optimizer)
+        meta = load_training_state(resume_path, model, optimizer, ENCODER_META_KEYS)
         scheduler.load_state_dict(meta["scheduler"])
         try:
             sampler.load_state_dict(meta["sampler"])
