@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
 import main_job  # noqa: E402  (scripts/main_job.py)
 
-from benchmarks.harness import REPO, machine_lines, md_table, write_section  # noqa: E402
+from benchmarks.harness import REPO, Headline, machine_lines, md_table, write_section  # noqa: E402
 from common.typed_cli import parse  # noqa: E402
 from sim_eval.report import wilson_interval  # noqa: E402
 
@@ -395,9 +395,37 @@ def render_docs() -> None:
         ]
     )
     write_section(
-        "learning", "Learning: success of the main job's policy (LIBERO-Spatial, official init states)", body
+        "learning",
+        "Learning: success of the main job's policy (LIBERO-Spatial, official init states)",
+        body,
+        headlines=headlines(stored[-1]) if stored else (),
     )
     plot_curve(stored[-1] if stored else None)
+
+
+def headlines(res: dict) -> list[Headline]:
+    """The table row of the newest run: the single-task runs' success at their last step, seeds summed, for
+    every lambda > 0, beside lambda = 0 (the world-model loss off) when it ran."""
+    totals: dict[tuple[str, float], list[int]] = {}
+    step = max((p["step"] for r in res["runs"] for p in r["points"] if "," not in r["tasks"]), default=None)
+    for run in res["runs"]:
+        for p in run["points"]:
+            if "," not in run["tasks"] and p["step"] == step:
+                total = totals.setdefault((run["tasks"], run["lambda"]), [0, 0])
+                total[0] += p["successes"]
+                total[1] += p["episodes"]
+    out = []
+    for (task, lam), (s, n) in sorted(totals.items()):
+        if lam > 0:
+            peer = totals.get((task, 0.0))
+            out.append(
+                Headline(
+                    f"main job policy success, task {task}, lambda = {lam:g}, {step} steps, seeds summed",
+                    f"{s}/{n}",
+                    f"lambda = 0: {peer[0]}/{peer[1]}" if peer else "",
+                )
+            )
+    return out
 
 
 def wilson_text(successes: int, episodes: int) -> str:
