@@ -123,7 +123,7 @@ def cache_for(cfg):
     """The tests' synthetic VGGT cache (deterministic float16 tokens per episode and frame, shaped like the debug
     model's: P = 16, D = 32): stands in for `pipeline cache-vggt` output of a tiny encoder."""
     sys.path.insert(0, str(REPO / "tests"))
-    from test_train_support import SyntheticCache
+    from train_support import SyntheticCache
 
     from pipeline.dataset import ShardedDataset
 

@@ -6,13 +6,10 @@ the stages themselves run in the benchmark (its tiny configuration is in docs/be
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import pytest
 from scipy.stats import binomtest
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks import robustness_results as rr  # noqa: E402
 from benchmarks.robustness_report import render  # noqa: E402

@@ -4,11 +4,9 @@ attached through `--data.caches` turns the world-model loss on, and a cache of a
 import shutil
 
 import pytest
-from conftest import artifact
-from libero_fixtures import write_libero_file
+from conftest import cache_vggt, ingest_libero
 
 from pipeline.cache import open_cache
-from pipeline.cli import main as pipeline_main
 from pipeline.schema import FormatError
 from train.cli import main as train_main
 from train.metrics import read_metrics
@@ -16,31 +14,8 @@ from train.metrics import read_metrics
 
 @pytest.fixture(scope="module")
 def cached_dataset(tmp_path_factory):
-    fixture = artifact("vggt_omega_parity_a")
-    root = tmp_path_factory.mktemp("cache_to_train")
-    write_libero_file(root / "src" / "a_demo.hdf5", num_demos=2, lengths=[6, 5], size=32)
-    ds = root / "ds"
-    assert pipeline_main(["ingest", "libero", str(root / "src"), "--out", str(ds), "--no-progress"]) == 0
-    assert (
-        pipeline_main(
-            [
-                "cache-vggt",
-                str(ds),
-                "--checkpoint",
-                str(fixture / "weights.safetensors"),
-                "--config",
-                str(fixture / "config.json"),
-                "--resolution",
-                "64",
-                "--dtype",
-                "int8",
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
-    (cache_dir,) = (ds / "caches").iterdir()
-    return ds, cache_dir
+    ds = ingest_libero(tmp_path_factory.mktemp("cache_to_train") / "ds", [6, 5])
+    return ds, cache_vggt(ds, "--dtype", "int8")
 
 
 def test_trainer_uses_a_real_cache(cached_dataset, tmp_path, capsys):
@@ -69,11 +44,7 @@ def test_trainer_uses_a_real_cache(cached_dataset, tmp_path, capsys):
 
 def test_cache_of_another_dataset_is_refused(cached_dataset, tmp_path):
     ds, cache_dir = cached_dataset
-    write_libero_file(tmp_path / "src" / "b_demo.hdf5", num_demos=2, lengths=[6, 5], size=32, seed=9)
-    other = tmp_path / "other"
-    assert (
-        pipeline_main(["ingest", "libero", str(tmp_path / "src"), "--out", str(other), "--no-progress"]) == 0
-    )
+    other = ingest_libero(tmp_path / "other", [6, 5], seed=9, name="b_demo")
     shutil.copytree(cache_dir, other / "caches" / cache_dir.name)
     with pytest.raises(FormatError, match="another dataset"):
         open_cache(str(other / "caches" / cache_dir.name))
@@ -81,11 +52,7 @@ def test_cache_of_another_dataset_is_refused(cached_dataset, tmp_path):
 
 def test_trainer_refuses_a_cache_of_another_root(cached_dataset, tmp_path):
     ds, cache_dir = cached_dataset
-    write_libero_file(tmp_path / "src" / "c_demo.hdf5", num_demos=2, lengths=[6, 5], size=32, seed=3)
-    other = tmp_path / "other"
-    assert (
-        pipeline_main(["ingest", "libero", str(tmp_path / "src"), "--out", str(other), "--no-progress"]) == 0
-    )
+    other = ingest_libero(tmp_path / "other", [6, 5], seed=3, name="c_demo")
     argv = [
         "--config",
         "debug",
@@ -117,27 +84,8 @@ TRAIN = [
 
 def extra_cache(ds, *options):
     """Another cache of the fixture dataset (the parity weights); returns its directory."""
-    fixture = artifact("vggt_omega_parity_a")
     before = set((ds / "caches").iterdir())
-    assert (
-        pipeline_main(
-            [
-                "cache-vggt",
-                str(ds),
-                "--checkpoint",
-                str(fixture / "weights.safetensors"),
-                "--config",
-                str(fixture / "config.json"),
-                "--resolution",
-                "64",
-                "--dtype",
-                "int8",
-                "--no-progress",
-                *options,
-            ]
-        )
-        == 0
-    )
+    cache_vggt(ds, "--dtype", "int8", *options)
     (new,) = set((ds / "caches").iterdir()) - before
     return new
 

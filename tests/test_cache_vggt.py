@@ -6,50 +6,22 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from conftest import artifact
-from libero_fixtures import write_libero_file
+from conftest import cache_vggt, ingest_libero
 
 from pipeline.cache import CacheOptions, TokenCache, projected_size
 from pipeline.cache_format import dequantize, fidelity, pool_patches, quantize
-from pipeline.cli import main
 from pipeline.dataset import ShardedDataset
 from pipeline.loader import WindowDataset
 
 
-@pytest.fixture(scope="module")
-def fixture_model():
-    d = artifact("vggt_omega_parity_a")
-    return d / "weights.safetensors", d / "config.json"
-
-
 @pytest.fixture
 def dataset(tmp_path):
-    write_libero_file(tmp_path / "src" / "a_demo.hdf5", num_demos=2, lengths=[5, 3], size=32)
-    out = tmp_path / "ds"
-    assert main(["ingest", "libero", str(tmp_path / "src"), "--out", str(out), "--no-progress"]) == 0
-    return out
+    return ingest_libero(tmp_path / "ds", [5, 3])
 
 
-def cache(ds, model, *extra):
-    weights, config = model
-    rc = main(
-        [
-            "cache-vggt",
-            str(ds),
-            "--checkpoint",
-            str(weights),
-            "--config",
-            str(config),
-            "--resolution",
-            "64",
-            "--batch-timesteps",
-            "4",
-            "--no-progress",
-            *extra,
-        ]
-    )
-    assert rc == 0
-    return sorted((ds / "caches").iterdir())[-1]
+def cache(ds, *extra):
+    """The cache of these tests: 4 timesteps per batch (two batches for the 5-frame episode)."""
+    return cache_vggt(ds, "--batch-timesteps", "4", *extra)
 
 
 def direct_tokens(ds_path, model, episode, layer=3):
@@ -73,7 +45,7 @@ def direct_tokens(ds_path, model, episode, layer=3):
 
 
 def test_bf16_cache_matches_direct_encoding_and_windows(dataset, fixture_model):
-    cdir = cache(dataset, fixture_model, "--dtype", "bf16")
+    cdir = cache(dataset, "--dtype", "bf16")
     ds = ShardedDataset(str(dataset))
     tc = TokenCache(ds, cdir.name)
     assert tc.descriptor["target_view"] == "eye_in_hand" and tc.descriptor["layer"] == 3
@@ -105,7 +77,7 @@ def test_bf16_cache_matches_direct_encoding_and_windows(dataset, fixture_model):
 
 
 def test_int8_cache_within_measured_error_and_resume(dataset, fixture_model, tmp_path):
-    cdir = cache(dataset, fixture_model, "--dtype", "int8")
+    cdir = cache(dataset, "--dtype", "int8")
     tc = TokenCache(ShardedDataset(str(dataset)), cdir.name)
     patch, _ = direct_tokens(dataset, fixture_model, episode=1)
     got = tc.read_window(1, 0, horizon=2)["wm.patch_tokens"].float()  # [3, 16, 128]
@@ -117,15 +89,13 @@ def test_int8_cache_within_measured_error_and_resume(dataset, fixture_model, tmp
     before = {p.name: p.read_bytes() for p in cdir.iterdir()}
     token_files[0].unlink()
     (cdir / "cache.json").unlink()
-    cache(dataset, fixture_model, "--dtype", "int8")
+    cache(dataset, "--dtype", "int8")
     assert {p.name: p.read_bytes() for p in cdir.iterdir()} == before
 
 
 def test_cache_from_other_dataset_is_refused(dataset, fixture_model, tmp_path):
-    cdir = cache(dataset, fixture_model, "--dtype", "fp16")
-    write_libero_file(tmp_path / "src2" / "b_demo.hdf5", num_demos=2, lengths=[5, 3], size=32, seed=7)
-    other = tmp_path / "other"
-    assert main(["ingest", "libero", str(tmp_path / "src2"), "--out", str(other), "--no-progress"]) == 0
+    cdir = cache(dataset, "--dtype", "fp16")
+    other = ingest_libero(tmp_path / "other", [5, 3], seed=7, name="b_demo")
     shutil.copytree(cdir, other / "caches" / cdir.name)
     from pipeline.schema import FormatError
 

@@ -19,10 +19,10 @@ from pathlib import Path
 import pytest
 import torch
 from _training import train_tiny
-from test_train_support import make_dataset
 from torch.distributed.checkpoint.api import CheckpointException
 from torch.distributed.checkpoint.format_utils import dcp_to_torch_save
 from torch.distributed.checkpoint.metadata import BytesStorageMetadata, TensorStorageMetadata
+from train_support import make_dataset
 
 from model.configs import GWMVLAConfig
 from train import cli as train_cli

@@ -16,9 +16,8 @@ import shutil
 
 import pytest
 import torch
-from libero_fixtures import write_libero_file
-from test_cache_vggt import cache, fixture_model  # noqa: F401  (a fixture)
-from test_train_support import StandIn, SyntheticCache, make_dataset, standin_config
+from conftest import cache_vggt, ingest_libero
+from train_support import StandIn, SyntheticCache, make_dataset, standin_config
 
 from model.action_head import FlowMatchingActionHead
 from model.compile import block_lists, compile_blocks
@@ -127,19 +126,18 @@ def test_recipe_switches_compile_those_blocks_and_keep_the_losses(tmp_path):
     torch.testing.assert_close(torch.tensor(compiled_losses), torch.tensor(eager_losses), **OUT_TOL)
 
 
-def test_cache_vggt_compile_gives_the_eager_tokens(fixture_model, tmp_path):  # noqa: F811
+def test_cache_vggt_compile_gives_the_eager_tokens(tmp_path):
     """`cache-vggt --compile` on a copy of the dataset: every cached token within the tolerance of the eager
     cache's, stored fp16 (the values as computed, rounded once); the cache id is the same (not content).
     Two episodes of 4 frames, 4 timesteps per batch: one input shape, so each block kind compiles once."""
-    from pipeline.cli import main
 
-    write_libero_file(tmp_path / "src" / "a_demo.hdf5", num_demos=2, lengths=[4, 4], size=32)
-    dataset = tmp_path / "ds"
-    assert main(["ingest", "libero", str(tmp_path / "src"), "--out", str(dataset), "--no-progress"]) == 0
+    dataset = ingest_libero(tmp_path / "ds", [4, 4])
     other = tmp_path / "compiled_ds"
     shutil.copytree(dataset, other)
-    eager_dir = cache(dataset, fixture_model, "--dtype", "fp16")
-    compiled_dir = cache(other, fixture_model, "--dtype", "fp16", "--compile", "--compile-backend", BACKEND)
+    eager_dir = cache_vggt(dataset, "--batch-timesteps", "4", "--dtype", "fp16")
+    compiled_dir = cache_vggt(
+        other, "--batch-timesteps", "4", "--dtype", "fp16", "--compile", "--compile-backend", BACKEND
+    )
     assert eager_dir.name == compiled_dir.name
     eager, compiled = (
         TokenCache(ShardedDataset(str(dataset)), eager_dir.name),

@@ -5,15 +5,10 @@ device every GPU row says it was not measured and why."""
 from __future__ import annotations
 
 import re
-import sys
-
-import pytest
-import torch
-from test_train_support import REPO
-
-sys.path.insert(0, str(REPO / "benchmarks"))
 
 import device_suite  # noqa: E402
+import pytest
+import torch
 from harness import BENCH_DOC  # noqa: E402
 
 RATE = re.compile(r"([\d,]+(?:\.\d+)?) (windows/s|timesteps/s|cached frames/s|samples/s)|median ([\d,.]+) ms")

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 RES = 32  # rendered and model input size: a 2 x 2 patch grid
 
 
@@ -118,6 +118,7 @@ def test_data_without_depth_or_cameras_is_refused(tmp_path, capsys):
     assert "data.roots[0]" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # launches a long-running tool (torchrun or a LeRobot CLI)
 def test_two_processes_resume_exactly_and_export_the_official_layout(trained):
     full, part = losses(trained / "full"), losses(trained / "part")
     assert [s for s, _ in full] == [1, 2, 3, 4] and part == full  # bitwise, across a stop and a restart
@@ -134,6 +135,7 @@ def test_two_processes_resume_exactly_and_export_the_official_layout(trained):
     assert any("resumed from" in m and "rng restored" in m for m in events)
 
 
+@pytest.mark.slow  # launches a long-running tool (torchrun or a LeRobot CLI)
 def test_the_export_caches_and_probes_through_the_official_loaders(trained, replayed, tmp_path):
     """cache-vggt --checkpoint: the tokens equal the trained model's (its final DCP checkpoint) on the same
     images; probe --checkpoint: the heads run with depth and camera errors against the stored ground truth."""
@@ -169,12 +171,15 @@ def test_the_export_caches_and_probes_through_the_official_loaders(trained, repl
     summary = json.loads((out / "probe.json").read_text())
     assert "geometry-trained" in summary["note"]
     second = summary["views"][1]
-    assert summary["camera_error"][second]["frames"] == 4 and "rotation_deg" in summary["camera_error"][second]
+    assert (
+        summary["camera_error"][second]["frames"] == 4 and "rotation_deg" in summary["camera_error"][second]
+    )
     assert set(summary["depth_error"]) == set(summary["views"])
 
 
-if __name__ == "__main__":  # torchrun tests/test_encoder_pretrain.py SPEC.json: the runs of the spec, in order
-    sys.path.insert(0, str(REPO))
+if (
+    __name__ == "__main__"
+):  # torchrun tests/test_encoder_pretrain.py SPEC.json: the runs of the spec, in order
     from train.pretrain_encoder import main as pretrain_main
 
     for run_argv in json.loads(Path(sys.argv[1]).read_text()):

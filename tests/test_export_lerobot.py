@@ -404,6 +404,7 @@ def test_bad_dataset_is_refused_before_anything_is_written(so101, tmp_path, run_
     assert sorted(p.name for p in tmp_path.iterdir()) == before
 
 
+@pytest.mark.slow  # launches a long-running tool (torchrun or a LeRobot CLI)
 def test_lerobot_train_trains_act_on_an_export(recordings, tmp_path):
     """LeRobot's own trainer (`lerobot-train`, a tiny ACT, CPU, offline) trains on an export with camera
     features and frame-time timestamps (video frames read at those times) and saves a checkpoint."""

@@ -7,11 +7,10 @@ import sys
 import time
 from pathlib import Path
 
+from conftest import REPO
 from libero_fixtures import write_libero_file
 
 from pipeline.cli import main
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def make_inputs(src: Path, files: int, demos: int, length: int, size: int) -> None:

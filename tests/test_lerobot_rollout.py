@@ -97,6 +97,7 @@ def _model_chunk(model, obs_entry: dict, cameras=("front", "wrist")) -> np.ndarr
     return model.predict_action_chunk(observation)  # [T, 6], robot units
 
 
+@pytest.mark.slow  # launches a long-running tool (torchrun or a LeRobot CLI)
 def test_fake_so101_receives_the_models_actions_in_joint_units_and_order(so101_policy, tmp_path):
     from model.gwm_vla import load_policy
 
@@ -126,6 +127,7 @@ def test_fake_so101_receives_the_models_actions_in_joint_units_and_order(so101_p
     assert np.median(gaps) >= 0.9 / FPS, gaps
 
 
+@pytest.mark.slow  # launches a long-running tool (torchrun or a LeRobot CLI)
 def test_a_robot_with_other_joint_names_is_refused_before_it_moves(so101_policy, tmp_path):
     swapped = "[shoulder_lift,shoulder_pan,elbow_flex,wrist_flex,wrist_roll,gripper]"
     run, lines = rollout(so101_policy["policy"], tmp_path, f"--robot.motors={swapped}", actions=2)

@@ -358,9 +358,6 @@ def test_main_job_ingests_the_state_it_was_measured_with(tmp_path, monkeypatch):
     """The main job's ingest leaves the end-effector orientation out of the state (docs/design_notes.md), and a
     rerun over a dataset ingested with other state keys, or with fewer demos than the collection now holds,
     stops instead of training on it."""
-    import sys as _sys
-
-    _sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
     import main_job
 
     ran = []
@@ -484,9 +481,6 @@ def _fake_stages(monkeypatch, main_job) -> list[tuple[str, list[str]]]:
 
 
 def _import_main_job():
-    import sys as _sys
-
-    _sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
     import main_job
 
     return main_job

@@ -16,11 +16,8 @@ from _droid_fixtures import droid_path, rlds_episode, write_rlds
 from common.exitcodes import BAD_INPUT, BUSY, OK, run_entry
 from pipeline.fsutil import LOCK_FILE, OutputLock, OutputLockError
 
-REPO = Path(__file__).resolve().parents[1]
-
 HOLD = """
-import sys, time
-sys.path.insert(0, {repo!r})
+import time
 from pathlib import Path
 from pipeline.fsutil import OutputLock
 lock = OutputLock({path!r}, "x", "y", remove={remove!r})
@@ -32,7 +29,7 @@ time.sleep(600)
 def hold_in_subprocess(path: Path, remove: bool) -> subprocess.Popen:
     """Another process holding the lock file `path` (as a concurrent run would)."""
     proc = subprocess.Popen(
-        [sys.executable, "-c", HOLD.format(repo=str(REPO), path=str(path), remove=remove)],
+        [sys.executable, "-c", HOLD.format(path=str(path), remove=remove)],
         stdout=subprocess.PIPE,
         text=True,
     )

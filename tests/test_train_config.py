@@ -7,7 +7,8 @@ import sys
 
 import pytest
 import torch
-from test_train_support import REPO, StandIn
+from conftest import REPO
+from train_support import StandIn
 
 from train.optim import build_scheduler, lr_factor, param_groups
 from train.overrides import ConfigError, apply_overrides, from_dict, to_dict

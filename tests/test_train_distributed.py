@@ -8,7 +8,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_train_support import REPO, make_dataset, standin_config, standin_factory
+from conftest import REPO
+from train_support import make_dataset, standin_config, standin_factory
 
 from train.metrics import read_metrics
 from train.trainer import run
@@ -87,7 +88,7 @@ def launched(tmp_path_factory):
             "--master_port=0",
             "--rdzv_backend=c10d",
             "--rdzv_endpoint=localhost:0",
-            str(REPO / "tests" / "test_train_support.py"),
+            str(REPO / "tests" / "train_support.py"),
             str(root / "spec.json"),
         ],
         env=env,
@@ -100,6 +101,7 @@ def launched(tmp_path_factory):
     return root, ds
 
 
+@pytest.mark.slow  # launches a long-running tool (torchrun or a LeRobot CLI)
 def test_ddp_and_fsdp_resume_exactly_and_agree(launched):
     root, _ = launched
     for mode in ("ddp", "fsdp"):
@@ -114,6 +116,7 @@ def test_ddp_and_fsdp_resume_exactly_and_agree(launched):
     assert any("saved by 2 ranks, now 2" in m for m in resumed)
 
 
+@pytest.mark.slow  # launches a long-running tool (torchrun or a LeRobot CLI)
 def test_the_real_tiny_model_resumes_exactly_under_ddp_and_fsdp2(launched):
     root, _ = launched
     for mode in ("ddp", "fsdp"):
@@ -130,6 +133,7 @@ def test_the_real_tiny_model_resumes_exactly_under_ddp_and_fsdp2(launched):
     assert all(m["loss"] == m["loss_action"] and m["loss_wm"] > 0 for m in zero)  # reported, not trained
 
 
+@pytest.mark.slow  # launches a long-running tool (torchrun or a LeRobot CLI)
 def test_two_rank_checkpoint_resumes_on_one_rank_and_covers_the_epoch(launched, tmp_path):
     root, ds = launched
     before = []
@@ -140,7 +144,7 @@ def test_two_rank_checkpoint_resumes_on_one_rank_and_covers_the_epoch(launched, 
     ckpt = root / "fsdp_part" / "checkpoints" / "step_00000003"
     # 32 windows: 12 consumed on 2 ranks, the remaining 20 take 10 single-rank steps of batch 2
     cfg = standin_config(ds, tmp_path / "one", "--steps=13", f"--checkpoint.resume={ckpt}")
-    from test_train_support import SyntheticCache
+    from train_support import SyntheticCache
 
     from pipeline.dataset import ShardedDataset
 

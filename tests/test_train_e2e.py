@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from test_train_support import SyntheticCache, make_dataset
+from train_support import SyntheticCache, make_dataset
 
 from model.gwm_vla import load_policy  # the one reader of exported policies (sim_eval's too)
 from train.export import export_policy

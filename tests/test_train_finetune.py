@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 from _droid_fixtures import droid_path, rlds_episode, write_rlds
-from test_train_support import SyntheticCache, make_dataset
+from train_support import SyntheticCache, make_dataset
 
 from pipeline.dataset import ShardedDataset
 from train.checkpoint import CheckpointError, read_meta, transfer_model_weights

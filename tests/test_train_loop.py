@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from test_train_support import REPO, SyntheticCache, make_dataset, standin_config, standin_factory
+from conftest import REPO
+from train_support import SyntheticCache, make_dataset, standin_config, standin_factory
 
 from train.checkpoint import CheckpointError, read_meta
 from train.data import DataError
@@ -86,7 +87,7 @@ def test_data_workers_give_the_same_losses_across_a_resume(ds, tmp_path):
 def test_a_mixture_of_datasets_with_data_workers_gives_the_same_losses(ds, tmp_path):
     """Two roots (the trainer's mixture path, per-window items collated in the workers' ring slots): bitwise
     the loss sequence of in-process loading."""
-    from test_train_support import make_dataset
+    from train_support import make_dataset
 
     other = make_dataset(tmp_path / "other", lengths=(6, 8))
     mix = ["--data.roots", str(ds), str(other), "--steps=4"]
@@ -152,7 +153,7 @@ def test_sigterm_saves_and_resume_continues(ds, tmp_path):
     (tmp_path / "spec.json").write_text(json.dumps(spec))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(
-        [sys.executable, str(REPO / "tests" / "test_train_support.py"), str(tmp_path / "spec.json")],
+        [sys.executable, str(REPO / "tests" / "train_support.py"), str(tmp_path / "spec.json")],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -189,7 +190,7 @@ def test_kill9_then_resume_continues_the_exact_sequence(ds, tmp_path):
     (tmp_path / "spec.json").write_text(json.dumps(spec))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(
-        [sys.executable, str(REPO / "tests" / "test_train_support.py"), str(tmp_path / "spec.json")],
+        [sys.executable, str(REPO / "tests" / "train_support.py"), str(tmp_path / "spec.json")],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -283,7 +284,7 @@ def test_workers_of_a_killed_launcher_save_and_stop(ds, tmp_path):
             "--master_port=0",
             "--rdzv_backend=c10d",
             "--rdzv_endpoint=localhost:0",
-            str(REPO / "tests" / "test_train_support.py"),
+            str(REPO / "tests" / "train_support.py"),
             str(tmp_path / "spec.json"),
         ],
         env=env,

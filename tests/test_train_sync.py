@@ -14,7 +14,7 @@ import sys
 import pytest
 import torch
 import torch.distributed as dist
-from test_train_support import StandIn, make_dataset, standin_config
+from train_support import StandIn, make_dataset, standin_config
 
 from train.metrics import read_metrics
 from train.trainer import NonFiniteLossError, run

@@ -9,7 +9,7 @@ from typing import Annotated
 
 import pytest
 import tyro
-from test_train_support import REPO
+from conftest import REPO
 
 from common.exitcodes import BAD_INPUT
 from common.typed_cli import POSITIVE_INT, CliError, check_ranges, option_rows, parse, ranged
@@ -121,7 +121,6 @@ def test_docs_cli_md_is_generated_from_the_parsers():
         [sys.executable, str(REPO / "scripts" / "cli_docs.py"), "--check"], capture_output=True, text=True
     )
     assert proc.returncode == 0, proc.stderr
-    sys.path.insert(0, str(REPO / "scripts"))
     import cli_docs
 
     text = cli_docs.render()

@@ -9,8 +9,7 @@ import os
 import shutil
 
 import pytest
-from conftest import artifact
-from libero_fixtures import write_libero_file
+from conftest import cache_vggt, ingest_libero
 
 from pipeline.cache import TokenCache
 from pipeline.cli import main as pipeline_main
@@ -30,29 +29,8 @@ BAD_NAMES = [
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("names")
-    write_libero_file(root / "src" / "a_demo.hdf5", num_demos=2, lengths=[5, 4], size=32)
-    ds = root / "ds"
-    assert pipeline_main(["ingest", "libero", str(root / "src"), "--out", str(ds), "--no-progress"]) == 0
-    fixture = artifact("vggt_omega_parity_a")
-    assert (
-        pipeline_main(
-            [
-                "cache-vggt",
-                str(ds),
-                "--checkpoint",
-                str(fixture / "weights.safetensors"),
-                "--config",
-                str(fixture / "config.json"),
-                "--resolution",
-                "64",
-                "--dtype",
-                "int8",
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
+    ds = ingest_libero(tmp_path_factory.mktemp("names") / "ds", [5, 4])
+    cache_vggt(ds, "--dtype", "int8")
     return ds
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import REPO
 from safetensors.torch import load_file, save_file
 
 from model.vggt_omega import (
@@ -28,7 +29,6 @@ from model.vggt_omega import (
 from model.vggt_omega.parity import load_fixture
 from model.vggt_omega.parity import main as parity_main
 
-REPO = Path(__file__).resolve().parents[1]
 ARTIFACTS = REPO / "tests" / "artifacts"  # copied from the shared fixtures (official reduced-size outputs)
 FIXTURE = ARTIFACTS / "vggt_omega_parity_a"
 KEYS_JSON = ARTIFACTS / "vggt_omega_1b_512_keys.json"

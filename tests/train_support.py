@@ -1,6 +1,6 @@
 """Shared pieces of the train/ tests (no tests here): a small stand-in model with the GWM-VLA contract
 `forward(batch) -> (loss, metrics)`, a synthetic VGGT cache implementing pipeline.loader.WindowCache, a
-tiny ingested LIBERO dataset, and the torchrun worker (`python tests/test_train_support.py SPEC.json`)."""
+tiny ingested LIBERO dataset, and the torchrun worker (`python tests/train_support.py SPEC.json`)."""
 
 from __future__ import annotations
 
@@ -13,10 +13,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))
 
 
 class Block(nn.Module):
