@@ -16,12 +16,17 @@ same for every entry point:
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import dataclasses
+import functools
+import inspect
 import io
 import math
 import re
 import sys
+import textwrap
+import tokenize
 import types
 import typing
 from collections.abc import Sequence
@@ -136,6 +141,26 @@ def parse[T](
     `style="command"` (the `pipeline` verbs, sim_eval, scripts): `--kebab-case` options (underscores accepted
     too) and booleans as switches (`--no-render`). `style="config"` (the training config tree, torchtitan's
     way): `--section.field=value` with the field names as written and booleans taking true/false."""
+    return _parse(cls, argv, default, prog, description, quiet, style, known_only=False)
+
+
+def parse_known[T](cls: type[T], argv: Sequence[str], *, quiet: bool = False) -> tuple[T, list[str]]:
+    """(`cls` parsed from the options of `argv` that name its fields, the other items in their order), command
+    style; tyro's own `--help` is off (a field of `cls` may take `--help`). For a launcher whose own options
+    choose what parses the rest (train/cli.py: `--config NAME` picks the recipe that the rest overrides)."""
+    return _parse(cls, argv, None, None, None, quiet, "command", known_only=True)
+
+
+def _parse(
+    cls: Any,
+    argv: Sequence[str],
+    default: Any,
+    prog: str | None,
+    description: str | None,
+    quiet: bool,
+    style: str,
+    known_only: bool,
+) -> Any:
     if style not in ("command", "config"):
         raise ValueError(f"style={style!r}: expected 'command' or 'config'")
     markers = (tyro.conf.FlagConversionOff,) if style == "config" else (tyro.conf.FlagCreatePairsOff,)
@@ -147,13 +172,16 @@ def parse[T](
         "config": markers,
         "registry": REGISTRY,
     }
+    if known_only:
+        kwargs.update(return_unknown_args=True, add_help=False)
     if default is not None:
         kwargs["default"] = default
     err = io.StringIO()
     try:
         try:
             with contextlib.redirect_stderr(err):
-                return tyro.cli(cls, **kwargs)
+                result = tyro.cli(cls, **kwargs)
+                return (result[0], list(result[1])) if known_only else result
         except SystemExit as e:
             if e.code in (0, None):  # --help
                 raise
@@ -222,6 +250,26 @@ def ranged(
     return Annotated[kind | None if optional else kind, spec, _Range(check, text)]
 
 
+def choice(names: Sequence[str], what: str) -> Any:
+    """`Annotated[str, ...]` for an option that names one of `names` (a recipe, a source): any other value
+    stops at parse time with "'x': unknown <what>; known: ..." naming the option."""
+    known = tuple(names)
+
+    def from_text(args: list[str]) -> str:
+        if args[0] not in known:
+            raise ValueError(f"{args[0]!r}: unknown {what}; known: {', '.join(known)}")
+        return args[0]
+
+    spec = PrimitiveConstructorSpec(
+        nargs=1,
+        metavar="{" + ",".join(known) + "}",
+        instance_from_str=from_text,
+        is_instance=lambda x: x in known,
+        str_from_instance=lambda x: [x],
+    )
+    return Annotated[str, spec]
+
+
 @dataclasses.dataclass(frozen=True)
 class _Range:
     """The range check of a `ranged` field, for `check_ranges` (programmatic construction) and the docs."""
@@ -267,13 +315,77 @@ def _type_text(hint: Any) -> str:
     return getattr(base, "__name__", str(base))
 
 
-def _help_of(cls: Any, name: str, hint: Any) -> str:
-    for meta in getattr(hint, "__metadata__", ()):
-        if isinstance(meta, tyro.conf._confstruct._ArgConfig) and meta.help:
-            return meta.help
-    from tyro._docstrings import get_field_docstring  # tyro's own reader: the help the parser prints
+_ARG_CONFIG = type(tyro.conf.arg())  # what `tyro.conf.arg(help=...)` puts in a field's Annotated metadata
 
-    return get_field_docstring(cls, name, ()) or ""
+
+def _help_of(cls: Any, name: str, hint: Any) -> str:
+    """A field's help as the parser prints it: `tyro.conf.arg(help=...)`, else the docstring under the field."""
+    for meta in getattr(hint, "__metadata__", ()):
+        if isinstance(meta, _ARG_CONFIG) and meta.help:
+            return meta.help
+    return field_docstrings(cls).get(name, "")
+
+
+@functools.cache
+def _field_help(cls: type) -> tuple[dict[str, str], dict[str, str]]:
+    """({field: docstring}, {field: comment}) of the fields a class body declares, read from its source by the
+    rules tyro prints help from: the string literal under the field; else the comment on its line; else the
+    comment lines right above it, which also apply to the fields that follow it line by line ("a and b: ...";
+    a `#:` comment to its field only). A class without source (made at run time) has none."""
+    try:
+        source = textwrap.dedent(inspect.getsource(cls))
+        tree = ast.parse(source)
+    except (OSError, TypeError, SyntaxError):
+        return {}, {}
+    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+    docs: dict[str, str] = {}
+    fields: dict[int, tuple[str, int]] = {}  # first line -> (field, last line)
+    for node, after in zip(body, [*body[1:], None], strict=True):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            fields[node.lineno] = (node.target.id, node.end_lineno or node.lineno)
+            value = after.value if isinstance(after, ast.Expr) else None
+            if isinstance(value, ast.Constant) and isinstance(value.value, str):
+                docs[node.target.id] = inspect.cleandoc(value.value)
+    lines = source.splitlines()
+    inline = {
+        tok.start[0]: tok.string
+        for tok in tokenize.generate_tokens(io.StringIO(source).readline)
+        if tok.type == tokenize.COMMENT and lines[tok.start[0] - 1][: tok.start[1]].strip()
+    }
+    comments: dict[str, str] = {}
+    buffer: list[tuple[str, bool]] = []  # (text, is a `#:` comment)
+    row = 1
+    while row <= len(lines):
+        text = lines[row - 1].strip()
+        if row in fields:
+            name, last = fields[row]
+            if last in inline:
+                comments[name] = inline[last].removeprefix("#:").removeprefix("#").strip()
+                buffer = []
+            elif buffer:
+                comments[name] = " ".join(t for t, _ in buffer)
+                if any(sphinx for _, sphinx in buffer) or last + 1 not in fields:
+                    buffer = []
+            row = last + 1
+            continue
+        if text.startswith("#"):
+            buffer.append((text.removeprefix("#:").removeprefix("#").strip(), text.startswith("#:")))
+        else:
+            buffer = []
+        row += 1
+    return docs, comments
+
+
+def field_docstrings(cls: type) -> dict[str, str]:
+    """{field: help} of a dataclass and its bases, the help text tyro prints for each option (docstrings under
+    the fields first, the nearest class first, then comments). tyro's own reader is private API
+    (`tyro._docstrings`), so the option reference reads the source with the same rules."""
+    bases = [c for c in cls.__mro__ if c.__module__ != "builtins"]
+    out: dict[str, str] = {}
+    for part in (1, 0):  # comments, then docstrings over them
+        for klass in reversed(bases):
+            out.update(_field_help(klass)[part])
+    return out
 
 
 def option_rows(

@@ -12,7 +12,17 @@ import tyro
 from conftest import REPO
 
 from common.exitcodes import BAD_INPUT
-from common.typed_cli import POSITIVE_INT, CliError, check_ranges, option_rows, parse, ranged
+from common.typed_cli import (
+    POSITIVE_INT,
+    CliError,
+    check_ranges,
+    choice,
+    field_docstrings,
+    option_rows,
+    parse,
+    parse_known,
+    ranged,
+)
 
 
 @dataclasses.dataclass
@@ -112,6 +122,56 @@ def test_option_rows_are_the_parsed_fields():
     assert rows["`--limit`"] == ["int >= 1 or None", "`None`", "at most N"]
     assert rows["`--fast`"] == ["switch", "off", "a switch"]
     assert rows["`--section.depth`"] == ["int >= 1", "`2`", "layers"]
+
+
+@dataclasses.dataclass
+class Launcher:
+    recipe: choice(["small", "large"], "recipe") = "small"
+    """which recipe"""
+    dry_run: bool = False
+
+
+def test_parse_known_takes_its_options_and_leaves_the_rest_in_order():
+    argv = ["--section.depth=3", "--recipe", "large", "--data.roots", "a", "b", "--dry-run", "-h"]
+    launcher, rest = parse_known(Launcher, argv, quiet=True)
+    assert launcher == Launcher("large", True)
+    assert rest == [
+        "--section.depth=3",
+        "--data.roots",
+        "a",
+        "b",
+        "-h",
+    ]  # no help of its own: -h is the rest's
+    with pytest.raises(CliError, match="--recipe: 'huge': unknown recipe; known: small, large"):
+        parse_known(Launcher, ["--recipe=huge"], quiet=True)
+
+
+@dataclasses.dataclass
+class Commented:
+    a: int = 1  # on a's line
+    # above b and c,
+    # two lines
+    b: int = 2
+    c: int = 3
+    #: above d only
+    d: int = 4
+    e: int = 5
+
+    f: int = 6  # on f's line
+    """under f (a docstring wins over a comment)"""
+
+
+@dataclasses.dataclass
+class Derived(Commented):
+    c: int = 7
+    """c redefined"""
+
+
+def test_field_help_follows_the_parsers_rules():
+    expected = {"a": "on a's line", "b": "above b and c, two lines", "c": "above b and c, two lines"}
+    expected |= {"d": "above d only", "f": "under f (a docstring wins over a comment)"}
+    assert field_docstrings(Commented) == expected
+    assert field_docstrings(Derived) == expected | {"c": "c redefined"}
 
 
 def test_docs_cli_md_is_generated_from_the_parsers():

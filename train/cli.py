@@ -6,30 +6,48 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shlex
 import sys
+from collections.abc import Callable, Mapping
+from typing import Annotated, Any
+
+import tyro
 
 from common.exitcodes import BAD_INPUT, BUSY, FAILED, OK
+from common.typed_cli import choice, parse_known
 from train.overrides import ConfigError, apply_overrides, to_dict
-from train.recipes import RECIPES, TrainConfig, get_recipe
+from train.recipes import RECIPES
+
+Recipes = Mapping[str, Callable[[], Any]]
 
 
-def parse_config(argv: list[str], default_recipe: str) -> tuple[TrainConfig, bool]:
-    """(resolved config, print-only flag) from `--config NAME` + overrides."""
-    argv = list(argv)
-    name, print_only = default_recipe, False
-    if "--print-config" in argv:
-        argv.remove("--print-config")
-        print_only = True
-    for i, item in enumerate(argv):
-        if item == "--config" or item.startswith("--config="):
-            name = item.partition("=")[2] if "=" in item else (argv[i + 1] if i + 1 < len(argv) else "")
-            del argv[i : i + (1 if "=" in item else 2)]
-            break
-    if name not in RECIPES:
-        raise ConfigError(f"--config {name!r}: unknown recipe; known: {', '.join(sorted(RECIPES))}")
-    return apply_overrides(get_recipe(name), argv), print_only
+def launch_options(recipes: Recipes, default_recipe: str) -> type:
+    """The launcher's own options, parsed by tyro before the rest of the command line overrides the chosen
+    recipe's fields: `--config NAME` (one of `recipes`), `--print-config`, `--help` / `-h`."""
+    return dataclasses.make_dataclass(
+        "LaunchOptions",
+        [
+            ("config", choice(sorted(recipes), "recipe"), dataclasses.field(default=default_recipe)),
+            ("print_config", bool, dataclasses.field(default=False)),
+            ("help", Annotated[bool, tyro.conf.arg(aliases=("-h",))], dataclasses.field(default=False)),
+        ],
+    )
+
+
+def parse_command(argv: list[str], recipes: Recipes, default_recipe: str) -> tuple[Any, Any]:
+    """(launcher options, resolved config) of a command line: tyro parses `--config`, `--print-config` and
+    `--help` (common/typed_cli.parse_known), the other items override the recipe's fields (train/overrides.py).
+    For `--help` the config is the recipe with whichever overrides parse (the help shows what would run)."""
+    launch, rest = parse_known(launch_options(recipes, default_recipe), argv, quiet=True)
+    recipe = recipes[launch.config]()
+    if launch.help:
+        try:
+            return launch, apply_overrides(recipe, rest)
+        except ConfigError:
+            return launch, recipe
+    return launch, apply_overrides(recipe, rest)
 
 
 def flat_fields(values: dict, prefix: str = "") -> list[tuple[str, object]]:
@@ -59,15 +77,10 @@ def scalar_text(value: object) -> str:
     return value if isinstance(value, str) else json.dumps(value)
 
 
-def usage(argv: list[str], default_recipe: str) -> str:
+def usage(doc: str, recipes: Recipes, default_recipe: str, cfg: Any) -> str:
     """--help: how to call, the recipes, and every field of the chosen recipe with its value."""
-    rest = [a for a in argv if a not in ("-h", "--help")]
-    try:
-        cfg, _ = parse_config(rest, default_recipe)
-    except (ConfigError, KeyError):
-        cfg = get_recipe(default_recipe)
-    lines = [(__doc__ or "").strip(), "", f"recipes (--config NAME, default {default_recipe}):"]
-    for name, factory in sorted(RECIPES.items()):
+    lines = [doc.strip(), "", f"recipes (--config NAME, default {default_recipe}):"]
+    for name, factory in sorted(recipes.items()):
         lines.append(f"  {name:<24}{(factory.__doc__ or '').strip().splitlines()[0]}")
     lines += [
         "",
@@ -80,17 +93,17 @@ def usage(argv: list[str], default_recipe: str) -> str:
 
 def main(argv: list[str] | None, default_recipe: str, require_init: bool = False) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if "-h" in argv or "--help" in argv:
-        print(usage(list(argv), default_recipe))
-        return OK
     try:
-        cfg, print_only = parse_config(argv, default_recipe)
+        launch, cfg = parse_command(list(argv), RECIPES, default_recipe)
+        if launch.help:
+            print(usage(__doc__ or "", RECIPES, default_recipe, cfg))
+            return OK
         if require_init and cfg.checkpoint.init_from is None and cfg.checkpoint.resume in ("none", "auto"):
             raise ConfigError("fine-tuning needs --checkpoint.init_from=<pretrain checkpoint dir>")
-    except (ConfigError, KeyError) as e:
+    except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return BAD_INPUT
-    if print_only:
+    if launch.print_config:
         print(json.dumps(to_dict(cfg), indent=1))
         return OK
     from train.checkpoint import CheckpointError, RunLockError

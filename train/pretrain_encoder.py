@@ -18,58 +18,24 @@ if __name__ == "__main__":  # run as a script: import the package `train`, not t
 import json
 
 from common.exitcodes import BAD_INPUT, BUSY, FAILED, OK
-from train.cli import flat_fields, override_text
-from train.encoder_recipes import ENCODER_RECIPES, EncoderTrainConfig, get_encoder_recipe
-from train.overrides import ConfigError, apply_overrides, to_dict
+from train.cli import parse_command, usage
+from train.encoder_recipes import ENCODER_RECIPES
+from train.overrides import ConfigError, to_dict
 
 DEFAULT_RECIPE = "encoder_debug"
 
 
-def parse_config(argv: list[str]) -> tuple[EncoderTrainConfig, bool]:
-    """(resolved config, print-only flag) from `--config NAME` + overrides."""
-    argv = list(argv)
-    name, print_only = DEFAULT_RECIPE, "--print-config" in argv
-    if print_only:
-        argv.remove("--print-config")
-    for i, item in enumerate(argv):
-        if item == "--config" or item.startswith("--config="):
-            name = item.partition("=")[2] if "=" in item else (argv[i + 1] if i + 1 < len(argv) else "")
-            del argv[i : i + (1 if "=" in item else 2)]
-            break
-    if name not in ENCODER_RECIPES:
-        raise ConfigError(f"--config {name!r}: unknown recipe; known: {', '.join(sorted(ENCODER_RECIPES))}")
-    return apply_overrides(get_encoder_recipe(name), argv), print_only
-
-
-def usage(argv: list[str]) -> str:
-    """--help: how to call, the recipes, and every field of the chosen recipe with its value."""
-    try:
-        cfg, _ = parse_config([a for a in argv if a not in ("-h", "--help")])
-    except (ConfigError, KeyError):
-        cfg = get_encoder_recipe(DEFAULT_RECIPE)
-    lines = [(__doc__ or "").strip(), "", f"recipes (--config NAME, default {DEFAULT_RECIPE}):"]
-    for name, factory in sorted(ENCODER_RECIPES.items()):
-        lines.append(f"  {name:<24}{(factory.__doc__ or '').strip().splitlines()[0]}")
-    lines += [
-        "",
-        f"fields of --config {cfg.name} (override any with --section.field=value; booleans true/false, "
-        "None for none, tuples as --section.field v1 v2):",
-    ]
-    lines += [f"  {override_text(key, value)}" for key, value in flat_fields(to_dict(cfg))]
-    return "\n".join(lines)
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if "-h" in argv or "--help" in argv:
-        print(usage(list(argv)))
-        return OK
     try:
-        cfg, print_only = parse_config(argv)
-    except (ConfigError, KeyError) as e:
+        launch, cfg = parse_command(list(argv), ENCODER_RECIPES, DEFAULT_RECIPE)
+    except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return BAD_INPUT
-    if print_only:
+    if launch.help:
+        print(usage(__doc__ or "", ENCODER_RECIPES, DEFAULT_RECIPE, cfg))
+        return OK
+    if launch.print_config:
         print(json.dumps(to_dict(cfg), indent=1))
         return OK
     from train.checkpoint import CheckpointError, RunLockError
