@@ -23,6 +23,7 @@ from pathlib import Path
 
 from episodes import make_episodes, quiet_third_party_logs, write_lerobot, write_libero_files
 from harness import (
+    Headline,
     fmt,
     interleaved_trials,
     load_average,
@@ -191,7 +192,21 @@ def report(
     )
     print("\n" + body)
     if not args.no_doc:
-        write_dated_section("ingest", "Ingest: frames/s vs LeRobot's dataset writer", body, stamp)
+        peer = {
+            "lerobot-default": "LeRobot writer (default)",
+            "lerobot-streaming": "LeRobot writer (`streaming_encoding=True`)",
+        }[best]
+        headlines = [
+            Headline(
+                f"ingest frames/s, `pipeline ingest libero --workers {n}`",
+                f"{rates[f'ours-w{n}'] / ref:.1f}x",
+                peer,
+            )
+            for n in (1, 2)
+        ]
+        write_dated_section(
+            "ingest", "Ingest: frames/s vs LeRobot's dataset writer", body, stamp, headlines=headlines
+        )
 
 
 if __name__ == "__main__":

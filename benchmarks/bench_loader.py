@@ -44,6 +44,7 @@ from episodes import (
     write_libero_files,
 )
 from harness import (
+    Headline,
     fmt,
     interleaved_trials,
     load_average,
@@ -452,7 +453,7 @@ def report(
     cores = os.cpu_count() or 1
     med = {k: median(v) for k, v in rates.items()}
     rows = []
-    headline = []
+    headline, headlines = [], []
     for w in args.workers_list:
         best = max(backends, key=lambda b: med[f"lerobot-{b} w{w}"])
         ref = med[f"lerobot-{best} w{w}"]
@@ -496,6 +497,13 @@ def report(
                 ]
             )
         top = max((1, 2), key=lambda t: med[f"ours w{w} t{t}"])
+        headlines.append(
+            Headline(
+                f"loader windows/s, trainer's path, {w} workers",
+                f"{med[f'ours w{w} t{top}'] / ref:.1f}x",
+                f"LeRobotDataset ({best})",
+            )
+        )
         headline.append(
             f"{w} workers: ours (decode_threads {top}) / LeRobot ({best}) = **{med[f'ours w{w} t{top}'] / ref:.1f}x**, "
             f"ours at {med[f'ours w{w} t{top}'] / bound:.0%} of the JPEG-decode bound for {procs} process(es)"
@@ -598,7 +606,7 @@ def report(
     )
     print("\n" + body)
     if not args.no_doc:
-        write_dated_section("loader", "Loader: windows/s vs LeRobotDataset", body, stamp)
+        write_dated_section("loader", "Loader: windows/s vs LeRobotDataset", body, stamp, headlines=headlines)
 
 
 if __name__ == "__main__":

@@ -29,7 +29,17 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from harness import REPO, fmt, load_average, machine_lines, md_table, median, version, write_dated_section
+from harness import (
+    REPO,
+    Headline,
+    fmt,
+    load_average,
+    machine_lines,
+    md_table,
+    median,
+    version,
+    write_dated_section,
+)
 
 from common.typed_cli import parse
 
@@ -245,7 +255,14 @@ def main() -> None:
         title = "LIBERO harness (sim_eval): scripted expert" + (
             "" if args.only_success else ", workers, step time"
         )
-        write_dated_section("sim_eval", title, body, stamp)
+        claim = f"scripted expert on {SUITE}, {args.trials} official init states per task"
+        write_dated_section(
+            "sim_eval",
+            title,
+            body,
+            stamp,
+            headlines=[Headline(claim, f"{wins}/{total} = {100 * rate:.0f} %")],
+        )
 
 
 def timing_sections(args: SimEvalBenchOptions) -> str:
