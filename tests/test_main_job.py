@@ -49,6 +49,7 @@ def collected(tmp_path_factory):
     return {"out": out, "argv": argv, "report": report}
 
 
+@pytest.mark.slow  # the simulator collects demos first (the module's `collected` fixture: 140 s here)
 def test_collection_keeps_successes_on_new_init_states_and_resumes(collected):
     from sim_eval.collect import ATTEMPTS_FILE, collect_seed, main
     from sim_eval.libero_env import load_init_states
@@ -84,6 +85,7 @@ def test_collection_keeps_successes_on_new_init_states_and_resumes(collected):
     assert {p: _sha(p) for p in files} == before
 
 
+@pytest.mark.slow  # the simulator collects demos first (the module's `collected` fixture: 140 s here)
 def test_collected_demos_ingest_with_the_actions_the_env_received(collected, tmp_path):
     from pipeline.cli import main
     from pipeline.dataset import ShardedDataset
@@ -265,6 +267,7 @@ def cached(collected, tmp_path_factory):
     return ds_dir, cache
 
 
+@pytest.mark.slow  # the simulator collects demos first (the module's `collected` fixture: 140 s here)
 def test_embedded_cache_says_what_it_is_and_the_trainer_takes_its_shapes(cached, tmp_path):
     from train.overrides import apply_overrides
     from train.recipes import debug
@@ -298,6 +301,7 @@ def test_embedded_cache_says_what_it_is_and_the_trainer_takes_its_shapes(cached,
     assert meta["config"]["model"]["world_model"]["token_dim"] == 128  # the checkpoint records fitted sizes
 
 
+@pytest.mark.slow  # the simulator collects demos first (the module's `collected` fixture: 140 s here)
 def test_a_cache_that_does_not_fit_the_model_is_refused(cached, tmp_path):
     from train.data import DataError
     from train.overrides import apply_overrides
@@ -391,6 +395,7 @@ def test_main_job_ingests_the_state_it_was_measured_with(tmp_path, monkeypatch):
     assert main_job.prepare_data(args, out, main_job.Stages(out)) == (out / "dataset", cache)
 
 
+@pytest.mark.slow  # the simulator collects demos first (the module's `collected` fixture: 140 s here)
 def test_collected_demos_replay_with_ground_truth_depth(collected, cached, tmp_path):
     """`pipeline ingest robosuite --depth` re-renders the collection (its env_args, its bare BDDL file name, its
     MuJoCo states): the images equal the collected ones up to rendering noise, and the depth is the

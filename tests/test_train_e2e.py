@@ -37,6 +37,7 @@ def config(ds, out, *extra):
     )
 
 
+@pytest.mark.slow  # three training runs and an export: 80 s here
 def test_debug_recipe_resumes_exactly_and_exports_the_same_policy(ds, tmp_path):
     from pipeline.dataset import ShardedDataset
 

@@ -182,6 +182,7 @@ def test_sigterm_saves_and_resume_continues(ds, tmp_path):
     assert losses(tmp_path / "sig") == losses(tmp_path / "ref")
 
 
+@pytest.mark.slow  # two training runs in subprocesses: 106 s here
 def test_kill9_then_resume_continues_the_exact_sequence(ds, tmp_path):
     """SIGKILL (no chance to save) mid-run: the resume starts from the last periodic checkpoint, and every
     step it runs reproduces the uninterrupted run's loss bitwise."""
