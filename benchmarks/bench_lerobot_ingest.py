@@ -27,7 +27,16 @@ import time
 from pathlib import Path
 
 import numpy as np
-from harness import fmt, interleaved_trials, machine_lines, md_table, median, version, write_dated_section
+from harness import (
+    Headline,
+    fmt,
+    interleaved_trials,
+    machine_lines,
+    md_table,
+    median,
+    version,
+    write_dated_section,
+)
 
 from common.typed_cli import POSITIVE_INT, parse
 
@@ -178,7 +187,18 @@ def main() -> None:
     print(body)
     if not args.no_doc:
         stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-        write_dated_section("lerobot_ingest", "LeRobot (SO-101) ingest: frames/s per worker", body, stamp)
+        headline = Headline(
+            "LeRobot (SO-101) ingest, one worker",
+            f"{rates['ingest']:.1f} frames/s",
+            f"decoding alone: {rates['decode only']:.1f} frames/s",
+        )
+        write_dated_section(
+            "lerobot_ingest",
+            "LeRobot (SO-101) ingest: frames/s per worker",
+            body,
+            stamp,
+            headlines=[headline],
+        )
 
 
 if __name__ == "__main__":

@@ -21,7 +21,16 @@ from pathlib import Path
 
 import numpy as np
 from episodes import render_view
-from harness import fmt, interleaved_trials, machine_lines, md_table, median, version, write_dated_section
+from harness import (
+    Headline,
+    fmt,
+    interleaved_trials,
+    machine_lines,
+    md_table,
+    median,
+    version,
+    write_dated_section,
+)
 
 from common.typed_cli import parse
 
@@ -233,7 +242,14 @@ def report(args, results: dict[str, list[float]], frames: int, per_camera: int, 
     print("\n" + body)
     if not args.no_doc:
         stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-        write_dated_section("rosbag", "Ingest: ROS bags, frames/s vs decoding alone", body, stamp)
+        headline = Headline(
+            "ROS bag ingest frames/s, one worker",
+            f"{w1 / ref:.2f}x ({fmt(w1, 1)} vs {fmt(ref, 1)} frames/s)",
+            "decoding alone",
+        )
+        write_dated_section(
+            "rosbag", "Ingest: ROS bags, frames/s vs decoding alone", body, stamp, headlines=[headline]
+        )
 
 
 if __name__ == "__main__":
