@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from test_train_support import SyntheticCache, make_dataset
+from train_support import SyntheticCache, make_dataset
 
 from model.gwm_vla import load_policy  # the one reader of exported policies (sim_eval's too)
 from train.export import export_policy
@@ -37,6 +37,7 @@ def config(ds, out, *extra):
     )
 
 
+@pytest.mark.slow  # three training runs and an export: 80 s here
 def test_debug_recipe_resumes_exactly_and_exports_the_same_policy(ds, tmp_path):
     from pipeline.dataset import ShardedDataset
 

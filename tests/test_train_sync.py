@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 import torch
 import torch.distributed as dist
-from test_train_support import StandIn, SyntheticCache, make_dataset, standin_config
+from train_support import StandIn, SyntheticCache, make_dataset, standin_config
 
 from train.metrics import read_metrics
 from train.trainer import NonFiniteLossError, Trainer, run
