@@ -104,8 +104,8 @@ def launch(kind: str, nproc: int, paths: dict[str, Path], out: Path, args) -> di
         cmd += [
             "--dataset.repo_id=bench/synthetic",
             f"--dataset.root={paths['lerobot']}",
-            "--policy.type=gwm_vla",  # the debug recipe's model, sizes from the data: what ours trains
-            "--policy.recipe=debug",
+            "--policy.type=gwm_vla",  # model.configs tiny = the debug recipe's model (sizes from the data): what ours trains
+            "--policy.model_config=tiny",
             f"--policy.n_action_steps={tiny_config().horizon}",
             "--policy.push_to_hub=false",
             "--policy.device=cpu",
@@ -240,8 +240,8 @@ def report(args, results, failed: dict[str, str]) -> None:
             *machine_lines({"accelerate": version("accelerate")}),
             f"- data: {args.episodes} synthetic episodes x {args.frames} frames, two 64 px views, written by LeRobot's "
             "writer (mp4); ours reads them through `pipeline ingest lerobot` (JPEG shards)",
-            "- model: the `debug` recipe's tiny GWM-VLA from scratch on both sides (LeRobot: `--policy.type=gwm_vla "
-            "--policy.recipe=debug`), sizes from the data, action loss only (no cache); 2 LeRobot processes by "
+            "- model: the `debug` recipe's tiny GWM-VLA (model.configs `tiny`) from scratch on both sides (LeRobot: `--policy.type=gwm_vla "
+            "--policy.model_config=tiny`), sizes from the data, action loss only (no cache); 2 LeRobot processes by "
             "`accelerate launch --multi_gpu` (CPU DDP, gloo)",
             f"- per-process batch "
             f"{args.batch_size}, {args.num_workers} DataLoader workers, {args.warmup} + {args.steps} steps, "

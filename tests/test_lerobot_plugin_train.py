@@ -1,5 +1,5 @@
 """LeRobot's own trainer trains the plugin's GWM-VLA (`lerobot-train`, CPU, offline): a fresh policy from a recipe
-(`--policy.type=gwm_vla --policy.recipe=debug`) on a LeRobot dataset written by LeRobot's writer, then a
+(`--policy.type=gwm_vla --policy.model_config=tiny`) on a LeRobot dataset written by LeRobot's writer, then a
 fine-tune of the folder it saved (`--policy.path`, where lerobot-train overrides the normalizer steps). The
 folder's processors normalise by the training code's rule with the dataset's statistics; fine-tuning moves the
 VLM and the action head and leaves the frozen world model bitwise (action loss only: no cache)."""
@@ -88,12 +88,12 @@ def test_lerobot_train_trains_a_fresh_policy_then_fine_tunes_it(dataset, tmp_pat
 
     fresh = tmp_path / "fresh"
     log = lerobot_train(
-        dataset, fresh, 2, "--policy.type=gwm_vla", "--policy.recipe=debug", "--policy.n_action_steps=4"
+        dataset, fresh, 2, "--policy.type=gwm_vla", "--policy.model_config=tiny", "--policy.n_action_steps=4"
     )
     assert f"dataset.num_frames={sum(LENGTHS)}" in log and "Effective batch size: 2 x 1" in log
     first = saved(fresh, 2)
     cfg = json.loads((first / "config.json").read_text())
-    assert cfg["type"] == "gwm_vla" and cfg["recipe"] == "debug"
+    assert cfg["type"] == "gwm_vla" and cfg["model_config"] == "tiny"
     assert (cfg["model"]["state_dim"], cfg["model"]["action_dim"]) == (5, 5)
     assert [v["name"] for v in cfg["dataset"]["views"]] == ["front", "wrist"]
     assert cfg["dataset"]["state_names"] == NAMES == cfg["state_input_names"]

@@ -7,8 +7,8 @@ arrives from the env or robot (`input_features`, keyed as the env/robot names th
 (`output_features`: `action`); the preprocessor's `gwm_vla_observation` step maps the one onto the other by
 name (processor_gwm_vla.py).
 
-A fresh policy (`lerobot-train --policy.type=gwm_vla --policy.recipe=NAME`) takes `model` from the
-train/recipes.py recipe NAME (LeRobot reads the horizon before it opens the dataset); LeRobot's make_policy then
+A fresh policy (`lerobot-train --policy.type=gwm_vla --policy.model_config=NAME`) takes `model` from the
+model.configs config NAME (`tiny`, `paper`; LeRobot reads the horizon before it opens the dataset); LeRobot's make_policy then
 hands the dataset's features to `set_dataset_feature_metadata`, which sets state_dim / action_dim from them (as
 train/pretrain.py's sizes_from_data) and builds `dataset` (views = the camera keys, names as `pipeline ingest
 lerobot` gives them), so the folder LeRobot saves describes the policy as an export does.
@@ -16,6 +16,7 @@ lerobot` gives them), so the folder LeRobot saves describes the policy as an exp
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,6 +24,8 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+
+from model.configs import CONFIGS
 
 POLICY_TYPE = "gwm_vla"
 IMAGE_PREFIX = "observation.images."
@@ -51,7 +54,9 @@ class GwmVlaConfig(PreTrainedConfig):
     """the checkpoint this policy was exported from"""
     step: int | None = None
     recipe: str | None = None
-    """the train/recipes.py recipe: of the checkpoint (an export), or the one a fresh policy's model comes from"""
+    """the train/recipes.py recipe of the checkpoint an export came from (provenance only)"""
+    model_config: str | None = None
+    """a fresh policy's model: a model.configs config name (tiny, paper); the plugin does not import train/"""
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,  # the model normalises pixels itself (Qwen3-VL's processor)
@@ -70,13 +75,12 @@ class GwmVlaConfig(PreTrainedConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not self.model and self.recipe is not None:  # a fresh policy
-            from train.overrides import to_dict
-            from train.recipes import RECIPES
-
-            if self.recipe not in RECIPES:
-                raise ValueError(f"gwm_vla: recipe {self.recipe!r}; known: {sorted(RECIPES)}")
-            self.model = to_dict(RECIPES[self.recipe]().model)
+        if not self.model and self.model_config is not None:  # a fresh policy
+            if self.model_config not in CONFIGS:
+                raise ValueError(
+                    f"gwm_vla: --policy.model_config={self.model_config!r}; known: {sorted(CONFIGS)}"
+                )
+            self.model = dataclasses.asdict(CONFIGS[self.model_config]())
         if self.model and not 1 <= self.n_action_steps <= self.horizon:
             raise ValueError(
                 f"n_action_steps={self.n_action_steps} must be in [1, horizon={self.horizon}] "
@@ -87,7 +91,7 @@ class GwmVlaConfig(PreTrainedConfig):
     def horizon(self) -> int:
         if "horizon" not in self.model:
             raise ValueError(
-                "gwm_vla: the config has no model: --policy.recipe=NAME builds a fresh one (train/recipes.py), "
+                "gwm_vla: the config has no model: --policy.model_config=NAME builds a fresh one (model.configs), "
                 "--policy.path=DIR loads an exported one"
             )
         return int(self.model["horizon"])

@@ -71,7 +71,7 @@ class GwmVlaPolicy(PreTrainedPolicy):
         if not config.model:
             raise ValueError(
                 f"{POLICY_TYPE}: the config has no model; build a fresh policy from a dataset (lerobot-train "
-                "--policy.type=gwm_vla --policy.recipe=NAME) or load an exported one (--policy.path)"
+                "--policy.type=gwm_vla --policy.model_config=NAME) or load an exported one (--policy.path)"
             )
         config.validate_features()
         model_cfg = config_from_dict(GWMVLAConfig, config.model)
