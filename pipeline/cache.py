@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import hashlib
 import os
 import sys
@@ -32,6 +33,7 @@ import tyro
 from torch import Tensor
 from tqdm import tqdm
 
+from common.ranks import distributed_rank
 from common.typed_cli import POSITIVE_INT, check_ranges, ranged
 from model.compile import COMPILE_BACKENDS
 from pipeline import SCHEMA_VERSION
@@ -55,7 +57,6 @@ from pipeline.fsutil import (
     read_sidecar,
     recorded_file_intact,
 )
-from pipeline.ingest import distributed_rank
 from pipeline.options import (
     CACHE_DTYPE,
     CACHE_DTYPES,
@@ -70,7 +71,7 @@ from pipeline.schema import CACHE_DIR, FormatError, dumps, load_json
 from pipeline.shards import sha256_file
 
 if TYPE_CHECKING:
-    from pipeline.executors import EncoderPool
+    from pipeline.executors import ActorPool
 
 CACHE_DESCRIPTOR = "cache.json"
 ENCODER_NAME = "vggt-omega"
@@ -92,6 +93,27 @@ class Encoder:
     name: str = ENCODER_NAME  # first part of the cache id
     weights_sha256: str | None = None  # names the cache when there is no --checkpoint file (embedded)
     note: str | None = None  # written into the descriptor (e.g. "random init, not pretrained")
+
+
+@dataclass(frozen=True)
+class CacheJob:
+    """One cache-vggt run as its shard functions see it, built once by run_cache_vggt from the CacheOptions:
+    the encoder, the dataset, the resolved options (`opts`: the descriptor's fields, cache_id's input) and
+    where this rank writes. A Ray actor builds its own from its encoder and dataset (`_cache_shard_in_actor`)."""
+
+    encoder: Encoder
+    dataset: ShardedDataset
+    opts: dict[str, Any]  # encoder, checkpoint_sha256, layer(s), view_order, pool, frame_stride, dtype...
+    cache_dir: Path  # DIR/caches/<cache-id>
+    device: torch.device  # where the encoder runs
+    rank: int = 0  # this process's share: the dataset shards i % world == rank
+    world: int = 1
+    progress: bool = True  # show the frames bar
+
+    @property
+    def views(self) -> list[str]:
+        """The view order every timestep is encoded in, the target view first."""
+        return list(self.opts["view_order"])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -298,18 +320,11 @@ def load_encoder(args: CacheOptions, device: torch.device, autocast: torch.dtype
     return Encoder(encode, model.config.depth, model.config.patch_size, note=recorded_note(args.checkpoint))
 
 
-def encode_episode(
-    encoder: Encoder,
-    ds: ShardedDataset,
-    episode_index: int,
-    views: list[str],
-    opts: dict[str, Any],
-    device: torch.device,
-    bar,
-) -> tuple[torch.Tensor, torch.Tensor]:
+def encode_episode(job: CacheJob, episode_index: int, bar) -> tuple[torch.Tensor, torch.Tensor]:
     """-> patch [F, P', D], registers [F, 17, D] (float32, CPU) for frames 0, s, 2s, ..."""
     from model.vggt_omega.preprocess import preprocess_views
 
+    encoder, ds, views, opts = job.encoder, job.dataset, job.views, job.opts
     length = int(ds.lengths[episode_index])
     frames = list(range(0, length, opts["frame_stride"]))
     patches, registers = [], []
@@ -322,7 +337,7 @@ def encode_episode(
                 )
                 for t in batch
             ]
-        ).to(device)  # [B, S, 3, H, W]
+        ).to(job.device)  # [B, S, 3, H, W]
         layers = opts.get("layers") or [opts["layer"]]
         patch, reg = encoder.encode(
             images, layers if "layers" in opts else opts["layer"]
@@ -351,15 +366,21 @@ def shard_complete(cache_dir: Path, shard_file: str) -> bool:
 
 
 def run_cache_vggt(
-    args: CacheOptions, encoder: Encoder | None = None, pool: EncoderPool | None = None
+    args: CacheOptions, encoder: Encoder | None = None, pool: ActorPool | None = None
 ) -> dict[str, Any]:
     """Cache this rank's shards, then write `cache.json` when every shard is complete. `encoder` replaces
     the VGGT-Omega model of `--checkpoint` (whose sha256 still names the cache). With `--executor ray` the
-    shards are encoded by the actors of `pool` (pipeline.executors opens it and calls back here)."""
+    shards are encoded by the actors of `pool` (opened here: pipeline.executors.ActorPool runs
+    `_cache_shard_in_actor` on each)."""
     if args.executor == "ray" and pool is None:
-        from pipeline.executors import ray_cache_vggt
+        from pipeline.executors import ActorPool, ray_connection
 
-        return ray_cache_vggt(args, encoder)
+        with ray_connection(args.ray_address):
+            pool = ActorPool(args.device, args.ray_actors)
+            try:
+                return run_cache_vggt(args, encoder, pool)
+            finally:
+                pool.close()
     ds = ShardedDataset(args.dataset)
     if ds.fs is not None:
         raise FormatError("cache-vggt writes beside the dataset: give a local dataset path")
@@ -384,8 +405,9 @@ def run_cache_vggt(
         raise ValueError(
             "cache-vggt: --encoder embedded takes no --checkpoint (its weights are built from a seed)"
         )
-    if pool is not None:
-        encoder = pool.start(encoder, autocast)  # the actors load it; the driver gets its description
+    if pool is not None:  # the actors load the encoder; the driver gets its description
+        info = pool.start(functools.partial(_actor_state, args, autocast, encoder), _describe_encoder)
+        encoder = Encoder(_encoded_by_actors, **info)
     elif encoder is None:
         encoder = load_encoder(args, device, autocast)
     if encoder.note:
@@ -415,13 +437,12 @@ def run_cache_vggt(
     }
     cache_dir = Path(ds.path) / CACHE_DIR / cache_id(opts)
     rank, world = distributed_rank() if pool is None else (0, 1)  # Ray: one driver, whatever RANK/SLURM_* say
+    job = CacheJob(encoder, ds, opts, cache_dir, device, rank, world, args.progress)
     group = process_group(world)
     new_parent = not cache_dir.parent.exists()  # caches/ itself: the lock file lives there while the run does
     try:
         with OutputLock.beside(cache_dir, f"cache {cache_dir}", "choose other cache options", rank, world):
-            if not write_rank_shards(
-                encoder, ds, views, opts, cache_dir, rank, world, device, args.progress, group, pool
-            ):
+            if not write_rank_shards(job, group, pool):
                 return {"complete": False, "cache_dir": str(cache_dir), "rank": rank}
     finally:
         if new_parent and cache_dir.parent.is_dir() and not any(cache_dir.parent.iterdir()):
@@ -432,25 +453,14 @@ def run_cache_vggt(
     return {"complete": True, "cache_dir": str(cache_dir), "rank": rank, **descriptor}
 
 
-def write_rank_shards(
-    encoder: Encoder,
-    ds: ShardedDataset,
-    views: list[str],
-    opts: dict[str, Any],
-    cache_dir: Path,
-    rank: int,
-    world: int,
-    device: torch.device,
-    progress: bool,
-    group: str | None,
-    pool: EncoderPool | None = None,
-) -> bool:
+def write_rank_shards(job: CacheJob, group: str | None, pool: ActorPool | None = None) -> bool:
     """This rank's shards, then `cache.json`: True when it exists. On a failure before any shard is
     complete, the directories this call created are removed again."""
+    ds, opts, cache_dir, rank = job.dataset, job.opts, job.cache_dir, job.rank
     created = [d for d in (cache_dir.parent, cache_dir) if not d.exists()]
     cache_dir.mkdir(parents=True, exist_ok=True)
     try:
-        cache_shards(encoder, ds, views, opts, cache_dir, rank, world, device, progress, pool)
+        cache_shards(job, pool)
     except BaseException:
         for d in reversed(created):  # leave nothing behind when no shard was completed
             if d.exists() and not any(d.iterdir()):
@@ -482,64 +492,57 @@ def process_group(world: int) -> str | None:
     return None
 
 
-def cache_shards(
-    encoder: Encoder,
-    ds: ShardedDataset,
-    views: list[str],
-    opts: dict[str, Any],
-    cache_dir: Path,
-    rank: int,
-    world: int,
-    device: torch.device,
-    progress: bool,
-    pool: EncoderPool | None = None,
-) -> None:
+def cache_shards(job: CacheJob, pool: ActorPool | None = None) -> None:
     """Encode the shards i % world == rank that are not complete yet; each ends with its sidecar (with
     `pool`, every shard not complete yet, by the pool's actors)."""
-    mine = [r for i, r in enumerate(ds.manifest["shards"]) if i % world == rank]
+    ds, cache_dir = job.dataset, job.cache_dir
+    mine = [r for i, r in enumerate(ds.manifest["shards"]) if i % job.world == job.rank]
     todo = []
     for r in mine:
-        for p in cache_dir.glob(f".{Path(r['file']).stem}.tokens*{TMP_SUFFIX}"):
-            p.unlink()
+        remove_shard_temporaries(cache_dir, r["file"])
         if not shard_complete(cache_dir, r["file"]):
             todo.append(r)
     by_shard: dict[str, list[int]] = {}
     for e in ds.episodes:
         by_shard.setdefault(e["shard"], []).append(e["episode_index"])
-    stride = opts["frame_stride"]
+    stride = job.opts["frame_stride"]
     total = sum(-(-int(ds.lengths[i]) // stride) for r in todo for i in by_shard[r["file"]])
-    bar = tqdm(total=total, desc=f"cache-vggt rank {rank}", unit="frame", disable=not progress)
-    if pool is not None:  # Ray: the actors take the shards, largest first
-        pool.cache(todo, {r["file"]: by_shard[r["file"]] for r in todo}, views, opts, cache_dir, bar)
+    bar = tqdm(total=total, desc=f"cache-vggt rank {job.rank}", unit="frame", disable=not job.progress)
+    if pool is not None:  # Ray: the actors take the shards, most frames first
+        stems = [Path(r["file"]).stem for r in todo]
+        pool.run(
+            _cache_shard_in_actor,
+            [(job.opts, cache_dir, r, by_shard[r["file"]]) for r in todo],
+            [int(r["frames"]) for r in todo],
+            [functools.partial(remove_shard_temporaries, cache_dir, r["file"]) for r in todo],
+            [(cache_dir, f"{stem}.tokens", f"{stem}.tokens") for stem in stems],
+            [f"cache-vggt of {r['file']}" for r in todo],
+            bar,
+        )
     else:
         for r in todo:
-            cache_shard(encoder, ds, views, opts, cache_dir, r, by_shard[r["file"]], rank, world, device, bar)
+            cache_shard(job, r, by_shard[r["file"]], bar)
     bar.close()
 
 
-def cache_shard(
-    encoder: Encoder,
-    ds: ShardedDataset,
-    views: list[str],
-    opts: dict[str, Any],
-    cache_dir: Path,
-    row: dict[str, Any],
-    episodes: list[int],
-    rank: int,
-    world: int,
-    device: torch.device,
-    bar,
-) -> None:
+def remove_shard_temporaries(cache_dir: Path, shard_file: str) -> None:
+    """Remove the temporaries a killed attempt at one shard left (`.<shard>.tokens*` + TMP_SUFFIX)."""
+    for p in cache_dir.glob(f".{Path(shard_file).stem}.tokens*{TMP_SUFFIX}"):
+        p.unlink()
+
+
+def cache_shard(job: CacheJob, row: dict[str, Any], episodes: list[int], bar) -> None:
     """Encode one dataset shard (manifest `row`, its `episodes`) into `<shard>.tokens` (temporary name,
     rename) and write its sidecar last: the per-shard function of every executor."""
+    ds, cache_dir = job.dataset, job.cache_dir
     name = Path(row["file"]).stem + ".tokens"
-    writer = TokenFileWriter(str(cache_dir / f".{name}{TMP_SUFFIX}"), opts["dtype"])
+    writer = TokenFileWriter(str(cache_dir / f".{name}{TMP_SUFFIX}"), job.opts["dtype"])
     errors = []
     try:
         for ep in sorted(episodes, key=lambda i: ds.episodes[i]["position"]):
-            patch, reg = encode_episode(encoder, ds, ep, views, opts, device, bar)
+            patch, reg = encode_episode(job, ep, bar)
             if not errors:
-                errors.append(fidelity(torch.cat([reg, patch], dim=1)[:4], opts["dtype"]))
+                errors.append(fidelity(torch.cat([reg, patch], dim=1)[:4], job.opts["dtype"]))
             writer.add_episode(ds.episodes[ep]["key"], int(ds.lengths[ep]), patch, reg)
         writer.close()
     except BaseException:
@@ -553,10 +556,43 @@ def cache_shard(
         "bytes": (cache_dir / name).stat().st_size,
         "fidelity": errors[0] if errors else None,
         "patch_shape": list(patch.shape[1:]) if errors else None,
-        "rank": rank,
-        "world_size": world,
+        "rank": job.rank,
+        "world_size": job.world,
     }
     atomic_write_bytes(shard_sidecar(cache_dir, row["file"]), dumps(meta))
+
+
+def _actor_state(
+    args: CacheOptions, autocast: torch.dtype | None, encoder: Encoder | None, device: torch.device
+) -> tuple[Encoder, ShardedDataset]:
+    """What each encoder actor of `--executor ray` builds once: the encoder (`encoder` when one was injected,
+    else the one of the options) and the dataset."""
+    loaded = encoder if encoder is not None else load_encoder(args, device, autocast)
+    return loaded, ShardedDataset(args.dataset)
+
+
+def _describe_encoder(state: tuple[Encoder, ShardedDataset]) -> dict[str, Any]:
+    """The fields of an actor's encoder the driver names and describes the cache with (all but `encode`)."""
+    encoder = state[0]
+    return {f.name: getattr(encoder, f.name) for f in dataclasses.fields(encoder) if f.name != "encode"}
+
+
+def _encoded_by_actors(images: Any, layer: Any) -> Any:
+    raise RuntimeError("with --executor ray the encoder runs in the actors of pipeline.executors.ActorPool")
+
+
+def _cache_shard_in_actor(
+    state: tuple[Encoder, ShardedDataset],
+    device: torch.device,
+    opts: dict[str, Any],
+    cache_dir: Path,
+    row: dict[str, Any],
+    episodes: list[int],
+    bar,
+) -> None:
+    """cache_shard on an encoder actor, with the actor's encoder and dataset (rank 0 of 1: one driver)."""
+    encoder, dataset = state
+    cache_shard(CacheJob(encoder, dataset, opts, cache_dir, device), row, episodes, bar)
 
 
 def write_descriptor(ds: ShardedDataset, opts: dict[str, Any], cache_dir: Path) -> bool:

@@ -8,13 +8,15 @@ drivers (docs/cluster.md says how to run each; docs/design_notes.md, "Executors"
 - `ray`: one driver (this process) joins a Ray cluster (`--ray-address`, else RAY_ADDRESS, else Ray's own
   lookup) and hands the work out as workers become free, largest first. Ingest: one Ray task per planned task
   (`ray_ingest`). Cache-vggt: whole dataset shards fed to a pool of actors that each load the encoder once
-  (`EncoderPool`; num_gpus=1 per actor on GPUs, num_cpus=1 without). A worker or actor that dies (node lost,
+  (`ActorPool`; num_gpus=1 per actor on GPUs, num_cpus=1 without). A worker or actor that dies (node lost,
   OOM kill) is retried up to MAX_RETRIES times; an exception raised by the task itself (bad input) is not
   retried: it stops the run once, on the driver, as it does under the local executor. The merge (ingest) and
   cache.json (cache-vggt) are written on the driver once every task is complete.
 
 Every executor calls the same per-task function (`pipeline.ingest.process_task`, `pipeline.cache.cache_shard`:
-temporary names, atomic renames, the checksum sidecar last), so each writes the same bytes, a retry replaces
+temporary names, atomic renames, the checksum sidecar last), so each writes the same bytes. The stages hand
+those functions (and the clean-up of a dead attempt's files) to the executors here, which import neither
+stage: the drivers call down into this module, never the other way round. A retry replaces
 whatever a dead attempt left, and rerunning the command after the driver itself was killed skips every task
 whose sidecar matches. Paths are used as given, relative to the driver's working directory, which each task
 enters first: on a multi-node cluster the data and that directory must be on a filesystem every node mounts
@@ -29,6 +31,7 @@ clean up after it and write the same bytes.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
@@ -39,15 +42,12 @@ import ray
 from ray.exceptions import RayError, RayTaskError
 
 from pipeline.fsutil import TMP_SUFFIX
-from pipeline.ingest import IngestError, process_task, remove_task_files
 from pipeline.options import IngestOptions
 from pipeline.schema import SHARD_DIR
 from pipeline.sources.base import Task
 
 if TYPE_CHECKING:
     import torch
-
-    from pipeline.cache import CacheOptions, Encoder
 
 MAX_RETRIES = 3  # Ray retries of a task (or restarts of an actor) after its worker process or node died
 CRASH_HOOK = "GWM_VLA_TEST_CRASH_ONCE"  # test-only, see the module docstring
@@ -167,22 +167,37 @@ def _die_mid_task(directory: Path, temporary: str, stray: str) -> None:
     os._exit(1)
 
 
-def ingest_task(
-    source_name: str, args: IngestOptions, task: Task, out: Path, cwd: str, crash: str | None
-) -> dict[str, Any]:
-    """One planned ingest task on a Ray worker: enter the driver's working directory, remove what an earlier
-    attempt of this task left (a retry after a dead worker), then pipeline.ingest.process_task."""
+def retried_task(
+    fn: Callable[..., Any],
+    cleanup: Callable[[], None],
+    crash_files: tuple[Path, str, str],
+    cwd: str,
+    crash: str | None,
+    *args: Any,
+) -> Any:
+    """One task on a Ray worker: enter the driver's working directory, `cleanup()` what an earlier attempt of
+    this task left (a retry after a dead worker), then fn(*args). `crash_files`: (directory, temporary,
+    stray) names of this task's output, for the test hook."""
     os.chdir(cwd)
-    remove_task_files(out, task.task_id)
+    cleanup()
     if crash is not None and _claim(crash):
-        _die_mid_task(out / SHARD_DIR, f"{task.task_id}-000.gwms", f"{task.task_id}-999.gwms")
-    return process_task(source_name, args, task, out)
+        _die_mid_task(*crash_files)
+    return fn(*args)
 
 
-def ray_ingest(source_name: str, args: IngestOptions, todo: list[Task], out: Path, bar) -> int:
+def ray_ingest(
+    process: Callable[[str, IngestOptions, Task, Path], dict[str, Any]],
+    remove: Callable[[Path, str], None],
+    source_name: str,
+    args: IngestOptions,
+    todo: list[Task],
+    out: Path,
+    bar,
+) -> int:
     """The tasks `todo` of an ingest on Ray, largest input first (pipeline.ingest calls this for --executor
-    ray, then merges on the driver); `bar` advances on the driver as tasks complete. Returns the frames
-    written."""
+    ray, then merges on the driver): process(source_name, args, task, out) for each, after remove(out,
+    task_id) of what a dead attempt left. `bar` advances on the driver as tasks complete. Returns the frames
+    written; a cluster failure raises ExecutorError."""
     if not todo:
         return 0
     frames = 0
@@ -196,18 +211,26 @@ def ray_ingest(source_name: str, args: IngestOptions, todo: list[Task], out: Pat
     with ray_connection(args.ray_address):
         shared = ray.put(args)  # one copy in the object store, not one per task
         crash, cwd = os.environ.get(CRASH_HOOK), os.getcwd()
-        calls = [(source_name, shared, t, out, cwd, crash) for t in todo]
-        try:
-            run_tasks(
-                ingest_task, calls, [task_bytes(t) for t in todo], done, max_in_flight=args.ray_max_tasks
+        calls = [
+            (
+                process,
+                functools.partial(remove, out, t.task_id),
+                (out / SHARD_DIR, f"{t.task_id}-000.gwms", f"{t.task_id}-999.gwms"),
+                cwd,
+                crash,
+                source_name,
+                shared,
+                t,
+                out,
             )
-        except ExecutorError as e:
-            raise IngestError(str(e)) from e
+            for t in todo
+        ]
+        run_tasks(retried_task, calls, [task_bytes(t) for t in todo], done, max_in_flight=args.ray_max_tasks)
     return frames
 
 
 class _Frames:
-    """A progress bar stand-in inside an actor: counts the frames cache_shard reports."""
+    """A progress bar stand-in inside an actor: counts the frames the item function reports."""
 
     def __init__(self) -> None:
         self.n = 0
@@ -216,150 +239,112 @@ class _Frames:
         self.n += n
 
 
-class ShardEncoder:
-    """A Ray actor (EncoderPool makes it one): loads the encoder once, then caches the whole dataset shards
-    it is handed (pipeline.cache.cache_shard, as the local executor runs it)."""
+class StatefulWorker:
+    """A Ray actor (ActorPool makes it one): builds its state once, `setup(device)` (cache-vggt: loads the
+    encoder and opens the dataset), then runs every item it is handed with it."""
 
-    def __init__(
-        self,
-        args: CacheOptions,
-        device_type: str,
-        autocast: torch.dtype | None,
-        encoder: Encoder | None,
-        cwd: str,
-    ):
+    def __init__(self, setup: Callable[[torch.device], Any], device_type: str, cwd: str):
         import torch
-
-        from pipeline.cache import load_encoder
-        from pipeline.dataset import ShardedDataset
 
         os.chdir(cwd)
         self.device = torch.device(device_type)  # cuda: the one GPU Ray gave this actor
-        self.encoder = encoder if encoder is not None else load_encoder(args, self.device, autocast)
-        self.dataset = ShardedDataset(args.dataset)
+        self.state = setup(self.device)
 
-    def describe(self) -> dict[str, Any]:
-        """What the driver needs of the encoder to name and describe the cache (pipeline.cache.Encoder)."""
-        e = self.encoder
-        return {
-            "depth": e.depth,
-            "patch_size": e.patch_size,
-            "name": e.name,
-            "weights_sha256": e.weights_sha256,
-            "note": e.note,
-        }
+    def describe(self, fn: Callable[[Any], dict[str, Any]]) -> dict[str, Any]:
+        """fn(state): what the driver needs to know of this actor's state (cache-vggt: the encoder's shape)."""
+        return fn(self.state)
 
-    def cache(
+    def run(
         self,
-        row: dict[str, Any],
-        episodes: list[int],
-        views: list[str],
-        opts: dict[str, Any],
-        cache_dir: str,
+        fn: Callable[..., None],
+        item: tuple[Any, ...],
+        cleanup: Callable[[], None],
+        crash_files: tuple[Path, str, str],
         crash: str | None,
     ) -> int:
-        """Cache one dataset shard (its temporaries from a dead attempt removed first); returns its frames."""
-        from pipeline.cache import cache_shard
-
-        stem, out = Path(row["file"]).stem, Path(cache_dir)
-        for p in out.glob(f".{stem}.tokens*{TMP_SUFFIX}"):
-            p.unlink()
+        """cleanup() of what a dead attempt left, then fn(state, device, *item, bar); returns the count `fn`
+        reported to its bar (cache-vggt: frames)."""
+        cleanup()
         if crash is not None and _claim(crash):
-            _die_mid_task(out, f"{stem}.tokens", f"{stem}.tokens")
+            _die_mid_task(*crash_files)
         frames = _Frames()
-        cache_shard(self.encoder, self.dataset, views, opts, out, row, episodes, 0, 1, self.device, frames)
+        fn(self.state, self.device, *item, frames)
         return frames.n
 
 
-def _encoded_by_actors(images: Any, layer: int) -> Any:
-    raise RuntimeError("with --executor ray the encoder runs in the actors of pipeline.executors.EncoderPool")
+class ActorPool:
+    """The actors of one `--executor ray` run that keep state between items (cache-vggt: the encoder): one per
+    GPU of the cluster (num_gpus=1), or per CPU on a CPU-only cluster (num_cpus=1), or `actors`; never more
+    than there are items to do."""
 
-
-class EncoderPool:
-    """The encoder actors of one `cache-vggt --executor ray` run: one per GPU of the cluster (num_gpus=1),
-    or per CPU on a CPU-only cluster (num_cpus=1), or --ray-actors; never more than there are shards to do."""
-
-    def __init__(self, args: CacheOptions):
+    def __init__(self, device: str, actors: int | None):
+        """`device`: cuda / cpu / auto (cuda when the cluster has GPUs); `actors`: None for the default size."""
         import torch
 
         resources = ray.cluster_resources()
         gpus = int(resources.get("GPU", 0))
-        on_gpu = args.device == "cuda" or (args.device == "auto" and gpus > 0)
-        self.args = args
+        on_gpu = device == "cuda" or (device == "auto" and gpus > 0)
         self.device = torch.device("cuda" if on_gpu else "cpu")
-        self.size = args.ray_actors or (gpus if on_gpu else max(1, int(resources.get("CPU", 1))))
+        self.size = actors or (gpus if on_gpu else max(1, int(resources.get("CPU", 1))))
         if self.size < 1:
             raise ValueError(
                 "cache-vggt --executor ray --device cuda: the Ray cluster has no GPU now; add GPU nodes, or give "
                 "--ray-actors N to wait for an autoscaler to add them"
             )
         self.actors: list[Any] = []
-        self._encoder: Encoder | None = None
-        self._autocast: torch.dtype | None = None
+        self._setup: Callable[[torch.device], Any] | None = None
 
     def _new_actor(self) -> Any:
         resources = {"num_gpus": 1} if self.device.type == "cuda" else {"num_cpus": 1}
-        actor = ray.remote(ShardEncoder).options(
+        actor = ray.remote(StatefulWorker).options(
             max_restarts=MAX_RETRIES, max_task_retries=MAX_RETRIES, **resources
         )
-        return actor.remote(self.args, self.device.type, self._autocast, self._encoder, os.getcwd())
+        return actor.remote(self._setup, self.device.type, os.getcwd())
 
-    def start(self, encoder: Encoder | None, autocast: torch.dtype | None) -> Encoder:
-        """Start the first actor (it loads `encoder`, or the one of the options) and return the encoder's
-        description for the driver (its encode runs only in the actors)."""
-        from pipeline.cache import Encoder
-
-        self._encoder, self._autocast = encoder, autocast
+    def start(
+        self, setup: Callable[[torch.device], Any], describe: Callable[[Any], dict[str, Any]]
+    ) -> dict[str, Any]:
+        """Start the first actor (it runs setup(device); so does every later one) and return describe(state)
+        from it, for the driver."""
+        self._setup = setup
         self.actors = [self._new_actor()]
-        info = result_of(self.actors[0].describe.remote(), "the first encoder actor")
-        return Encoder(_encoded_by_actors, **info)
+        return result_of(self.actors[0].describe.remote(describe), "the first actor")
 
-    def cache(
+    def run(
         self,
-        todo: list[dict[str, Any]],
-        episodes: dict[str, list[int]],
-        views: list[str],
-        opts: dict[str, Any],
-        cache_dir: Path,
+        fn: Callable[..., None],
+        items: list[tuple[Any, ...]],
+        sizes: list[float],
+        cleanups: list[Callable[[], None]],
+        crash_files: list[tuple[Path, str, str]],
+        names: list[str],
         bar,
     ) -> None:
-        """Cache the manifest rows `todo` (episodes[file]: their episode indices), most frames first, each to
-        the next free actor; `bar` advances by each shard's frames on the driver."""
-        while len(self.actors) < min(self.size, len(todo)):
+        """fn(state, device, *items[i], bar) for every i on the next free actor, largest sizes[i] first, each
+        after cleanups[i]() (a retry's leftovers); `bar` advances on the driver by what each item reported.
+        An exception of an item stops the run after the items in progress complete (kept for a rerun)."""
+        while len(self.actors) < min(self.size, len(items)):
             self.actors.append(self._new_actor())
-        queue = deque(todo[i] for i in largest_first([int(r["frames"]) for r in todo]))
+        queue = deque(largest_first(sizes))
         idle = list(self.actors)
-        running: dict[ray.ObjectRef, tuple[Any, dict[str, Any]]] = {}
+        running: dict[ray.ObjectRef, tuple[Any, int]] = {}
         crash = os.environ.get(CRASH_HOOK)
         try:
             while queue or running:
                 while queue and idle:
-                    actor, row = idle.pop(), queue.popleft()
-                    call = actor.cache.remote(row, episodes[row["file"]], views, opts, str(cache_dir), crash)
-                    running[call] = (actor, row)
+                    actor, i = idle.pop(), queue.popleft()
+                    call = actor.run.remote(fn, items[i], cleanups[i], crash_files[i], crash)
+                    running[call] = (actor, i)
                 done, _ = ray.wait(list(running), num_returns=1)
                 for ref in done:
-                    actor, row = running.pop(ref)
-                    bar.update(result_of(ref, f"cache-vggt of {row['file']}"))
+                    actor, i = running.pop(ref)
+                    bar.update(result_of(ref, names[i]))
                     idle.append(actor)
         except Exception:
-            stop(list(running), cancel=False)  # the shards in progress complete (kept for a rerun)
+            stop(list(running), cancel=False)  # the items in progress complete (kept for a rerun)
             raise
 
     def close(self) -> None:
         for actor in self.actors:
             ray.kill(actor)
         self.actors = []
-
-
-def ray_cache_vggt(args: CacheOptions, encoder: Encoder | None = None) -> dict[str, Any]:
-    """`pipeline cache-vggt --executor ray`: join the cluster, open the encoder pool and run the cache driver
-    (pipeline.cache.run_cache_vggt) with it; cache.json is written on the driver, the actors stop at the end."""
-    from pipeline.cache import run_cache_vggt
-
-    with ray_connection(args.ray_address):
-        pool = EncoderPool(args)
-        try:
-            return run_cache_vggt(args, encoder, pool)
-        finally:
-            pool.close()

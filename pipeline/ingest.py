@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from common.ranks import distributed_rank
 from pipeline import SCHEMA_VERSION, stats
 from pipeline.fsutil import (
     SHARD_NAME,
@@ -61,16 +62,6 @@ TASK_ID = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")  # pipeline.sources.base.T
 
 class IngestError(RuntimeError):
     """Ingest stopped; the message names the file, episode and key where known."""
-
-
-def distributed_rank() -> tuple[int, int]:
-    for r, w in (("RANK", "WORLD_SIZE"), ("SLURM_PROCID", "SLURM_NTASKS")):
-        if r in os.environ and w in os.environ:
-            rank, world = int(os.environ[r]), int(os.environ[w])
-            if not 0 <= rank < world:
-                raise IngestError(f"bad {r}={rank} for {w}={world}")
-            return rank, world
-    return 0, 1
 
 
 def sidecar_path(out: Path, task_id: str) -> Path:
@@ -370,9 +361,12 @@ def _convert_and_merge(
     workers = min(args.workers, len(todo))  # a worker without a task would only pay its start-up
     try:
         if args.executor == "ray":
-            from pipeline.executors import ray_ingest
+            from pipeline.executors import ExecutorError, ray_ingest
 
-            frames = ray_ingest(source_name, args, todo, out, bar)
+            try:
+                frames = ray_ingest(process_task, remove_task_files, source_name, args, todo, out, bar)
+            except ExecutorError as e:
+                raise IngestError(str(e)) from e
         elif workers <= 1:
             for t in todo:
                 finished({**process_task(source_name, args, t, out), "in_driver": 1})

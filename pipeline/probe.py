@@ -540,14 +540,3 @@ def probe(args: ProbeOptions) -> dict[str, Any]:
         )
         print(f"probe: camera vs stored, {view}: {pair}FoV {err['fov_deg']:.2f} deg ({err['frames']} frames)")
     return summary
-
-
-def main(argv: list[str] | None = None) -> int:
-    """`pipeline probe ARGS` (the same as `python -m pipeline.probe ARGS`)."""
-    from pipeline.cli import main as pipeline_main
-
-    return pipeline_main(["probe", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -56,3 +56,74 @@ def test_the_check_sees_a_forbidden_edge(tmp_path, monkeypatch):
     (tmp_path / "model" / "x.py").write_text("def f():\n    from pipeline.cache import open_cache\n")
     monkeypatch.setattr(__import__(__name__), "REPO", Path(tmp_path))
     assert "pipeline.cache" in edges("model")
+
+
+def module_imports(package: str) -> dict[str, set[str]]:
+    """{module: the modules of `package` it imports} for every file under `package`: module-level imports,
+    imports inside functions and under `if TYPE_CHECKING:` alike (ast.walk), relative imports resolved;
+    `from package import name` is an import of the submodule `package.name` where that file exists, else of
+    the package's `__init__`."""
+    root = REPO / package
+    modules = {}
+    for path in sorted(root.rglob("*.py")):
+        parts = path.relative_to(REPO).with_suffix("").parts
+        modules[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        is_package = path.name == "__init__.py"
+        found: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets = []
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    anchor = name.split(".")[: len(name.split(".")) - node.level + (1 if is_package else 0)]
+                    base = ".".join([*anchor, *([base] if base else [])])
+                targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in node.names]
+            found.update(t for t in targets if t in modules and t != name)
+        graph[name] = found
+    return graph
+
+
+def import_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One cycle of `graph` as [a, b, ..., a], or None (depth-first search, modules in sorted order)."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: finished
+    path: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = 1
+        path.append(node)
+        for nxt in sorted(graph[node]):
+            if state.get(nxt) == 1:
+                return [*path[path.index(nxt) :], nxt]
+            if nxt not in state and (cycle := visit(nxt)):
+                return cycle
+        path.pop()
+        state[node] = 2
+        return None
+
+    for node in sorted(graph):
+        if node not in state and (cycle := visit(node)):
+            return cycle
+    return None
+
+
+def test_no_import_cycle_inside_pipeline():
+    cycle = import_cycle(module_imports("pipeline"))
+    assert cycle is None, f"import cycle in pipeline/: {' -> '.join(cycle)}"
+
+
+def test_the_cycle_check_sees_a_cycle_through_a_function_level_import(tmp_path, monkeypatch):
+    (tmp_path / "pipeline" / "sub").mkdir(parents=True)
+    (tmp_path / "pipeline" / "__init__.py").write_text("")
+    (tmp_path / "pipeline" / "sub" / "__init__.py").write_text("")
+    (tmp_path / "pipeline" / "a.py").write_text("from pipeline.sub import b\n")
+    (tmp_path / "pipeline" / "sub" / "b.py").write_text("def f():\n    from ..a import x\n")
+    monkeypatch.setattr(__import__(__name__), "REPO", Path(tmp_path))
+    graph = module_imports("pipeline")
+    assert graph["pipeline.a"] == {"pipeline.sub.b"}
+    assert import_cycle(graph) == ["pipeline.a", "pipeline.sub.b", "pipeline.a"]
+    (tmp_path / "pipeline" / "sub" / "b.py").write_text("x = 1\n")
+    assert import_cycle(module_imports("pipeline")) is None
