@@ -31,10 +31,12 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from benchmarks.harness import load_average, machine_lines, md_table, write_dated_section  # noqa: E402
+from common.contract import LIBERO_AGENTVIEW, LIBERO_WRIST, THIRD_PERSON, WRIST  # noqa: E402
 from common.typed_cli import parse  # noqa: E402
 from pipeline.fsutil import atomic_write_bytes, sha256_file  # noqa: E402
 
-CAMERAS = "agentview:third_person:agentview,robot0_eye_in_hand:wrist:eye_in_hand"  # the main job's views
+# the main job's views (camera:role:view)
+CAMERAS = f"{LIBERO_AGENTVIEW}:{THIRD_PERSON}:agentview,{LIBERO_WRIST}:{WRIST}:eye_in_hand"
 CACHE_RESOLUTION = 64  # the main job's --cache-resolution
 
 

@@ -15,12 +15,13 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from common.contract import DTYPES, VGGT_SPECIAL_TOKENS, VIEW_ROLES
+
 ATTENTION_BACKENDS = ("auto", "flex", "sdpa")
-TARGET_VIEWS = ("wrist", "third_person", "mixed")
+TARGET_VIEWS = (*VIEW_ROLES, "mixed")
 CONDITIONING = ("direct", "embodied")
 NORMALIZATION = ("mean_std", "quantile")
 TIME_SAMPLING = ("uniform", "beta")
-DTYPES = ("float32", "bfloat16")
 
 
 @dataclass
@@ -78,7 +79,7 @@ class WorldModelConfig:
     mlp_ratio: float = 4.0  # MLP hidden = mlp_ratio * width
     token_dim: int = 2048  # D, width of the cached VGGT-Omega tokens
     num_patches: int = 256  # P, target-view patch tokens per frame in the cache
-    num_registers: int = 17  # camera + register tokens per frame
+    num_registers: int = VGGT_SPECIAL_TOKENS  # camera + register tokens per frame
     attention: str = "auto"  # "flex" (FlexAttention block mask), "sdpa" (boolean mask), "auto" = flex on CUDA
 
     def __post_init__(self) -> None:
@@ -133,8 +134,8 @@ class GWMVLAConfig:
     action_head: ActionHeadConfig = field(default_factory=ActionHeadConfig)
     horizon: int = 8  # T: latent-action groups, world-model steps and action chunk length
     queries_per_step: int = 8  # K latent-action queries per step (distinct learnable embeddings)
-    state_dim: int = 8  # Ds
-    action_dim: int = 7  # Da
+    state_dim: int | None = 8  # Ds; None: set by the trainer from the dataset's spec
+    action_dim: int | None = 7  # Da; None: set by the trainer from the dataset's spec
     views: tuple[str, ...] | None = (
         None  # observation.images.<view> fed to the VLM, in order; None = all, sorted
     )
@@ -179,7 +180,7 @@ class GWMVLAConfig:
         if self.wm_loss_weight < 0:
             raise ValueError(f"GWMVLAConfig.wm_loss_weight={self.wm_loss_weight} must be >= 0")
         for name in ("horizon", "queries_per_step", "state_dim", "action_dim", "num_embodied_queries"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"GWMVLAConfig.{name}={getattr(self, name)} must be >= 1")
 
     @property

@@ -25,6 +25,7 @@ import torch
 from safetensors.torch import load_model
 from torch import nn
 
+from common.contract import VIEW_ROLES
 from model.action_head import FlowMatchingActionHead
 from model.configs import GWMVLAConfig, config_from_dict
 from model.policy_dir import WEIGHTS, read_policy_dir
@@ -33,7 +34,7 @@ from model.vlm import LatentActionVLM, VLMInputBuilder, load_processing, token_i
 from model.world_model import LatentWorldModel, valid_steps, world_model_loss
 
 WM_KEYS = ("patch_tokens", "register_tokens", "is_pad")
-MIXED_ROLES = ("wrist", "third_person")
+MIXED_ROLES = VIEW_ROLES  # with target_view="mixed": one cache per view role
 
 
 class GWMVLA(nn.Module):
@@ -41,6 +42,11 @@ class GWMVLA(nn.Module):
 
     def __init__(self, cfg: GWMVLAConfig, stats: Mapping[str, Any] | None = None) -> None:
         super().__init__()
+        if cfg.state_dim is None or cfg.action_dim is None:
+            raise ValueError(
+                f"GWMVLAConfig.state_dim={cfg.state_dim} / action_dim={cfg.action_dim}: give both (the trainer "
+                "sets them from the dataset's spec)"
+            )
         self.cfg = cfg
         tokenizer, image_processor = load_processing(cfg.vlm)
         ids = token_ids(tokenizer)

@@ -18,11 +18,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from common.contract import ACTION_KEY, IMAGE_PREFIX, STATE_KEY
 from model.vlm import VLMInputBuilder, VLMInputs
 
-IMAGE_PREFIX = "observation.images."
-STATE_KEY = "observation.state"
-ACTION_KEY = "action"
 EPS = 1e-6
 
 

@@ -33,6 +33,7 @@ import tyro
 from torch import Tensor
 from tqdm import tqdm
 
+from common.contract import EMBEDDED_ENCODER, VGGT_ENCODER, VGGT_PATCH_SIZE, CacheId, build_cache_id
 from common.ranks import distributed_rank
 from common.typed_cli import POSITIVE_INT, check_ranges, ranged
 from model.compile import COMPILE_BACKENDS
@@ -74,8 +75,8 @@ if TYPE_CHECKING:
     from pipeline.executors import ActorPool
 
 CACHE_DESCRIPTOR = "cache.json"
-ENCODER_NAME = "vggt-omega"
-ENCODERS = ("vggt-omega", "embedded")  # --encoder: the checkpoint's model, or the embedded random-init one
+ENCODER_NAME = VGGT_ENCODER
+ENCODERS = (VGGT_ENCODER, "embedded")  # --encoder: the checkpoint's model, or the embedded random-init one
 BARRIER_TIMEOUT = datetime.timedelta(hours=24)  # a barrier waits for the slowest rank's shards
 
 
@@ -89,7 +90,9 @@ class Encoder:
     # -> (patch tokens [B, P, D], camera+register tokens [B, 17, D]) of view 0 (the target view); n layers:
     # [B, n P, D], [B, n 17, D], layer-major (model.vggt_omega.encode.encode_timesteps)
     depth: int  # number of layers: --layer must lie in [0, depth)
-    patch_size: int = 16  # pixels per patch side: the patch grid is (H / p) x (W / p), pooled by --pool
+    patch_size: int = (
+        VGGT_PATCH_SIZE  # pixels per patch side: the patch grid is (H / p) x (W / p), pooled by --pool
+    )
     name: str = ENCODER_NAME  # first part of the cache id
     weights_sha256: str | None = None  # names the cache when there is no --checkpoint file (embedded)
     note: str | None = None  # written into the descriptor (e.g. "random init, not pretrained")
@@ -98,7 +101,7 @@ class Encoder:
 @dataclass(frozen=True)
 class CacheJob:
     """One cache-vggt run as its shard functions see it, built once by run_cache_vggt from the CacheOptions:
-    the encoder, the dataset, the resolved options (`opts`: the descriptor's fields, cache_id's input) and
+    the encoder, the dataset, the resolved options (`opts`: the descriptor's fields) and
     where this rank writes. A Ray actor builds its own from its encoder and dataset (`_cache_shard_in_actor`)."""
 
     encoder: Encoder
@@ -219,7 +222,7 @@ def frame_layout(height: int, width: int, resolution: int, pool: int) -> dict[st
     from model.vggt_omega.preprocess import preprocessed_shape
 
     h, w = preprocessed_shape(height, width, resolution)
-    patches = (h // 16 // pool) * (w // 16 // pool)
+    patches = (h // VGGT_PATCH_SIZE // pool) * (w // VGGT_PATCH_SIZE // pool)
     return {"input_shape": [h, w], "patch_tokens": patches, "tokens_per_frame": patches + NUM_REGISTER_TOKENS}
 
 
@@ -263,14 +266,6 @@ def resolve_view_order(ds: ShardedDataset, target: str) -> list[str]:
     return [chosen] + [n for n in names if n != chosen]
 
 
-def cache_id(opts: dict[str, Any]) -> str:
-    return (
-        f"{opts['encoder']}-{opts['checkpoint_sha256'][:12]}-L{'+'.join(map(str, opts.get('layers') or [opts['layer']]))}"
-        f"-r{opts['resolution']}-"
-        f"{opts['target_view']}-pool{opts['pool']}-s{opts['frame_stride']}-{opts['dtype']}"
-    )
-
-
 def dataset_fingerprint(ds: ShardedDataset) -> str:
     h = hashlib.sha256()
     for row in ds.manifest["shards"]:
@@ -301,7 +296,7 @@ def load_encoder(args: CacheOptions, device: torch.device, autocast: torch.dtype
             encode_embedded,
             embedded.config.depth,
             embedded.config.patch_size,
-            name="vggt-omega-embedded",
+            name=EMBEDDED_ENCODER,
             weights_sha256=weights,
             note=EMBEDDED_NOTE.format(seed=EMBEDDED_SEED),
         )
@@ -435,7 +430,17 @@ def run_cache_vggt(
         "dataset_fingerprint": dataset_fingerprint(ds),
         "options": content,  # the content fields of CacheOptions as given (the above: resolved)
     }
-    cache_dir = Path(ds.path) / CACHE_DIR / cache_id(opts)
+    cid = CacheId(
+        encoder=encoder.name,
+        weights=opts["checkpoint_sha256"][:12],
+        layers=tuple(layers or [layer]),
+        resolution=args.resolution,
+        target_view=views[0],
+        pool=args.pool,
+        frame_stride=args.frame_stride,
+        dtype=args.dtype,
+    )
+    cache_dir = Path(ds.path) / CACHE_DIR / build_cache_id(cid)
     rank, world = distributed_rank() if pool is None else (0, 1)  # Ray: one driver, whatever RANK/SLURM_* say
     job = CacheJob(encoder, ds, opts, cache_dir, device, rank, world, args.progress)
     group = process_group(world)

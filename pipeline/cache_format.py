@@ -17,13 +17,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from common.contract import VGGT_SPECIAL_TOKENS
 from pipeline.fsutil import RangedFile
+from pipeline.options import CACHE_DTYPES
 from pipeline.schema import FormatError, dumps
 
 MAGIC = b"GWMCACH1"
 TAIL = struct.Struct("<Q8s")
-DTYPES = ("int8", "bf16", "fp16")
-NUM_REGISTER_TOKENS = 17
+NUM_REGISTER_TOKENS = VGGT_SPECIAL_TOKENS  # camera + register tokens per frame, stored before the patches
 
 
 def quantize(x: torch.Tensor, dtype: str) -> tuple[np.ndarray, np.ndarray | None]:
@@ -40,7 +41,7 @@ def quantize(x: torch.Tensor, dtype: str) -> tuple[np.ndarray, np.ndarray | None
         return x.to(torch.bfloat16).view(torch.int16).numpy().view(np.uint16), None
     if dtype == "fp16":
         return x.to(torch.float16).numpy(), None
-    raise ValueError(f"unknown cache dtype {dtype!r}; choose one of {DTYPES}")
+    raise ValueError(f"unknown cache dtype {dtype!r}; choose one of {CACHE_DTYPES}")
 
 
 def dequantize(values: np.ndarray, scale: np.ndarray | None, dtype: str) -> torch.Tensor:

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from common.contract import ACTION_KEY, STATE_KEY
 from common.exitcodes import BadInput
 from pipeline.dataset import ShardedDataset
 from pipeline.fsutil import OutputLock, atomic_write_bytes, join, read_sidecar, sha256_file
@@ -177,7 +178,7 @@ def check_dataset(ds: ShardedDataset, opts: LeRobotExportOptions) -> Layout:
             "shape": (v.height, v.width, 3),
             "names": ["height", "width", "channels"],
         }
-    for key, dims in (("observation.state", spec.state_names), ("action", spec.action_names)):
+    for key, dims in ((STATE_KEY, spec.state_names), (ACTION_KEY, spec.action_names)):
         features[key] = {"dtype": "float32", "shape": (len(dims),), "names": list(dims)}
     cameras = []
     for v in [] if opts.no_cameras else spec.views:
@@ -306,8 +307,8 @@ def _write_episodes(
         task = ds.episodes[e]["task"]
         for t in range(T):
             frame: dict[str, Any] = {IMAGE_PREFIX + v: ds.frame(e, v, t) for v in ds.view_names}
-            frame["observation.state"] = state[t]
-            frame["action"] = action[t]
+            frame[STATE_KEY] = state[t]
+            frame[ACTION_KEY] = action[t]
             for key, values in cameras.items():
                 frame[key] = values[t]
             frame["task"] = task

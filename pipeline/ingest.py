@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from common.contract import ACTION_KEY, STATE_KEY
 from common.ranks import distributed_rank
 from pipeline import SCHEMA_VERSION, stats
 from pipeline.fsutil import (
@@ -239,8 +240,8 @@ def process_task(source_name: str, args: IngestOptions, task: Task, out: Path) -
         "episodes": episodes,
         "skipped": skipped,
         "stats": {
-            "observation.state": stats.summarize(np.concatenate(states)) if states else None,
-            "action": stats.summarize(np.concatenate(actions)) if actions else None,
+            STATE_KEY: stats.summarize(np.concatenate(states)) if states else None,
+            ACTION_KEY: stats.summarize(np.concatenate(actions)) if actions else None,
         },
     }
     atomic_write_bytes(sidecar_path(out, task.task_id), dumps(side, compact=True))
@@ -526,10 +527,10 @@ def merge_dataset(out: Path) -> dict[str, Any]:
             lines.append(dumps(row, compact=True).decode())
     st = {
         key: stats.merge([s["stats"][key] for s in sides if s["stats"][key] is not None])
-        for key in ("observation.state", "action")
+        for key in (STATE_KEY, ACTION_KEY)
     }
-    st["observation.state"]["names"] = list(spec.state_names)
-    st["action"]["names"] = list(spec.action_names)
+    st[STATE_KEY]["names"] = list(spec.state_names)
+    st[ACTION_KEY]["names"] = list(spec.action_names)
     opts = plan["options"]
     descriptor = {
         "format": FORMAT_NAME,

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from common.contract import ACTION_KEY, STATE_KEY
 from pipeline.cameras import extrinsics_problem, intrinsics_problem, timestamps_problem
 from pipeline.dataset import ShardedDataset
 from pipeline.fsutil import join
@@ -119,7 +120,7 @@ def format_summary(s: dict[str, Any]) -> str:
         intr = "none" if cam["intrinsics"] is None else " ".join(f"{x:g}" for x in cam["intrinsics"])
         pose = "none" if cam["moves_m"] is None else f"moves up to {cam['moves_m']:g} m within an episode"
         lines.append(f"camera    {name}: fx fy cx cy {intr} (episode 0, frame 0); pose {pose}")
-    for key in ("observation.state", "action"):
+    for key in (STATE_KEY, ACTION_KEY):
         st = s["stats"][key]
         lines.append(f"{key}  dim {len(st['mean'])}  (count {st['count']})")
         lines.append(f"  {'name':<24}{'mean':>10}{'std':>10}{'min':>10}{'max':>10}{'q01':>10}{'q99':>10}")

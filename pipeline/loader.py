@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import BatchSampler, ConcatDataset, DataLoader, Dataset, Sampler, get_worker_info
 
+from common.contract import ACTION_KEY, STATE_KEY, image_key
 from pipeline.dataset import ShardedDataset
 from pipeline.schema import FormatError
 
@@ -101,7 +102,7 @@ class WindowDataset(Dataset):
         `__getitem__`, with every image of the batch decoded in one pass, on `decode_threads` threads when > 1
         (libjpeg-turbo releases the GIL while it decodes)."""
         items = [self._window(int(i)) for i in indices]
-        keys = [f"observation.images.{v}" for v in self.views]
+        keys = [image_key(v) for v in self.views]
         jobs = [(item, key) for item in items for key in keys]
         # the bytes on this thread (shard file handles are not thread-safe), the decoding on the pool
         blobs = [(*item[key], self.data.frame_bytes(*item[key])) for item, key in jobs]
@@ -127,8 +128,8 @@ class WindowDataset(Dataset):
         views = batch_blocks(self._blocks(located[0][0], cached[0]), n, buffer)
         arrays = {k: b.numpy() for k, b in views.items() if not k.startswith("wm.")}
         state_out, action_out, pad_out = (
-            arrays["observation.state"],
-            arrays["action"],
+            arrays[STATE_KEY],
+            arrays[ACTION_KEY],
             arrays["action_is_pad"],
         )
         steps = np.arange(T)
@@ -149,7 +150,7 @@ class WindowDataset(Dataset):
         else:
             # the bytes on this thread (shard file handles are not thread-safe), the decoding on the pool
             jobs = [
-                (ep, v, t, self.data.frame_bytes(ep, v, t), arrays[f"observation.images.{v}"][i])
+                (ep, v, t, self.data.frame_bytes(ep, v, t), arrays[image_key(v)][i])
                 for i, (ep, t) in enumerate(located)
                 for v in self.views
             ]
@@ -160,9 +161,9 @@ class WindowDataset(Dataset):
                     self.data.decode_frame(*job)
         out: dict[str, Any] = {}
         for key in (
-            *(f"observation.images.{v}" for v in self.views),
-            "observation.state",
-            "action",
+            *(image_key(v) for v in self.views),
+            STATE_KEY,
+            ACTION_KEY,
             "action_is_pad",
         ):
             out[key] = views[key]
@@ -179,9 +180,9 @@ class WindowDataset(Dataset):
         blocks: dict[str, tuple[torch.dtype, tuple[int, ...]]] = {}
         for v in self.views if self.decode_device == "cpu" else ():  # device-decoded images are not in it
             spec = self.data.spec.view(v)
-            blocks[f"observation.images.{v}"] = (torch.uint8, (spec.height, spec.width, 3))
-        blocks["observation.state"] = (_torch_dtype(state.dtype), tuple(state.shape[1:]))
-        blocks["action"] = (_torch_dtype(action.dtype), (self.horizon, *action.shape[1:]))
+            blocks[image_key(v)] = (torch.uint8, (spec.height, spec.width, 3))
+        blocks[STATE_KEY] = (_torch_dtype(state.dtype), tuple(state.shape[1:]))
+        blocks[ACTION_KEY] = (_torch_dtype(action.dtype), (self.horizon, *action.shape[1:]))
         blocks["action_is_pad"] = (torch.bool, (self.horizon,))
         blocks["episode_index"] = blocks["frame_index"] = (torch.int64, ())
         for key, value in cached.items():
@@ -217,7 +218,7 @@ class WindowDataset(Dataset):
                         f"{self.data.root}: episode {k[0]} images.{v} frame {k[2]}: decoded {tuple(img.shape)}, "
                         f"expected (3, {spec.height}, {spec.width})"
                     )
-            out[f"observation.images.{v}"] = torch.stack(frames).permute(0, 2, 3, 1)  # [B, H, W, 3]
+            out[image_key(v)] = torch.stack(frames).permute(0, 2, 3, 1)  # [B, H, W, 3]
         return out
 
     def _decode_pool(self) -> ThreadPoolExecutor:
@@ -243,9 +244,9 @@ class WindowDataset(Dataset):
         ep = self.data.episodes[ep_idx]
         item: dict[str, Any] = {}
         for v in self.views:
-            item[f"observation.images.{v}"] = (ep_idx, v, t)
-        item["observation.state"] = torch.from_numpy(state[t].copy())
-        item["action"] = torch.from_numpy(chunk.copy())
+            item[image_key(v)] = (ep_idx, v, t)
+        item[STATE_KEY] = torch.from_numpy(state[t].copy())
+        item[ACTION_KEY] = torch.from_numpy(chunk.copy())
         item["action_is_pad"] = torch.from_numpy(is_pad)
         item["task"] = ep["task"]
         item["episode_index"] = ep_idx

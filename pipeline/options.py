@@ -12,13 +12,14 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
+from common.contract import VGGT_RESOLUTION
 from common.typed_cli import NON_NEGATIVE_INT, POSITIVE_FLOAT, POSITIVE_INT, check_ranges, ranged
 
 JPEG_QUALITY = 95  # ingest's JPEG quality (the CLI default; the DROID dry run projects sizes with the same)
 # cache-vggt's value types and defaults (the DROID dry run projects with the same)
 CACHE_DTYPES = ("int8", "bf16", "fp16")  # int8: per-token float32 scale (pipeline.cache_format)
 CACHE_DTYPE = "bf16"
-CACHE_RESOLUTION = 512  # token budget side; the official checkpoint's training resolution
+CACHE_RESOLUTION = VGGT_RESOLUTION  # token budget side; the official checkpoint's training resolution
 CacheDtype = Literal["int8", "bf16", "fp16"]
 # where ingest / cache-vggt run their per-task function (pipeline.executors, docs/cluster.md)
 Executor = Literal["local", "ray"]

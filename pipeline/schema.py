@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-VIEW_ROLES = ("wrist", "third_person")
+from common.contract import VIEW_ROLES
+
 IMAGE_ENCODINGS = ("jpeg", "raw")
 OPTIONAL_VIEW_FEATURES = ("depth", "intrinsics", "extrinsics")  # ViewSpec flags written only when true
 

@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 import simplejpeg
 
+from common.contract import ACTION_KEY, STATE_KEY
 from pipeline import SCHEMA_VERSION
 from pipeline.fsutil import RangedFile, sha256_file  # noqa: F401  (sha256_file re-exported)
 from pipeline.schema import FormatError, dumps
@@ -43,8 +44,8 @@ TAIL = struct.Struct("<Q8s")  # footer length, magic
 TIMESTAMPS = "timestamp_ns"  # the array of frame times, int64 [T]
 # the dtypes the writer uses, by array name (a prefix ends with "."); anything else in a footer is refused
 ARRAY_DTYPES = {
-    "observation.state": "<f4",
-    "action": "<f4",
+    STATE_KEY: "<f4",
+    ACTION_KEY: "<f4",
     "frames.": "<u8",
     "depth.": "<u8",
     TIMESTAMPS: "<i8",
@@ -177,8 +178,8 @@ class ShardWriter:
         `intrinsics_views` / `extrinsics_views` (validated by check_episode before they get here)."""
         length = int(action.shape[0])
         arrays: dict[str, np.ndarray] = {
-            "observation.state": np.ascontiguousarray(state, dtype=np.float32),  # [T, Ds]
-            "action": np.ascontiguousarray(action, dtype=np.float32),  # [T, Da]
+            STATE_KEY: np.ascontiguousarray(state, dtype=np.float32),  # [T, Ds]
+            ACTION_KEY: np.ascontiguousarray(action, dtype=np.float32),  # [T, Da]
         }
         for view in self.views:
             arrays[f"frames.{view}"] = self._frames(
@@ -333,8 +334,8 @@ def read_footer(file: RangedFile, path: str) -> tuple[dict[str, Any], int]:
         if not isinstance(arrays, dict):
             raise FormatError(f"{where}: key 'arrays' is not an object")
         expected: dict[str, list[int | None]] = {
-            "observation.state": [length, None],
-            "action": [length, None],
+            STATE_KEY: [length, None],
+            ACTION_KEY: [length, None],
         }
         expected |= {f"frames.{v}": [length + 1] for v in views}
         expected |= {f"depth.{v}": [length + 1] for v in depth_views}
@@ -447,8 +448,8 @@ class ShardReader:
             }
             episodes.append(
                 EpisodeArrays(
-                    state=arrs["observation.state"],
-                    action=arrs["action"],
+                    state=arrs[STATE_KEY],
+                    action=arrs[ACTION_KEY],
                     frame_offsets={v: arrs[f"frames.{v}"] for v in views},
                     depth_offsets={v: arrs[f"depth.{v}"] for v in depth_views},
                     timestamps=arrs.get(TIMESTAMPS),

@@ -44,6 +44,16 @@ import tyro
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from common.contract import (  # noqa: E402
+    EMBEDDED_ENCODER,
+    LIBERO_AGENTVIEW,
+    LIBERO_INIT_STATES,
+    LIBERO_WRIST,
+    THIRD_PERSON,
+    VGGT_ENCODER,
+    WRIST,
+    parse_cache_id,
+)
 from common.exitcodes import BAD_INPUT  # noqa: E402
 from common.typed_cli import POSITIVE_FLOAT, POSITIVE_INT, CliError, check_ranges, parse, ranged  # noqa: E402
 from pipeline.shards import sha256_file  # noqa: E402
@@ -137,9 +147,10 @@ class MainJobOptions:
             raise ValueError("give --vggt-checkpoint or --encoder trained, not both")
         if self.tasks != "all" and not all(t.strip().isdigit() for t in self.tasks.split(",")):
             raise ValueError(f"--tasks {self.tasks!r}: expected comma-separated task ids or 'all'")
-        self.trials = "50" if self.trials == "all" else self.trials
-        self.baseline_trials = "50" if self.baseline_trials == "all" else self.baseline_trials
-        self.language_trials = "50" if self.language_trials == "all" else self.language_trials
+        every = str(LIBERO_INIT_STATES)
+        self.trials = every if self.trials == "all" else self.trials
+        self.baseline_trials = every if self.baseline_trials == "all" else self.baseline_trials
+        self.language_trials = every if self.language_trials == "all" else self.language_trials
 
     @property
     def several_tasks(self) -> bool:
@@ -315,20 +326,25 @@ def prepare_data(args: MainJobOptions, out: Path, stages: Stages) -> tuple[Path,
     cache_cmd += ["--checkpoint", checkpoint] if checkpoint else ["--encoder", "embedded"]
     stages.run("cache", cache_cmd)
     # the cache id names the encoder: embedded, or vggt-omega with the checkpoint's sha256
-    prefix = f"vggt-omega-{sha256_file(Path(checkpoint))[:12]}-" if checkpoint else "vggt-omega-embedded-"
-    caches = sorted(
-        p
-        for p in (dataset / "caches").iterdir()
-        if (p / "cache.json").exists()
-        and p.name.startswith(prefix)
-        and f"-r{args.cache_resolution}-" in p.name
-    )
+    encoder = VGGT_ENCODER if checkpoint else EMBEDDED_ENCODER
+    weights = sha256_file(Path(checkpoint))[:12] if checkpoint else None
+
+    def ours(folder: Path) -> bool:
+        cid = parse_cache_id(folder.name)
+        return (
+            cid is not None
+            and (folder / "cache.json").exists()
+            and cid.encoder == encoder
+            and weights in (None, cid.weights)
+            and cid.resolution == args.cache_resolution
+        )
+
+    caches = sorted(p for p in (dataset / "caches").iterdir() if ours(p))
     return dataset, caches[0]
 
 
-ENCODER_CAMERAS = (
-    "agentview:third_person:agentview,robot0_eye_in_hand:wrist:eye_in_hand"  # the main job's views
-)
+# the main job's views (camera:role:view), as pipeline ingest libero names them
+ENCODER_CAMERAS = f"{LIBERO_AGENTVIEW}:{THIRD_PERSON}:agentview,{LIBERO_WRIST}:{WRIST}:eye_in_hand"
 
 
 def pretrain_encoder(args: MainJobOptions, out: Path, collected: Path, stages: Stages) -> Path:

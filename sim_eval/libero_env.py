@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from common.contract import LIBERO_AGENTVIEW, LIBERO_WRIST, STATE_KEY, image_key
 from common.libero_offline import (  # noqa: F401  (re-exported: sim_eval's public setup names)
     CONFIG_DIR_ENV,
     REPO_ROOT,
@@ -44,11 +45,11 @@ FAST_RENDER = {"offsamples": 0, "shadowsize": 1024, "reflection": False}
 SETTLE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
 RENDER_RESOLUTION = 256
 ACTION_DIM = 7
-AGENTVIEW = "agentview"
-WRIST = "robot0_eye_in_hand"
+AGENTVIEW = LIBERO_AGENTVIEW
+WRIST = LIBERO_WRIST
 # observation keys handed to policies (the training-window names of docs/design.md)
-IMAGE_KEYS = {AGENTVIEW: "observation.images.agentview", WRIST: "observation.images.wrist"}
-STATE_KEY = "observation.state"  # eef pos (3) + eef axis-angle (3) + gripper qpos (2), openpi's LIBERO state
+IMAGE_KEYS = {AGENTVIEW: image_key("agentview"), WRIST: image_key("wrist")}
+# STATE_KEY: eef pos (3) + eef axis-angle (3) + gripper qpos (2), openpi's LIBERO state
 
 
 @dataclass(frozen=True)

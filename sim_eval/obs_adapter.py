@@ -39,13 +39,13 @@ from typing import Any
 
 import numpy as np
 
+from common.contract import IMAGE_PREFIX
 from pipeline.orientation import DEFAULT_ORIENTATION, ORIENTATIONS, orient
 from pipeline.sources.images import resize
 from pipeline.sources.libero import STATE_KEYS
 from sim_eval.libero_env import AGENTVIEW, IMAGE_KEYS, STATE_KEY, WRIST, quat2axisangle
 
 ROLE_CAMERA = {"third_person": AGENTVIEW, "wrist": WRIST}
-IMAGE_PREFIX = "observation.images."
 
 # quantity -> (raw observation key suffix, how to compute it from the raw observation of a robot prefix)
 QUANTITIES: dict[str, Callable[[Mapping[str, Any], str], np.ndarray]] = {

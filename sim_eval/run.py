@@ -26,6 +26,7 @@ import tyro
 if __package__ in (None, ""):  # run as a script from anywhere: make the repo root importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from common.contract import LIBERO_INIT_STATES
 from common.exitcodes import BadInput, run_entry
 from common.typed_cli import NON_NEGATIVE_INT, POSITIVE_INT, check_ranges, parse, ranged
 from pipeline.fsutil import LOCK_FILE, OutputLock, check_run_settings
@@ -78,7 +79,7 @@ class EvalOptions:
     """output folder (results.jsonl, summary.*)"""
     tasks: str = "all"
     """comma-separated task ids, or 'all'"""
-    trials: str = "50"
+    trials: str = str(LIBERO_INIT_STATES)
     """trials per task: N (trials 0..N-1), A-B (trials A..B) or a comma list; init state = trial % 50"""
     workers: POSITIVE_INT = 1
     """env worker processes"""

@@ -127,3 +127,15 @@ def test_the_cycle_check_sees_a_cycle_through_a_function_level_import(tmp_path, 
     assert import_cycle(graph) == ["pipeline.a", "pipeline.sub.b", "pipeline.a"]
     (tmp_path / "pipeline" / "sub" / "b.py").write_text("x = 1\n")
     assert import_cycle(module_imports("pipeline")) is None
+
+
+def test_the_contract_module_imports_only_the_standard_library():
+    """common/contract.py is imported by every stage, the plugin and the scripts: no project module, no
+    third-party package (importing the contract never loads torch)."""
+    import sys
+
+    tree = ast.parse((REPO / "common" / "contract.py").read_text())
+    names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+    names += [n.module or "." for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+    outside = [n for n in names if n.split(".")[0] not in sys.stdlib_module_names | {"__future__"}]
+    assert names and not outside, f"common/contract.py imports {outside}"

@@ -80,7 +80,7 @@ def test_lr_schedule_warmup_cosine_floor():
 
 
 def test_param_groups_per_module_lr_and_no_decay():
-    cfg = debug().model
+    cfg = from_dict(type(debug().model), {**to_dict(debug().model), "state_dim": 15, "action_dim": 7})
     stats = {"action": {"mean": [0.0] * 7, "std": [1.0] * 7}}
     model = StandIn(cfg, stats)
     groups = {

@@ -118,13 +118,13 @@ def test_dataset_statistics_win_when_the_dims_match(data, pretrained, tmp_path):
     """A LIBERO -> LIBERO fine-tune (same dims): the checkpoint's normaliser must not replace this run's."""
     _, libero = data
     cfg = config(libero, tmp_path / "a")
-    run(cfg, caches=cache_for(libero, cfg))
+    trained = run(cfg, caches=cache_for(libero, cfg))["model"].cfg  # with the sizes the data set
     policy = export_policy(tmp_path / "a" / "checkpoints", tmp_path / "policy")  # safetensors path
     stats = json.loads((libero / "stats.json").read_text())
     shifted = json.loads(json.dumps(stats))
     for feature in ("observation.state", "action"):
         shifted[feature]["mean"] = [m + 5.0 for m in stats[feature]["mean"]]
-    model = gwm_vla_factory(cfg.model, shifted)
+    model = gwm_vla_factory(trained, shifted)
     transfer_model_weights(policy, model)
     np.testing.assert_allclose(
         model.normalizer.action_offset.numpy(), np.asarray(stats["action"]["mean"]) + 5.0, rtol=1e-6

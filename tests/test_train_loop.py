@@ -62,7 +62,7 @@ def test_resume_gives_the_uninterrupted_loss_sequence(ds, tmp_path, with_cache):
         assert any("world-model loss OFF" in e for e in events)
         torch.manual_seed(full_cfg.seed)
         fresh = standin_factory()(
-            full_cfg.model, read_meta(tmp_path / "full/checkpoints/step_00000007")["stats"]
+            full["model"].cfg, read_meta(tmp_path / "full/checkpoints/step_00000007")["stats"]
         )
         for name, p in full["model"].world_model.named_parameters():  # frozen: still the initial weights
             assert torch.equal(p, dict(fresh.world_model.named_parameters())[name])

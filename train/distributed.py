@@ -16,10 +16,11 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from common.contract import DTYPES
 from model.compile import block_lists, compile_blocks
 from train.recipes import ParallelConfig
 
-DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+TORCH_DTYPES = {name: getattr(torch, name) for name in DTYPES}  # the names are torch attribute names
 
 
 @dataclass
@@ -88,7 +89,9 @@ def apply_fsdp(model: nn.Module, cfg: ParallelConfig, device: torch.device) -> n
     from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
 
     mesh = dist.device_mesh.init_device_mesh(device.type, (dist.get_world_size(),))
-    mp = MixedPrecisionPolicy(param_dtype=DTYPES[cfg.param_dtype], reduce_dtype=DTYPES[cfg.reduce_dtype])
+    mp = MixedPrecisionPolicy(
+        param_dtype=TORCH_DTYPES[cfg.param_dtype], reduce_dtype=TORCH_DTYPES[cfg.reduce_dtype]
+    )
     for _, blocks in block_lists(model):
         for block in blocks:
             fully_shard(block, mesh=mesh, mp_policy=mp)

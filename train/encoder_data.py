@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from common.contract import VGGT_PATCH_SIZE
 from model.vggt_omega.preprocess import preprocess_depth, preprocess_intrinsics, preprocess_views
 from pipeline.dataset import ShardedDataset
 from pipeline.loader import WindowSampler
@@ -28,7 +29,7 @@ from pipeline.schema import FormatError
 from train.data import DataError
 from train.encoder_recipes import EncoderDataConfig
 
-PATCH_SIZE = 16  # VGGT-Omega's patch: input sides are multiples of it
+PATCH_SIZE = VGGT_PATCH_SIZE  # input sides are multiples of it
 
 
 def resolve_views(ds: ShardedDataset, wanted: tuple[str, ...]) -> list[str]:

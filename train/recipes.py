@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from common.contract import DTYPES
 from model.compile import COMPILE_BACKENDS
 from model.configs import (
     ActionHeadConfig,
@@ -17,7 +18,6 @@ from model.configs import (
 )
 
 PARALLEL_MODES = ("ddp", "fsdp")
-DTYPES = ("float32", "bfloat16")
 
 
 @dataclass
@@ -173,9 +173,9 @@ class TrainConfig:
 
 
 def debug() -> TrainConfig:
-    """Tiny model on a LIBERO-layout dataset (15-d state, 7-d action); trains on CPU in seconds."""
+    """Tiny model on a LIBERO-layout dataset; trains on CPU in seconds. State/action sizes: the dataset's."""
     model = tiny_config()
-    model.state_dim = 15
+    model.state_dim = model.action_dim = None  # set from the dataset's spec
     return TrainConfig(
         name="debug",
         out_dir="outputs/debug",
@@ -218,6 +218,7 @@ def main_job() -> TrainConfig:
         depth=3, width=128, heads=4, num_inference_steps=10, time_sampling="beta", noise_samples=8
     )
     model.horizon, model.queries_per_step = 8, 2
+    model.state_dim = model.action_dim = None  # set from the dataset's spec
     # from scratch on ~40 demos: without state dropout the VLM learns to ignore the images (docs/design_notes.md)
     model.state_dropout, model.image_shift = 0.5, 4
     return TrainConfig(
@@ -237,10 +238,7 @@ def main_job() -> TrainConfig:
 def paper_pretrain_droid() -> TrainConfig:
     """DROID pretraining of the paper model on 8 GPUs (FSDP2, bf16, activation checkpointing)."""
     model = paper_config()
-    model.state_dim, model.action_dim = (
-        8,
-        8,
-    )  # DROID ingest defaults: joints + gripper, joint velocity + gripper
+    model.state_dim = model.action_dim = None  # set from the dataset's spec (DROID ingest: 8 and 8)
     model.dtype = "float32"  # FSDP2 keeps fp32 master weights; bf16 compute through the MixedPrecisionPolicy
     return TrainConfig(
         name="paper_pretrain_droid",
@@ -256,10 +254,10 @@ def paper_pretrain_droid() -> TrainConfig:
 
 
 def paper_finetune_libero() -> TrainConfig:
-    """LIBERO fine-tuning from a DROID checkpoint (`--checkpoint.init_from=<dir>`); state 15-d, action 7-d."""
+    """LIBERO fine-tuning from a DROID checkpoint (`--checkpoint.init_from=<dir>`); state/action sizes from the
+    LIBERO dataset (15-d / 7-d as `pipeline ingest libero` writes it)."""
     cfg = paper_pretrain_droid()
     cfg.name, cfg.out_dir, cfg.steps = "paper_finetune_libero", "outputs/paper_finetune_libero", 30_000
-    cfg.model.state_dim, cfg.model.action_dim = 15, 7
     cfg.data = DataConfig(roots=("data/libero",), require_cache=True, batch_size=16, num_workers=8)
     cfg.optim = OptimConfig(lr_vlm=5e-6, lr_world_model=5e-5, lr_action_head=5e-5, warmup_steps=1000)
     cfg.checkpoint = CheckpointConfig(interval=2000, keep_last=3, async_save=True)

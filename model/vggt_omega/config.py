@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from common.contract import VGGT_PATCH_SIZE, VGGT_REGISTER_TOKENS
+
 RopeNormalization = str  # one of "min", "max", "separate" (DINOv3 `normalize_coords`)
 _ROPE_NORMALIZATIONS = ("min", "max", "separate")
 
@@ -29,7 +31,7 @@ def rgb_triple(values, key: str) -> tuple[float, float, float]:
 class BackboneConfig:
     """DINOv3 ViT used as the aggregator's patch embedder (`aggregator.patch_embed`)."""
 
-    patch_size: int = 16  # pixels per patch side (Conv2d kernel and stride)
+    patch_size: int = VGGT_PATCH_SIZE  # pixels per patch side (Conv2d kernel and stride)
     embed_dim: int = 1024  # token width; must equal the aggregator's embed_dim
     depth: int = 24  # number of transformer blocks (ViT-L: 24)
     num_heads: int = 16  # attention heads (head_dim = embed_dim / num_heads)
@@ -61,12 +63,14 @@ class BackboneConfig:
 class AggregatorConfig:
     """VGGT-Omega alternating frame / inter-frame attention aggregator."""
 
-    patch_size: int = 16  # pixels per patch side
+    patch_size: int = VGGT_PATCH_SIZE  # pixels per patch side
     embed_dim: int = 1024  # token width D; per-layer outputs have width 2 * D
     depth: int = 24  # number of (frame block, inter-frame block) pairs
     num_heads: int = 16  # attention heads of every aggregator block
     mlp_ratio: float = 4.0  # MLP hidden width = int(embed_dim * mlp_ratio)
-    num_register_tokens: int = 16  # register tokens per frame (after the single camera token)
+    num_register_tokens: int = (
+        VGGT_REGISTER_TOKENS  # register tokens per frame (after the single camera token)
+    )
     register_attention_block_indices: tuple[int, ...] = (
         2,
         6,

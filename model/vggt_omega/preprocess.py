@@ -21,6 +21,8 @@ import torch
 from PIL import Image
 from torch import Tensor
 
+from common.contract import VGGT_PATCH_SIZE, VGGT_RESOLUTION
+
 MIN_ASPECT = 0.5
 MAX_ASPECT = 2.0
 
@@ -38,7 +40,7 @@ def aspect_crop_box(height: int, width: int) -> tuple[int, int, int, int]:
 
 
 def balanced_target_shape(
-    height: int, width: int, image_resolution: int = 512, patch_size: int = 16
+    height: int, width: int, image_resolution: int = VGGT_RESOLUTION, patch_size: int = VGGT_PATCH_SIZE
 ) -> tuple[int, int]:
     """Output (H, W) in pixels, multiples of `patch_size`, for an (already aspect-cropped) input size."""
     if image_resolution <= 0 or patch_size <= 0 or image_resolution % patch_size:
@@ -55,14 +57,16 @@ def balanced_target_shape(
 
 
 def preprocessed_shape(
-    height: int, width: int, image_resolution: int = 512, patch_size: int = 16
+    height: int, width: int, image_resolution: int = VGGT_RESOLUTION, patch_size: int = VGGT_PATCH_SIZE
 ) -> tuple[int, int]:
     """Output (H, W) for a raw image of `height` x `width` (crop, then balanced resize)."""
     _, _, crop_h, crop_w = aspect_crop_box(height, width)
     return balanced_target_shape(crop_h, crop_w, image_resolution, patch_size)
 
 
-def preprocess_image(image: np.ndarray, image_resolution: int = 512, patch_size: int = 16) -> Tensor:
+def preprocess_image(
+    image: np.ndarray, image_resolution: int = VGGT_RESOLUTION, patch_size: int = VGGT_PATCH_SIZE
+) -> Tensor:
     """uint8 [H, W, 3] RGB -> float32 [3, h, w] in [0, 1] (crop + PIL bicubic resize)."""
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"expected a uint8 [H, W, 3] RGB image, got {image.dtype} {image.shape}")
@@ -129,7 +133,7 @@ def preprocess_intrinsics(
 
 
 def preprocess_views(
-    images: Sequence[np.ndarray], image_resolution: int = 512, patch_size: int = 16
+    images: Sequence[np.ndarray], image_resolution: int = VGGT_RESOLUTION, patch_size: int = VGGT_PATCH_SIZE
 ) -> Tensor:
     """S uint8 [H, W, 3] views of one timestep -> float32 [S, 3, H', W'] (white-padded to a common size)."""
     if len(images) == 0:

@@ -60,6 +60,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from common.contract import ACTION_KEY, IMAGE_PREFIX, STATE_KEY
 from common.exitcodes import BadInput
 from common.typed_cli import POSITIVE_FLOAT, POSITIVE_INT
 from pipeline.cameras import scale_intrinsics, timestamps_problem
@@ -73,7 +74,6 @@ REPO_ID = (
 )
 V21 = "v2.1"
 CONVERTED_MARKER = "gwm_converted_from.json"  # written into a converted v3.0 copy (see module doc)
-IMAGE_PREFIX = "observation.images."
 SO_ROBOTS = ("so_follower", "so101_follower", "so100_follower")
 SO_UNITS = "as recorded by lerobot: degrees for the body joints, 0-100 for the gripper (lerobot's default)"
 TOLERANCE_S = 1e-4  # LeRobotDataset's default tolerance_s
@@ -412,9 +412,9 @@ class LeRobotIngestOptions(IngestOptions):
     """comma list of image keys to ingest (default: every RGB image / video feature)"""
     depth: Literal["skip", "error"] = "skip"
     """depth image features: skip them, or refuse the dataset (the shards store RGB views only)"""
-    state_key: str = "observation.state"
+    state_key: str = STATE_KEY
     """feature holding the state vector"""
-    action_key: str = "action"
+    action_key: str = ACTION_KEY
     """feature holding the action vector"""
     image_size: str = "native"
     """resize every view to HxW (INTER_AREA), or native"""

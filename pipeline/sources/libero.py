@@ -36,6 +36,7 @@ from typing import Literal
 
 import numpy as np
 
+from common.contract import LIBERO_AGENTVIEW, LIBERO_WRIST, THIRD_PERSON, WRIST
 from pipeline.cameras import fixed_rate_timestamps, mujoco_camera
 from pipeline.options import IngestOptions
 from pipeline.orientation import DEFAULT_ORIENTATION, ORIENTATIONS, orient
@@ -45,8 +46,8 @@ from pipeline.sources.hdf5_util import demo_names, expand_inputs, json_attr, ope
 
 # obs/ image dataset, view name, role, the MuJoCo camera it was rendered from (`cameras/<camera>` of a demo)
 CAMERAS = (
-    ("agentview_rgb", "agentview", "third_person", "agentview"),
-    ("eye_in_hand_rgb", "eye_in_hand", "wrist", "robot0_eye_in_hand"),
+    ("agentview_rgb", "agentview", THIRD_PERSON, LIBERO_AGENTVIEW),
+    ("eye_in_hand_rgb", "eye_in_hand", WRIST, LIBERO_WRIST),
 )
 CAMERA_GROUP = "cameras"  # data/demo_i/cameras/<camera>/{cam_fovy [T], cam_xpos [T, 3], cam_xmat [T, 9]}
 CAMERA_DATASETS = ("cam_fovy", "cam_xpos", "cam_xmat")

@@ -43,6 +43,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from common.contract import LIBERO_AGENTVIEW, LIBERO_WRIST, THIRD_PERSON, WRIST
 from common.typed_cli import ranged
 from pipeline.cameras import fixed_rate_timestamps, mujoco_camera
 from pipeline.options import IngestOptions, added_later
@@ -51,7 +52,7 @@ from pipeline.sources.base import BadEpisode, Camera, Episode, Source, Task
 from pipeline.sources.robosuite import libero as rl
 from pipeline.sources.robosuite import replay as rr  # sets MUJOCO_GL=egl when unset, before robosuite loads
 
-DEFAULT_CAMERAS = "agentview:third_person,robot0_eye_in_hand:wrist"
+DEFAULT_CAMERAS = f"{LIBERO_AGENTVIEW}:{THIRD_PERSON},{LIBERO_WRIST}:{WRIST}"
 DEFAULT_RESOLUTION = "256"
 DEMO_RE = re.compile(r"^demo_(\d+)$")
 SUFFIXES = (".hdf5", ".h5")

@@ -18,10 +18,11 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
+from common.contract import ACTION_KEY as ACTION
+from common.contract import IMAGE_PREFIX
+from common.contract import STATE_KEY as STATE
+
 POLICY_TYPE = "gwm_vla"
-IMAGE_PREFIX = "observation.images."
-STATE = "observation.state"
-ACTION = "action"
 
 
 @PreTrainedConfig.register_subclass(POLICY_TYPE)
