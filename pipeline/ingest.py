@@ -27,6 +27,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from common.contract import ACTION_KEY, STATE_KEY
+from common.ranks import distributed_rank
 from pipeline import SCHEMA_VERSION, stats
 from pipeline.fsutil import (
     SHARD_NAME,
@@ -61,16 +63,6 @@ TASK_ID = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")  # pipeline.sources.base.T
 
 class IngestError(RuntimeError):
     """Ingest stopped; the message names the file, episode and key where known."""
-
-
-def distributed_rank() -> tuple[int, int]:
-    for r, w in (("RANK", "WORLD_SIZE"), ("SLURM_PROCID", "SLURM_NTASKS")):
-        if r in os.environ and w in os.environ:
-            rank, world = int(os.environ[r]), int(os.environ[w])
-            if not 0 <= rank < world:
-                raise IngestError(f"bad {r}={rank} for {w}={world}")
-            return rank, world
-    return 0, 1
 
 
 def sidecar_path(out: Path, task_id: str) -> Path:
@@ -248,8 +240,8 @@ def process_task(source_name: str, args: IngestOptions, task: Task, out: Path) -
         "episodes": episodes,
         "skipped": skipped,
         "stats": {
-            "observation.state": stats.summarize(np.concatenate(states)) if states else None,
-            "action": stats.summarize(np.concatenate(actions)) if actions else None,
+            STATE_KEY: stats.summarize(np.concatenate(states)) if states else None,
+            ACTION_KEY: stats.summarize(np.concatenate(actions)) if actions else None,
         },
     }
     atomic_write_bytes(sidecar_path(out, task.task_id), dumps(side, compact=True))
@@ -370,9 +362,12 @@ def _convert_and_merge(
     workers = min(args.workers, len(todo))  # a worker without a task would only pay its start-up
     try:
         if args.executor == "ray":
-            from pipeline.executors import ray_ingest
+            from pipeline.executors import ExecutorError, ray_ingest
 
-            frames = ray_ingest(source_name, args, todo, out, bar)
+            try:
+                frames = ray_ingest(process_task, remove_task_files, source_name, args, todo, out, bar)
+            except ExecutorError as e:
+                raise IngestError(str(e)) from e
         elif workers <= 1:
             for t in todo:
                 finished({**process_task(source_name, args, t, out), "in_driver": 1})
@@ -532,10 +527,10 @@ def merge_dataset(out: Path) -> dict[str, Any]:
             lines.append(dumps(row, compact=True).decode())
     st = {
         key: stats.merge([s["stats"][key] for s in sides if s["stats"][key] is not None])
-        for key in ("observation.state", "action")
+        for key in (STATE_KEY, ACTION_KEY)
     }
-    st["observation.state"]["names"] = list(spec.state_names)
-    st["action"]["names"] = list(spec.action_names)
+    st[STATE_KEY]["names"] = list(spec.state_names)
+    st[ACTION_KEY]["names"] = list(spec.action_names)
     opts = plan["options"]
     descriptor = {
         "format": FORMAT_NAME,

@@ -15,6 +15,8 @@ Plain `lerobot-rollout --policy.path=DIR` works too, checking the state width an
 import sys
 from typing import Any
 
+from common.contract import IMAGE_PREFIX
+
 from .configuration_gwm_vla import GwmVlaConfig
 
 
@@ -35,8 +37,8 @@ def robot_mismatches(policy: GwmVlaConfig, robot: Any, rename_map: dict[str, str
     policy_actions = list(policy.dataset.get("action_names") or [])
     if policy_actions and actions != policy_actions:
         problems.append(f"robot action keys {actions} != policy action_names {policy_actions}")
-    keys = {(rename_map or {}).get(f"observation.images.{c}", f"observation.images.{c}") for c in cameras}
-    needed = {f"observation.images.{k}" for k in policy.image_inputs.values()}
+    keys = {(rename_map or {}).get(f"{IMAGE_PREFIX}{c}", f"{IMAGE_PREFIX}{c}") for c in cameras}
+    needed = {f"{IMAGE_PREFIX}{k}" for k in policy.image_inputs.values()}
     if keys != needed:
         problems.append(f"robot cameras {sorted(keys)} != policy image inputs {sorted(needed)}")
     return problems
