@@ -31,6 +31,7 @@ from pathlib import Path
 from bench_droid_ingest import FPS, HEIGHT, WIDTH, DroidIngestBenchOptions, write_shards
 from harness import (
     REPO,
+    Headline,
     fmt,
     interleaved_trials,
     machine_lines,
@@ -245,7 +246,17 @@ def report(
     if not args.no_doc:
         stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
         write_dated_section(
-            "lerobot_export", "DROID -> LeRobot v3.0: frames/s vs LeRobot's own writer", body, stamp
+            "lerobot_export",
+            "DROID -> LeRobot v3.0: frames/s vs LeRobot's own writer",
+            body,
+            stamp,
+            headlines=[
+                Headline(
+                    "`pipeline export lerobot` frames/s, 2 workers (DROID layout, 3 views)",
+                    f"{rates['export w2']:.1f} ({rates['export w2'] / peer:.2f}x)",
+                    f"LeRobot's writer on decoded frames: {peer:.1f}",
+                )
+            ],
         )
 
 
