@@ -451,7 +451,7 @@ def case_latency(ctx: Context, compiled: bool) -> list[dict[str, Any]]:
 
 
 def synthetic_batch(cfg, batch: int) -> dict[str, Any]:
-    """A training batch as the loader gives it (CPU tensors; DESIGN.md "A training window"), with a cache."""
+    """A training batch as the loader gives it (CPU tensors; docs/design.md "A training window"), with a cache."""
     g = torch.Generator().manual_seed(0)
     wm, steps = cfg.world_model, cfg.horizon
     out: dict[str, Any] = {
